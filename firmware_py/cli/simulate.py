@@ -1,0 +1,78 @@
+"""``nnctl simulate``: one scheme on one trajectory, offline (in-memory drivers, lockstep plant)."""
+from __future__ import annotations
+
+from firmware_py.cli.common import add_gain_args, emit_json, finite_float, gains_from_args
+from firmware_py.controllers import CONTROLLERS
+from firmware_py.errors import ConfigError, check_positive
+from firmware_py.trajectories import TRAJECTORIES
+
+
+def register(sub):
+    p = sub.add_parser("simulate", help="simulate one controller on one trajectory",
+                       description="Simulate a controller on the true robot (10 kg payload, "
+                       "friction 5 sgn + 8 qdot) and print E_p, E_v, E_c per cycle.")
+    p.add_argument("--controller", required=True, help="scheme: " + ", ".join(sorted(CONTROLLERS)))
+    p.add_argument("--trajectory", required=True, help="one of " + ", ".join(TRAJECTORIES))
+    add_gain_args(p)
+    p.add_argument("--cycles", type=int, default=2, help="trajectory cycles to run (default 2)")
+    p.add_argument("--T", "--period", dest="T", type=finite_float, default=0.005,
+                   help="sampling period in s (default 0.005)")
+    p.add_argument("--no-uncertainty", action="store_true",
+                   help="plant = nominal model (no payload, no friction)")
+    p.add_argument("--friction", choices=["thesis", "light"], default="thesis",
+                   help="thesis: 5 sgn + 8 qdot; light: 0.5 sgn + 0.8 qdot (Ch. 7.9.6)")
+    p.add_argument("--gamma", type=finite_float, default=None, help="Craig: adaptive gain")
+    p.add_argument("--beta", type=finite_float, default=None, help="Craig: filter parameter")
+    p.add_argument("--ct-eval", choices=["midpoint", "sample"], default=None,
+                   help="model-based schemes: evaluate the model at the hold midpoint "
+                        "(default) or at the sample")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--plot", metavar="FILE.png", default=None,
+                   help="joint errors over time and tip path vs desired")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from hil.simulation import simulate
+
+    if args.controller not in CONTROLLERS:
+        raise ConfigError("controller", args.controller, "one of " + ", ".join(sorted(CONTROLLERS)))
+    if args.trajectory not in TRAJECTORIES:
+        raise ConfigError("trajectory", args.trajectory, "one of " + ", ".join(TRAJECTORIES))
+    if args.cycles < 1:
+        raise ConfigError("cycles", args.cycles, "an integer >= 1")
+    T = check_positive("T", args.T)
+    chapter = CONTROLLERS[args.controller][1]
+    gains = gains_from_args(args, "ch4" if chapter == 4 else "ch5")
+    options = {}
+    for name in ("gamma", "beta", "ct_eval"):
+        v = getattr(args, name)
+        if v is not None:
+            options[name] = v
+    friction = (5.0, 8.0) if args.friction == "thesis" else (0.5, 0.8)
+    try:
+        result = simulate(args.controller, args.trajectory, gains=gains, cycles=args.cycles, T=T,
+                          uncertainty=not args.no_uncertainty, friction=friction,
+                          options=options, keep_log=bool(args.plot))
+    except TypeError as exc:  # an option the scheme does not take
+        raise ConfigError("option", str(exc).split("got an unexpected keyword argument ")[-1],
+                          f"options of '{args.controller}'") from None
+    log = result.pop("_log", None)
+    if args.plot:
+        from firmware_py.plots import tracking_figure
+
+        tracking_figure(log, args.plot, title=f"{args.controller} on {args.trajectory}")
+    if args.json:
+        emit_json(result)
+    else:
+        print(f"{args.controller} on {args.trajectory}  T = {T * 1000:g} ms  "
+              f"uncertainty: {'on' if result['uncertainty'] else 'off'}  "
+              f"reference: {result['reference']}")
+        print(f"{'cycle':>5}  {'E_p (rad^2)':>14}  {'E_v (rad/s)^2':>14}  {'E_c (m^2)':>14}")
+        for i, c in enumerate(result["cycles"], 1):
+            print(f"{i:>5}  {c['E_p']:>14.6g}  {c['E_v']:>14.6g}  {c['E_c']:>14.6g}")
+        if "safe_stop" in result:
+            print("SAFE STOP:", result["safe_stop"])
+        if args.plot:
+            print("plot:", args.plot)
+    return 0

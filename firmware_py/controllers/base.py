@@ -1,0 +1,144 @@
+"""The controller interface every scheme implements (ros2_control's update(), libfranka's callback).
+
+A controller owns parameters (model, gains: fixed after construction), state (what it learns or
+remembers: changed by ``update``) and workspace (scratch arrays): all allocated in ``__init__``.
+``update(t, period, meas, ref, tau_out)`` writes the joint torque into ``tau_out`` and must not
+allocate; it knows nothing of transports.
+"""
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_py.errors import ConfigError, check_positive
+from firmware_py.model import RobotModel
+
+
+class Measurement:
+    """What the drivers read this cycle (preallocated, overwritten in place)."""
+
+    def __init__(self):
+        self.q = np.zeros(3)
+        self.qd = np.zeros(3)
+        self.wrench = np.zeros(6)
+        self.seq = -1
+
+
+class Reference:
+    """What the trajectory asks for this cycle (joint space; Cartesian and force where used)."""
+
+    def __init__(self):
+        self.q = np.zeros(3)
+        self.qd = np.zeros(3)
+        self.qdd = np.zeros(3)
+        self.x = np.zeros(3)
+        self.xd = np.zeros(3)
+        self.xdd = np.zeros(3)
+        self.f = np.zeros(3)
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Diagonal PD gains K_P, K_D (one value per joint)."""
+
+    kp: np.ndarray
+    kd: np.ndarray
+
+    @staticmethod
+    def of(kp, kd) -> "Gains":
+        kp_a = np.broadcast_to(np.asarray(kp, dtype=float), (3,)).copy()
+        kd_a = np.broadcast_to(np.asarray(kd, dtype=float), (3,)).copy()
+        for name, a in (("kp", kp_a), ("kd", kd_a)):
+            for v in a:
+                check_positive(name, v)
+        kp_a.flags.writeable = False
+        kd_a.flags.writeable = False
+        return Gains(kp_a, kd_a)
+
+
+# Gain sets of the thesis (SPEC.md section 4).
+GAIN_PRESETS = {
+    "ch4": (100.0, 20.0),       # K_P = 100 I, K_D = 20 I (critically damped, Ch. 4)
+    "high": (625.0, 50.0),
+    "low": (25.0, 10.0),
+    "ch5": (500.0, 200.0),      # Ch. 5.5-5.6
+    "ch5-low": (50.0, 20.0),
+}
+
+
+def gains_preset(name: str) -> Gains:
+    if name not in GAIN_PRESETS:
+        raise ConfigError("gains", name, "one of " + ", ".join(GAIN_PRESETS))
+    return Gains.of(*GAIN_PRESETS[name])
+
+
+class Controller(abc.ABC):
+    """Base of every scheme. Subclasses set ``name`` and implement ``update``."""
+
+    name = "base"
+
+    def __init__(self, model: RobotModel, gains: Gains, period: float):
+        self.model = model
+        self.gains = gains
+        self.period = check_positive("period", period)
+
+
+# Gain sets of the thesis (SPEC.md section 4).
+GAIN_PRESETS = {
+    "ch4": (100.0, 20.0),       # K_P = 100 I, K_D = 20 I (critically damped, Ch. 4)
+    "high": (625.0, 50.0),
+    "low": (25.0, 10.0),
+    "ch5": (500.0, 200.0),      # Ch. 5.5-5.6
+    "ch5-low": (50.0, 20.0),
+}
+
+
+def gains_preset(name: str) -> Gains:
+    if name not in GAIN_PRESETS:
+        raise ConfigError("gains", name, "one of " + ", ".join(GAIN_PRESETS))
+    return Gains.of(*GAIN_PRESETS[name])
+
+
+class Controller(abc.ABC):
+    """Base of every scheme. Subclasses set ``name`` and implement ``update``."""
+
+    name = "base"
+
+    def __init__(self, model: RobotModel, gains: Gains, period: float):
+        self.model = model
+        self.gains = gains
+        self.period = check_positive("period", period)
+
+
+class ModelBased(Controller):
+    """A scheme built on computed torque with the nominal model (Ch. 4, 6, 8).
+
+    ``ct_eval``: where the model is evaluated for the torque held over the next period:
+    "midpoint" (default; the hold interval's midpoint, see kernels.hold_midpoint) or "sample"
+    (the literal law at the sampled state, first-order-in-T error).
+    """
+
+    def __init__(self, model: RobotModel, gains: Gains, period: float, ct_eval: str = "midpoint"):
+        super().__init__(model, gains, period)
+        if ct_eval not in ("midpoint", "sample"):
+            raise ConfigError("ct_eval", ct_eval, "midpoint or sample")
+        self.ct_eval = ct_eval
+        self.half_t = 0.5 * self.period if ct_eval == "midpoint" else 0.0
+        self._qm = np.zeros(3)
+        self._vm = np.zeros(3)
+        self._u = np.zeros(3)
+
+    def reset(self, meas: Measurement, ref: Reference) -> None:
+        """Clear the state before the first cycle (called with the first sample)."""
+
+    @abc.abstractmethod
+    def update(self, t: float, period: float, meas: Measurement, ref: Reference,
+               tau_out: np.ndarray) -> None:
+        """Compute this cycle's joint torque into ``tau_out``."""
+
+    def diagnostics(self) -> dict:
+        """Non-real-time summary of the controller's state (for reports)."""
+        return {}
+

@@ -1,0 +1,62 @@
+"""Craig, Hsu and Sastry's adaptive computed-torque control (thesis Appendix A)."""
+from __future__ import annotations
+
+import numpy as np
+
+from firmware_py.controllers.base import ModelBased
+from firmware_py.controllers.kernels import craig_step
+from firmware_py.errors import check_positive
+
+PARAM_NAMES = ("M2", "M3", "m_p", "Kc1", "Kv1", "Kc2", "Kv2", "Kc3", "Kv3")
+
+
+class CraigAdaptive(ModelBased):
+    """Computed torque whose masses, payload and friction are estimated on line.
+
+    theta = [M2, M3, m_p, Kc1, Kv1, Kc2, Kv2, Kc3, Kv3], starting from the nominal model
+    (m_p = 0, no friction); theta^' = gamma W^T D^-1 (E' + beta E) (A.5) with W derived from the
+    dynamics (the printed W is damaged; see kernels.craig_regressor). The acceleration in W is
+    the measured mean acceleration over the last period, (qd(t) - qd(t - T)) / T.
+    gamma: adaptive gain; beta: filter parameter (10, as Table 4.1). The thesis's gamma of 0.01
+    to 0.05 belongs to its own (lost) scaling of W: with W in SI units as here, gamma = 0.05
+    adapts the payload at ~0.02 kg/s, so the default is 10 (see docs/controllers.md).
+    """
+
+    name = "craig"
+
+    def __init__(self, model, gains, period, gamma: float = 10.0, beta: float = 10.0,
+                 ct_eval: str = "midpoint"):
+        super().__init__(model, gains, period, ct_eval)
+        self.gamma = check_positive("gamma", gamma)
+        self.beta = check_positive("beta", beta)
+        par = model.params
+        self.theta0 = np.array([par.M2, par.M3, par.payload, par.coulomb[0], par.viscous[0],
+                                par.coulomb[1], par.viscous[1], par.coulomb[2], par.viscous[2]])
+        self.theta_min = np.array([0.1 * par.M2, 0.1 * par.M3, 0, 0, 0, 0, 0, 0, 0], float)
+        self.theta_hat = self.theta0.copy()
+        self._qd_prev = np.zeros(3)
+        self._qdd = np.zeros(3)
+        self._have = False
+        self._th = np.zeros(6)
+        self._Y = np.zeros((3, 6))
+        self._W = np.zeros((3, 9))
+        self._D = np.zeros((3, 3))
+        self._s = np.zeros(3)
+
+    def reset(self, meas, ref):
+        self.theta_hat[:] = self.theta0
+        self._have = False
+
+    def update(self, t, period, meas, ref, tau_out):
+        if self._have:
+            np.subtract(meas.qd, self._qd_prev, out=self._qdd)
+            np.divide(self._qdd, self.period, out=self._qdd)
+        craig_step(self.model.p, self.gains.kp, self.gains.kd, meas.q, meas.qd, ref.q, ref.qd,
+                   ref.qdd, self._qdd, self._have, self.gamma, self.beta, self.period, self.half_t,
+                   self.theta_hat, self.theta_min, self._th, self._qm, self._vm, self._u,
+                   self._Y, self._W, self._D, self._s, tau_out)
+        self._qd_prev[:] = meas.qd
+        self._have = True
+
+    def diagnostics(self):
+        return {"theta_hat": dict(zip(PARAM_NAMES, map(float, self.theta_hat)))}

@@ -1,0 +1,136 @@
+"""Compiled per-cycle kernels of the model-based and PD controllers (allocation-free)."""
+from __future__ import annotations
+
+import math
+
+from firmware_py._jit import jit
+from firmware_py.model.dynamics import computed_torque_lumped, inertia_lumped, regressor_lumped
+
+
+@jit
+def pd_torque(kp, kd, q, qd, qr, qdr, tau):
+    """tau = K_P E + K_D E' (5.1)."""
+    for i in range(3):
+        tau[i] = kp[i] * (qr[i] - q[i]) + kd[i] * (qdr[i] - qd[i])
+
+
+@jit
+def servo_input(kp, kd, q, qd, qr, qdr, qddr, u):
+    """U = qdd_d + K_D (qd_d - qd) + K_P (q_d - q) (4.4)."""
+    for i in range(3):
+        u[i] = qddr[i] + kd[i] * (qdr[i] - qd[i]) + kp[i] * (qr[i] - q[i])
+
+
+@jit
+def hold_midpoint(q, qd, u, half_t, qm, vm):
+    """State predicted at the middle of the coming hold interval under acceleration u.
+
+    The drive holds tau for a whole period while the arm moves; evaluating D^ and h^ there
+    instead of at the sample removes the first-order-in-T error of a zero-order-hold
+    computed-torque law (gravity alone changes by ~30 N m/s on the circle). half_t = 0 gives the
+    literal law evaluated at the sample.
+    """
+    for i in range(3):
+        qm[i] = q[i] + half_t * qd[i] + 0.5 * half_t * half_t * u[i]
+        vm[i] = qd[i] + half_t * u[i]
+
+
+@jit
+def ct_torque(th, kp, kd, q, qd, qr, qdr, qddr, half_t, qm, vm, u, tau):
+    """Computed torque tau = D^(q) U + h^(q, qd) (4.3-4.4), model at the hold midpoint."""
+    servo_input(kp, kd, q, qd, qr, qdr, qddr, u)
+    hold_midpoint(q, qd, u, half_t, qm, vm)
+    computed_torque_lumped(th, qm, vm, u, tau)
+
+
+@jit
+def tdc_torque(th, kp, kd, q, qd, qr, qdr, qddr, lam, half_t, hist, have_hist, qm, vm, u, w,
+               tau):
+    """Time-delay robust control (8.8): tau = D^ U + h^ + tau(t - lam) - tau_M(t - lam).
+
+    ``hist`` rows: tau(t - lam), q(t - lam), qd(t - lam). tau_M(t - lam) = D^ qdd + h^ at the
+    delayed state, with qdd the mean acceleration over the last interval, (qd(t) - qd(t-lam))/lam:
+    exactly the acceleration the held torque tau(t - lam) produced; with half_t > 0 the model
+    is evaluated at the interval's midpoint, as the computed-torque part is (hold_midpoint).
+    """
+    ct_torque(th, kp, kd, q, qd, qr, qdr, qddr, half_t, qm, vm, u, tau)
+    if have_hist:
+        for i in range(3):
+            u[i] = (qd[i] - hist[2, i]) / lam
+            if half_t > 0.0:
+                qm[i] = 0.5 * (q[i] + hist[1, i])
+                vm[i] = 0.5 * (qd[i] + hist[2, i])
+            else:
+                qm[i] = hist[1, i]
+                vm[i] = hist[2, i]
+        computed_torque_lumped(th, qm, vm, u, w)   # w = tau_M(t - lam)
+        for i in range(3):
+            tau[i] += hist[0, i] - w[i]
+
+
+@jit
+def craig_regressor(p, q, qd, qdd, Y, W):
+    """W (3 x 9) with tau = W @ [M2, M3, m_p, Kc1, Kv1, Kc2, Kv2, Kc3, Kv3] (Appendix A, derived).
+
+    The thesis's (A.6) column for M1 is identically zero (link 1 adds no inertia about its own
+    axis), so it is replaced by the tip payload m_p, which puts the true plant in the model class.
+    """
+    L2, L3, g = p[1], p[2], p[8]
+    regressor_lumped(q, qd, qdd, Y)   # columns A, B, C, G2, G3, I1
+    for r in range(3):
+        ya, yb, yc, y2, y3 = Y[r, 0], Y[r, 1], Y[r, 2], Y[r, 3], Y[r, 4]
+        W[r, 0] = ya * L2 * L2 / 3.0 + y2 * g * L2 / 2.0
+        W[r, 1] = ya * L2 * L2 + yb * L2 * L3 / 2.0 + yc * L3 * L3 / 3.0 + y2 * g * L2 + y3 * g * L3 / 2.0
+        W[r, 2] = ya * L2 * L2 + yb * L2 * L3 + yc * L3 * L3 + y2 * g * L2 + y3 * g * L3
+        for c in range(3, 9):
+            W[r, c] = 0.0
+        w = qd[r]
+        W[r, 3 + 2 * r] = 1.0 if w > 0.0 else (-1.0 if w < 0.0 else 0.0)
+        W[r, 4 + 2 * r] = w
+
+
+@jit
+def lumped_from_masses(p, theta_hat, th):
+    """Lumped [A, B, C, G2, G3, I1] from estimated [M2, M3, m_p, ...] and the known lengths."""
+    L2, L3, g = p[1], p[2], p[8]
+    M2, M3, mp = theta_hat[0], theta_hat[1], theta_hat[2]
+    th[0] = L2 * L2 * (M2 / 3.0 + M3 + mp)
+    th[1] = L2 * L3 * (M3 / 2.0 + mp)
+    th[2] = L3 * L3 * (M3 / 3.0 + mp)
+    th[3] = g * L2 * (M2 / 2.0 + M3 + mp)
+    th[4] = g * L3 * (M3 / 2.0 + mp)
+    th[5] = p[7]
+
+
+@jit
+def craig_step(p, kp, kd, q, qd, qr, qdr, qddr, qdd_meas, have_meas, gamma, beta, dt, half_t,
+               theta_hat, theta_min, th, qm, vm, u, Y, W, D, s, tau):
+    """One cycle of Craig's adaptive computed torque (Appendix A).
+
+    Control: tau = D(theta^) U + h(theta^) + f(theta^). Adaptation (A.5), Euler at dt:
+    theta^ += dt gamma W(q, qd, qdd)^T D(theta^)^-1 S, S = E' + beta E, then projected onto
+    theta^ >= theta_min (keeps D(theta^) positive definite and the friction non-negative).
+    """
+    if have_meas:
+        lumped_from_masses(p, theta_hat, th)
+        inertia_lumped(th, q, D)
+        for i in range(3):
+            u[i] = (qdr[i] - qd[i]) + beta * (qr[i] - q[i])        # S
+        # s = D^-1 S (block structure: D12 = D13 = 0)
+        s[0] = u[0] / D[0, 0]
+        det = D[1, 1] * D[2, 2] - D[1, 2] * D[1, 2]
+        s[1] = (D[2, 2] * u[1] - D[1, 2] * u[2]) / det
+        s[2] = (D[1, 1] * u[2] - D[1, 2] * u[1]) / det
+        craig_regressor(p, q, qd, qdd_meas, Y, W)
+        for c in range(9):
+            acc = 0.0
+            for r in range(3):
+                acc += W[r, c] * s[r]
+            v = theta_hat[c] + dt * gamma * acc
+            theta_hat[c] = v if v > theta_min[c] else theta_min[c]
+    lumped_from_masses(p, theta_hat, th)
+    ct_torque(th, kp, kd, q, qd, qr, qdr, qddr, half_t, qm, vm, u, tau)
+    for i in range(3):
+        w = qd[i]
+        sg = 1.0 if w > 0.0 else (-1.0 if w < 0.0 else 0.0)
+        tau[i] += theta_hat[3 + 2 * i] * sg + theta_hat[4 + 2 * i] * w

@@ -1,0 +1,14 @@
+"""PD control (5.1): the non-model base controller of Chapter 5."""
+from __future__ import annotations
+
+from firmware_py.controllers.base import Controller
+from firmware_py.controllers.kernels import pd_torque
+
+
+class PD(Controller):
+    """tau = K_P (q_d - q) + K_D (qd_d - qd). No model, no gravity compensation."""
+
+    name = "pd"
+
+    def update(self, t, period, meas, ref, tau_out):
+        pd_torque(self.gains.kp, self.gains.kd, meas.q, meas.qd, ref.q, ref.qd, tau_out)

@@ -1,0 +1,194 @@
+"""The thesis's test trajectories, fixed once published (docs/trajectories.md).
+
+The thesis's figures are lost, so the exact paths are ours; they are periodic (the "second
+cycle" is well defined), inside the workspace and away from the singularities (r = 0, where
+D11 vanishes, and q3 = 0, where J is singular). A trajectory is sampled once into a table at the
+control period (``table(T)``): the executive then reads row ``k mod N`` and computes nothing.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_py.errors import ConfigError, check_positive
+from firmware_py.model import RobotModel, nominal
+from firmware_py.model.kinematics import ELBOW_UP
+
+
+@dataclass(frozen=True)
+class TrajectoryTable:
+    """q_d, qd_d, qdd_d (N x 3 each) at t_k = k T, k = 0..N-1, for one cycle of length N T."""
+
+    name: str
+    T: float
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    hold: str            # "zoh": piecewise-constant steps (Rectangular), "foh": smooth
+
+    @property
+    def n(self) -> int:
+        return self.q.shape[0]
+
+    @property
+    def cycle(self) -> float:
+        return self.n * self.T
+
+
+class Trajectory:
+    name = "base"
+    cycle = 1.0
+    hold = "foh"
+
+    def sample(self, t: np.ndarray):
+        """(q, qd, qdd), each (len(t), 3), at times t (periodic)."""
+        raise NotImplementedError
+
+    def table(self, T: float) -> TrajectoryTable:
+        T = check_positive("T", T)
+        n = self.cycle / T
+        if abs(n - round(n)) > 1e-6 or round(n) < 4:
+            raise ConfigError("T", T, f"a period that divides the {self.cycle:g} s cycle of "
+                              f"'{self.name}' into at least 4 samples (e.g. 0.005, 0.001)")
+        t = np.arange(int(round(n))) * T
+        q, qd, qdd = self.sample(t)
+        for a in (q, qd, qdd):
+            a.flags.writeable = False
+        return TrajectoryTable(self.name, T, q, qd, qdd, self.hold)
+
+
+class Rectangular(Trajectory):
+    """Step sequence, 8 s cycle: q_c, q_c + a, q_c, q_c - a, each held 2 s (all joints together).
+
+    q_c = (0, 0.6, -0.6) rad, a = (0.5, 0.5, 0.5) rad. qd_d = qdd_d = 0: the steps are set-point
+    changes, so the ideal response q_f of (4.30) is the critically damped step response.
+    """
+
+    name = "rectangular"
+    cycle = 8.0
+    hold = "zoh"
+    centre = np.array([0.0, 0.6, -0.6])
+    amplitude = np.array([0.5, 0.5, 0.5])
+
+    def sample(self, t):
+        phase = np.floor(np.mod(t, self.cycle) / 2.0).astype(int) % 4
+        sign = np.array([0.0, 1.0, 0.0, -1.0])[phase]
+        q = self.centre + sign[:, None] * self.amplitude
+        z = np.zeros_like(q)
+        return q, z, z.copy()
+
+
+class Circle(Trajectory):
+    """Tip circle of radius 0.30 m tilted 45 degrees, 4 s cycle, constant speed (Ch. 4, 8.1).
+
+    X_d(t) = c + r (cos w t  u + sin w t  v), c = (0.50, 0, 0.60) m, u = (1, 0, 1)/sqrt 2,
+    v = (0, 1, 0), w = 2 pi / 4 s: the circle's plane contains the y axis and rises 45 degrees
+    outward. Joint values by inverse kinematics (elbow up), qd_d = J^-1 Xd_d,
+    qdd_d = J^-1 (Xdd_d - Jdot qd_d). The arm starts on the circle at speed (no transient).
+    """
+
+    name = "circle"
+    cycle = 4.0
+    centre = np.array([0.50, 0.0, 0.60])
+    radius = 0.30
+    u = np.array([1.0, 0.0, 1.0]) / math.sqrt(2.0)
+    v = np.array([0.0, 1.0, 0.0])
+
+    def __init__(self, model: RobotModel | None = None, elbow: int = ELBOW_UP):
+        self.model = model or RobotModel(nominal())
+        self.elbow = elbow
+
+    def cartesian(self, t):
+        w = 2.0 * math.pi / self.cycle
+        c, s = np.cos(w * t)[:, None], np.sin(w * t)[:, None]
+        x = self.centre + self.radius * (c * self.u + s * self.v)
+        xd = self.radius * w * (-s * self.u + c * self.v)
+        xdd = -self.radius * w * w * (c * self.u + s * self.v)
+        return x, xd, xdd
+
+    def sample(self, t):
+        x, xd, xdd = self.cartesian(np.asarray(t, float))
+        n = len(t)
+        q, qd, qdd = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        J, Jd = np.empty((3, 3)), np.empty((3, 3))
+        m = self.model
+        for k in range(n):
+            m.ik(x[k], self.elbow, out=q[k], margin=0.02)
+            m.jacobian(q[k], out=J)
+            qd[k] = np.linalg.solve(J, xd[k])
+            m.jacobian_dot(q[k], qd[k], out=Jd)
+            qdd[k] = np.linalg.solve(J, xdd[k] - Jd @ qd[k])
+        return q, qd, qdd
+
+
+def _quintic(q0, q1, tau, duration):
+    """Rest-to-rest quintic blend from q0 to q1; tau in [0, duration]."""
+    s = np.clip(tau / duration, 0.0, 1.0)[:, None]
+    d = (q1 - q0)[None, :]
+    pos = 10 * s**3 - 15 * s**4 + 6 * s**5
+    vel = (30 * s**2 - 60 * s**3 + 30 * s**4) / duration
+    acc = (60 * s - 180 * s**2 + 120 * s**3) / duration**2
+    return q0 + d * pos, d * vel, d * acc
+
+
+class Composite(Trajectory):
+    """Joint-space segments of 4 s each, periodic (Ch. 4: 16 s; Ch. 5: 12 s).
+
+    Via points A = (0, 0.2, -0.4), B = (1.0, 0.8, -1.2), C = (-0.8, 0.6, -0.2) rad.
+    Ch. 4 (16 s): quintic A->B, oscillation about B, quintic B->C, quintic C->A.
+    Ch. 5 (12 s): quintic A->B, oscillation about B, quintic B->A.
+    Oscillation: q = B + a (1 - cos(2 pi tau / 2 s)) / 2 with a = (0.4, -0.3, 0.4) rad, two
+    periods (q and qd continuous; qdd steps at the segment ends).
+    """
+
+    name = "composite"
+    A = np.array([0.0, 0.2, -0.4])
+    B = np.array([1.0, 0.8, -1.2])
+    C = np.array([-0.8, 0.6, -0.2])
+    osc = np.array([0.4, -0.3, 0.4])
+    segment = 4.0
+
+    def __init__(self, variant: str = "ch4"):
+        if variant not in ("ch4", "ch5"):
+            raise ConfigError("composite variant", variant, "ch4 (16 s) or ch5 (12 s)")
+        self.variant = variant
+        self.cycle = 16.0 if variant == "ch4" else 12.0
+
+    def sample(self, t):
+        t = np.mod(np.asarray(t, float), self.cycle)
+        n = len(t)
+        q, qd, qdd = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        seg = np.minimum((t // self.segment).astype(int), int(self.cycle / self.segment) - 1)
+        tau = t - seg * self.segment
+        moves = ([(self.A, self.B), None, (self.B, self.C), (self.C, self.A)]
+                 if self.variant == "ch4" else [(self.A, self.B), None, (self.B, self.A)])
+        for i, mv in enumerate(moves):
+            sel = seg == i
+            if not sel.any():
+                continue
+            if mv is None:
+                w = 2.0 * math.pi / 2.0
+                ts = tau[sel][:, None]
+                q[sel] = self.B + 0.5 * self.osc * (1 - np.cos(w * ts))
+                qd[sel] = 0.5 * self.osc * w * np.sin(w * ts)
+                qdd[sel] = 0.5 * self.osc * w * w * np.cos(w * ts)
+            else:
+                q[sel], qd[sel], qdd[sel] = _quintic(mv[0], mv[1], tau[sel], self.segment)
+        return q, qd, qdd
+
+
+TRAJECTORIES = {
+    "rectangular": Rectangular,
+    "circle": Circle,
+    "composite": Composite,
+}
+
+
+def make(name: str, chapter: int = 4) -> Trajectory:
+    if name not in TRAJECTORIES:
+        raise ConfigError("trajectory", name, "one of " + ", ".join(TRAJECTORIES))
+    if name == "composite":
+        return Composite("ch5" if chapter == 5 else "ch4")
+    return TRAJECTORIES[name]()

@@ -1,0 +1,98 @@
+"""Offline simulation: the executive with in-memory drivers and a lockstep clock on the plant.
+
+This is the same executive and controller code the HIL run and the robot use; only the drivers
+(memory) and the clock (lockstep: each sleep advances the physics) differ.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from drivers.base import Hardware
+from drivers.memory import MemoryAmplifier, MemoryEncoder
+from firmware_py import controllers as ctl
+from firmware_py import trajectories
+from firmware_py.errors import ConfigError
+from firmware_py.executive import Clock, Executive, Recorder
+from firmware_py.metrics import cycle_errors, ideal_response
+from firmware_py.model import RobotModel, nominal, true_robot
+from hil.plant import Plant
+
+
+class LockstepClock(Clock):
+    """Simulated time: sleeping until t integrates the plant up to t."""
+
+    def __init__(self, plant: Plant):
+        self.plant = plant
+
+    def now(self) -> float:
+        return self.plant.t
+
+    def sleep_until(self, t: float) -> None:
+        dt = t - self.plant.t
+        if dt > 1e-12:
+            self.plant.advance(dt)
+
+
+def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T: float = 0.005,
+             uncertainty: bool = True, friction=(5.0, 8.0), payload: float = 10.0,
+             options: dict | None = None, keep_log: bool = False) -> dict:
+    """Run one scheme on one trajectory; return the JSON-ready result of ``nnctl simulate``."""
+    if controller not in ctl.CONTROLLERS:
+        raise ConfigError("controller", controller, "one of " + ", ".join(sorted(ctl.CONTROLLERS)))
+    if int(cycles) != cycles or cycles < 1:
+        raise ConfigError("cycles", cycles, "an integer >= 1")
+    chapter = ctl.CONTROLLERS[controller][1]
+    gains = gains or ctl.gains_preset("ch4" if chapter == 4 else "ch5")
+    traj = trajectories.make(trajectory, chapter=chapter)
+    table = traj.table(T)
+    nominal_model = RobotModel(nominal())
+    true_params = true_robot(payload, *friction) if uncertainty else nominal()
+    plant = Plant(true_params, T, q0=table.q[0], qd0=table.qd[0])
+    hw = Hardware(MemoryEncoder(plant), MemoryAmplifier(plant))
+    c = ctl.make(controller, nominal_model, gains, T, **(options or {}))
+    n_steps = table.n * int(cycles)
+    rec = Recorder(n_steps + 1)
+    ex = Executive(c, hw, table, LockstepClock(plant), rec)
+    ex.run(n_steps)
+    # The state after the last cycle closes the last cycle's sum (sample k = cycles * N).
+    rec.push(n_steps * T, _final_meas(plant), _ref_at(table, n_steps), np.zeros(3))
+
+    n = rec.n
+    q_d, qd_d, qdd_d = rec.q_d[:n], rec.qd_d[:n], rec.qdd_d[:n]
+    if chapter == 4:
+        q_ref, qd_ref = ideal_response(q_d, qd_d, qdd_d, gains.kp, gains.kd, T)
+    else:
+        q_ref, qd_ref = q_d, qd_d
+    errs = cycle_errors(rec.q[:n], rec.qd[:n], q_ref, qd_ref, table.n, nominal_model, None)
+    result = {
+        "controller": controller,
+        "trajectory": trajectory,
+        "T": T,
+        "uncertainty": bool(uncertainty),
+        "gains": {"kp": gains.kp.tolist(), "kd": gains.kd.tolist()},
+        "reference": "q_f (4.30)" if chapter == 4 else "q_d",
+        "cycles": errs,
+    }
+    if ex.stopped_reason:
+        result["safe_stop"] = ex.stopped_reason
+    diag = c.diagnostics()
+    if diag:
+        result["diagnostics"] = diag
+    if keep_log:
+        result["_log"] = {"t": rec.t[:n], "q": rec.q[:n], "q_ref": q_ref, "q_d": q_d,
+                          "tau": rec.tau[:n], "model": nominal_model}
+    return result
+
+
+def _final_meas(plant):
+    m = ctl.Measurement()
+    m.q[:] = plant.q
+    m.qd[:] = plant.qd
+    return m
+
+
+def _ref_at(table, k):
+    r = ctl.Reference()
+    i = k % table.n
+    r.q[:], r.qd[:], r.qdd[:] = table.q[i], table.qd[i], table.qdd[i]
+    return r
