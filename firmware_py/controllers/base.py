@@ -58,32 +58,6 @@ class Gains:
         return Gains(kp_a, kd_a)
 
 
-# Gain sets of the thesis (SPEC.md section 4).
-GAIN_PRESETS = {
-    "ch4": (100.0, 20.0),       # K_P = 100 I, K_D = 20 I (critically damped, Ch. 4)
-    "high": (625.0, 50.0),
-    "low": (25.0, 10.0),
-    "ch5": (500.0, 200.0),      # Ch. 5.5-5.6
-    "ch5-low": (50.0, 20.0),
-}
-
-
-def gains_preset(name: str) -> Gains:
-    if name not in GAIN_PRESETS:
-        raise ConfigError("gains", name, "one of " + ", ".join(GAIN_PRESETS))
-    return Gains.of(*GAIN_PRESETS[name])
-
-
-class Controller(abc.ABC):
-    """Base of every scheme. Subclasses set ``name`` and implement ``update``."""
-
-    name = "base"
-
-    def __init__(self, model: RobotModel, gains: Gains, period: float):
-        self.model = model
-        self.gains = gains
-        self.period = check_positive("period", period)
-
 
 # Gain sets of the thesis (SPEC.md section 4).
 GAIN_PRESETS = {
@@ -110,6 +84,18 @@ class Controller(abc.ABC):
         self.model = model
         self.gains = gains
         self.period = check_positive("period", period)
+
+    def reset(self, meas: Measurement, ref: Reference) -> None:
+        """Clear the state before the first cycle (called with the first sample)."""
+
+    @abc.abstractmethod
+    def update(self, t: float, period: float, meas: Measurement, ref: Reference,
+               tau_out: np.ndarray) -> None:
+        """Compute this cycle's joint torque into ``tau_out``."""
+
+    def diagnostics(self) -> dict:
+        """Non-real-time summary of the controller's state (for reports)."""
+        return {}
 
 
 class ModelBased(Controller):
@@ -129,16 +115,3 @@ class ModelBased(Controller):
         self._qm = np.zeros(3)
         self._vm = np.zeros(3)
         self._u = np.zeros(3)
-
-    def reset(self, meas: Measurement, ref: Reference) -> None:
-        """Clear the state before the first cycle (called with the first sample)."""
-
-    @abc.abstractmethod
-    def update(self, t: float, period: float, meas: Measurement, ref: Reference,
-               tau_out: np.ndarray) -> None:
-        """Compute this cycle's joint torque into ``tau_out``."""
-
-    def diagnostics(self) -> dict:
-        """Non-real-time summary of the controller's state (for reports)."""
-        return {}
-
