@@ -62,7 +62,7 @@ class Trajectory:
 class Rectangular(Trajectory):
     """Step sequence, 8 s cycle: q_c, q_c + a, q_c, q_c - a, each held 2 s (all joints together).
 
-    q_c = (0, 0.6, -0.6) rad, a = (0.5, 0.5, 0.5) rad. qd_d = qdd_d = 0: the steps are set-point
+    q_c = (0, 0.6, -0.6) rad, a = (0.3, 0.3, 0.3) rad. qd_d = qdd_d = 0: the steps are set-point
     changes, so the ideal response q_f of (4.30) is the critically damped step response.
     """
 
@@ -70,7 +70,7 @@ class Rectangular(Trajectory):
     cycle = 8.0
     hold = "zoh"
     centre = np.array([0.0, 0.6, -0.6])
-    amplitude = np.array([0.5, 0.5, 0.5])
+    amplitude = np.array([0.3, 0.3, 0.3])
 
     def sample(self, t):
         phase = np.floor(np.mod(t, self.cycle) / 2.0).astype(int) % 4

@@ -33,6 +33,11 @@ class LockstepClock(Clock):
             self.plant.advance(dt)
 
 
+def default_gains(chapter: int) -> str:
+    """Ch. 4 schemes: K_P = 100, K_D = 20 (Table 4.1); Ch. 5: the high gains of Table 5.1."""
+    return "ch4" if chapter == 4 else "high"
+
+
 def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T: float = 0.005,
              uncertainty: bool = True, friction=(5.0, 8.0), payload: float = 10.0,
              options: dict | None = None, keep_log: bool = False) -> dict:
@@ -42,7 +47,7 @@ def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T
     if int(cycles) != cycles or cycles < 1:
         raise ConfigError("cycles", cycles, "an integer >= 1")
     chapter = ctl.CONTROLLERS[controller][1]
-    gains = gains or ctl.gains_preset("ch4" if chapter == 4 else "ch5")
+    gains = gains or ctl.gains_preset(default_gains(chapter))
     traj = trajectories.make(trajectory, chapter=chapter)
     table = traj.table(T)
     nominal_model = RobotModel(nominal())

@@ -14,7 +14,7 @@ import sys
 from firmware_py.errors import ConfigError
 
 # Modules of firmware_py.cli that provide a subcommand, in help order.
-SUBCOMMANDS = ["simulate", "stability"]
+SUBCOMMANDS = ["simulate", "reproduce", "stability", "bench", "plot", "emulate", "hil"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -23,6 +23,20 @@ def register(sub):
                    help="thesis: 5 sgn + 8 qdot; light: 0.5 sgn + 0.8 qdot (Ch. 7.9.6)")
     p.add_argument("--gamma", type=finite_float, default=None, help="Craig: adaptive gain")
     p.add_argument("--beta", type=finite_float, default=None, help="Craig: filter parameter")
+    nn = p.add_argument_group("neural schemes")
+    nn.add_argument("--eta", type=finite_float, default=None, help="update rate (scheme default)")
+    nn.add_argument("--alpha", type=finite_float, default=None, help="momentum (0.9)")
+    nn.add_argument("--hidden", type=int, default=None, help="hidden units n_H (6)")
+    nn.add_argument("--inputs", default=None,
+                    help="network inputs: qd_hist, q_hist, qd_derivs, q_derivs, q_vel")
+    nn.add_argument("--taps", type=int, default=None, help="history length of *_hist inputs (3)")
+    nn.add_argument("--init", choices=["zero", "uniform"], default=None,
+                    help="initial weights: zero (thesis) or uniform +-0.5")
+    nn.add_argument("--seed", type=int, default=None, help="seed of the uniform initial weights")
+    nn.add_argument("--signal", default=None, help="training signal: v, v_pd, v_p, jacobian, ishiguro")
+    nn.add_argument("--bound", type=finite_float, default=None, help="Ishiguro's output bound BR")
+    nn.add_argument("--recurrent", action="store_true", default=None,
+                    help="diagonal recurrent network (2.2.2)")
     p.add_argument("--ct-eval", choices=["midpoint", "sample"], default=None,
                    help="model-based schemes: evaluate the model at the hold midpoint "
                         "(default) or at the sample")
@@ -33,7 +47,7 @@ def register(sub):
 
 
 def run(args) -> int:
-    from hil.simulation import simulate
+    from hil.simulation import default_gains, simulate
 
     if args.controller not in CONTROLLERS:
         raise ConfigError("controller", args.controller, "one of " + ", ".join(sorted(CONTROLLERS)))
@@ -43,9 +57,10 @@ def run(args) -> int:
         raise ConfigError("cycles", args.cycles, "an integer >= 1")
     T = check_positive("T", args.T)
     chapter = CONTROLLERS[args.controller][1]
-    gains = gains_from_args(args, "ch4" if chapter == 4 else "ch5")
+    gains = gains_from_args(args, default_gains(chapter))
     options = {}
-    for name in ("gamma", "beta", "ct_eval"):
+    for name in ("gamma", "beta", "ct_eval", "eta", "alpha", "hidden", "inputs", "taps", "init",
+                 "seed", "signal", "bound", "recurrent"):
         v = getattr(args, name)
         if v is not None:
             options[name] = v
@@ -55,8 +70,9 @@ def run(args) -> int:
                           uncertainty=not args.no_uncertainty, friction=friction,
                           options=options, keep_log=bool(args.plot))
     except TypeError as exc:  # an option the scheme does not take
-        raise ConfigError("option", str(exc).split("got an unexpected keyword argument ")[-1],
-                          f"options of '{args.controller}'") from None
+        name = str(exc).split("got an unexpected keyword argument ")[-1].strip("'\"")
+        raise ConfigError("option", "--" + name.replace("_", "-"),
+                          f"an option that '{args.controller}' takes") from None
     log = result.pop("_log", None)
     if args.plot:
         from firmware_py.plots import tracking_figure

@@ -18,6 +18,12 @@ CONTROLLERS: dict[str, tuple[type, int]] = {
 }
 
 
+from firmware_py.controllers.neural import SCHEMES, scheme_factory  # noqa: E402
+
+for _spec in SCHEMES.values():
+    CONTROLLERS[_spec.name] = (scheme_factory(_spec), _spec.chapter)
+
+
 def register(name: str, cls: type, chapter: int) -> None:
     CONTROLLERS[name] = (cls, chapter)
 

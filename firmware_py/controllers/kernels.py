@@ -134,3 +134,27 @@ def craig_step(p, kp, kd, q, qd, qr, qdr, qddr, qdd_meas, have_meas, gamma, beta
         w = qd[i]
         sg = 1.0 if w > 0.0 else (-1.0 if w < 0.0 else 0.0)
         tau[i] += theta_hat[3 + 2 * i] * sg + theta_hat[4 + 2 * i] * w
+
+
+@jit
+def ct_torque_at(th, kp, kd, q, qd, qr, qdr, qddr, qe, qde, half_t, qm, vm, u, tau):
+    """tau = D^(qe) U + h^(qe, qde), U from the actual errors: computed torque evaluated at a
+    chosen state (qe = q for feedback schemes, qe = q_d for the feedforward scheme (4.12))."""
+    servo_input(kp, kd, q, qd, qr, qdr, qddr, u)
+    hold_midpoint(qe, qde, u, half_t, qm, vm)
+    computed_torque_lumped(th, qm, vm, u, tau)
+
+
+@jit
+def delayed_model_torque(th, q, qd, q_prev, qd_prev, lam, half_t, qm, vm, a, out):
+    """tau_M(t - lam) = D^ qdd + h^ at the delayed state (8.5), qdd the mean acceleration
+    (qd - qd_prev) / lam over the last period (the one the held torque acted in)."""
+    for i in range(3):
+        a[i] = (qd[i] - qd_prev[i]) / lam
+        if half_t > 0.0:
+            qm[i] = 0.5 * (q[i] + q_prev[i])
+            vm[i] = 0.5 * (qd[i] + qd_prev[i])
+        else:
+            qm[i] = q_prev[i]
+            vm[i] = qd_prev[i]
+    computed_torque_lumped(th, qm, vm, a, out)

@@ -1,0 +1,145 @@
+"""Every joint-space NN scheme through the executive (issue: Neural compensators)."""
+import dataclasses
+import sys
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from firmware_py import trajectories
+from firmware_py.controllers import CONTROLLERS, Measurement, Reference, gains_preset, make
+from firmware_py.controllers.neural import SCHEMES, NeuralScheme
+from firmware_py.errors import ConfigError
+from firmware_py.model import RobotModel, nominal
+from hil.simulation import simulate
+
+# (scheme, eta, factor): second-cycle E_p on the circle must fall below base / factor.
+# The etas are points inside each scheme's stable range found by the search (docs/results).
+LEARNS = [
+    ("nn-ff", 0.01, 1000), ("nn-fb", 0.01, 1000), ("ishiguro", 0.01, 5), ("fe-a", 1e-4, 100),
+    ("fe-b", 2e-4, 1000), ("fe-c", 1e-5, 5), ("inv-b", 1e-4, 100), ("inv-c", 3e-4, 20),
+    ("fel1", 2.4e-4, 50), ("fel2", 1e-7, 1000), ("rct1", 8e-4, 1000), ("rct2", 1e-6, 50),
+    ("pre2", 1e-4, 10),
+]
+BASE_EP = {}
+
+
+def base_ep(chapter):
+    if chapter not in BASE_EP:
+        BASE_EP[chapter] = simulate("ct" if chapter == 4 else "pd", "circle")["cycles"][1]["E_p"]
+    return BASE_EP[chapter]
+
+
+@pytest.mark.parametrize("name,eta,factor", LEARNS)
+def test_scheme_reduces_tracking_error(name, eta, factor):
+    r = simulate(name, "circle", cycles=2, options={"eta": eta})
+    assert "safe_stop" not in r
+    assert r["cycles"][1]["E_p"] * factor < base_ep(SCHEMES[name].chapter)
+
+
+def test_prefilter_one_learns_from_scratch():
+    # Prefilter I generates q_r itself (starts at q_r = 0): it learns, but slowly
+    e = [c["E_p"] for c in simulate("pre1", "circle", cycles=3, options={"eta": 1e-4})["cycles"]]
+    assert e[2] < 0.7 * e[0]
+
+
+def test_every_scheme_is_a_controller_by_name():
+    for name in SCHEMES:
+        assert name in CONTROLLERS
+
+
+def test_rct1_and_fel2_are_the_same_loop_when_trained_alike():
+    """Fig. 5.4: FEL II (K_P phi + K_D phi' added to the torque) is RCT I's loop moved inside the
+    controller. With the same gradient scaling both give identical torques."""
+    model, g, T = RobotModel(nominal()), gains_preset("high"), 0.005
+    tb = trajectories.make("circle").table(T)
+    a = NeuralScheme(model, g, T, SCHEMES["rct1"], eta=5e-4)
+    b = NeuralScheme(model, g, T, dataclasses.replace(SCHEMES["fel2"], grad_gain="unit"), eta=5e-4)
+    meas, ref = Measurement(), Reference()
+    ta, tb_ = np.zeros(3), np.zeros(3)
+    rng = np.random.default_rng(1)
+    for k in range(300):
+        i = k % tb.n
+        ref.q[:], ref.qd[:], ref.qdd[:] = tb.q[i], tb.qd[i], tb.qdd[i]
+        meas.q[:] = tb.q[i] + 0.01 * rng.standard_normal(3)
+        meas.qd[:] = tb.qd[i] + 0.05 * rng.standard_normal(3)
+        if k == 0:
+            a.reset(meas, ref)
+            b.reset(meas, ref)
+        a.update(k * T, T, meas, ref, ta)
+        b.update(k * T, T, meas, ref, tb_)
+        np.testing.assert_allclose(ta, tb_, rtol=1e-9, atol=1e-9)
+
+
+def _drive(c, steps=300, seed=1):
+    T = c.period
+    tb = trajectories.make("circle").table(T)
+    meas, ref, tau = Measurement(), Reference(), np.zeros(3)
+    rng = np.random.default_rng(seed)
+    for k in range(steps):
+        i = k % tb.n
+        ref.q[:], ref.qd[:], ref.qdd[:] = tb.q[i], tb.qd[i], tb.qdd[i]
+        meas.q[:] = tb.q[i] + 0.01 * rng.standard_normal(3)
+        meas.qd[:] = tb.qd[i] + 0.05 * rng.standard_normal(3)
+        if k == 0:
+            c.reset(meas, ref)
+        c.update(k * T, T, meas, ref, tau)
+
+
+def test_zero_init_hidden_units_stay_identical_and_uniform_init_differs():
+    """SPEC.md section 2: with w(0) = 0 every hidden unit gets the same update forever."""
+    model, g = RobotModel(nominal()), gains_preset("ch4")
+    z = NeuralScheme(model, g, 0.005, SCHEMES["nn-fb"], hidden=6)
+    _drive(z)
+    W1, W2 = z.net.state.W1, z.net.state.W2
+    assert np.abs(W1).max() > 0          # it learned something
+    unit_axis = 0 if W1.shape[0] == 6 else 1
+    rows = np.moveaxis(W1, unit_axis, 0)
+    assert np.all(rows == rows[0])       # bit-identical hidden units
+    u = NeuralScheme(model, g, 0.005, SCHEMES["nn-fb"], hidden=6, init="uniform", seed=3)
+    _drive(u)
+    rows_u = np.moveaxis(u.net.state.W1, unit_axis, 0)
+    assert not np.allclose(rows_u, rows_u[0])
+
+
+def test_training_signal_choice_changes_the_result():
+    ep = {s: simulate("fe-b", "circle", cycles=2, options={"signal": s, "eta": 2e-5})["cycles"][1]["E_p"]
+          for s in ("v", "v_pd", "v_p")}
+    assert ep["v"] < ep["v_p"]
+
+
+@pytest.mark.parametrize("opt,val,field", [("eta", -1, "eta"), ("alpha", 1.0, "alpha"),
+                                           ("hidden", 0, "hidden"), ("inputs", "x", "inputs"),
+                                           ("init", "gauss", "init"), ("signal", "s", "signal")])
+def test_bad_scheme_options_are_named_errors(opt, val, field):
+    with pytest.raises(ConfigError) as e:
+        make("rct1", RobotModel(nominal()), gains_preset("high"), 0.005, **{opt: val})
+    assert e.value.field == field
+
+
+def test_rct1_step_makes_no_allocation_over_10000_steps():
+    model, T = RobotModel(nominal()), 0.005
+    tb = trajectories.make("circle").table(T)
+    c = make("rct1", model, gains_preset("high"), T)
+    meas, ref, tau = Measurement(), Reference(), np.zeros(3)
+
+    def step(k):
+        i = k % tb.n
+        ref.q[:], ref.qd[:], ref.qdd[:] = tb.q[i], tb.qd[i], tb.qdd[i]
+        meas.q[:], meas.qd[:] = ref.q, ref.qd
+        c.update(k * T, T, meas, ref, tau)
+
+    meas.q[:], meas.qd[:] = tb.q[0], tb.qd[0]
+    c.reset(meas, ref)
+    for k in range(200):
+        step(k)
+    blocks0 = sys.getallocatedblocks()
+    tracemalloc.start()
+    snap0 = tracemalloc.take_snapshot()
+    for k in range(10000):
+        step(k)
+    snap1 = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    grown = sum(s.size_diff for s in snap1.compare_to(snap0, "filename") if s.size_diff > 0)
+    assert grown < 2048
+    assert sys.getallocatedblocks() - blocks0 < 50
