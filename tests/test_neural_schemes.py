@@ -18,7 +18,8 @@ from hil.simulation import simulate
 LEARNS = [
     ("nn-ff", 0.01, 1000), ("nn-fb", 0.01, 1000), ("ishiguro", 0.01, 5), ("fe-a", 1e-4, 100),
     ("fe-b", 2e-4, 1000), ("fe-c", 1e-5, 5), ("inv-b", 1e-4, 100), ("inv-c", 3e-4, 20),
-    ("fel1", 2.4e-4, 50), ("fel2", 1e-7, 1000), ("rct1", 8e-4, 1000), ("rct2", 1e-6, 50),
+    ("fel1", 2.4e-4, 50), ("fel2", 1e-7, 1000), ("rct1", 8e-4, 1000), ("rct2", 4.6e-4, 1000),
+    ("rct2-pos", 1e-6, 50),
     ("pre2", 1e-4, 10),
 ]
 BASE_EP = {}
@@ -143,3 +144,13 @@ def test_rct1_step_makes_no_allocation_over_10000_steps():
     grown = sum(s.size_diff for s in snap1.compare_to(snap0, "filename") if s.size_diff > 0)
     assert grown < 2048
     assert sys.getallocatedblocks() - blocks0 < 50
+
+
+def test_direct_inverse_needs_pd_stabilisation():
+    """Ch. 3: bare direct inverse control from w(0) = 0 never moves (dtau = 0 gives a zero
+    finite-difference Jacobian); PD-stabilised (Fig. 3.5) it learns."""
+    bare = simulate("direct-inverse", "circle", cycles=2, options={"eta": 1.0})["cycles"]
+    assert bare[1]["E_p"] > 1000
+    stab = simulate("direct-inverse", "circle", cycles=3,
+                    options={"eta": 1.0, "stabilised": True})["cycles"]
+    assert stab[2]["E_p"] < 0.5 * stab[0]["E_p"]

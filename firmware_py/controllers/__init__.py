@@ -23,6 +23,11 @@ from firmware_py.controllers.neural import SCHEMES, scheme_factory  # noqa: E402
 for _spec in SCHEMES.values():
     CONTROLLERS[_spec.name] = (scheme_factory(_spec), _spec.chapter)
 
+from firmware_py.controllers.background import DirectInverse, IndirectInverse  # noqa: E402
+
+CONTROLLERS["direct-inverse"] = (DirectInverse, 5)
+CONTROLLERS["indirect-inverse"] = (IndirectInverse, 5)
+
 
 def register(name: str, cls: type, chapter: int) -> None:
     CONTROLLERS[name] = (cls, chapter)

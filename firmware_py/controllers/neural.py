@@ -39,6 +39,7 @@ class SchemeSpec:
     ref_mode: str = "add"     # "add": q_r = q_d + phi_p ...; "replace": q_r = phi_p ...
     fd_velocity: bool = False  # qd_r correction = finite difference of phi_p (RCT I, 5.10)
     fd_accel: bool = False    # qdd_r correction = finite difference of phi_d (Scheme C, 4.45)
+    fd_reference: bool = False  # qd_r = finite difference of q_r itself (RCT II, 5.19)
     signal: str = "v"         # training signal (see _signal)
     inputs: str = "qd_hist"
     eta: float = 0.01         # default update rate (thesis value where it gives one)
@@ -81,8 +82,11 @@ SCHEMES: dict[str, SchemeSpec] = {s.name: s for s in [
        "tau_pd", signal="v_pd", eta=0.000003, grad_gain="pd"),
     _s("rct1", "Reference compensation technique I", "(5.9-5.16)", 5, "pd", "ref",
        groups=("p",), fd_velocity=True, signal="v_pd", eta=0.0008),
-    _s("rct2", "Reference compensation technique II (position only)", "(5.17-5.18)", 5, "pd",
-       "ref", groups=("p",), signal="v_pd", eta=0.0002),
+    _s("rct2", "Reference compensation technique II (position only, qd_r by finite difference)",
+       "(5.17-5.20), Fig. 5.3", 5, "pd", "ref", groups=("p",), fd_reference=True,
+       signal="v_pd", eta=0.0002),
+    _s("rct2-pos", "RCT II read literally: qd_r = qd_d, no velocity compensation", "(5.17-5.18)",
+       5, "pd", "ref", groups=("p",), signal="v_pd", eta=0.000002),
     _s("pre1", "Prefilter Scheme I (NN generates q_r, qd_r)", "(5.22-5.25), J_p (5.31)", 5, "pd",
        "ref", groups=("p", "d"), ref_mode="replace", signal="jacobian", eta=0.01),
     _s("pre2", "Prefilter Scheme II (NN corrects q_d, qd_d)", "(5.26-5.33)", 5, "pd", "ref",
@@ -148,6 +152,7 @@ class NeuralScheme(ModelBased):
         self._qr = np.zeros(3)
         self._qdr = np.zeros(3)
         self._qddr = np.zeros(3)
+        self._qr_prev = np.zeros(3)
         self._w3 = np.zeros(3)
         self._tm = np.zeros(3)
         self.phi_min = np.full(n_out, np.inf)
@@ -296,6 +301,11 @@ class NeuralScheme(ModelBased):
         else:
             c[:] = 0.0
         np.add(ref.qd, c, out=qdr) if add or "d" not in spec.groups else np.copyto(qdr, c)
+        if spec.fd_reference:
+            if self._have_prev:     # qd_r = (q_r(t) - q_r(t - T)) / T (5.19)
+                np.subtract(qr, self._qr_prev, out=qdr)
+                np.divide(qdr, T, out=qdr)
+            self._qr_prev[:] = qr
         if "a" in spec.groups:
             c[:] = phi[6:9]
         elif spec.fd_accel:

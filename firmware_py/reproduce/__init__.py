@@ -10,7 +10,7 @@ import importlib
 from dataclasses import dataclass, field
 
 # Modules of this package that provide IDs.
-PROVIDER_MODULES = ["joint", "force"]
+PROVIDER_MODULES = ["joint", "background", "force"]
 
 
 @dataclass

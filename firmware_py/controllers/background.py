@@ -1,0 +1,154 @@
+"""Chapter 3's background schemes, so each system of the thesis can be run and judged:
+direct inverse neural control with the finite-difference dynamic Jacobian (3.9-3.10), on the bare
+arm (Fig. 3.4) or PD-stabilised (Fig. 3.5), and indirect inverse control through an on-line
+neural identifier (3.11-3.12, Fig. 3.6). The thesis's claim about them (sensitivity to eta and
+initial weights, instability) is shown by runs (``nnctl reproduce ch3``), not asserted here.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from firmware_py.controllers.base import Controller
+from firmware_py.controllers.kernels import pd_torque
+from firmware_py.errors import ConfigError, check_range
+from firmware_py.nn.network import Network
+from firmware_py.rt.ring import RingBuffer
+
+JACOBIAN_CLIP = 1.0     # rad / (N m): bound of the finite-difference ratio dq / dtau
+
+
+class DirectInverse(Controller):
+    """tau = [PD +] NN(q_d(t), q_d(t-1), q_d(t-2)), trained on J^T e with the dynamic Jacobian
+    estimated per joint as (q(t) - q(t-1)) / (tau(t-1) - tau(t-2)) (3.10), clipped to
+    +-JACOBIAN_CLIP and zero where the torque did not change."""
+
+    name = "direct-inverse"
+
+    def __init__(self, model, gains, period, eta=1e-4, alpha=0.9, hidden=6, init="zero", seed=0,
+                 stabilised=False):
+        super().__init__(model, gains, period)
+        self.eta = check_range("eta", eta, 0.0, 10.0)
+        self.alpha = check_range("alpha", alpha, 0.0, 1.0, hi_open=True)
+        if init not in ("zero", "uniform"):
+            raise ConfigError("init", init, "zero or uniform")
+        self.stabilised = bool(stabilised)
+        self.net = Network(9, int(hidden), 3, init=init, seed=seed)
+        self._hist = RingBuffer(3, 3)
+        self._x = np.zeros(9, np.float32)
+        self._phi = np.zeros(3, np.float32)
+        self._e = np.zeros(3, np.float32)
+        self._q_prev = np.zeros(3)
+        self._tau = RingBuffer(2, 3)          # tau(t-1), tau(t-2)
+        self._t1 = np.zeros(3)
+        self._t2 = np.zeros(3)
+        self._j = np.zeros(3)
+        self._n = 0
+
+    def reset(self, meas, ref):
+        self.net.reset()
+        self._hist.fill(ref.q)
+        self._tau.fill(0.0)
+        self._q_prev[:] = meas.q
+        self._n = 0
+
+    def _jacobian(self, meas):
+        self._tau.delayed(0, self._t1)
+        self._tau.delayed(1, self._t2)
+        np.subtract(self._t1, self._t2, out=self._t2)            # dtau
+        np.subtract(meas.q, self._q_prev, out=self._j)           # dq
+        for i in range(3):
+            dt = self._t2[i]
+            self._j[i] = 0.0 if abs(dt) < 1e-9 else min(JACOBIAN_CLIP, max(-JACOBIAN_CLIP,
+                                                                          self._j[i] / dt))
+
+    def update(self, t, period, meas, ref, tau_out):
+        self._jacobian(meas)
+        np.subtract(ref.q, meas.q, out=self._t1)                  # e = q_d - q
+        np.multiply(self._j, self._t1, out=self._t1)              # J^T e (diagonal J)
+        self._e[:] = self._t1
+        self._hist.push(ref.q)
+        self._hist.history(self._x)
+        eta = self.eta if self._n > 1 else 0.0
+        self.net.update_forward(self._e, eta, self.alpha, self._x, self._phi)
+        if self.stabilised:
+            pd_torque(self.gains.kp, self.gains.kd, meas.q, meas.qd, ref.q, ref.qd, tau_out)
+        else:
+            tau_out[:] = 0.0
+        np.add(tau_out, self._phi, out=tau_out)
+        self._tau.push(tau_out)
+        self._q_prev[:] = meas.q
+        self._n += 1
+
+    def diagnostics(self):
+        return {"eta": self.eta, "weight_norm": float(self.net.weight_norm())}
+
+
+class IndirectInverse(Controller):
+    """PD-stabilised indirect inverse control (Fig. 3.6): an identifier NN_f learns on line to
+    predict q(t) from [tau(t-1), q(t-1), q(t-2)]; its input Jacobian dq^/dtau replaces the
+    unknown dynamic Jacobian in the controller NN's gradient, e_c = (dq^/dtau)^T e (3.12)."""
+
+    name = "indirect-inverse"
+
+    def __init__(self, model, gains, period, eta=1e-3, eta_id=1e-3, alpha=0.9, hidden=6,
+                 init="zero", seed=0):
+        super().__init__(model, gains, period)
+        self.eta = check_range("eta", eta, 0.0, 10.0)
+        self.eta_id = check_range("eta_id", eta_id, 0.0, 10.0)
+        self.alpha = check_range("alpha", alpha, 0.0, 1.0, hi_open=True)
+        self.ctrl = Network(9, int(hidden), 3, init=init, seed=seed)
+        self.ident = Network(9, int(hidden), 3, init=init, seed=seed + 1)
+        self._hist = RingBuffer(3, 3)
+        self._qh = RingBuffer(2, 3)
+        self._x = np.zeros(9, np.float32)
+        self._xi = np.zeros(9, np.float32)
+        self._phi = np.zeros(3, np.float32)
+        self._qhat = np.zeros(3, np.float32)
+        self._e = np.zeros(3, np.float32)
+        self._ei = np.zeros(3, np.float32)
+        self._jac = np.zeros((3, 9), np.float32)
+        self._tau_prev = np.zeros(3)
+        self._w = np.zeros(3)
+        self._n = 0
+        self.pred_sq = 0.0
+
+    def reset(self, meas, ref):
+        self.ctrl.reset()
+        self.ident.reset()
+        self._hist.fill(ref.q)
+        self._qh.fill(meas.q)
+        self._tau_prev[:] = 0.0
+        self._n = 0
+        self.pred_sq = 0.0
+
+    def update(self, t, period, meas, ref, tau_out):
+        # identifier: its last prediction q^(t) against the measured q(t), then predict anew
+        np.subtract(meas.q, self._qhat, out=self._w)
+        self._ei[:] = self._w
+        if self._n > 1:
+            self.pred_sq += float(self._w @ self._w)
+        self._xi[0:3] = self._tau_prev * 0.01          # torques scaled to ~rad (N m / 100)
+        self._qh.history(self._xi[3:9])
+        self.ident.update_forward(self._ei, self.eta_id if self._n > 1 else 0.0, self.alpha,
+                                  self._xi, self._qhat)
+        self.ident.input_jacobian(self._jac)            # dq^/dx; torque columns 0..2
+        # controller: e_c = (dq^/dtau)^T e (scale of the torque inputs folded in)
+        np.subtract(ref.q, meas.q, out=self._w)
+        for i in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += float(self._jac[k, i]) * self._w[k]
+            self._e[i] = 0.01 * acc
+        self._hist.push(ref.q)
+        self._hist.history(self._x)
+        self.ctrl.update_forward(self._e, self.eta if self._n > 1 else 0.0, self.alpha, self._x,
+                                 self._phi)
+        pd_torque(self.gains.kp, self.gains.kd, meas.q, meas.qd, ref.q, ref.qd, tau_out)
+        np.add(tau_out, self._phi, out=tau_out)
+        self._tau_prev[:] = tau_out
+        self._qh.push(meas.q)
+        self._n += 1
+
+    def diagnostics(self):
+        return {"eta": self.eta, "eta_id": self.eta_id,
+                "identifier_mean_sq_error": self.pred_sq / max(1, self._n - 2)}
