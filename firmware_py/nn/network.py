@@ -1,9 +1,10 @@
 """Two-layer neural network of the thesis (4.5.2, Fig. 4.7), firmware style.
 
-Immutable shape (:class:`NetworkModel`), separately allocated mutable :class:`NetworkState`
-(weights, momentum, recurrent memory) and workspace (last input, activations, scratch). All
-arrays are allocated once at construction; ``forward``/``update``/``forward_update`` write into
-them and into caller buffers and allocate nothing (one compiled call each).
+Immutable shape (:class:`NetworkModel`), mutable :class:`NetworkState` (weights, momentum,
+recurrent memory) and :class:`NetworkWorkspace` (last input, activations, scratch). Both are
+named numpy views into one float32 buffer allocated at construction (layout:
+``kernels.layout``); ``forward``/``update``/``forward_update``/``update_forward`` are one compiled
+call each on (buffer, dims), write into it and into caller buffers, and allocate nothing.
 
 * linear input buffer, sigmoid hidden layer f(s) = 1/(1+e^-s) (4.19), linear outputs (4.29),
   a bias on every hidden and output unit (4.20); w_T = (n_I+1) n_H + (n_H+1) n weights.
@@ -62,114 +63,99 @@ class NetworkModel:
         return self.n_hidden + self.n_out
 
 
-def _split(flat: np.ndarray, m: NetworkModel) -> dict:
-    """Named views into one flat parameter vector (order W1, b1, W2, b2[, Wd]): one buffer makes
-    the norm, the finiteness check and the seeded initialisation single passes."""
+def _views(mem: np.ndarray, m: NetworkModel) -> dict:
+    """Named numpy views of the kernel buffer, cut at the offsets of ``kernels.layout`` (the same
+    function the kernels use, so the layout has one definition). Matrices are 2-D views."""
     ni, nh, no = m.n_in, m.n_hidden, m.n_out
-    out, o = {}, 0
-    for name, shape in (("W1", (ni, nh)), ("b1", (nh,)), ("W2", (nh, no)), ("b2", (no,))) + (
-        (("Wd", (nh,)),) if m.recurrent else ()
-    ):
-        size = int(np.prod(shape))
-        out[name] = flat[o:o + size].reshape(shape)
-        o += size
-    assert o == flat.size
-    return out
+    nr = nh if m.recurrent else 0
+    (o_W1, o_b1, o_W2, o_b2, o_Wd, n_w, o_h, o_P, o_R, o_Q, o_x, o_y, o_phi, o_v, o_dl,
+     size) = K.layout.py_func(ni, nh, no, nr)
+    assert size == mem.size
+    v = {}
+    for pre, base in (("", 0), ("d", n_w)):  # parameters, then their momentum
+        v[pre + "W1"] = mem[base + o_W1:base + o_b1].reshape(ni, nh)
+        v[pre + "b1"] = mem[base + o_b1:base + o_W2]
+        v[pre + "W2"] = mem[base + o_W2:base + o_b2].reshape(nh, no)
+        v[pre + "b2"] = mem[base + o_b2:base + o_Wd]
+        v[pre + "Wd"] = mem[base + o_Wd:base + n_w]
+    v["theta"], v["dtheta"] = mem[:n_w], mem[n_w:2 * n_w]
+    v["h"], v["P"], v["R"] = mem[o_h:o_P], mem[o_P:o_R], mem[o_R:o_Q]
+    v["Q"] = mem[o_Q:o_x].reshape(ni, nr)
+    v["x"], v["y"], v["phi"] = mem[o_x:o_y], mem[o_y:o_phi], mem[o_phi:o_v]
+    v["vw"], v["delta"] = mem[o_v:o_dl], mem[o_dl:size]
+    return v
 
 
 class NetworkState:
-    """Mutable state: parameters ``theta`` (views W1, b1, W2, b2, Wd), momentum ``dtheta`` (views
-    dW1, ...), and for the recurrent net its memory h = y(t-1) and sensitivities P, Q, R."""
+    """Mutable state (views into the network's one float32 buffer): parameters ``theta`` with
+    views W1 (n_I x n_H), b1, W2 (n_H x n), b2, Wd; momentum ``dtheta`` with dW1, db1, dW2, db2,
+    dWd; recurrent memory h = y(t-1) and sensitivities P = dy/dw^D, Q = dy/dw^1 (n_I x n_H),
+    R = dy/db^1. For the feed-forward net Wd, dWd, h, P, Q, R are empty."""
 
-    def __init__(self, m: NetworkModel):
-        self.theta = np.zeros(m.n_weights, _F32)
-        self.dtheta = np.zeros(m.n_weights, _F32)
-        for k, a in _split(self.theta, m).items():
-            setattr(self, k, a)
-        for k, a in _split(self.dtheta, m).items():
-            setattr(self, "d" + k, a)
-        if not m.recurrent:
-            self.Wd = self.dWd = None
-        nh = m.n_hidden if m.recurrent else 0
-        self.h = np.zeros(nh, _F32)               # y_j(t-1)
-        self.P = np.zeros(nh, _F32)               # dy_j/dw_j^D
-        self.Q = np.zeros((m.n_in if nh else 0, nh), _F32)  # dy_j/dw_ij
-        self.R = np.zeros(nh, _F32)               # dy_j/db_j
+    _names = ("theta", "dtheta", "W1", "b1", "W2", "b2", "Wd", "dW1", "db1", "dW2", "db2", "dWd",
+              "h", "P", "Q", "R")
+
+    def __init__(self, views: dict):
+        for k in self._names:
+            setattr(self, k, views[k])
 
 
 class NetworkWorkspace:
-    """Per-step buffers: last input ``x`` and activations ``y`` (what ``update`` differentiates),
-    last output ``phi``, and scratch ``vw`` (training signal in float32) and ``delta`` (n_H)."""
+    """Per-step buffers (views too): last input ``x`` and hidden outputs ``y`` (what ``update``
+    differentiates), last output ``phi``, scratch ``vw`` (v in float32) and ``delta`` (n_H)."""
 
-    def __init__(self, m: NetworkModel):
-        self.x = np.zeros(m.n_in, _F32)
-        self.y = np.zeros(m.n_hidden, _F32)
-        self.phi = np.zeros(m.n_out, _F32)
-        self.vw = np.zeros(m.n_out, _F32)
-        self.delta = np.zeros(m.n_hidden, _F32)
+    _names = ("x", "y", "phi", "vw", "delta")
+
+    def __init__(self, views: dict):
+        for k in self._names:
+            setattr(self, k, views[k])
 
 
 class Network:
     """Two-layer (optionally diagonal recurrent) network with on-line back-propagation.
 
-    ``use_jit=False`` runs the pure-Python ``.py_func`` kernels (reference and benchmarks).
-    Arguments are not validated per step beyond lengths (checked inside the kernels); check eta
-    and alpha once at configuration time.
+    ``use_jit=False`` runs the kernels' pure-Python ``.py_func`` (reference and benchmarks).
+    Per step only lengths are checked (inside the kernels); check eta and alpha once at
+    configuration time.
     """
 
     def __init__(self, n_in: int, n_hidden: int = 6, n_out: int = 3, *, recurrent: bool = False,
                  init: str = "zero", seed: int | None = None, scale: float = 0.5,
                  use_jit: bool = True):
-        self.model = NetworkModel(n_in, n_hidden, n_out, bool(recurrent), init, seed, float(scale))
-        self.state = NetworkState(self.model)
-        self.ws = NetworkWorkspace(self.model)
+        m = self.model = NetworkModel(n_in, n_hidden, n_out, bool(recurrent), init, seed, float(scale))
+        dims = (m.n_in, m.n_hidden, m.n_out, m.n_hidden if m.recurrent else 0)
+        # one allocation for everything a step touches; kernels get (buffer, dims) only
+        self._mem = np.zeros(K.layout.py_func(*dims)[-1], _F32)
+        self._packed = (self._mem,) + dims  # trailing arguments of every kernel call
+        views = _views(self._mem, m)
+        self.state = NetworkState(views)
+        self.ws = NetworkWorkspace(views)
         self.use_jit = bool(use_jit)
         self._primed = False  # a forward pass has run since reset/set_state: update() has activations
         self._bind()
         self.reset()
 
-    # -- construction helpers -------------------------------------------------------------------
     def _bind(self):
-        """Pre-build the argument tuples of every kernel call: a step is then one call with no
-        Python-level allocation (only the transient argument tuple of the call itself)."""
-        s, w = self.state, self.ws
-        pick = (lambda f: f) if self.use_jit else (lambda f: f.py_func)
-        if self.model.recurrent:
-            self._fwd = pick(K.drnn_forward)
-            self._upd = pick(K.drnn_update)
-            self._fwd_args = (s.W1, s.b1, s.Wd, s.W2, s.b2, s.h, s.P, s.Q, s.R, w.x, w.y, w.phi)
-            self._upd_args = (s.W1, s.b1, s.Wd, s.W2, s.b2, s.dW1, s.db1, s.dWd, s.dW2, s.db2,
-                              w.y, s.P, s.Q, s.R, w.vw, w.delta)
-            self._fused_args = (s.W1, s.b1, s.Wd, s.W2, s.b2, s.dW1, s.db1, s.dWd, s.dW2, s.db2,
-                                s.h, s.P, s.Q, s.R, w.x, w.y, w.phi, w.vw, w.delta)
-            fu, uf = K.drnn_forward_update, K.drnn_update_forward
-        else:
-            self._fwd = pick(K.ff_forward)
-            self._upd = pick(K.ff_update)
-            self._fwd_args = (s.W1, s.b1, s.W2, s.b2, w.x, w.y, w.phi)
-            self._upd_args = (s.W1, s.b1, s.W2, s.b2, s.dW1, s.db1, s.dW2, s.db2, w.x, w.y,
-                              w.vw, w.delta)
-            self._fused_args = (s.W1, s.b1, s.W2, s.b2, s.dW1, s.db1, s.dW2, s.db2,
-                                w.x, w.y, w.phi, w.vw, w.delta)
-            fu, uf = K.ff_forward_update, K.ff_update_forward
+        """Choose the step functions once (no per-call branching on the mode)."""
         if self.use_jit:
-            self._fu, self._uf = fu, uf
-        else:
-            fwd, upd, fa, ua = self._fwd, self._upd, self._fwd_args, self._upd_args
+            self._f_fwd, self._f_upd = K.forward, K.update
+            self._f_fu, self._f_uf = K.forward_update, K.update_forward
+            self._f_vjp, self._f_jac = K.input_vjp, K.input_jacobian
+            return
+        # reference: the .py_func of each kernel; the fused steps composed here, because the
+        # compiled fused kernels call the compiled pieces (their .py_func is not pure Python)
+        fwd, upd = K.forward.py_func, K.update.py_func
 
-            def ref_fu(x, v, eta, alpha, *rest):
-                out = rest[-1]
-                fwd(x, *fa, out)
-                upd(v, eta, alpha, *ua)
+        def f_fu(x, v, eta, alpha, out, *packed):
+            fwd(x, out, *packed)
+            upd(v, eta, alpha, *packed)
 
-            def ref_uf(v, eta, alpha, x, *rest):
-                out = rest[-1]
-                upd(v, eta, alpha, *ua)
-                fwd(x, *fa, out)
+        def f_uf(v, eta, alpha, x, out, *packed):
+            upd(v, eta, alpha, *packed)
+            fwd(x, out, *packed)
 
-            self._fu, self._uf = ref_fu, ref_uf
-        self._vjp = pick(K.input_vjp)
-        self._jac = pick(K.input_jacobian)
+        self._f_fwd, self._f_upd, self._f_fu, self._f_uf = fwd, upd, f_fu, f_uf
+        self._f_vjp, self._f_jac = K.input_vjp.py_func, K.input_jacobian.py_func
 
     # -- shape ------------------------------------------------------------------------------------
     n_in = property(lambda self: self.model.n_in)
@@ -181,7 +167,7 @@ class Network:
     def forward(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
         """out <- Phi(x) (4.20); keeps x and the activations for ``update``. For the recurrent net
         this advances the memory y(t-1) and the sensitivities by one sample."""
-        self._fwd(x, *self._fwd_args, out)
+        self._f_fwd(x, out, *self._packed)
         self._primed = True
         return out
 
@@ -190,13 +176,13 @@ class Network:
         input and activations of the last ``forward``."""
         if not self._primed:
             raise RuntimeError("Network.update: no forward pass since reset/set_state")
-        self._upd(v, eta, alpha, *self._upd_args)
+        self._f_upd(v, eta, alpha, *self._packed)
 
     def forward_update(self, x: np.ndarray, v: np.ndarray, eta: float, alpha: float,
                        out: np.ndarray) -> np.ndarray:
         """``forward(x, out)`` then ``update(v, eta, alpha)`` in one compiled call: out is Phi(x)
         before the update."""
-        self._fu(x, v, eta, alpha, *self._fused_args, out)
+        self._f_fu(x, v, eta, alpha, out, *self._packed)
         self._primed = True
         return out
 
@@ -206,9 +192,9 @@ class Network:
         new weights, in one compiled call. On the first call after reset/set_state-without-
         activations only the forward pass runs (there is nothing to differentiate yet)."""
         if self._primed:
-            self._uf(v, eta, alpha, x, *self._fused_args, out)
+            self._f_uf(v, eta, alpha, x, out, *self._packed)
         else:
-            self._fwd(x, *self._fwd_args, out)
+            self._f_fwd(x, out, *self._packed)
             self._primed = True
         return out
 
@@ -216,12 +202,12 @@ class Network:
         """out <- dPhi^T/dx v (length n_in) at the last forward pass; for inverse schemes that
         back-propagate a training signal through the network to its inputs. Uses ``ws.delta`` as
         scratch (``update`` recomputes it)."""
-        self._vjp(v, self.state.W1, self.state.W2, self.ws.y, self.ws.delta, out)
+        self._f_vjp(v, out, *self._packed)
         return out
 
     def input_jacobian(self, out: np.ndarray) -> np.ndarray:
         """out (n_out, n_in) <- dPhi/dx at the last forward pass."""
-        self._jac(self.state.W1, self.state.W2, self.ws.y, out)
+        self._f_jac(out, *self._packed)
         return out
 
     # -- management (may allocate) ---------------------------------------------------------------

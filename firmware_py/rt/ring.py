@@ -192,6 +192,8 @@ class RingBuffer:
         """1-D ``out`` of length n*width <- [row(t), row(t-1), ..., row(t-n+1)] (newest first),
         e.g. the NN input X = [x(t)^T x(t-1)^T x(t-2)^T]^T of 4.5.2 with n = 3."""
         self._need_delay("history")
+        if out.ndim != 1:  # else numba would try to compile a 2-D variant and fail obscurely
+            raise ValueError("RingBuffer.history: out must be 1-D (n * width values)")
         ring_history(self._buf, self._idx, out)
         return out
 
