@@ -29,6 +29,28 @@ def lumped(p, out):
 
 
 @jit
+def _terms(th, q, qd):
+    """(D11, D22, D23, D33, h1, h2, h3): the inertia entries and h = c + g, shared by every
+    dynamics kernel so the formulas exist once."""
+    A, B, C, G2, G3, I1 = th[0], th[1], th[2], th[3], th[4], th[5]
+    s2, c2 = math.sin(q[1]), math.cos(q[1])
+    s3, c3 = math.sin(q[2]), math.cos(q[2])
+    q23 = q[1] + q[2]
+    s23, c23 = math.sin(q23), math.cos(q23)
+    s223 = math.sin(q[1] + q23)   # s2 c23 + c2 s23
+    w1, w2, w3 = qd[0], qd[1], qd[2]
+    d11 = I1 + A * c2 * c2 + 2.0 * B * c2 * c23 + C * c23 * c23
+    d22 = A + 2.0 * B * c3 + C
+    d23 = B * c3 + C
+    d11_2 = -2.0 * (A * c2 * s2 + B * s223 + C * c23 * s23)   # dD11/dq2
+    d11_3 = -2.0 * (B * c2 * s23 + C * c23 * s23)             # dD11/dq3
+    h1 = w1 * (d11_2 * w2 + d11_3 * w3)
+    h2 = -B * s3 * (2.0 * w2 * w3 + w3 * w3) - 0.5 * d11_2 * w1 * w1 + G2 * c2 + G3 * c23
+    h3 = -0.5 * d11_3 * w1 * w1 + B * s3 * w2 * w2 + G3 * c23
+    return d11, d22, d23, C, h1, h2, h3
+
+
+@jit
 def inertia_lumped(th, q, out):
     A, B, C, I1 = th[0], th[1], th[2], th[5]
     c2 = math.cos(q[1])
@@ -48,18 +70,7 @@ def inertia_lumped(th, q, out):
 @jit
 def bias_lumped(th, q, qd, out):
     """h = c(q, qd) + g(q): Coriolis/centrifugal plus gravity torques."""
-    A, B, C, G2, G3 = th[0], th[1], th[2], th[3], th[4]
-    s2, c2 = math.sin(q[1]), math.cos(q[1])
-    s3 = math.sin(q[2])
-    q23 = q[1] + q[2]
-    s23, c23 = math.sin(q23), math.cos(q23)
-    s223 = math.sin(q[1] + q23)   # s2 c23 + c2 s23
-    w1, w2, w3 = qd[0], qd[1], qd[2]
-    d11_2 = -2.0 * (A * c2 * s2 + B * s223 + C * c23 * s23)   # dD11/dq2
-    d11_3 = -2.0 * (B * c2 * s23 + C * c23 * s23)             # dD11/dq3
-    out[0] = w1 * (d11_2 * w2 + d11_3 * w3)
-    out[1] = -B * s3 * (2.0 * w2 * w3 + w3 * w3) - 0.5 * d11_2 * w1 * w1 + G2 * c2 + G3 * c23
-    out[2] = -0.5 * d11_3 * w1 * w1 + B * s3 * w2 * w2 + G3 * c23
+    _, _, _, _, out[0], out[1], out[2] = _terms(th, q, qd)
 
 
 @jit
@@ -153,48 +164,22 @@ def solve_inertia(D, rhs, d11_floor, out):
 @jit
 def computed_torque_lumped(th, q, qd, u, out):
     """tau = D(q) u + h(q, qd) (4.3): also the inverse dynamics when u = qdd."""
-    A, B, C, G2, G3, I1 = th[0], th[1], th[2], th[3], th[4], th[5]
-    s2, c2 = math.sin(q[1]), math.cos(q[1])
-    s3, c3 = math.sin(q[2]), math.cos(q[2])
-    q23 = q[1] + q[2]
-    s23, c23 = math.sin(q23), math.cos(q23)
-    s223 = math.sin(q[1] + q23)
-    w1, w2, w3 = qd[0], qd[1], qd[2]
-    d11 = I1 + A * c2 * c2 + 2.0 * B * c2 * c23 + C * c23 * c23
-    d22 = A + 2.0 * B * c3 + C
-    d23 = B * c3 + C
-    d11_2 = -2.0 * (A * c2 * s2 + B * s223 + C * c23 * s23)
-    d11_3 = -2.0 * (B * c2 * s23 + C * c23 * s23)
-    out[0] = d11 * u[0] + w1 * (d11_2 * w2 + d11_3 * w3)
-    out[1] = (d22 * u[1] + d23 * u[2] - B * s3 * (2.0 * w2 * w3 + w3 * w3)
-              - 0.5 * d11_2 * w1 * w1 + G2 * c2 + G3 * c23)
-    out[2] = d23 * u[1] + C * u[2] - 0.5 * d11_3 * w1 * w1 + B * s3 * w2 * w2 + G3 * c23
+    d11, d22, d23, d33, h1, h2, h3 = _terms(th, q, qd)
+    out[0] = d11 * u[0] + h1
+    out[1] = d22 * u[1] + d23 * u[2] + h2
+    out[2] = d23 * u[1] + d33 * u[2] + h3
 
 
 @jit
 def forward_dynamics_lumped(th, p, q, qd, tau, v_eps, d11_floor, out):
     """qdd = D^-1 (tau - h - tau_f) for the plant (friction from ``p``, smoothed by ``v_eps``)."""
-    A, B, C, G2, G3, I1 = th[0], th[1], th[2], th[3], th[4], th[5]
-    s2, c2 = math.sin(q[1]), math.cos(q[1])
-    s3, c3 = math.sin(q[2]), math.cos(q[2])
-    q23 = q[1] + q[2]
-    s23, c23 = math.sin(q23), math.cos(q23)
-    s223 = math.sin(q[1] + q23)
-    w1, w2, w3 = qd[0], qd[1], qd[2]
-    d11 = I1 + A * c2 * c2 + 2.0 * B * c2 * c23 + C * c23 * c23
+    d11, d22, d23, d33, h1, h2, h3 = _terms(th, q, qd)
     if d11 < d11_floor:
         d11 = d11_floor
-    d22 = A + 2.0 * B * c3 + C
-    d23 = B * c3 + C
-    d11_2 = -2.0 * (A * c2 * s2 + B * s223 + C * c23 * s23)
-    d11_3 = -2.0 * (B * c2 * s23 + C * c23 * s23)
-    h1 = w1 * (d11_2 * w2 + d11_3 * w3)
-    h2 = -B * s3 * (2.0 * w2 * w3 + w3 * w3) - 0.5 * d11_2 * w1 * w1 + G2 * c2 + G3 * c23
-    h3 = -0.5 * d11_3 * w1 * w1 + B * s3 * w2 * w2 + G3 * c23
-    r1 = tau[0] - h1 - _friction1(p, 0, w1, v_eps)
-    r2 = tau[1] - h2 - _friction1(p, 1, w2, v_eps)
-    r3 = tau[2] - h3 - _friction1(p, 2, w3, v_eps)
+    r1 = tau[0] - h1 - _friction1(p, 0, qd[0], v_eps)
+    r2 = tau[1] - h2 - _friction1(p, 1, qd[1], v_eps)
+    r3 = tau[2] - h3 - _friction1(p, 2, qd[2], v_eps)
     out[0] = r1 / d11
-    det = d22 * C - d23 * d23
-    out[1] = (C * r2 - d23 * r3) / det
+    det = d22 * d33 - d23 * d23
+    out[1] = (d33 * r2 - d23 * r3) / det
     out[2] = (d22 * r3 - d23 * r2) / det
