@@ -158,3 +158,13 @@ def test_cli_bad_input_names_the_field_and_exits_2(args, field):
     assert p.returncode == 2
     assert f"error: {field}:" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_cli_force_controller_runs_and_rejects_bad_stiffness():
+    p = run_cli("simulate", "--controller", "raic", "--environment", "flat", "--ke", "10000",
+                "--fd", "10", "--T", "0.001", "--duration", "3", "--json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert abs(out["metrics"]["f_ss"] - 10.0) < 1.0
+    bad = run_cli("simulate", "--controller", "srnn", "--ke", "-1")
+    assert bad.returncode == 2 and "error: ke:" in bad.stderr

@@ -11,8 +11,24 @@ def register(sub):
     p = sub.add_parser("simulate", help="simulate one controller on one trajectory",
                        description="Simulate a controller on the true robot (10 kg payload, "
                        "friction 5 sgn + 8 qdot) and print E_p, E_v, E_c per cycle.")
-    p.add_argument("--controller", required=True, help="scheme: " + ", ".join(sorted(CONTROLLERS)))
-    p.add_argument("--trajectory", required=True, help="one of " + ", ".join(TRAJECTORIES))
+    from hil.force_simulation import ENVIRONMENTS, FORCE_CONTROLLERS
+
+    p.add_argument("--controller", required=True,
+                   help="joint scheme: " + ", ".join(sorted(CONTROLLERS))
+                   + "; force scheme: " + ", ".join(sorted(FORCE_CONTROLLERS)))
+    p.add_argument("--trajectory", default=None,
+                   help="joint schemes: one of " + ", ".join(TRAJECTORIES))
+    fc = p.add_argument_group("force schemes")
+    fc.add_argument("--environment", choices=list(ENVIRONMENTS), default="flat",
+                    help="contact surface (default flat)")
+    fc.add_argument("--ke", default="1000",
+                    help="environment stiffness N/m, or a profile: 7.43, 7.85, 7.93, 8.45")
+    fc.add_argument("--xe-error", type=finite_float, default=0.0,
+                    help="error of the controller's surface estimate dx_e (m)")
+    fc.add_argument("--fd", default="5", help="desired force N, or a profile: 7.86, 7.94")
+    fc.add_argument("--duration", type=finite_float, default=None, help="run length (s), 6")
+    fc.add_argument("--noise", type=finite_float, default=0.0,
+                    help="force-sensor noise, relative (e.g. 0.05)")
     add_gain_args(p)
     p.add_argument("--cycles", type=int, default=2, help="trajectory cycles to run (default 2)")
     p.add_argument("--T", "--period", dest="T", type=finite_float, default=0.005,
@@ -46,11 +62,56 @@ def register(sub):
     p.set_defaults(func=run)
 
 
+def _number_or_profile(field, text, profiles):
+    if text in profiles:
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise ConfigError(field, text, "a number > 0 or one of " + ", ".join(profiles)) from None
+
+
+def run_force(args) -> int:
+    from hil.force_simulation import force_figure, simulate_force
+
+    options = {k: getattr(args, k) for k in ("eta", "alpha", "hidden", "seed")
+               if getattr(args, k) is not None}
+    if args.kp is not None or args.kd is not None:
+        g = gains_from_args(args, "ch4")
+        options["gains"] = (g.kp, g.kd)
+    friction = (5.0, 8.0) if args.friction == "thesis" else (0.5, 0.8)
+    r = simulate_force(args.controller, args.environment,
+                       _number_or_profile("ke", args.ke, ("7.43", "7.85", "7.93", "8.45")),
+                       args.xe_error, _number_or_profile("fd", args.fd, ("7.86", "7.94")),
+                       T=check_positive("T", args.T), duration=args.duration or 6.0,
+                       uncertainty=not args.no_uncertainty, friction=friction,
+                       noise_pct=args.noise, keep_log=bool(args.plot), **options)
+    if args.plot:
+        force_figure([(args.controller, r)], args.plot, args.controller)
+    r.pop("_log", None)
+    if args.json:
+        emit_json(r)
+    else:
+        print(f"{args.controller} on {args.environment}  T = {args.T * 1000:g} ms")
+        for k, v in r.get("metrics", {}).items():
+            print(f"  {k:<22} {v}")
+        if args.plot:
+            print("plot:", args.plot)
+    return 0
+
+
 def run(args) -> int:
+    from hil.force_simulation import FORCE_CONTROLLERS
     from hil.simulation import default_gains, simulate
 
+    if args.controller in FORCE_CONTROLLERS:
+        return run_force(args)
+    if args.trajectory is None:
+        raise ConfigError("trajectory", None, "one of " + ", ".join(TRAJECTORIES)
+                          + " (required for joint schemes)")
     if args.controller not in CONTROLLERS:
-        raise ConfigError("controller", args.controller, "one of " + ", ".join(sorted(CONTROLLERS)))
+        raise ConfigError("controller", args.controller, "one of " + ", ".join(
+            sorted(set(CONTROLLERS) | set(FORCE_CONTROLLERS))))
     if args.trajectory not in TRAJECTORIES:
         raise ConfigError("trajectory", args.trajectory, "one of " + ", ".join(TRAJECTORIES))
     if args.cycles < 1:
