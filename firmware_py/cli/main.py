@@ -14,7 +14,8 @@ import sys
 from firmware_py.errors import ConfigError
 
 # Modules of firmware_py.cli that provide a subcommand, in help order.
-SUBCOMMANDS = ["simulate", "reproduce", "stability", "bench", "plot", "emulate", "hil"]
+SUBCOMMANDS = ["simulate", "reproduce", "stability", "sweep", "bench", "plot", "emulate", "hil",
+               "calibrate", "run"]
 
 
 def build_parser() -> argparse.ArgumentParser:
