@@ -11,7 +11,7 @@ import numpy as np
 
 from firmware_py.controllers import CONTROLLERS, Gains
 from firmware_py.reproduce import Reproduction
-from firmware_py.reproduce.search import log_grid, search
+from firmware_py.reproduce.search import DEFAULT_GRIDS, log_grid, search
 from firmware_py.reproduce.tables import TABLES, Cell, W, th
 from hil.simulation import simulate
 
@@ -37,6 +37,7 @@ def save_cache(entries: dict, path: str = CACHE_PATH) -> None:
     fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
     try:
         with os.fdopen(fd, "w") as f:
+            os.fchmod(f.fileno(), 0o644)
             json.dump({"version": 1, "rule": "search.py docstring", "entries": entries}, f,
                       indent=1, sort_keys=True)
             f.flush()
@@ -176,6 +177,12 @@ def run_table(tid: str, do_search: bool = False, progress=None) -> Reproduction:
             value, entry = tuned_value(cell, do_search, cache)
             if value is None:
                 notes.append(f"{cell.label}: no stable {cell.tune} found on the search grid")
+            elif entry.get("stable_range") and value <= entry["stable_range"][0] * (1 + 1e-9):
+                notes.append(f"{cell.label}: the best {cell.tune} is the smallest stable one "
+                             f"({value:.3g}): the loop does not gain from learning here")
+            elif value >= DEFAULT_GRIDS[cell.tune][1] * (1 - 1e-9):
+                notes.append(f"{cell.label}: the best {cell.tune} is the top of the search grid "
+                             f"({value:.3g}): larger values were not tried")
         jobs.append((cell, value))
     if do_search:
         save_cache(cache)

@@ -17,7 +17,7 @@ import numpy as np
 from hil.simulation import simulate
 
 DEFAULT_GRIDS = {
-    "eta": (1e-7, 1.0),
+    "eta": (1e-9, 1.0),
     "bound": (5.0, 500.0),
     "gamma": (0.01, 1000.0),
 }
