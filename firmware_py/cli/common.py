@@ -57,6 +57,19 @@ def positive_period(text: str) -> float:
     return check_positive("T", finite_float(text))
 
 
+def json_safe(v):
+    """JSON has no NaN/Inf: a non-finite number (a diverged run) is written as null."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [json_safe(x) for x in v]
+    if hasattr(v, "tolist") and not isinstance(v, (str, bytes)):
+        return json_safe(v.tolist())
+    return v
+
+
 def emit_json(obj) -> None:
-    json.dump(obj, sys.stdout, indent=2, allow_nan=False)
+    json.dump(json_safe(obj), sys.stdout, indent=2, allow_nan=False)
     sys.stdout.write("\n")

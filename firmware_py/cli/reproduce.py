@@ -1,7 +1,6 @@
 """``nnctl reproduce ID``: run one of the thesis's tables or figures and write docs/results/ID.md."""
 from __future__ import annotations
 
-import math
 import os
 import sys
 import time
@@ -47,16 +46,6 @@ class Progress:
             sys.stderr.write("\n")
 
 
-def _json_safe(v):
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _json_safe(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_json_safe(x) for x in v]
-    return v
-
-
 def run(args) -> int:
     ids = providers()
     if args.id == "list":
@@ -80,7 +69,7 @@ def run(args) -> int:
     if not args.no_write:
         _write_md(rep, cmd, images, elapsed)
     if args.json:
-        emit_json(_json_safe({"id": rep.id, "rows": rep.rows, "notes": rep.notes}))
+        emit_json({"id": rep.id, "rows": rep.rows, "notes": rep.notes})
     else:
         print(f"{rep.id}: {rep.title}")
         print("(ours, thesis in parentheses)\n")

@@ -29,6 +29,8 @@ def register(sub):
     fc.add_argument("--duration", type=finite_float, default=None, help="run length (s), 6")
     fc.add_argument("--noise", type=finite_float, default=0.0,
                     help="force-sensor noise, relative (e.g. 0.05)")
+    fc.add_argument("--force", action="store_true",
+                    help="run a robust adaptive impedance eta outside the exact stable interval")
     add_gain_args(p)
     p.add_argument("--cycles", type=int, default=2, help="trajectory cycles to run (default 2)")
     p.add_argument("--T", "--period", dest="T", type=finite_float, default=0.005,
@@ -80,9 +82,12 @@ def run_force(args) -> int:
         g = gains_from_args(args, "ch4")
         options["gains"] = (g.kp, g.kd)
     friction = (5.0, 8.0) if args.friction == "thesis" else (0.5, 0.8)
-    r = simulate_force(args.controller, args.environment,
-                       _number_or_profile("ke", args.ke, ("7.43", "7.85", "7.93", "8.45")),
-                       args.xe_error, _number_or_profile("fd", args.fd, ("7.86", "7.94")),
+    ke = _number_or_profile("ke", args.ke, ("7.43", "7.85", "7.93", "8.45"))
+    if args.controller == "raic" and not isinstance(ke, str):
+        # the law's eta is checked against the exact sampled-loop interval for this k_e
+        options["ke_estimate"] = ke
+        options["force_unstable"] = bool(args.force)
+    r = simulate_force(args.controller, args.environment, ke, args.xe_error, _number_or_profile("fd", args.fd, ("7.86", "7.94")),
                        T=check_positive("T", args.T), duration=args.duration or 6.0,
                        uncertainty=not args.no_uncertainty, friction=friction,
                        noise_pct=args.noise, keep_log=bool(args.plot), **options)

@@ -494,7 +494,8 @@ class RobustAdaptiveImpedance(ForceController):
 
     name = "raic"
 
-    def __init__(self, model, gains, period, *, eta=0.0, omega_sign=1.0, **kw):
+    def __init__(self, model, gains, period, *, eta=0.0, omega_sign=1.0, ke_estimate=None,
+                 force_unstable=False, **kw):
         kw.setdefault("inner", "tdc")
         kw.setdefault("feedforward", False)
         super().__init__(model, gains, period, **kw)
@@ -504,6 +505,16 @@ class RobustAdaptiveImpedance(ForceController):
         self.omega_sign = float(omega_sign)
         self.b = self.m * self.kd
         self.k = self.m * self.kp
+        self.stability = None
+        if ke_estimate is not None and self.eta > 0.0:
+            # The sampled closed loop this controller runs (firmware_py.stability, realisation
+            # "sampled_impedance"): refuse an eta outside its exact stable interval unless forced.
+            from firmware_py.stability.impedance import check_impedance_eta, require_impedance_eta
+
+            args = (float(self.m[0]), float(self.b[0]), float(ke_estimate),
+                    self.delay * self.period, self.eta)
+            self.stability = (check_impedance_eta(*args) if force_unstable
+                              else require_impedance_eta(*args))
         self._omega = RingBuffer(self.delay, 1)
         self._ferr = RingBuffer(self.delay, 1)
         self._o = np.zeros(1)
@@ -542,4 +553,6 @@ class RobustAdaptiveImpedance(ForceController):
     def diagnostics(self):
         d = super().diagnostics()
         d.update(eta=self.eta, omega=self.omega)
+        if self.stability is not None:
+            d["stability"] = {"stable": self.stability.stable, "reason": self.stability.reason}
         return d
