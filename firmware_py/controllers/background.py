@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from firmware_py._jit import jit
 from firmware_py.controllers.base import Controller
 from firmware_py.controllers.kernels import pd_torque
 from firmware_py.errors import ConfigError, check_range
@@ -15,6 +16,38 @@ from firmware_py.nn.network import Network
 from firmware_py.rt.ring import RingBuffer
 
 JACOBIAN_CLIP = 1.0     # rad / (N m): bound of the finite-difference ratio dq / dtau
+
+
+@jit
+def fd_jacobian(dq, dtau, clip, out):
+    """out_i = clip(dq_i / dtau_i) (3.10), 0 where the torque did not change."""
+    for i in range(dq.shape[0]):
+        d = dtau[i]
+        if abs(d) < 1e-9:
+            out[i] = 0.0
+        else:
+            r = dq[i] / d
+            out[i] = clip if r > clip else (-clip if r < -clip else r)
+
+
+@jit
+def add_squares(w, acc):
+    """acc[0] += sum(w^2), acc[1] += 1 (allocation-free running mean)."""
+    s = 0.0
+    for i in range(w.shape[0]):
+        s += w[i] * w[i]
+    acc[0] += s
+    acc[1] += 1.0
+
+
+@jit
+def jacobian_t_error(jac, e, scale, out):
+    """out_i = scale * sum_k jac[k, i] e_k: (dq^/dtau)^T e over the torque columns (3.12)."""
+    for i in range(out.shape[0]):
+        acc = 0.0
+        for k in range(e.shape[0]):
+            acc += jac[k, i] * e[k]
+        out[i] = scale * acc
 
 
 class DirectInverse(Controller):
@@ -36,6 +69,7 @@ class DirectInverse(Controller):
         self._hist = RingBuffer(3, 3)
         self._x = np.zeros(9, np.float32)
         self._phi = np.zeros(3, np.float32)
+        self._phi64 = np.zeros(3)
         self._e = np.zeros(3, np.float32)
         self._q_prev = np.zeros(3)
         self._tau = RingBuffer(2, 3)          # tau(t-1), tau(t-2)
@@ -55,17 +89,14 @@ class DirectInverse(Controller):
         self._tau.delayed(0, self._t1)
         self._tau.delayed(1, self._t2)
         np.subtract(self._t1, self._t2, out=self._t2)            # dtau
-        np.subtract(meas.q, self._q_prev, out=self._j)           # dq
-        for i in range(3):
-            dt = self._t2[i]
-            self._j[i] = 0.0 if abs(dt) < 1e-9 else min(JACOBIAN_CLIP, max(-JACOBIAN_CLIP,
-                                                                          self._j[i] / dt))
+        np.subtract(meas.q, self._q_prev, out=self._t1)          # dq
+        fd_jacobian(self._t1, self._t2, JACOBIAN_CLIP, self._j)
 
     def update(self, t, period, meas, ref, tau_out):
         self._jacobian(meas)
         np.subtract(ref.q, meas.q, out=self._t1)                  # e = q_d - q
         np.multiply(self._j, self._t1, out=self._t1)              # J^T e (diagonal J)
-        self._e[:] = self._t1
+        np.copyto(self._e, self._t1)
         self._hist.push(ref.q)
         self._hist.history(self._x)
         eta = self.eta if self._n > 1 else 0.0
@@ -73,14 +104,19 @@ class DirectInverse(Controller):
         if self.stabilised:
             pd_torque(self.gains.kp, self.gains.kd, meas.q, meas.qd, ref.q, ref.qd, tau_out)
         else:
-            tau_out[:] = 0.0
-        np.add(tau_out, self._phi, out=tau_out)
+            tau_out.fill(0.0)
+        np.copyto(self._phi64, self._phi)
+        np.add(tau_out, self._phi64, out=tau_out)
         self._tau.push(tau_out)
-        self._q_prev[:] = meas.q
-        self._n += 1
+        np.copyto(self._q_prev, meas.q)
+        if self._n < 2:          # only "first cycles" matter; a growing int would allocate
+            self._n += 1
 
     def diagnostics(self):
         return {"eta": self.eta, "weight_norm": float(self.net.weight_norm())}
+
+
+TORQUE_SCALE = 0.01     # identifier inputs: torque / 100 N m, about the size of q in rad
 
 
 class IndirectInverse(Controller):
@@ -109,8 +145,12 @@ class IndirectInverse(Controller):
         self._jac = np.zeros((3, 9), np.float32)
         self._tau_prev = np.zeros(3)
         self._w = np.zeros(3)
+        self._w2 = np.zeros(3)
+        self._xi_tau = self._xi[0:3]      # views made once, not per cycle
+        self._xi_q = self._xi[3:9]
+        self._sq = np.zeros(2)
+        self._scale = np.full(3, TORQUE_SCALE)
         self._n = 0
-        self.pred_sq = 0.0
 
     def reset(self, meas, ref):
         self.ctrl.reset()
@@ -119,36 +159,36 @@ class IndirectInverse(Controller):
         self._qh.fill(meas.q)
         self._tau_prev[:] = 0.0
         self._n = 0
-        self.pred_sq = 0.0
+        self._sq[:] = 0.0
 
     def update(self, t, period, meas, ref, tau_out):
         # identifier: its last prediction q^(t) against the measured q(t), then predict anew
-        np.subtract(meas.q, self._qhat, out=self._w)
-        self._ei[:] = self._w
+        np.copyto(self._w2, self._qhat)                 # float32 -> float64 (a mixed-type
+        np.subtract(meas.q, self._w2, out=self._w)      # ufunc call allocates)
+        np.copyto(self._ei, self._w)
         if self._n > 1:
-            self.pred_sq += float(self._w @ self._w)
-        self._xi[0:3] = self._tau_prev * 0.01          # torques scaled to ~rad (N m / 100)
-        self._qh.history(self._xi[3:9])
+            add_squares(self._w, self._sq)
+        np.multiply(self._tau_prev, self._scale, out=self._w2)   # torques to ~rad (N m / 100)
+        np.copyto(self._xi_tau, self._w2)
+        self._qh.history(self._xi_q)
         self.ident.update_forward(self._ei, self.eta_id if self._n > 1 else 0.0, self.alpha,
                                   self._xi, self._qhat)
         self.ident.input_jacobian(self._jac)            # dq^/dx; torque columns 0..2
         # controller: e_c = (dq^/dtau)^T e (scale of the torque inputs folded in)
         np.subtract(ref.q, meas.q, out=self._w)
-        for i in range(3):
-            acc = 0.0
-            for k in range(3):
-                acc += float(self._jac[k, i]) * self._w[k]
-            self._e[i] = 0.01 * acc
+        jacobian_t_error(self._jac, self._w, TORQUE_SCALE, self._e)
         self._hist.push(ref.q)
         self._hist.history(self._x)
         self.ctrl.update_forward(self._e, self.eta if self._n > 1 else 0.0, self.alpha, self._x,
                                  self._phi)
         pd_torque(self.gains.kp, self.gains.kd, meas.q, meas.qd, ref.q, ref.qd, tau_out)
-        np.add(tau_out, self._phi, out=tau_out)
-        self._tau_prev[:] = tau_out
+        np.copyto(self._w2, self._phi)
+        np.add(tau_out, self._w2, out=tau_out)
+        np.copyto(self._tau_prev, tau_out)
         self._qh.push(meas.q)
-        self._n += 1
+        if self._n < 2:          # only "first cycles" matter; a growing int would allocate
+            self._n += 1
 
     def diagnostics(self):
         return {"eta": self.eta, "eta_id": self.eta_id,
-                "identifier_mean_sq_error": self.pred_sq / max(1, self._n - 2)}
+                "identifier_mean_sq_error": float(self._sq[0]) / max(1.0, float(self._sq[1]))}

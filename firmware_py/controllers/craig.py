@@ -36,27 +36,30 @@ class CraigAdaptive(ModelBased):
         self.theta_hat = self.theta0.copy()
         self._qd_prev = np.zeros(3)
         self._qdd = np.zeros(3)
+        self._inv_t = np.full(3, 1.0 / self.period)
         self._have = False
-        self._th = np.zeros(6)
+        self._ws = np.zeros((5, 6))      # lumped theta, qm, vm, u, s (kernels.craig_step)
+        self._cfg = np.array([0.0, self.gamma, self.beta, self.period, self.half_t])
         self._Y = np.zeros((3, 6))
         self._W = np.zeros((3, 9))
         self._D = np.zeros((3, 3))
-        self._s = np.zeros(3)
 
     def reset(self, meas, ref):
         self.theta_hat[:] = self.theta0
         self._have = False
+        self._cfg[0] = 0.0
 
     def update(self, t, period, meas, ref, tau_out):
         if self._have:
             np.subtract(meas.qd, self._qd_prev, out=self._qdd)
-            np.divide(self._qdd, self.period, out=self._qdd)
+            np.multiply(self._qdd, self._inv_t, out=self._qdd)   # array operand: no allocation
         craig_step(self.model.p, self.gains.kp, self.gains.kd, meas.q, meas.qd, ref.q, ref.qd,
-                   ref.qdd, self._qdd, self._have, self.gamma, self.beta, self.period, self.half_t,
-                   self.theta_hat, self.theta_min, self._th, self._qm, self._vm, self._u,
-                   self._Y, self._W, self._D, self._s, tau_out)
-        self._qd_prev[:] = meas.qd
-        self._have = True
+                   ref.qdd, self._qdd, self._cfg, self.theta_hat, self.theta_min, self._ws,
+                   self._Y, self._W, self._D, tau_out)
+        np.copyto(self._qd_prev, meas.qd)
+        if not self._have:
+            self._have = True
+            self._cfg[0] = 1.0
 
     def diagnostics(self):
         return {"theta_hat": dict(zip(PARAM_NAMES, map(float, self.theta_hat)))}

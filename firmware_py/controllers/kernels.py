@@ -103,14 +103,18 @@ def lumped_from_masses(p, theta_hat, th):
 
 
 @jit
-def craig_step(p, kp, kd, q, qd, qr, qdr, qddr, qdd_meas, have_meas, gamma, beta, dt, half_t,
-               theta_hat, theta_min, th, qm, vm, u, Y, W, D, s, tau):
+def craig_step(p, kp, kd, q, qd, qr, qdr, qddr, qdd_meas, cfg, theta_hat, theta_min, ws, Y, W, D,
+               tau):
     """One cycle of Craig's adaptive computed torque (Appendix A).
 
     Control: tau = D(theta^) U + h(theta^) + f(theta^). Adaptation (A.5), Euler at dt:
     theta^ += dt gamma W(q, qd, qdd)^T D(theta^)^-1 S, S = E' + beta E, then projected onto
     theta^ >= theta_min (keeps D(theta^) positive definite and the friction non-negative).
+    cfg = [have_meas, gamma, beta, dt, half_t]; ws rows: lumped theta (6), qm, vm, u, s (3 each):
+    few arguments, because a compiled call with many arguments allocates an argument tuple.
     """
+    have_meas, gamma, beta, dt, half_t = cfg[0] > 0.5, cfg[1], cfg[2], cfg[3], cfg[4]
+    th, qm, vm, u, s = ws[0], ws[1, 0:3], ws[2, 0:3], ws[3, 0:3], ws[4, 0:3]
     if have_meas:
         lumped_from_masses(p, theta_hat, th)
         inertia_lumped(th, q, D)

@@ -127,6 +127,9 @@ class Network:
         # one allocation for everything a step touches; kernels get (buffer, dims) only
         self._mem = np.zeros(K.layout.py_func(*dims)[-1], _F32)
         self._packed = (self._mem,) + dims  # trailing arguments of every kernel call
+        # the same, as attributes: a call spelled out allocates nothing, "*self._packed" builds
+        # an argument tuple per call
+        self._m0, (self._d1, self._d2, self._d3, self._d4) = self._mem, dims
         views = _views(self._mem, m)
         self.state = NetworkState(views)
         self.ws = NetworkWorkspace(views)
@@ -167,7 +170,8 @@ class Network:
     def forward(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
         """out <- Phi(x) (4.20); keeps x and the activations for ``update``. For the recurrent net
         this advances the memory y(t-1) and the sensitivities by one sample."""
-        self._f_fwd(x, out, *self._packed)
+        self._f_fwd(x, out, self._m0, self._d1, self._d2, self._d3,
+                  self._d4)
         self._primed = True
         return out
 
@@ -176,13 +180,15 @@ class Network:
         input and activations of the last ``forward``."""
         if not self._primed:
             raise RuntimeError("Network.update: no forward pass since reset/set_state")
-        self._f_upd(v, eta, alpha, *self._packed)
+        self._f_upd(v, eta, alpha, self._m0, self._d1, self._d2, self._d3,
+                  self._d4)
 
     def forward_update(self, x: np.ndarray, v: np.ndarray, eta: float, alpha: float,
                        out: np.ndarray) -> np.ndarray:
         """``forward(x, out)`` then ``update(v, eta, alpha)`` in one compiled call: out is Phi(x)
         before the update."""
-        self._f_fu(x, v, eta, alpha, out, *self._packed)
+        self._f_fu(x, v, eta, alpha, out, self._m0, self._d1, self._d2, self._d3,
+                  self._d4)
         self._primed = True
         return out
 
@@ -192,9 +198,11 @@ class Network:
         new weights, in one compiled call. On the first call after reset/set_state-without-
         activations only the forward pass runs (there is nothing to differentiate yet)."""
         if self._primed:
-            self._f_uf(v, eta, alpha, x, out, *self._packed)
+            self._f_uf(v, eta, alpha, x, out, self._m0, self._d1, self._d2, self._d3,
+                  self._d4)
         else:
-            self._f_fwd(x, out, *self._packed)
+            self._f_fwd(x, out, self._m0, self._d1, self._d2, self._d3,
+                  self._d4)
             self._primed = True
         return out
 
@@ -202,12 +210,14 @@ class Network:
         """out <- dPhi^T/dx v (length n_in) at the last forward pass; for inverse schemes that
         back-propagate a training signal through the network to its inputs. Uses ``ws.delta`` as
         scratch (``update`` recomputes it)."""
-        self._f_vjp(v, out, *self._packed)
+        self._f_vjp(v, out, self._m0, self._d1, self._d2, self._d3,
+                  self._d4)
         return out
 
     def input_jacobian(self, out: np.ndarray) -> np.ndarray:
         """out (n_out, n_in) <- dPhi/dx at the last forward pass."""
-        self._f_jac(out, *self._packed)
+        self._f_jac(out, self._m0, self._d1, self._d2, self._d3,
+                  self._d4)
         return out
 
     # -- management (may allocate) ---------------------------------------------------------------
