@@ -38,55 +38,87 @@ def default_gains(chapter: int) -> str:
     return "ch4" if chapter == 4 else "high"
 
 
-def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T: float = 0.005,
-             uncertainty: bool = True, friction=(5.0, 8.0), payload: float = 10.0,
-             options: dict | None = None, keep_log: bool = False) -> dict:
-    """Run one scheme on one trajectory; return the JSON-ready result of ``nnctl simulate``."""
-    if controller not in ctl.CONTROLLERS:
-        raise ConfigError("controller", controller, "one of " + ", ".join(sorted(ctl.CONTROLLERS)))
-    if int(cycles) != cycles or cycles < 1:
-        raise ConfigError("cycles", cycles, "an integer >= 1")
-    chapter = ctl.CONTROLLERS[controller][1]
-    gains = gains or ctl.gains_preset(default_gains(chapter))
-    traj = trajectories.make(trajectory, chapter=chapter)
-    table = traj.table(T)
-    nominal_model = RobotModel(nominal())
-    true_params = true_robot(payload, *friction) if uncertainty else nominal()
-    plant = Plant(true_params, T, q0=table.q[0], qd0=table.qd[0])
-    hw = Hardware(MemoryEncoder(plant), MemoryAmplifier(plant))
-    c = ctl.make(controller, nominal_model, gains, T, **(options or {}))
-    n_steps = table.n * int(cycles)
-    rec = Recorder(n_steps + 1)
-    ex = Executive(c, hw, table, LockstepClock(plant), rec)
-    ex.run(n_steps)
-    # The state after the last cycle closes the last cycle's sum (sample k = cycles * N).
-    rec.push(n_steps * T, _final_meas(plant), _ref_at(table, n_steps), np.zeros(3))
+class RunSetup:
+    """What a run needs before any hardware exists: scheme, gains, trajectory table, model.
 
+    Shared by :func:`simulate` and the HIL job (:mod:`hil.runner`) so both run the same
+    controller with the same settings and are scored by :func:`tracking_result`.
+    """
+
+    def __init__(self, controller: str, trajectory: str, *, gains=None, cycles: int = 2,
+                 T: float = 0.005, options: dict | None = None):
+        if controller not in ctl.CONTROLLERS:
+            raise ConfigError("controller", controller, "one of " + ", ".join(sorted(ctl.CONTROLLERS)))
+        if int(cycles) != cycles or cycles < 1:
+            raise ConfigError("cycles", cycles, "an integer >= 1")
+        self.controller_name = controller
+        self.trajectory = trajectory
+        self.chapter = ctl.CONTROLLERS[controller][1]
+        self.gains = gains or ctl.gains_preset(default_gains(self.chapter))
+        self.T = T
+        self.table = trajectories.make(trajectory, chapter=self.chapter).table(T)
+        self.model = RobotModel(nominal())
+        self.controller = ctl.make(controller, self.model, self.gains, T, **(options or {}))
+        self.n_steps = self.table.n * int(cycles)
+
+    def final_reference(self):
+        return _ref_at(self.table, self.n_steps)
+
+
+def tracking_result(setup: RunSetup, rec: Recorder, *, uncertainty: bool,
+                    stopped_reason: str | None = None, keep_log: bool = False,
+                    q=None, qd=None) -> dict:
+    """The ``nnctl simulate`` JSON from a run's log: E_p, E_v, E_c per cycle (and diagnostics).
+
+    ``q``/``qd`` (optional, same length as the log) score another state than the recorded
+    measurement, e.g. the emulator's true joint state in HIL.
+    """
+    gains, T, table, chapter = setup.gains, setup.T, setup.table, setup.chapter
     n = rec.n
     q_d, qd_d, qdd_d = rec.q_d[:n], rec.qd_d[:n], rec.qdd_d[:n]
     if chapter == 4:
         q_ref, qd_ref = ideal_response(q_d, qd_d, qdd_d, gains.kp, gains.kd, T)
     else:
         q_ref, qd_ref = q_d, qd_d
-    errs = cycle_errors(rec.q[:n], rec.qd[:n], q_ref, qd_ref, table.n, nominal_model, None)
+    q_m = rec.q[:n] if q is None else q[:n]
+    qd_m = rec.qd[:n] if qd is None else qd[:n]
+    errs = cycle_errors(q_m, qd_m, q_ref, qd_ref, table.n, setup.model, None)
     result = {
-        "controller": controller,
-        "trajectory": trajectory,
+        "controller": setup.controller_name,
+        "trajectory": setup.trajectory,
         "T": T,
         "uncertainty": bool(uncertainty),
         "gains": {"kp": gains.kp.tolist(), "kd": gains.kd.tolist()},
         "reference": "q_f (4.30)" if chapter == 4 else "q_d",
         "cycles": errs,
     }
-    if ex.stopped_reason:
-        result["safe_stop"] = ex.stopped_reason
-    diag = c.diagnostics()
+    if stopped_reason:
+        result["safe_stop"] = stopped_reason
+    diag = setup.controller.diagnostics()
     if diag:
         result["diagnostics"] = diag
     if keep_log:
         result["_log"] = {"t": rec.t[:n], "q": rec.q[:n], "q_ref": q_ref, "q_d": q_d,
-                          "tau": rec.tau[:n], "model": nominal_model}
+                          "tau": rec.tau[:n], "model": setup.model}
     return result
+
+
+def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T: float = 0.005,
+             uncertainty: bool = True, friction=(5.0, 8.0), payload: float = 10.0,
+             options: dict | None = None, keep_log: bool = False) -> dict:
+    """Run one scheme on one trajectory; return the JSON-ready result of ``nnctl simulate``."""
+    setup = RunSetup(controller, trajectory, gains=gains, cycles=cycles, T=T, options=options)
+    table, n_steps = setup.table, setup.n_steps
+    true_params = true_robot(payload, *friction) if uncertainty else nominal()
+    plant = Plant(true_params, T, q0=table.q[0], qd0=table.qd[0])
+    hw = Hardware(MemoryEncoder(plant), MemoryAmplifier(plant))
+    rec = Recorder(n_steps + 1)
+    ex = Executive(setup.controller, hw, table, LockstepClock(plant), rec)
+    ex.run(n_steps)
+    # The state after the last cycle closes the last cycle's sum (sample k = cycles * N).
+    rec.push(n_steps * T, _final_meas(plant), _ref_at(table, n_steps), np.zeros(3))
+    return tracking_result(setup, rec, uncertainty=uncertainty, stopped_reason=ex.stopped_reason,
+                           keep_log=keep_log)
 
 
 def _final_meas(plant):

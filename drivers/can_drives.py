@@ -1,0 +1,525 @@
+"""The three joint drives over CAN (CiA 402 process data) on any python-can bus.
+
+:class:`CanDriveSet` is one python-can ``Bus`` with nodes 1..3 and implements both
+:class:`~drivers.base.Encoder` and :class:`~drivers.base.Amplifier` (``Hardware(ds, ds)``).
+One control cycle on the bus (docs/protocols.md, docs/hil.md)::
+
+    read():  drain old frames -> SYNC -> wait (deadline) for TPDO1 of every node -> q, qd
+    write(): RxPDO1 per node: target torque (per mille of rated torque) + controlword + sequence
+
+A cycle is closed by ``write()``: a ``read()`` with no ``write()`` since the last SYNC returns
+the sample of that SYNC again (same sequence number) instead of sending a new SYNC, so every
+SYNC delimits exactly one torque hold interval (what the lockstep emulator relies on). A read
+never blocks longer than ``read_timeout``; a TPDO that misses its deadline leaves that joint's
+previous value in place and the returned sequence number unchanged (stale data is visible).
+
+``enable()`` runs NMT start and the CiA 402 arming sequence (shutdown -> switch on -> enable
+operation, with fault reset) SYNC by SYNC; ``brake()`` sends quick stop (the drives stop and
+engage their brakes), ``disable()`` disable voltage. Heartbeats are consumed (timeout ->
+fault), EMCY frames are recorded and set :attr:`fault`. Nothing here ever re-arms a drive that
+dropped out of operation enabled: that takes an explicit ``enable()``.
+
+Conversions come from :class:`DriveCalibration` (counts per rad, zero offsets, rated torque), a
+small dataclass with defaults, so a calibration procedure can load measured values later.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers import can_protocol as cp
+from drivers import cia402
+from drivers.base import Amplifier, Encoder, register
+from firmware_py.errors import ConfigError, check_positive
+
+#: encoder resolution of the default calibration: an 18-bit absolute encoder on each joint
+ENCODER_COUNTS_PER_REV = 1 << 18
+DEFAULT_COUNTS_PER_RAD = ENCODER_COUNTS_PER_REV / (2.0 * math.pi)
+#: rated torque (0x6076) of the default calibration, N m per joint (1 per mille = rated / 1000)
+DEFAULT_RATED_TORQUE = (100.0, 200.0, 100.0)
+
+#: python-can interfaces a CanDriveSet may be given by name (udp_multicast deliberately absent)
+INTERFACES = ("socketcand", "slcan", "socketcan", "virtual", "pcan", "kvaser", "vector",
+              "ixxat", "gs_usb", "serial", "cantact", "seeedstudio", "robotell", "nican",
+              "neovi", "systec", "usb2can", "canalystii", "etas", "nixnet", "neousys", "iscan")
+
+
+def _triple(field_name: str, value, *, positive: bool) -> tuple[float, float, float]:
+    try:
+        vals = tuple(float(v) for v in (value if np.ndim(value) else (value,) * 3))
+    except (TypeError, ValueError):
+        raise ConfigError(field_name, value, "three finite numbers") from None
+    if len(vals) != 3 or not all(math.isfinite(v) for v in vals) or (
+            positive and not all(v > 0 for v in vals)):
+        raise ConfigError(field_name, value, "three finite numbers" + (" > 0" if positive else ""))
+    return vals
+
+
+@dataclass(frozen=True)
+class DriveCalibration:
+    """Counts <-> SI conversion of the three drives.
+
+    q = (position_counts - zero_offset_counts) / counts_per_rad, qd = velocity_counts_s /
+    counts_per_rad, torque_permille = 1000 tau / rated_torque. Defaults: 2^18 counts per joint
+    revolution, zero offsets 0 (an uncalibrated arm), rated torques 100 / 200 / 100 N m.
+    """
+
+    counts_per_rad: tuple = (DEFAULT_COUNTS_PER_RAD,) * 3
+    zero_offset_counts: tuple = (0.0, 0.0, 0.0)
+    rated_torque: tuple = DEFAULT_RATED_TORQUE
+
+    def __post_init__(self):
+        object.__setattr__(self, "counts_per_rad", _triple("counts_per_rad", self.counts_per_rad, positive=True))
+        object.__setattr__(self, "zero_offset_counts",
+                           _triple("zero_offset_counts", self.zero_offset_counts, positive=False))
+        object.__setattr__(self, "rated_torque", _triple("rated_torque", self.rated_torque, positive=True))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DriveCalibration":
+        allowed = {"counts_per_rad", "zero_offset_counts", "rated_torque"}
+        for k in d:
+            if k not in allowed:
+                raise ConfigError("calibration field", k, "one of " + ", ".join(sorted(allowed)))
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        return {"counts_per_rad": list(self.counts_per_rad),
+                "zero_offset_counts": list(self.zero_offset_counts),
+                "rated_torque": list(self.rated_torque)}
+
+
+@dataclass
+class DriveStats:
+    """Counters of one CanDriveSet (plain ints: cheap to update in the loop)."""
+
+    syncs: int = 0
+    tpdo_rx: int = 0
+    tpdo_missing: int = 0      # TPDOs that did not arrive before the read deadline
+    tpdo_late: int = 0         # TPDOs that arrived after their deadline (drained before a SYNC)
+    stale_reads: int = 0       # cycles with at least one missing TPDO
+    rpdo_tx: int = 0
+    torque_saturated: int = 0  # RxPDO torques clamped to the int16 per-mille range
+    heartbeat_rx: int = 0
+    heartbeat_timeouts: int = 0
+    bootups: int = 0
+    emcy_rx: int = 0
+    other_rx: int = 0
+    frames_tx: int = 0
+    frames_rx: int = 0
+    bus_errors: int = 0        # exceptions from the python-can bus (connection lost, ...)
+    read_us_max: float = 0.0
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+class DriveError(RuntimeError):
+    """A drive could not be brought into operation (fault that does not reset, timeout)."""
+
+
+MODE_IDLE, MODE_ENABLED, MODE_BRAKED, MODE_DISABLED = "idle", "enabled", "braked", "disabled"
+
+
+def _probe_tcp(host, port, timeout: float = 2.0) -> None:
+    import socket
+
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except (OSError, ValueError) as exc:
+        raise ConfigError("channel", f"{host}:{port}",
+                          f"a reachable socketcand server ({exc})") from None
+
+
+def _open_bus(interface, channel, bitrate, bus_kwargs):
+    import can
+
+    if interface not in INTERFACES:
+        raise ConfigError("interface", interface, "a python-can interface: " + ", ".join(INTERFACES))
+    kwargs = dict(bus_kwargs or {})
+    if interface == "slcan":
+        if not channel or not os.path.exists(str(channel).split("@")[0]):
+            raise ConfigError("channel", channel, "an existing serial device of the slcan adapter "
+                              "(e.g. /dev/ttyACM0 or the emulator's /dev/pts/N)")
+        kwargs.setdefault("sleep_after_open", 0)  # the stock driver sleeps 2 s otherwise
+    if interface == "socketcand":
+        # its parser warns on every TCP segment that ends inside a message (normal on a stream)
+        # (and logs every receive error it then raises: CanDriveSet records those itself)
+        logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.CRITICAL)
+        kwargs.setdefault("tcp_tune", True)       # TCP_NODELAY: no Nagle delay on 5-byte frames
+        kwargs.setdefault("host", "127.0.0.1")
+        kwargs.setdefault("port", 29536)
+        _probe_tcp(kwargs["host"], kwargs["port"])  # python-can retries a refused connect for 10 s
+    if bitrate is not None:
+        kwargs["bitrate"] = bitrate
+    try:
+        return can.Bus(interface=interface, channel=channel, **kwargs)
+    except (can.CanError, OSError, ValueError, TimeoutError) as exc:
+        where = f"{kwargs.get('host')}:{kwargs.get('port')}" if interface == "socketcand" else channel
+        raise ConfigError("channel", where, f"a reachable {interface} bus ({exc})") from None
+
+
+class CanDriveSet(Encoder, Amplifier):
+    """Joint drives 1..3 on one python-can bus: Encoder (TPDO) + Amplifier (RxPDO)."""
+
+    def __init__(self, bus=None, *, interface: str | None = None, channel=None,
+                 bitrate: int | None = None, node_ids=cp.JOINT_NODE_IDS,
+                 calibration: DriveCalibration | None = None, read_timeout: float = 0.004,
+                 heartbeat_timeout: float = 0.35, enable_timeout: float = 2.0,
+                 probe_timeout: float = 0.05, time_fn=time.monotonic, listeners=(),
+                 bus_kwargs: dict | None = None, busy_wait: bool = False):
+        ids = tuple(node_ids)
+        if len(ids) != 3:
+            raise ConfigError("node_ids", node_ids, "three node ids (joints 1, 2, 3)")
+        self.node_ids = tuple(cp.check_node_id(n, "node_id") for n in ids)
+        if len(set(self.node_ids)) != 3:
+            raise ConfigError("node_ids", node_ids, "three different node ids")
+        self.calibration = calibration or DriveCalibration()
+        self.read_timeout = check_positive("read_timeout", read_timeout)
+        self.heartbeat_timeout = check_positive("heartbeat_timeout", heartbeat_timeout)
+        self.enable_timeout = check_positive("enable_timeout", enable_timeout)
+        self.probe_timeout = check_positive("probe_timeout", probe_timeout)
+        self.time_fn = time_fn
+        self.busy_wait = bool(busy_wait)
+        self.listeners = list(listeners)
+        if bus is None:
+            if interface is None:
+                raise ConfigError("interface", None, "a python-can bus object or an interface name")
+            bus = _open_bus(interface, channel, bitrate, bus_kwargs)
+            self._owns_bus = True
+        else:
+            self._owns_bus = False
+        self.bus = bus
+        self.stats = DriveStats()
+        self.masters = [cia402.Cia402Master() for _ in range(3)]
+        self.heartbeats = [cp.HeartbeatConsumer(n, self.heartbeat_timeout) for n in self.node_ids]
+        self.statusword = [0, 0, 0]
+        self.state: list[cia402.State | None] = [None, None, None]
+        self.emcy: deque = deque(maxlen=64)       # (time, node, error_code, register)
+        self.faults: list[str] = []
+        self.mode = MODE_IDLE
+        self.seq = -1
+        self.tx_seq = 0
+        self._need_sync = True
+        self._closed = False
+        self.last_bus_error: str | None = None
+        # per-joint conversion constants and state (preallocated)
+        cal = self.calibration
+        self._cpr = np.array(cal.counts_per_rad)
+        self._inv_cpr = 1.0 / self._cpr
+        self._zero = np.array(cal.zero_offset_counts)
+        self._permille_per_nm = 1000.0 / np.array(cal.rated_torque)
+        self.q = np.zeros(3)
+        self.qd = np.zeros(3)
+        self._fresh = np.zeros(3, dtype=bool)
+        self._node_index = {n: j for j, n in enumerate(self.node_ids)}
+        self._tpdo_ids = {cp.tpdo1_cob_id(n): j for j, n in enumerate(self.node_ids)}
+        self._hb_ids = {cp.heartbeat_cob_id(n): j for j, n in enumerate(self.node_ids)}
+        self._emcy_ids = {cp.emcy_cob_id(n): j for j, n in enumerate(self.node_ids)}
+        import can
+
+        self._sync_msg = can.Message(arbitration_id=cp.SYNC_COB_ID, data=b"", is_extended_id=False)
+        self._rpdo_msgs = [can.Message(arbitration_id=cp.rpdo1_cob_id(n), data=bytearray(cp.RPDO1_DLC),
+                                       is_extended_id=False) for n in self.node_ids]
+        self._nmt_msg = can.Message(arbitration_id=cp.NMT_COB_ID, data=bytearray(cp.NMT_DLC),
+                                    is_extended_id=False)
+
+    # ---------------------------------------------------------------------------------- frames
+    def _bus_error(self, exc) -> None:
+        self.stats.bus_errors += 1
+        if self.last_bus_error is None:
+            self.last_bus_error = f"{type(exc).__name__}: {exc}".split("\n")[0][:200]
+
+    def _recv(self, timeout: float):
+        """bus.recv that never raises: a bus error counts and reads as 'nothing received'."""
+        try:
+            return self.bus.recv(timeout)
+        except Exception as exc:  # noqa: BLE001 - can.CanError, OSError, serial errors
+            self._bus_error(exc)
+            if timeout:
+                time.sleep(min(timeout, 0.001))
+            return None
+
+    def _send(self, msg) -> None:
+        msg.timestamp = time.time()
+        try:
+            self.bus.send(msg)
+        except Exception as exc:  # noqa: BLE001 - the loop must not die on a bus error
+            self._bus_error(exc)
+            return
+        self.stats.frames_tx += 1
+        for lst in self.listeners:
+            lst.on_message_received(msg)
+
+    def _send_nmt(self, command, node_id: int) -> None:
+        cp.encode_nmt(self._nmt_msg.data, command, node_id)
+        self._send(self._nmt_msg)
+
+    def _dispatch(self, msg, in_cycle: bool) -> int:
+        """Process one received frame; returns the joint index of a TPDO accepted (else -1)."""
+        st = self.stats
+        st.frames_rx += 1
+        for lst in self.listeners:
+            lst.on_message_received(msg)
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            st.other_rx += 1
+            return -1
+        cid = msg.arbitration_id
+        j = self._tpdo_ids.get(cid)
+        if j is not None:
+            try:
+                p = cp.decode_tpdo1(msg.data)
+            except cp.ProtocolError:
+                st.other_rx += 1
+                return -1
+            st.tpdo_rx += 1
+            self._set_status(j, p.statusword)
+            if not in_cycle:
+                st.tpdo_late += 1
+                return -1
+            self.q[j] = (p.position - self._zero[j]) * self._inv_cpr[j]
+            self.qd[j] = p.velocity * self._inv_cpr[j]
+            return j
+        j = self._hb_ids.get(cid)
+        if j is not None:
+            try:
+                state = cp.decode_heartbeat(msg.data)
+            except cp.ProtocolError:
+                st.other_rx += 1
+                return -1
+            st.heartbeat_rx += 1
+            ev = self.heartbeats[j].on_heartbeat(state, self.time_fn())
+            if ev == cp.HeartbeatEvent.BOOTUP:
+                st.bootups += 1
+                if self.mode == MODE_ENABLED:
+                    self._fault(f"node {self.node_ids[j]}: rebooted (boot-up heartbeat) while enabled")
+            elif ev == cp.HeartbeatEvent.STATE_CHANGE and self.mode == MODE_ENABLED and \
+                    state != cp.NmtState.OPERATIONAL:
+                self._fault(f"node {self.node_ids[j]}: NMT state {state.name} while enabled")
+            return -1
+        j = self._emcy_ids.get(cid)
+        if j is not None:
+            try:
+                e = cp.decode_emcy(msg.data)
+            except cp.ProtocolError:
+                st.other_rx += 1
+                return -1
+            st.emcy_rx += 1
+            self.emcy.append((self.time_fn(), self.node_ids[j], e.error_code, e.error_register))
+            if not e.is_reset:
+                self._fault(f"node {self.node_ids[j]}: EMCY 0x{e.error_code:04X} "
+                            f"({cp.emcy_error_class(e.error_code)}), register 0x{e.error_register:02X}")
+            return -1
+        st.other_rx += 1
+        return -1
+
+    def _set_status(self, j: int, sw: int) -> None:
+        self.statusword[j] = sw
+        try:
+            s = cia402.decode_statusword(sw)
+        except cia402.UnknownStatusword:
+            s = None
+        prev = self.state[j]
+        self.state[j] = s
+        if self.mode == MODE_ENABLED and prev == cia402.State.OPERATION_ENABLED and \
+                s != cia402.State.OPERATION_ENABLED:
+            self._fault(f"node {self.node_ids[j]}: left operation enabled "
+                        f"({s.value if s else f'statusword 0x{sw:04X}'})")
+
+    def _fault(self, text: str) -> None:
+        if len(self.faults) < 32:
+            self.faults.append(text)
+
+    @property
+    def fault(self) -> str | None:
+        """The first fault seen since the last enable() (None: all good)."""
+        return self.faults[0] if self.faults else None
+
+    def _drain(self) -> None:
+        recv = self._recv
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                return
+            self._dispatch(msg, False)
+
+    def _sync_cycle(self, timeout: float) -> bool:
+        """SYNC, then collect this SYNC's TPDOs until all arrived or ``timeout`` passed."""
+        self._drain()
+        now = self.time_fn()
+        for j, hb in enumerate(self.heartbeats):
+            if hb.poll(now) == cp.HeartbeatEvent.TIMEOUT:
+                self.stats.heartbeat_timeouts += 1
+                self._fault(f"node {self.node_ids[j]}: heartbeat lost (> {self.heartbeat_timeout:g} s)")
+        fresh = self._fresh
+        fresh[:] = False
+        t_start = time.perf_counter()
+        deadline = t_start + timeout
+        self._send(self._sync_msg)
+        self.stats.syncs += 1
+        n_fresh = 0
+        recv = self._recv
+        busy = self.busy_wait
+        while n_fresh < 3:
+            left = deadline - time.perf_counter()
+            if left <= 0.0:
+                break
+            msg = recv(0.0 if busy else left)
+            if msg is None:
+                if busy:
+                    continue
+                break
+            j = self._dispatch(msg, True)
+            if j >= 0 and not fresh[j]:
+                fresh[j] = True
+                n_fresh += 1
+        dt_us = (time.perf_counter() - t_start) * 1e6
+        if dt_us > self.stats.read_us_max:
+            self.stats.read_us_max = dt_us
+        self._need_sync = False
+        if n_fresh < 3:
+            self.stats.tpdo_missing += 3 - n_fresh
+            self.stats.stale_reads += 1
+            return False
+        return True
+
+    # ------------------------------------------------------------------------------- Encoder
+    def read(self, q_out, qd_out) -> int:
+        if self._need_sync and not self._closed:
+            if self._sync_cycle(self.read_timeout):
+                self.seq += 1
+        q_out[:] = self.q
+        qd_out[:] = self.qd
+        return self.seq
+
+    # ----------------------------------------------------------------------------- Amplifier
+    def _send_rpdos(self, tau) -> None:
+        ppn = self._permille_per_nm
+        seq = self.tx_seq
+        for j in range(3):
+            msg = self._rpdo_msgs[j]
+            st = self.state[j]
+            if self.mode == MODE_ENABLED:
+                if st == cia402.State.OPERATION_ENABLED:
+                    cw = cia402.CONTROLWORD_ENABLE_OPERATION
+                    torque = tau[j] * ppn[j]
+                else:  # dropped out: hold it off, never re-arm here
+                    cw = self.masters[j].disarm(self.statusword[j])
+                    torque = 0
+            elif self.mode == MODE_BRAKED:
+                cw, torque = cia402.CONTROLWORD_QUICK_STOP, 0
+            else:
+                cw, torque = cia402.CONTROLWORD_DISABLE_VOLTAGE, 0
+            self.masters[j].last_controlword = cw
+            if cp.encode_rpdo1(msg.data, torque, cw, seq):
+                self.stats.torque_saturated += 1
+            self._send(msg)
+        self.stats.rpdo_tx += 3
+        self.tx_seq = (seq + 1) & 0xFF
+        self._need_sync = True
+
+    def write(self, tau) -> None:
+        if self._closed:
+            return
+        self._send_rpdos(tau)
+
+    def enable(self) -> None:
+        """NMT start + CiA 402 arming (with fault reset), one step per SYNC, bounded in time.
+
+        Raises ConfigError('node_id', ...) if a node never answers, DriveError if the drives do
+        not reach operation enabled within ``enable_timeout``.
+        """
+        self.faults.clear()
+        self.mode = MODE_IDLE
+        for n in self.node_ids:
+            self._send_nmt(cp.NmtCommand.START, n)
+        t_end = time.perf_counter() + self.enable_timeout
+        seen = [False, False, False]
+        zero = (0.0, 0.0, 0.0)
+        answered = 0          # SYNCs since some node answered
+        while True:
+            complete = self._sync_cycle(self.probe_timeout)
+            for j in range(3):
+                seen[j] = seen[j] or self.state[j] is not None
+            if complete and all(s == cia402.State.OPERATION_ENABLED for s in self.state):
+                break
+            answered += any(seen)
+            # a node still silent while the others have answered 5 SYNCs is not there
+            if time.perf_counter() > t_end or (answered > 5 and not all(seen)):
+                missing = [n for j, n in enumerate(self.node_ids) if not seen[j]]
+                if missing:
+                    answering = [n for j, n in enumerate(self.node_ids) if seen[j]]
+                    raise ConfigError("node_id", missing[0],
+                                      f"a drive that answers on the bus (answering: "
+                                      f"{', '.join(map(str, answering)) or 'none'})")
+                raise DriveError("drives not operation enabled after "
+                                 f"{self.enable_timeout:g} s: " + ", ".join(
+                                     f"node {n}: {s.value if s else '?'}"
+                                     for n, s in zip(self.node_ids, self.state)))
+            # one arming step per drive, torque 0
+            for j in range(3):
+                msg = self._rpdo_msgs[j]
+                if self.state[j] is None:
+                    cw = cia402.CONTROLWORD_DISABLE_VOLTAGE
+                else:
+                    cw = self.masters[j].arm(self.statusword[j], reset_faults=True)
+                cp.encode_rpdo1(msg.data, 0, cw, self.tx_seq)
+                self._send(msg)
+            self.stats.rpdo_tx += 3
+            self.tx_seq = (self.tx_seq + 1) & 0xFF
+        self.seq += 1           # the SYNC that showed all drives enabled is this cycle's sample
+        self.mode = MODE_ENABLED
+        self.faults.clear()
+
+    def brake(self) -> None:
+        """Quick stop: zero torque, the drives stop and engage their brakes."""
+        if self._closed:
+            return
+        self.mode = MODE_BRAKED
+        self._send_rpdos((0.0, 0.0, 0.0))
+
+    def disable(self) -> None:
+        """Disable voltage: power stage off (brakes engaged), drives in switch on disabled."""
+        if self._closed:
+            return
+        self.mode = MODE_DISABLED
+        self._send_rpdos((0.0, 0.0, 0.0))
+
+    @property
+    def operation_enabled(self) -> bool:
+        return all(s == cia402.State.OPERATION_ENABLED for s in self.state)
+
+    def close(self) -> None:
+        """Disable the drives, stop their PDOs (NMT stop) and release the bus. Idempotent."""
+        if self._closed:
+            return
+        try:
+            if self.mode != MODE_IDLE:
+                self.disable()
+            for n in self.node_ids:
+                self._send_nmt(cp.NmtCommand.STOP, n)
+        except Exception:  # noqa: BLE001 - the bus may already be gone; closing must not raise
+            pass
+        self._closed = True
+        if self._owns_bus:
+            try:
+                self.bus.shutdown()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def describe(self) -> dict:
+        return {"node_ids": list(self.node_ids), "calibration": self.calibration.to_dict(),
+                "mode": self.mode, "states": [s.value if s else None for s in self.state],
+                "faults": list(self.faults),
+                "emcy": [{"t": t, "node": n, "code": f"0x{c:04X}", "register": f"0x{r:02X}"}
+                         for t, n, c, r in self.emcy],
+                "stats": self.stats.as_dict()}
+
+
+register("encoder", "can")(CanDriveSet)
+register("amplifier", "can")(CanDriveSet)

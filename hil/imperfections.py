@@ -1,0 +1,91 @@
+"""Sensor and actuator imperfections of the emulated robot (seeded, documented in docs/hil.md).
+
+What the emulator's drives and sensor do differently from the ideal in-memory drivers:
+
+* encoder: quantisation to ``counts_per_rad`` (the drive reports integer counts; the velocity
+  actual value is quantised to 100 counts/s by the PDO) and a zero offset per joint (counts),
+  which an uncalibrated master does not know;
+* amplifier: torque = clip(gain * commanded + offset, +-torque_limit) per joint; the commanded
+  torque itself arrives quantised to 1 per mille of the rated torque;
+* force/torque sensor: a bias per channel (removed by the sensor's tare) and white Gaussian
+  noise per channel.
+
+``Imperfections.seeded(seed)`` draws the default profile from a seed (same seed, same robot);
+``Imperfections.ideal()`` keeps only what the protocol itself imposes (counts, per mille).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from drivers.can_drives import DEFAULT_COUNTS_PER_RAD, DEFAULT_RATED_TORQUE
+from firmware_py.errors import ConfigError
+
+PROFILES = ("default", "none")
+
+# ranges of the default profile
+ZERO_OFFSET_MAX_COUNTS = 100          # +-100 counts = +-2.4 mrad at 2^18 counts/rev
+GAIN_ERROR_MAX = 0.02                 # +-2 % torque constant error
+OFFSET_MAX_FRACTION = 0.002           # +-0.2 % of rated torque
+TORQUE_LIMIT_X_RATED = 3.0            # peak torque of the amplifier: 3 x rated
+FT_BIAS_MAX = (2.0, 0.1)              # N, N m
+FT_NOISE_STD = (0.05, 0.002)          # N, N m
+
+
+def _vec(name, v, n):
+    a = tuple(float(x) for x in v)
+    if len(a) != n or not all(math.isfinite(x) or (name == "torque_limit" and x == math.inf) for x in a):
+        raise ConfigError(name, v, f"{n} finite numbers")
+    return a
+
+
+@dataclass(frozen=True)
+class Imperfections:
+    counts_per_rad: tuple = (DEFAULT_COUNTS_PER_RAD,) * 3
+    rated_torque: tuple = DEFAULT_RATED_TORQUE
+    zero_offset_counts: tuple = (0, 0, 0)
+    amp_gain: tuple = (1.0, 1.0, 1.0)
+    amp_offset: tuple = (0.0, 0.0, 0.0)          # N m
+    torque_limit: tuple = (math.inf,) * 3         # N m
+    ft_bias: tuple = (0.0,) * 6                   # N, N m
+    ft_noise: tuple = (0.0,) * 6                  # standard deviation, N, N m
+    profile: str = "none"
+    seed: int | None = None
+
+    def __post_init__(self):
+        for name, n in (("counts_per_rad", 3), ("rated_torque", 3), ("amp_gain", 3),
+                        ("amp_offset", 3), ("torque_limit", 3), ("ft_bias", 6), ("ft_noise", 6)):
+            object.__setattr__(self, name, _vec(name, getattr(self, name), n))
+        object.__setattr__(self, "zero_offset_counts", tuple(int(x) for x in self.zero_offset_counts))
+
+    @classmethod
+    def ideal(cls, **overrides) -> "Imperfections":
+        return cls(**overrides)
+
+    @classmethod
+    def seeded(cls, seed: int = 0, profile: str = "default", **overrides) -> "Imperfections":
+        if profile not in PROFILES:
+            raise ConfigError("imperfections", profile, "one of " + ", ".join(PROFILES))
+        if profile == "none":
+            return cls(seed=seed, **overrides)
+        rng = np.random.default_rng(seed)
+        rated = np.array(overrides.get("rated_torque", DEFAULT_RATED_TORQUE), float)
+        fb, tb = FT_BIAS_MAX
+        fields = dict(
+            zero_offset_counts=tuple(int(x) for x in rng.integers(-ZERO_OFFSET_MAX_COUNTS,
+                                                                 ZERO_OFFSET_MAX_COUNTS + 1, 3)),
+            amp_gain=tuple(1.0 + rng.uniform(-GAIN_ERROR_MAX, GAIN_ERROR_MAX, 3)),
+            amp_offset=tuple(rng.uniform(-OFFSET_MAX_FRACTION, OFFSET_MAX_FRACTION, 3) * rated),
+            torque_limit=tuple(TORQUE_LIMIT_X_RATED * rated),
+            ft_bias=tuple(np.concatenate([rng.uniform(-fb, fb, 3), rng.uniform(-tb, tb, 3)])),
+            ft_noise=(FT_NOISE_STD[0],) * 3 + (FT_NOISE_STD[1],) * 3,
+            profile="default", seed=seed)
+        fields.update(overrides)
+        return cls(**fields)
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["torque_limit"] = [None if math.isinf(x) else x for x in self.torque_limit]
+        return d

@@ -1,0 +1,245 @@
+"""CanDriveSet (CiA 402 drives over python-can) against the emulator on the virtual bus."""
+from __future__ import annotations
+
+import itertools
+import math
+import time
+
+import can
+import numpy as np
+import pytest
+
+from drivers import base, can_protocol as cp, cia402
+from drivers.can_drives import CanDriveSet, DriveCalibration, DriveError
+from firmware_py.errors import ConfigError
+from hil.emulator import Emulator, EmulatorThread
+from hil.imperfections import Imperfections
+
+_ids = itertools.count()
+
+
+@pytest.fixture
+def rig():
+    """(emulator, drive set) on a fresh virtual channel; everything closed afterwards."""
+    made = []
+
+    def make(emu_kwargs=None, **ds_kwargs):
+        ch = f"test-drivers-{next(_ids)}"
+        emu = Emulator(**(emu_kwargs or {}))
+        th = EmulatorThread(emu, ch)
+        ds_kwargs.setdefault("read_timeout", 1.0)
+        ds = CanDriveSet(interface="virtual", channel=ch, **ds_kwargs)
+        made.append((th, ds))
+        th.start()                    # after the master's bus exists: it sees the boot-ups
+        return emu, ds
+
+    yield make
+    for th, ds in made:
+        ds.close()
+        th.stop()
+        assert not th.thread.is_alive()
+
+
+def test_enable_runs_nmt_start_and_arming(rig):
+    emu, ds = rig(dict(q0=(0.1, 0.6, -0.6)))
+    ds.enable()
+    assert ds.operation_enabled and ds.mode == "enabled" and ds.fault is None
+    assert all(n.nmt.state == cp.NmtState.OPERATIONAL for n in emu.nodes)
+    # switch on disabled -> ready -> switched on -> enabled: 4 SYNCs, 3 arming RxPDO sets
+    assert ds.stats.syncs == 4 and ds.stats.rpdo_tx == 9
+    assert ds.stats.bootups == 3
+    q, qd = np.zeros(3), np.zeros(3)
+    seq = ds.read(q, qd)
+    assert seq == 0 and np.allclose(q, (0.1, 0.6, -0.6), atol=2e-5)
+    assert ds.read(q, qd) == 0          # no write since: same sample, no new SYNC
+    assert ds.stats.syncs == 4
+
+
+def test_torque_and_position_conversions(rig):
+    cal = DriveCalibration(rated_torque=(50.0, 100.0, 80.0))
+    imp = Imperfections.ideal(rated_torque=(50.0, 100.0, 80.0))
+    emu, ds = rig(dict(q0=(0.0, 0.6, -0.6), imperfections=imp), calibration=cal)
+    ds.enable()
+    q, qd = np.zeros(3), np.zeros(3)
+    ds.read(q, qd)
+    ds.write(np.array([1.25, -20.0, 8.0]))
+    seq = ds.read(q, qd)
+    assert seq == 1
+    assert np.allclose(emu.truth_tau[1], [1.25, -20.0, 8.0])      # per mille: 25, -200, 100
+    assert np.allclose(q, emu.plant.q, atol=1.0 / cal.counts_per_rad[0])
+    assert np.allclose(qd, emu.plant.qd, atol=100.0 / cal.counts_per_rad[0])
+
+
+def test_zero_offsets_and_calibration(rig):
+    imp = Imperfections.ideal(zero_offset_counts=(1000, -2000, 50))
+    emu, ds = rig(dict(q0=(0.0, 0.5, -0.5), imperfections=imp))
+    ds.enable()
+    q, qd = np.zeros(3), np.zeros(3)
+    ds.read(q, qd)
+    cpr = ds.calibration.counts_per_rad[0]
+    assert q[0] == pytest.approx(1000 / cpr) and q[1] == pytest.approx(0.5 - 2000 / cpr, abs=1e-4)
+    # a calibrated master removes them
+    cal = DriveCalibration.from_dict({"zero_offset_counts": [1000, -2000, 50]})
+    assert DriveCalibration.from_dict(cal.to_dict()) == cal
+    with pytest.raises(ConfigError):
+        DriveCalibration.from_dict({"gain": 2})
+    with pytest.raises(ConfigError):
+        DriveCalibration(counts_per_rad=(1.0, 0.0, 1.0))
+
+
+def test_torque_saturation_flag(rig):
+    emu, ds = rig()
+    ds.enable()
+    ds.write(np.array([1e6, 0.0, -1e6]))     # beyond +-32.767 x rated
+    assert ds.stats.torque_saturated == 2
+    ds.write(np.array([math.nan, 0.0, 0.0]))
+    assert ds.stats.torque_saturated == 3
+
+
+def test_read_never_blocks_without_emulator():
+    bus = can.Bus(interface="virtual", channel=f"nobody-{next(_ids)}")
+    ds = CanDriveSet(bus, read_timeout=0.02)
+    try:
+        q, qd = np.zeros(3), np.zeros(3)
+        t0 = time.perf_counter()
+        assert ds.read(q, qd) == -1
+        assert time.perf_counter() - t0 < 0.5
+        assert ds.stats.tpdo_missing == 3 and ds.stats.stale_reads == 1
+    finally:
+        ds.close()
+        bus.shutdown()
+
+
+def test_absent_node_is_a_named_error(rig):
+    emu, ds = rig(node_ids=(1, 2, 4), enable_timeout=0.3, probe_timeout=0.02)
+    with pytest.raises(ConfigError) as e:
+        ds.enable()
+    assert e.value.field == "node_id" and e.value.value == 4
+
+
+@pytest.mark.parametrize("ids", [(1, 2, 200), (0, 1, 2), (1, 1, 2), (1, 2)])
+def test_bad_node_ids_rejected(ids):
+    bus = can.Bus(interface="virtual", channel=f"bad-{next(_ids)}")
+    try:
+        with pytest.raises(ConfigError) as e:
+            CanDriveSet(bus, node_ids=ids)
+        assert e.value.field in ("node_id", "node_ids")
+    finally:
+        bus.shutdown()
+
+
+def test_unknown_interface_and_missing_tty():
+    with pytest.raises(ConfigError) as e:
+        CanDriveSet(interface="udp_multicast", channel="x")
+    assert e.value.field == "interface"
+    with pytest.raises(ConfigError) as e:
+        CanDriveSet(interface="slcan", channel="/dev/does-not-exist")
+    assert e.value.field == "channel"
+    with pytest.raises(ConfigError) as e:
+        CanDriveSet(interface="socketcand", channel="can0",
+                    bus_kwargs={"host": "127.0.0.1", "port": 1})
+    assert e.value.field == "channel"
+
+
+def test_emcy_sets_fault_and_enable_resets_it(rig):
+    emu, ds = rig()
+    ds.enable()
+    q, qd = np.zeros(3), np.zeros(3)
+    emu.fault(1, cp.EMCY_OVERCURRENT)
+    for _ in range(3):
+        ds.write(np.zeros(3))
+        ds.read(q, qd)
+    assert ds.fault is not None and "EMCY 0x2310" in ds.fault
+    assert ds.state[1] == cia402.State.FAULT
+    assert ds.emcy[0][1:3] == (2, cp.EMCY_OVERCURRENT)
+    # the master never re-arms on its own: the faulted drive gets disable voltage
+    ds.write(np.ones(3))
+    assert ds.masters[1].last_controlword == cia402.CONTROLWORD_DISABLE_VOLTAGE
+    ds.enable()                                   # fault reset + arming
+    assert ds.operation_enabled and ds.fault is None
+    assert any(c == cp.EMCY_NO_ERROR for _, _, c, _ in ds.emcy)
+
+
+def test_persistent_fault_that_does_not_reset_times_out(rig):
+    emu, ds = rig(enable_timeout=0.3, probe_timeout=0.05)
+    t_end = time.monotonic() + 2
+    while not emu.connected and time.monotonic() < t_end:
+        time.sleep(0.01)
+    time.sleep(0.05)
+    emu.nodes[2].drive.fault(cp.EMCY_MOTOR_OVERTEMPERATURE, persistent=True)
+    with pytest.raises(DriveError):
+        ds.enable()
+
+
+def test_heartbeat_timeout_detected(rig):
+    t = [0.0]
+    emu, ds = rig(heartbeat_timeout=0.3, time_fn=lambda: t[0])
+    ds.enable()
+    q, qd = np.zeros(3), np.zeros(3)
+    assert all(h.alive for h in ds.heartbeats)
+    t[0] = 1.0                                    # nothing heard for 1 s (the time base is ours)
+    ds.write(np.zeros(3))
+    ds.read(q, qd)
+    assert ds.stats.heartbeat_timeouts == 3 and "heartbeat lost" in ds.fault
+
+
+def test_brake_and_disable_controlwords(rig):
+    emu, ds = rig()
+    ds.enable()
+    q, qd = np.zeros(3), np.zeros(3)
+    ds.brake()
+    assert all(m.last_controlword == cia402.CONTROLWORD_QUICK_STOP for m in ds.masters)
+    ds.read(q, qd)          # drives: quick stop -> ramp done -> switch on disabled
+    ds.write(np.ones(3))    # writes after a brake stay at zero torque
+    ds.read(q, qd)
+    assert all(n.drive.state == cia402.State.SWITCH_ON_DISABLED for n in emu.nodes)
+    assert emu.braked.all() and np.all(emu.tau == 0)
+    ds.enable()
+    ds.disable()
+    ds.read(q, qd)
+    assert all(n.drive.state == cia402.State.SWITCH_ON_DISABLED for n in emu.nodes)
+
+
+def test_close_is_idempotent_and_stops_pdos(rig):
+    emu, ds = rig()
+    ds.enable()
+    ds.close()
+    ds.close()
+    time.sleep(0.05)
+    assert all(n.nmt.state == cp.NmtState.STOPPED for n in emu.nodes)
+    assert all(n.drive.state == cia402.State.SWITCH_ON_DISABLED for n in emu.nodes)
+    q, qd = np.zeros(3), np.zeros(3)
+    ds.write(np.zeros(3))                         # no-ops after close
+    assert ds.read(q, qd) == ds.seq
+
+
+def test_registry_and_hardware(rig):
+    emu, _ = rig()
+    bus = can.Bus(interface="virtual", channel="registry-only")
+    try:
+        ds = base.create("encoder", "can", bus=bus)
+        assert isinstance(ds, CanDriveSet) and isinstance(ds, base.Amplifier)
+        assert base.create("amplifier", "can", bus=bus).bus is bus
+        hw = base.Hardware(ds, ds)
+        hw.close()                                # encoder and amplifier are one object
+        assert ds._closed
+    finally:
+        bus.shutdown()
+    with pytest.raises(ConfigError):
+        base.create("encoder", "canopen")
+
+
+def test_listeners_see_every_frame(rig, tmp_path):
+    path = tmp_path / "x.asc"
+    logger = can.Logger(str(path))
+    emu, ds = rig(listeners=[logger])
+    ds.enable()
+    q, qd = np.zeros(3), np.zeros(3)
+    for _ in range(5):
+        ds.write(np.ones(3))
+        ds.read(q, qd)
+    n = ds.stats.frames_tx + ds.stats.frames_rx
+    logger.stop()
+    msgs = list(can.LogReader(str(path)))
+    assert len(msgs) == n
+    assert sum(m.arbitration_id == cp.SYNC_COB_ID for m in msgs) == ds.stats.syncs

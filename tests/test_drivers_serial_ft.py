@@ -1,0 +1,150 @@
+"""SerialForceSensor (pyserial) against the emulated F/T sensor on a pty."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from drivers import base, ft_protocol as ftp
+from drivers.serial_ft import SerialForceSensor
+from firmware_py.errors import ConfigError
+from hil.emulator import Emulator, serve
+from hil.ft_pty import FtSensorPty
+
+
+@pytest.fixture
+def sensor_rig():
+    made = []
+
+    def make(**kw):
+        ft = FtSensorPty(**kw)
+        emu = Emulator()
+        stop = threading.Event()
+        th = threading.Thread(target=serve, args=(emu,), kwargs=dict(ft=ft, stop=stop), daemon=True)
+        th.start()
+        made.append((stop, th, ft))
+        return emu, ft
+
+    yield make
+    for stop, th, ft in made:
+        stop.set()
+        th.join(2)
+        ft.close()
+        assert not th.is_alive()
+
+
+def _wait_frames(s, n, timeout=2.0):
+    w = np.zeros(6)
+    t_end = time.monotonic() + timeout
+    start = s.frames
+    while s.frames - start < n and time.monotonic() < t_end:
+        s.read(w)
+        time.sleep(0.002)
+    return w
+
+
+def test_stream_read_is_nonblocking_and_scaled(sensor_rig):
+    emu, ft = sensor_rig(rate_hz=1000, baud=921_600)
+    emu.wrench[:] = (1.5, -2.0, 9.81, 0.1, -0.2, 0.05)
+    s = SerialForceSensor(ft.path, baud=921_600, rate_hz=1000)
+    try:
+        w = _wait_frames(s, 20)
+        assert np.allclose(w, emu.wrench, atol=1e-6)
+        t0 = time.perf_counter()
+        for _ in range(100):
+            seq = s.read(w)
+        assert (time.perf_counter() - t0) / 100 < 1e-3          # no waiting in read()
+        assert seq == s.frames - 1 and s.parser.crc_errors == 0
+    finally:
+        s.close()
+
+
+def test_tare_removes_the_bias(sensor_rig):
+    emu, ft = sensor_rig(bias=(2.0, -1.0, 0.5, 0.05, 0.0, -0.02), noise=(0.01,) * 3 + (0.001,) * 3)
+    s = SerialForceSensor(ft.path)
+    try:
+        w = _wait_frames(s, 20)
+        assert abs(w[0] - 2.0) < 0.1
+        s.tare(100)
+        assert s.status & ftp.STATUS_TARE_ACTIVE
+        acc = []
+        for _ in range(50):
+            acc.append(_wait_frames(s, 1).copy())
+        assert np.allclose(np.mean(acc, axis=0), 0.0, atol=0.01)
+        s.clear_tare()
+        w = _wait_frames(s, 20)
+        assert abs(w[0] - 2.0) < 0.1
+    finally:
+        s.close()
+
+
+def test_rate_change_and_rejection(sensor_rig):
+    emu, ft = sensor_rig(rate_hz=1000, baud=921_600)
+    s = SerialForceSensor(ft.path)
+    try:
+        s.set_rate(200)
+        time.sleep(0.1)
+        assert ft.rate_hz == 200
+        n0 = s.frames
+        _wait_frames(s, 0)
+        time.sleep(0.25)
+        s.read(np.zeros(6))
+        assert 25 <= s.frames - n0 <= 80
+        with pytest.raises(ConfigError) as e:
+            s.set_rate(5000)                       # beyond what 921600 baud carries
+        assert e.value.field == "rate_hz"
+        # the sensor itself also refuses (status bit 6) what the host check would not catch
+        s._command(ftp.CommandId.SET_RATE, 4000)
+        _wait_frames(s, 5)
+        assert s.status & ftp.STATUS_COMMAND_ERROR and ft.rate_hz == 200
+    finally:
+        s.close()
+
+
+def test_set_baud_reopens_at_new_speed(sensor_rig):
+    emu, ft = sensor_rig(rate_hz=500, baud=921_600)
+    s = SerialForceSensor(ft.path, baud=921_600, rate_hz=500)
+    try:
+        s.set_baud(460_800)
+        assert ft.baud == 460_800
+        n = s.frames
+        _wait_frames(s, 10)
+        assert s.frames - n >= 10
+    finally:
+        s.close()
+
+
+def test_wrong_baud_is_a_named_error(sensor_rig):
+    emu, ft = sensor_rig(baud=921_600)
+    with pytest.raises(ConfigError) as e:
+        SerialForceSensor(ft.path, baud=115_200, rate_hz=100, open_timeout=0.3)
+    assert e.value.field == "baud"
+    with pytest.raises(ConfigError) as e:
+        SerialForceSensor(ft.path, baud=12345)
+    assert e.value.field == "baud"
+    with pytest.raises(ConfigError) as e:
+        SerialForceSensor(ft.path, baud=115_200, rate_hz=1000)   # 371 Hz max at 115200
+    assert e.value.field == "rate_hz"
+
+
+def test_missing_tty_is_a_named_error():
+    with pytest.raises(ConfigError) as e:
+        SerialForceSensor("/dev/ttyNOPE0")
+    assert e.value.field == "port"
+    with pytest.raises(ConfigError):
+        base.create("force_sensor", "serial", port="/dev/ttyNOPE0")
+
+
+def test_resynchronises_on_a_corrupted_stream(sensor_rig):
+    emu, ft = sensor_rig(rate_hz=2000, baud=921_600, corrupt_probability=0.2, seed=5)
+    emu.wrench[:] = (3.0, 0, 0, 0, 0, 0)
+    s = SerialForceSensor(ft.path, rate_hz=2000)
+    try:
+        w = _wait_frames(s, 300, timeout=3.0)
+        assert s.frames >= 300 and s.parser.crc_errors > 20
+        assert s.parser.frames_missed > 0
+        assert w[0] == pytest.approx(3.0)                   # only CRC-valid frames reach read()
+    finally:
+        s.close()
