@@ -73,10 +73,24 @@ def register(kind: str, name: str):
     return deco
 
 
+# Modules that register backends, imported on first use (python-can's interface table does the
+# same): a config can name a backend without the caller importing its module first.
+BACKEND_MODULES = ("drivers.memory", "drivers.can_drives", "drivers.serial_ft")
+
+
+def _load_backends():
+    import importlib
+
+    for mod in BACKEND_MODULES:
+        importlib.import_module(mod)
+
+
 def create(kind: str, name: str, **kwargs):
     if kind not in _REGISTRY:
         raise ConfigError("driver kind", kind, "one of " + ", ".join(_REGISTRY))
     backends = _REGISTRY[kind]
+    if name not in backends:
+        _load_backends()
     if name not in backends:
         raise ConfigError(f"{kind} interface", name, "one of " + ", ".join(sorted(backends)))
     return backends[name](**kwargs)
