@@ -476,6 +476,21 @@ class CanDriveSet(Encoder, Amplifier):
         self.mode = MODE_ENABLED
         self.faults.clear()
 
+    def probe(self, attempts: int = 10) -> list:
+        """Pre-flight: NMT start (PDOs on; the CiA 402 power stage stays off) and SYNCs until
+        every node has answered with its TPDO or ``attempts`` SYNCs passed. Returns, per joint,
+        whether its drive answered. Sends no torque set-point."""
+        for n in self.node_ids:
+            self._send_nmt(cp.NmtCommand.START, n)
+        seen = [False, False, False]
+        for _ in range(int(attempts)):
+            self._sync_cycle(self.probe_timeout)
+            for j in range(3):
+                seen[j] = seen[j] or self.state[j] is not None
+            if all(seen):
+                break
+        return seen
+
     def brake(self) -> None:
         """Quick stop: zero torque, the drives stop and engage their brakes."""
         if self._closed:
