@@ -60,20 +60,15 @@ def open_drives(cfg, T, time_fn):
 
 
 def _drive_calibration(path, robot_id):
-    """DriveCalibration from the calibration file (calibration.file when present)."""
-    from drivers.can_drives import DriveCalibration
+    """DriveCalibration (zero offsets, torque constants) from a calibration file."""
+    from calibration.file import load
 
-    try:
-        from calibration.file import load_calibration
-    except ImportError:
-        return DriveCalibration()
-    cal = load_calibration(path)
-    rid = getattr(cal, "robot_id", None) or (cal.get("robot_id") if isinstance(cal, dict) else None)
-    if rid is not None and rid != robot_id:
+    cal = load(path)              # named ConfigError("calibration", ...) if corrupt or foreign
+    rid = cal.robot_id
+    if rid != robot_id:
         raise ConfigError("calibration.file", path, f"a calibration of robot '{robot_id}' "
                           f"(this file is for '{rid}')")
-    to_drive = getattr(cal, "drive_calibration", None)
-    return to_drive() if callable(to_drive) else DriveCalibration()
+    return cal.drive_calibration()
 
 
 START_TOLERANCE = 0.05  # rad: the arm must rest this close to the trajectory's first sample

@@ -52,7 +52,7 @@ from drivers import cia402
 from firmware_py.errors import ConfigError, check_positive
 from firmware_py.model import nominal, true_robot
 from hil.can_timing import BusModel, check_bitrate, frame_bits_array
-from hil.imperfections import Imperfections
+from hil.imperfections import STATUSWORD_INDEX_BIT, Imperfections
 from hil.plant import Plant
 
 CLOCKS = ("lockstep", "realtime")
@@ -84,6 +84,8 @@ class DriveNode:
 
 
 class Emulator:
+    faults = None       # hil.faults.EmulatorFaults (fault injection hooks), None: no faults
+
     def __init__(self, *, period: float = 0.005, clock: str = "lockstep", node_ids=(1, 2, 3),
                  q0=(0.0, 0.0, 0.0), qd0=(0.0, 0.0, 0.0), uncertainty: bool = True,
                  payload: float = 10.0, friction=(5.0, 8.0),
@@ -116,8 +118,10 @@ class Emulator:
         self.truth_capacity = truth_capacity
         self.nodes = [DriveNode(n, j) for j, n in enumerate(ids)]
         self._by_rpdo = {cp.rpdo1_cob_id(n): node for n, node in zip(ids, self.nodes)}
+        self._by_sdo = {0x600 + n: node for n, node in zip(ids, self.nodes)}   # SDO rx (calibration)
         self._cpr = np.array(self.imp.counts_per_rad)
         self._zero = np.array(self.imp.zero_offset_counts, dtype=np.int64)
+        self._gear = np.array(self.imp.gear_ratio)
         self._nm_per_permille = np.array(self.imp.rated_torque) / 1000.0
         self._gain = np.array(self.imp.amp_gain)
         self._offset = np.array(self.imp.amp_offset)
@@ -198,6 +202,8 @@ class Emulator:
 
     # ------------------------------------------------------------------------------ output
     def _emit(self, arb_id: int, data, now: float) -> None:
+        if self.faults is not None and self.faults.on_emit(self, arb_id, data, now):
+            return
         n = len(data)
         b = self._bits_buf
         b[:n] = np.frombuffer(bytes(data), np.uint8)
@@ -320,6 +326,8 @@ class Emulator:
     # ------------------------------------------------------------------------------ input
     def on_frame(self, arb_id: int, data, now: float, extended: bool = False) -> None:
         """One frame from the bus (the master or another node)."""
+        if self.faults is not None and self.faults.on_rx(self, arb_id, now):
+            return
         self.frames_rx += 1
         n = len(data)
         b = self._bits_buf
@@ -344,7 +352,36 @@ class Emulator:
         if arb_id == cp.NMT_COB_ID:
             self._on_nmt(data, now)
             return
+        sdo_node = self._by_sdo.get(arb_id)
+        if sdo_node is not None:
+            self._on_sdo(sdo_node, data, now)
+            return
         self.unknown_rx += 1
+
+    def _on_sdo(self, node: DriveNode, data, now: float) -> None:
+        """Expedited SDO upload (calibration): 0x6077 torque actual value (int16, per mille of
+        rated torque: the torque the amplifier produces, from its current loop); 0x6064
+        position actual (int32 counts). Anything else: abort 0x06020000 (no such object)."""
+        d = bytes(data)
+        if len(d) != 8 or d[0] != 0x40:
+            return
+        index, sub = d[1] | (d[2] << 8), d[3]
+        j = node.joint
+        out = bytearray(8)
+        out[1:4] = d[1:4]
+        if index == 0x6077 and sub == 0:
+            v = int(round(self.tau[j] / self._nm_per_permille[j]))
+            v = max(-32768, min(32767, v))
+            out[0] = 0x4B
+            out[4:6] = (v & 0xFFFF).to_bytes(2, "little")
+        elif index == 0x6064 and sub == 0:
+            v = int(round(self.plant.q[j] * self._cpr[j])) + int(self._zero[j])
+            out[0] = 0x43
+            out[4:8] = (v & 0xFFFFFFFF).to_bytes(4, "little")
+        else:
+            out[0] = 0x80
+            out[4:8] = (0x06020000).to_bytes(4, "little")
+        self._emit(0x580 + node.node_id, out, now)
 
     def _on_nmt(self, data, now: float) -> None:
         try:
@@ -431,6 +468,14 @@ class Emulator:
             f = getattr(self.plant, "f_contact", None)
             if f is not None:
                 self.wrench[0:3] = f
+        if self.imp.tool_mass > 0.0:     # a tool on the sensor: its weight, in the sensor frame
+            from hil.imperfections import add_tool_wrench
+
+            if self.contact is None:
+                self.wrench[0:3] = 0.0
+            self.wrench[3:6] = 0.0
+            add_tool_wrench(self.plant.q, self.imp.tool_mass, self.imp.tool_cog,
+                            self.params.g, self.wrench)
         p = self.plant
         tx = self._tx
         for node in self.nodes:
@@ -438,10 +483,17 @@ class Emulator:
                 continue
             j = node.joint
             pos = int(round(p.q[j] * self._cpr[j])) + int(self._zero[j])
+            if self.faults is not None:
+                pos += self.faults.pos_offset[j]
             vel = p.qd[j] * self._cpr[j]
-            if cp.encode_tpdo1(tx, pos, vel, node.drive.statusword()):
+            sw = node.drive.statusword()
+            if int(math.floor(p.q[j] * self._gear[j] / math.pi)) % 2 == 0:
+                sw |= STATUSWORD_INDEX_BIT        # motor encoder index signal (homing)
+            if cp.encode_tpdo1(tx, pos, vel, sw):
                 self.tpdo_saturated += 1
             self._emit(cp.tpdo1_cob_id(node.node_id), tx, now)
+        if self.faults is not None:
+            self.faults.after_tpdos(self, now)
         if self.ft is not None and self.started and self.lockstep:
             self.ft.wrench[:] = self.wrench
             self.ft.sample(now, lockstep=True)
@@ -780,14 +832,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run under SCHED_FIFO at this priority (1..99; 0: normal scheduling)")
     p.add_argument("--busy-poll", action="store_true",
                    help="poll without sleeping while connected (uses a whole CPU)")
+    p.add_argument("--faults-json", default=None,
+                   help="fault scenario (hil.faults.Scenario JSON) to inject")
 
 
 def make_emulator(*, clock="lockstep", period=0.005, q0=(0.0, 0.0, 0.0), qd0=(0.0, 0.0, 0.0),
                   seed=0, imperfections="default", bitrate=1_000_000, enforce_timing=None,
                   uncertainty=True, ft=False, ft_rate=1000, ft_baud=921_600, contact=None,
-                  truth_capacity=1 << 17):
-    """An Emulator with seeded imperfections and (optionally) its F/T sensor pty."""
-    imp = Imperfections.seeded(seed, imperfections)
+                  truth_capacity=1 << 17, imperfection_overrides: dict | None = None):
+    """An Emulator with seeded imperfections and (optionally) its F/T sensor pty.
+    ``imperfection_overrides``: fields replacing the seeded ones (e.g. a tool, calibration)."""
+    imp = Imperfections.seeded(seed, imperfections, **(imperfection_overrides or {}))
     sensor = None
     if ft:
         from hil.ft_pty import FtSensorPty
@@ -836,6 +891,10 @@ def build(args):
                             enforce_timing=enforce, uncertainty=not args.no_uncertainty,
                             ft=args.ft, ft_rate=args.ft_rate, ft_baud=args.ft_baud,
                             truth_capacity=args.truth_capacity)
+    if getattr(args, "faults_json", None):
+        from hil.faults import attach_emulator_faults
+
+        attach_emulator_faults(emu, ft, args.faults_json)
     server = slcan = None
     try:
         if "socketcand" in kinds:
@@ -918,6 +977,8 @@ def run(args) -> int:
             signal.signal(s, h)
         st = emu.stats()
         st["reason"] = reason
+        if emu.faults is not None:
+            st["fault_injection"] = emu.faults.report()
         st["sched"] = sched if "sched" in locals() else None
         st["transports"] = {k: v.stats() for k, v in (("socketcand", server), ("slcan", slcan))
                             if v is not None}

@@ -32,6 +32,13 @@ OFFSET_MAX_FRACTION = 0.002           # +-0.2 % of rated torque
 TORQUE_LIMIT_X_RATED = 3.0            # peak torque of the amplifier: 3 x rated
 FT_BIAS_MAX = (2.0, 0.1)              # N, N m
 FT_NOISE_STD = (0.05, 0.002)          # N, N m
+#: gear ratios of the PUMA 560 joints 1..3: the motor encoder's index signal repeats every
+#: 2 pi / N of joint angle (the homing reference; see docs/calibration.md)
+GEAR_RATIO = (62.61, 107.36, 53.69)
+#: statusword bit 14 (manufacturer specific): the motor encoder's index signal, high on
+#: [2 pi k / N, 2 pi k / N + pi / N) of the true joint angle (rising edge at true q = 0)
+STATUSWORD_INDEX_BIT = 1 << 14
+TOOL_MASS_RANGE = (0.5, 2.0)          # kg, drawn by draw_tool(seed)
 
 
 def _vec(name, v, n):
@@ -53,10 +60,14 @@ class Imperfections:
     ft_noise: tuple = (0.0,) * 6                  # standard deviation, N, N m
     profile: str = "none"
     seed: int | None = None
+    gear_ratio: tuple = GEAR_RATIO
+    tool_mass: float = 0.0                        # kg on the F/T sensor (0: no tool)
+    tool_cog: tuple = (0.0, 0.0, 0.0)             # m, in the sensor frame
 
     def __post_init__(self):
         for name, n in (("counts_per_rad", 3), ("rated_torque", 3), ("amp_gain", 3),
-                        ("amp_offset", 3), ("torque_limit", 3), ("ft_bias", 6), ("ft_noise", 6)):
+                        ("amp_offset", 3), ("torque_limit", 3), ("ft_bias", 6), ("ft_noise", 6),
+                        ("gear_ratio", 3), ("tool_cog", 3)):
             object.__setattr__(self, name, _vec(name, getattr(self, name), n))
         object.__setattr__(self, "zero_offset_counts", tuple(int(x) for x in self.zero_offset_counts))
 
@@ -89,3 +100,37 @@ class Imperfections:
         d = asdict(self)
         d["torque_limit"] = [None if math.isinf(x) else x for x in self.torque_limit]
         return d
+
+
+def draw_tool(seed: int) -> dict:
+    """A tool on the F/T sensor drawn from ``seed`` (own stream: the other draws are unchanged):
+    overrides for :meth:`Imperfections.seeded` (``tool_mass`` kg, ``tool_cog`` m, sensor frame)."""
+    rng = np.random.default_rng([int(seed), 104729])
+    return {"tool_mass": float(rng.uniform(*TOOL_MASS_RANGE)),
+            "tool_cog": (float(rng.uniform(-0.02, 0.02)), float(rng.uniform(-0.02, 0.02)),
+                         float(rng.uniform(0.03, 0.10)))}
+
+
+def sensor_rotation(q, out=None):
+    """R (3 x 3, columns = sensor axes in the base frame) of the F/T sensor on link 3: x along
+    link 3, y along the joint-2/3 axis, z = x cross y."""
+    c1, s1 = math.cos(q[0]), math.sin(q[0])
+    c23, s23 = math.cos(q[1] + q[2]), math.sin(q[1] + q[2])
+    R = np.empty((3, 3)) if out is None else out
+    R[:, 0] = (c1 * c23, s1 * c23, s23)
+    R[:, 1] = (-s1, c1, 0.0)
+    R[:, 2] = (-c1 * s23, -s1 * s23, c23)
+    return R
+
+
+def add_tool_wrench(q, mass: float, cog, g: float, out) -> None:
+    """Add the tool's gravity wrench (sensor frame: F = m R^T g_base, T = cog x F) to ``out``."""
+    c23, s23 = math.cos(q[1] + q[2]), math.sin(q[1] + q[2])
+    fx, fy, fz = -mass * g * s23, 0.0, -mass * g * c23
+    rx, ry, rz = cog
+    out[0] += fx
+    out[1] += fy
+    out[2] += fz
+    out[3] += ry * fz - rz * fy
+    out[4] += rz * fx - rx * fz
+    out[5] += rx * fy - ry * fx

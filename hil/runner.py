@@ -47,6 +47,23 @@ class HilError(RuntimeError):
     """The HIL run could not complete (emulator crashed, stopped answering, ...)."""
 
 
+class OffsetAmplifier:
+    """An amplifier whose measured offset (N m, calibration file) is subtracted from every
+    command before it goes to the drives; everything else is the wrapped driver's."""
+
+    def __init__(self, amp, offset):
+        self._amp = amp
+        self._offset = np.array(offset, float)
+        self._buf = np.zeros(3)
+
+    def write(self, tau) -> None:
+        np.subtract(tau, self._offset, out=self._buf)
+        self._amp.write(self._buf)
+
+    def __getattr__(self, name):
+        return getattr(self._amp, name)
+
+
 class StopRun(Exception):
     """Raised inside the loop to end it early with a reason (drive fault)."""
 
@@ -324,17 +341,22 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             transport: str = "socketcand", clock: str = "lockstep", can_log: str | None = None,
             gains=None, options: dict | None = None, seed: int = 0,
             imperfections: str = "default", uncertainty: bool = True, bitrate: int = 1_000_000,
-            ft: bool = False, calibration: DriveCalibration | None = None,
+            ft: bool = False, calibration: DriveCalibration | None = None, torque_offset=None,
             read_timeout: float | None = None, spin_s: float = 0.0002,
             rt_priority: int | None = None, busy_poll: bool = False,
             node_ids=(1, 2, 3), channel: str | None = None, ft_port: str | None = None,
-            ft_baud: int = 921_600) -> dict:
+            ft_baud: int = 921_600, faults=None, safety=None,
+            telemetry_path: str | None = None) -> dict:
     """Run one scheme on one trajectory against the emulator; the JSON-ready result.
 
     ``channel`` attaches to a bus that is already there instead of starting the emulator: the
     SLCAN adapter's tty, or ``HOST:PORT`` of a socketcand server (``nnctl emulate``, or the
     robot); ``ft_port`` likewise for the F/T sensor. Without the emulator's report the result
     lacks ``cycles_true`` and the drive-side counters (bus load: None).
+
+    ``faults``: a :class:`hil.faults.Scenario` to inject (emulator side and controller side;
+    the result gets ``fault_run``), ``safety``: the executive's SafetyConfig,
+    ``telemetry_path``: write the executive's telemetry there (CSV / MCAP).
 
     ``rt_priority`` (default: 20 with the real-time clock, 0 in lockstep): SCHED_FIFO priority
     of this process (for the loop) and of the emulator; refused permission falls back to normal
@@ -418,6 +440,10 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             emu, ft_dev = make_emulator(clock=clock, period=T, q0=table.q[0], qd0=table.qd[0],
                                         seed=seed, imperfections=imperfections, bitrate=bitrate,
                                         uncertainty=uncertainty, ft=ft, truth_capacity=n_steps + 64)
+            if faults is not None:
+                from hil.faults import attach_emulator_faults
+
+                attach_emulator_faults(emu, ft_dev, faults.to_json())
             channel = f"nnctl-hil-{os.getpid()}-{id(emu)}"
             thread = EmulatorThread(emu, channel, ft=ft_dev).start()
             endpoints = {"virtual": channel, **({"ft": ft_dev.path} if ft_dev else {})}
@@ -433,6 +459,8 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             argv += ["--rt-priority", str(rt_priority)] + (["--busy-poll"] if busy_poll else [])
             if not uncertainty:
                 argv.append("--no-uncertainty")
+            if faults is not None:
+                argv += ["--faults-json", faults.to_json()]
             proc = EmulatorProcess(argv)
             endpoints = proc.info["endpoints"]
             proc_info = proc.info
@@ -464,9 +492,33 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             sensor = SerialForceSensor(endpoints["ft"], baud=ft_baud, rate_hz=ft_rate,
                                        read_timeout=0.2 if clock == "lockstep" else 0.0)
             sensor.tare(50)
-        hw = Hardware(ds, ds, sensor)
+        hw = Hardware(ds, ds if torque_offset is None else OffsetAmplifier(ds, torque_offset),
+                      sensor)
         rec = Recorder(n_steps + 1)
-        ex = Executive(setup.controller, hw, table, loop_clock, rec)
+        master_faults = tel = None
+        if faults is not None:
+            from hil.faults import MasterFaults
+
+            def _kill_emulator():
+                if proc is not None:
+                    proc.kill()
+                elif thread is not None:
+                    thread.stop_event.set()
+
+            qd_max = safety.qd_max if safety is not None else (4.0,) * 3
+            master_faults = MasterFaults(ds, faults.faults, period=T, qd_max=qd_max,
+                                         controller=setup.controller, kill=_kill_emulator)
+            from hil.faults import ForceGuard
+
+            hw = Hardware(master_faults, ds, ForceGuard(sensor) if sensor is not None else None)
+        if telemetry_path is not None:
+            from firmware_py.telemetry import Telemetry, sinks_for
+
+            tel = Telemetry.for_controller(setup.controller, capacity=1 << 16)
+            tel.sinks = sinks_for(telemetry_path, tel.columns)
+        ex = Executive(setup.controller, hw, table, loop_clock, rec, safety=safety, telemetry=tel)
+        if master_faults is not None:
+            master_faults.ex = ex
         _warm_up(ex, setup)        # before enable(): the drives time out without set-points
         import gc
 
@@ -518,16 +570,44 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
         except StopRun as exc:
             stopped = f"DRIVE_FAULT: {exc}"
             ds.brake()
+        except HilError as exc:
+            if faults is None:
+                raise
+            stopped = f"EMULATOR_LOST: {exc}"
+            try:
+                ds.brake()
+            except Exception:  # noqa: BLE001 - the bus is gone
+                pass
         finally:
             gc.unfreeze()
             _restore_sched(sched_before)
             sched_before = None
         wall = time.perf_counter() - t_wall
+        fault_run = None
+        if faults is not None:
+            from hil.faults import KINDS, try_rearm
+
+            rearmed, waited = (None, 0)
+            if stopped is not None and not stopped.startswith("EMULATOR_LOST") and \
+                    all(KINDS[f.kind].rearm for f in faults.faults):
+                rearmed, waited = try_rearm(ds)
+            if tel is not None and tel.writer is not None:
+                tel.stop_writer()
+            fault_run = {"master_injected": list(master_faults.injected),
+                         "encoder_rejected": master_faults.rejected,
+                         "rearmed": rearmed, "rearm_cycles": waited,
+                         "cycles_run": int(ex.cycles), "k_end": int(ex.k),
+                         "t": rec.t[:rec.n].copy(), "q": rec.q[:rec.n].copy(),
+                         "q_d": rec.q_d[:rec.n].copy()}
+            if tel is not None:
+                fault_run["telemetry"] = {"pushed": int(tel.pushed), "dropped": int(tel.dropped),
+                                          "path": telemetry_path}
         cpu1 = _cpu_times()
         steal = None
         if cpu0 and cpu1 and cpu1[1] > cpu0[1]:
             steal = 100.0 * (cpu1[0] - cpu0[0]) / (cpu1[1] - cpu0[1])
-        if stopped is None:
+        if stopped is None and not (fault_run is not None and proc is not None
+                                    and not proc.alive()):
             # the state after the last cycle closes the last cycle's sum (as in simulate)
             from firmware_py.controllers import Measurement
 
@@ -543,6 +623,8 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
         if thread is not None:
             thread.stop()
             emu_report = thread.emu.stats()
+            if thread.emu.faults is not None:
+                emu_report["fault_injection"] = thread.emu.faults.report()
             truth = thread.emu.truth()
             thread = None
         elif proc is not None:
@@ -613,6 +695,10 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
                             "imperfections": emu_report.get("imperfections")}
         if ft_stats is not None:
             result["ft"] = ft_stats
+        if fault_run is not None:
+            fault_run["emulator"] = (emu_report.get("fault_injection") if "fault_injection" in
+                                     emu_report else None)
+            result["fault_run"] = fault_run
         return result
     except DriveError as exc:
         raise HilError(str(exc)) from None

@@ -35,8 +35,47 @@ def register(sub):
                         "tty, or HOST:PORT of a socketcand server")
     p.add_argument("--ft-port", default=None, help="the F/T sensor's tty when attaching")
     p.add_argument("--no-uncertainty", action="store_true", help="plant = nominal model")
+    p.add_argument("--calibration", default=None, metavar="CALIB.toml",
+                   help="calibration file (nnctl calibrate): encoder zero offsets, amplifier "
+                        "gains and offsets for the drivers")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--faults", default=None, metavar="SCENARIO.toml",
+                   help="fault campaign: one episode per [[fault]] of the scenario "
+                        "(docs/reliability.md); 'random' with --duration: soak")
+    p.add_argument("--duration", type=finite_float, default=None, metavar="S",
+                   help="soak: random faults for S seconds of wall time")
     p.set_defaults(func=run)
+
+
+def run_faults(args, gains) -> int:
+    import math
+
+    from hil import faults as hf
+
+    rate = args.rate
+    if not math.isfinite(rate) or not 1 <= rate <= 10_000:
+        raise ConfigError("rate", rate, "a control rate in 1..10000 Hz")
+    kw = dict(controller=args.controller, trajectory=args.trajectory, cycles=args.cycles,
+              rate=rate, transport=args.transport, clock=args.clock, gains=gains)
+    progress = None if args.json else (lambda ln: print(
+        f"{ln['kind']:<18} injected {ln.get('injected')!s:>5}  detected {ln['detected']!s:<5} "
+        f"{ln['reaction']:<10} {ln['reason']:<17} recovered {ln['recovered']}", flush=True))
+    if args.duration is not None:
+        if not (args.duration > 0):
+            raise ConfigError("duration", args.duration, "a number of seconds > 0")
+        r = hf.run_soak(args.duration, seed=args.seed, progress=progress, **kw)
+    else:
+        if args.faults is None or args.faults == "random":
+            raise ConfigError("faults", args.faults, "a scenario file (or --duration for a soak)")
+        sc = hf.load_scenario(args.faults, 1.0 / rate)
+        r = hf.run_campaign(sc, seed=args.seed, progress=progress, **kw)
+    if args.json:
+        emit_json(r)
+    else:
+        print(f"crashes {r['crashes']}, hangs {r['hangs']}, telemetry cycles lost "
+              f"{r['telemetry_cycles_lost']}, all detected {r['all_detected']}, "
+              f"all as documented {r['all_as_documented']}")
+    return 0 if r["crashes"] == 0 and r["hangs"] == 0 else 1
 
 
 def run(args) -> int:
@@ -52,13 +91,22 @@ def run(args) -> int:
         node_ids = tuple(int(x) for x in args.node_ids.split(","))
     except ValueError:
         raise ConfigError("node-ids", args.node_ids, "three comma-separated node ids 1..127") from None
+    if args.faults is not None or args.duration is not None:
+        return run_faults(args, gains)
+    calibration = torque_offset = None
+    if args.calibration is not None:
+        from calibration import file as cf
+
+        cal = cf.load(args.calibration)       # a bad file: named error, exit 2
+        calibration, torque_offset = cal.drive_calibration(), cal.torque_offset()
     try:
         r = run_hil(args.controller, args.trajectory, cycles=args.cycles, rate=args.rate,
                     transport=args.transport, clock=args.clock, can_log=args.can_log,
                     gains=gains, seed=args.seed, imperfections=args.imperfections,
                     uncertainty=not args.no_uncertainty, bitrate=args.bitrate, ft=args.ft,
                     node_ids=node_ids, channel=args.channel, ft_port=args.ft_port,
-                    ft_baud=args.ft_baud)
+                    ft_baud=args.ft_baud, calibration=calibration,
+                    torque_offset=torque_offset)
     except HilError as exc:
         print(f"nnctl hil: error: {exc}", file=sys.stderr)
         return 1
