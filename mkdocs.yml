@@ -70,6 +70,9 @@ nav:
       - The real-time executive: executive.md
       - Parameter sweeps: sweep.md
       - Drivers and HIL: hil.md
+      - Calibration: calibration.md
+      - Reliability and faults: reliability.md
+      - Deployment: deploy.md
       - Wire protocols: protocols.md
   - Results:
       - "Baseline controllers": results/baseline.md

@@ -31,6 +31,8 @@ from hil.ptys import NonBlockingWriter, open_raw_pty, read_available, tty_baud
 
 
 class FtSensorPty:
+    faults = None       # hil.faults.EmulatorFaults (fault injection hooks), None: no faults
+
     def __init__(self, *, rate_hz: int = 1000, baud: int = 921_600, bias=(0.0,) * 6,
                  noise=(0.0,) * 6, seed: int = 0, idle_s: float = 0.02,
                  corrupt_probability: float = 0.0):
@@ -152,6 +154,8 @@ class FtSensorPty:
             data = bytearray(data)
             i = int(self.rng.integers(0, ftp.FRAME_LEN))
             data[i] ^= 1 << int(self.rng.integers(0, 8))
+        if self.faults is not None:
+            data = self.faults.ft_data(data)
         if self.out.write(data):
             self.frames_sent += 1
             self.overrun = False

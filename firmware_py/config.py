@@ -1,0 +1,481 @@
+"""One deployment configuration file (TOML), validated on load.
+
+``load_config(path)`` / ``parse_config(text)`` return a :class:`DeploymentConfig` or raise
+:class:`firmware_py.errors.ConfigError` naming the field (``section.key``), the value and what
+is allowed. Never another exception: syntax errors, wrong types, out-of-range numbers, unknown
+sections or keys, a file that is not UTF-8 all become a ConfigError (exit 2 in the CLI).
+
+Stability: the NN learning rate ``nn.eta`` must be below the frozen-regressor bound of
+:func:`firmware_py.stability.nn_update.output_layer_eta_max` (``2 (1 + alpha) / (n_H + 1)``)
+and the force-law gain ``force.eta`` inside the exact stable region of
+:func:`firmware_py.stability.impedance.require_impedance_eta`, unless the section sets
+``allow_unstable = true`` (then the verdict is kept in ``DeploymentConfig.warnings``).
+
+Security defaults: ``drivers.can.host`` must be a loopback address unless
+``security.allow_remote = true``; the calibration file is read as JSON (no pickle, no eval).
+
+Schema (every key optional unless marked; see docs/reliability.md and examples/deploy.toml):
+
+    [robot]       id* (str [A-Za-z0-9_.-]{1,64}), payload (kg, 0..50), friction ([visc, coul] >= 0),
+                  uncertainty (bool)
+    [controller]  name* (a scheme), trajectory, gains (preset) | kp + kd (1 or 3 numbers > 0),
+                  rate_hz (1..10000), cycles (>= 1)
+    [nn]          eta (0, 10], alpha [0, 1), n_hidden 1..256, allow_unstable
+    [force]       m, b, ke, lam (> 0), eta (> 0), realisation, allow_unstable
+    [limits]      q_min, q_max (3 rad), qd_max, tau_max, tau_rate_max (3 > 0), stale_hold (>= 0)
+    [drivers.can] interface (socketcand|slcan|virtual|socketcan), channel, host, port, bitrate,
+                  node_ids (3 distinct 1..127)
+    [drivers.ft]  enabled, port, baud, rate_hz
+    [calibration] file (an existing JSON file)
+    [telemetry]   path (.csv|.mcap), decimation (>= 1), capacity (>= 16)
+    [checkpoint]  path, period_s (> 0), keep (1..100)
+    [security]    allow_remote (bool)
+"""
+from __future__ import annotations
+
+import ipaddress
+import math
+import os
+import re
+import tomllib
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+from firmware_py.errors import ConfigError
+
+# ----------------------------------------------------------------------------- value checkers
+_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _num(lo=-math.inf, hi=math.inf, lo_open=False, hi_open=False, unit=""):
+    lb, rb = ("(" if lo_open else "["), (")" if hi_open else "]")
+    allowed = f"a finite number in {lb}{lo:g}, {hi:g}{rb}" + (f" {unit}" if unit else "")
+
+    def check(f, v):
+        if not _is_num(v) or not math.isfinite(v):
+            raise ConfigError(f, v, allowed)
+        ok = (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
+        if not ok:
+            raise ConfigError(f, v, allowed)
+        return float(v)
+    return check
+
+
+def _int(lo, hi):
+    allowed = f"an integer in [{lo}, {hi}]"
+
+    def check(f, v):
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            raise ConfigError(f, v, allowed)
+        return int(v)
+    return check
+
+
+def _bool(f, v):
+    if not isinstance(v, bool):
+        raise ConfigError(f, v, "true or false")
+    return v
+
+
+def _str(pattern=None, allowed="a string"):
+    def check(f, v):
+        if not isinstance(v, str) or (pattern is not None and not pattern.match(v)):
+            raise ConfigError(f, v, allowed)
+        return v
+    return check
+
+
+def _choice(choices):
+    choices = tuple(choices)
+
+    def check(f, v):
+        if not isinstance(v, str) or v not in choices:
+            raise ConfigError(f, v, "one of " + ", ".join(choices))
+        return v
+    return check
+
+
+def _vec(n_allowed, elem, what):
+    def check(f, v):
+        if not isinstance(v, list) or len(v) not in n_allowed:
+            raise ConfigError(f, v, f"an array of {' or '.join(map(str, n_allowed))} {what}")
+        out = [elem(f"{f}[{i}]", x) for i, x in enumerate(v)]
+        return tuple(out * 3 if len(out) == 1 and 3 in n_allowed else out)
+    return check
+
+
+def _path(suffixes=None, must_exist=False):
+    def check(f, v):
+        if not isinstance(v, str) or not v or "\x00" in v:
+            raise ConfigError(f, v, "a file path")
+        if suffixes and not v.lower().endswith(tuple(suffixes)):
+            raise ConfigError(f, v, "a path ending in " + " or ".join(suffixes))
+        if must_exist and not os.path.isfile(v):
+            raise ConfigError(f, v, "an existing file")
+        if not must_exist:
+            d = os.path.dirname(os.path.abspath(v))
+            if not os.path.isdir(d):
+                raise ConfigError(f, v, "a file in an existing directory")
+        return v
+    return check
+
+
+def _controllers():
+    from firmware_py.controllers import CONTROLLERS
+    return sorted(CONTROLLERS)
+
+
+def _trajectories():
+    from firmware_py.trajectories import TRAJECTORIES
+    return list(TRAJECTORIES)
+
+
+def _presets():
+    from firmware_py.controllers import GAIN_PRESETS
+    return sorted(GAIN_PRESETS)
+
+
+def _realisations():
+    from firmware_py.stability.impedance import REALISATIONS
+    return list(REALISATIONS)
+
+
+def _bauds():
+    from drivers.ft_protocol import BAUD_RATES
+    return list(BAUD_RATES)
+
+
+class _Lazy:
+    """A checker whose choices are computed at first use (keeps the import light)."""
+
+    def __init__(self, fn, wrap):
+        self.fn, self.wrap, self._c = fn, wrap, None
+
+    def __call__(self, f, v):
+        if self._c is None:
+            self._c = self.wrap(self.fn())
+        return self._c(f, v)
+
+
+def _baud_check(f, v):
+    b = _bauds()
+    if isinstance(v, bool) or not isinstance(v, int) or v not in b:
+        raise ConfigError(f, v, "one of " + ", ".join(map(str, b)))
+    return v
+
+
+_pos = _num(0.0, math.inf, lo_open=True)
+_nonneg = _num(0.0, math.inf)
+_finite = _num()
+
+# section -> key -> (checker, default, required)
+SCHEMA: dict = {
+    "robot": {
+        "id": (_str(_ID, "a robot id: 1-64 characters of A-Z a-z 0-9 _ . -"), None, True),
+        "payload": (_num(0.0, 50.0, unit="kg"), 10.0, False),
+        "friction": (_vec((2,), _nonneg, "numbers >= 0 (viscous, Coulomb)"), (5.0, 8.0), False),
+        "uncertainty": (_bool, True, False),
+    },
+    "controller": {
+        "name": (_Lazy(_controllers, _choice), None, True),
+        "trajectory": (_Lazy(_trajectories, _choice), "circle", False),
+        "gains": (_Lazy(_presets, _choice), None, False),
+        "kp": (_vec((1, 3), _pos, "numbers > 0"), None, False),
+        "kd": (_vec((1, 3), _pos, "numbers > 0"), None, False),
+        "rate_hz": (_num(1.0, 10_000.0, unit="Hz"), 200.0, False),
+        "cycles": (_int(1, 10**7), 2, False),
+    },
+    "nn": {
+        "eta": (_num(0.0, 10.0, lo_open=True), None, False),
+        "alpha": (_num(0.0, 1.0, hi_open=True), 0.9, False),
+        "n_hidden": (_int(1, 256), 6, False),
+        "allow_unstable": (_bool, False, False),
+    },
+    "force": {
+        "m": (_pos, 1.0, False), "b": (_pos, 440.0, False), "ke": (_pos, 8.0e4, False),
+        "lam": (_pos, 0.005, False), "eta": (_pos, None, False),
+        "realisation": (_Lazy(_realisations, _choice), "sampled_impedance", False),
+        "allow_unstable": (_bool, False, False),
+    },
+    "limits": {
+        "q_min": (_vec((3,), _finite, "finite numbers (rad)"), (-2.8, -1.0, -3.0), False),
+        "q_max": (_vec((3,), _finite, "finite numbers (rad)"), (2.8, 2.5, 0.5), False),
+        "qd_max": (_vec((1, 3), _pos, "numbers > 0 (rad/s)"), (4.0,) * 3, False),
+        "tau_max": (_vec((1, 3), _pos, "numbers > 0 (N m)"), (600.0,) * 3, False),
+        "tau_rate_max": (_vec((1, 3), _pos, "numbers > 0 (N m/s)"), (1e4,) * 3, False),
+        "stale_hold": (_int(0, 1000), 2, False),
+    },
+    "drivers.can": {
+        "interface": (_choice(("socketcand", "slcan", "virtual", "socketcan")), "socketcand", False),
+        "channel": (_str(re.compile(r"^[^\x00]{1,256}$"), "a channel name or tty path"), "can0",
+                    False),
+        "host": (_str(re.compile(r"^[A-Za-z0-9.:\-]{1,253}$"), "a host name or IP address"),
+                 "127.0.0.1", False),
+        "port": (_int(1, 65535), 29536, False),
+        "bitrate": (None, 1_000_000, False),   # set below
+        "node_ids": (_vec((3,), _int(1, 127), "integers 1..127"), (1, 2, 3), False),
+    },
+    "drivers.ft": {
+        "enabled": (_bool, False, False),
+        "port": (_str(re.compile(r"^/[^\x00]{0,255}$"), "an absolute tty path"), None, False),
+        "baud": (_baud_check, 921_600, False),
+        "rate_hz": (_int(1, 10_000), 1000, False),
+    },
+    "calibration": {
+        "file": (_path((".json",), must_exist=True), None, False),
+    },
+    "telemetry": {
+        "path": (_path((".csv", ".mcap")), None, False),
+        "decimation": (_int(1, 10_000), 1, False),
+        "capacity": (_int(16, 1 << 24), 8192, False),
+    },
+    "checkpoint": {
+        "path": (_path((".npz",)), None, False),
+        "period_s": (_num(0.0, 86_400.0, lo_open=True, unit="s"), 10.0, False),
+        "keep": (_int(1, 100), 2, False),
+    },
+    "security": {
+        "allow_remote": (_bool, False, False),
+    },
+}
+
+
+def _bitrate_check(f, v):
+    from hil.can_timing import check_bitrate
+
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ConfigError(f, v, "an integer bit rate in bit/s")
+    try:
+        return check_bitrate(v)
+    except ConfigError as exc:
+        raise ConfigError(f, v, exc.allowed) from None
+
+
+SCHEMA["drivers.can"]["bitrate"] = (_bitrate_check, 1_000_000, False)
+REQUIRED_SECTIONS = ("robot", "controller")
+
+
+# ----------------------------------------------------------------------------- the result
+class Section:
+    """Read-only attribute view of one validated section."""
+
+    def __init__(self, name: str, values: dict, given: set):
+        object.__setattr__(self, "_name", name)
+        object.__setattr__(self, "_values", MappingProxyType(dict(values)))
+        object.__setattr__(self, "given", frozenset(given))
+
+    def __getattr__(self, k):
+        try:
+            return self._values[k]
+        except KeyError:
+            raise AttributeError(f"{self._name}.{k}") from None
+
+    def __setattr__(self, k, v):
+        raise AttributeError("configuration sections are read-only")
+
+    def as_dict(self) -> dict:
+        return dict(self._values)
+
+
+@dataclass(frozen=True)
+class DeploymentConfig:
+    sections: dict
+    source: str = "<string>"
+    warnings: tuple = field(default=())
+
+    def __getattr__(self, k):
+        s = self.__dict__.get("sections", {})
+        key = k.replace("_", ".") if k.startswith("drivers_") else k
+        if key in s:
+            return s[key]
+        raise AttributeError(k)
+
+    def as_dict(self) -> dict:
+        return {k: v.as_dict() for k, v in self.sections.items()}
+
+    def safety_config(self):
+        """The :class:`firmware_py.safety.SafetyConfig` of the deployment ([limits])."""
+        from firmware_py.safety import SafetyConfig
+
+        lim = self.sections["limits"]
+        return SafetyConfig.deployment(q_min=lim.q_min, q_max=lim.q_max, qd_max=lim.qd_max,
+                                       tau_max=lim.tau_max, tau_rate_max=lim.tau_rate_max,
+                                       stale_hold=lim.stale_hold)
+
+    def gains(self):
+        from firmware_py.controllers import Gains, gains_preset
+
+        c = self.sections["controller"]
+        if c.kp is not None:
+            return Gains.of(list(c.kp), list(c.kd))
+        if c.gains is not None:
+            return gains_preset(c.gains)
+        return None
+
+
+# ----------------------------------------------------------------------------- loading
+def load_config(path) -> DeploymentConfig:
+    """Read and validate a deployment TOML file."""
+    p = os.fspath(path) if isinstance(path, (str, os.PathLike)) else path
+    if not isinstance(p, str):
+        raise ConfigError("config", path, "a file path")
+    try:
+        with open(p, "rb") as f:
+            raw = f.read((1 << 20) + 1)
+    except (OSError, ValueError) as exc:
+        raise ConfigError("config", p, f"a readable file ({exc.__class__.__name__})") from None
+    if len(raw) > 1 << 20:
+        raise ConfigError("config", p, "a file of at most 1 MiB")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError("config", f"{p}: byte {exc.start}", "UTF-8 text") from None
+    return parse_config(text, source=p)
+
+
+def parse_config(text: str, source: str = "<string>") -> DeploymentConfig:
+    if not isinstance(text, str):
+        raise ConfigError("config", type(text).__name__, "TOML text")
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("config", source, f"valid TOML ({exc})") from None
+    except (ValueError, TypeError, RecursionError) as exc:   # e.g. absurd nesting
+        raise ConfigError("config", source, f"valid TOML ({exc.__class__.__name__})") from None
+    return validate(doc, source)
+
+
+def _flatten_sections(doc: dict) -> dict:
+    out = {}
+    for name, body in doc.items():
+        if name == "drivers":
+            if not isinstance(body, dict):
+                raise ConfigError("drivers", body, "a table with [drivers.can] / [drivers.ft]")
+            for sub, b2 in body.items():
+                out[f"drivers.{sub}"] = b2
+        else:
+            out[name] = body
+    return out
+
+
+def validate(doc: dict, source: str = "<dict>") -> DeploymentConfig:
+    if not isinstance(doc, dict):
+        raise ConfigError("config", doc, "a TOML table")
+    flat = _flatten_sections(doc)
+    for name, body in flat.items():
+        if name not in SCHEMA:
+            raise ConfigError(name, "(section)", "a known section: " + ", ".join(SCHEMA))
+        if not isinstance(body, dict):
+            raise ConfigError(name, body, "a table [" + name + "]")
+    for name in REQUIRED_SECTIONS:
+        if name not in flat:
+            raise ConfigError(name, None, f"a [{name}] section (required)")
+    sections = {}
+    for name, keys in SCHEMA.items():
+        body = flat.get(name, {})
+        for k in body:
+            if k not in keys:
+                raise ConfigError(f"{name}.{k}", body[k], "a known key: " + ", ".join(keys))
+        vals = {}
+        for k, (check, default, required) in keys.items():
+            f = f"{name}.{k}"
+            if k in body:
+                vals[k] = check(f, body[k])
+            elif required:
+                raise ConfigError(f, None, "a value (required)")
+            else:
+                vals[k] = default
+        sections[name] = Section(name, vals, set(body))
+    warnings = _cross_checks(sections)
+    return DeploymentConfig(sections=sections, source=source, warnings=tuple(warnings))
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _cross_checks(s: dict) -> list:
+    warnings = []
+    c = s["controller"]
+    if (c.kp is None) != (c.kd is None):
+        raise ConfigError("controller.kd" if c.kd is None else "controller.kp", None,
+                          "kp and kd given together")
+    if c.kp is not None and c.gains is not None:
+        raise ConfigError("controller.gains", c.gains, "either gains or kp/kd, not both")
+    lim = s["limits"]
+    for i, (lo, hi) in enumerate(zip(lim.q_min, lim.q_max)):
+        if lo >= hi:
+            raise ConfigError(f"limits.q_min[{i}]", lo, f"< limits.q_max[{i}] = {hi:g}")
+    nn = s["nn"]
+    if nn.eta is not None:
+        from firmware_py.stability.nn_update import output_layer_eta_max
+
+        bound = output_layer_eta_max(nn.n_hidden, nn.alpha)
+        if nn.eta >= bound:
+            msg = (f"0 < eta < {bound:.6g} (frozen-regressor bound 2 (1 + alpha) / (n_H + 1), "
+                   f"n_H = {nn.n_hidden}, alpha = {nn.alpha:g}; allow_unstable = true to force)")
+            if not nn.allow_unstable:
+                raise ConfigError("nn.eta", nn.eta, msg)
+            warnings.append(f"nn.eta = {nn.eta:g} forced outside {msg}")
+    fo = s["force"]
+    if fo.eta is not None:
+        from firmware_py.stability.impedance import require_impedance_eta
+
+        try:
+            require_impedance_eta(fo.m, fo.b, fo.ke, fo.lam, fo.eta, fo.realisation)
+        except ConfigError as exc:
+            if not fo.allow_unstable:
+                raise ConfigError(f"force.{exc.field}", exc.value,
+                                  f"{exc.allowed}; allow_unstable = true to force") from None
+            warnings.append(f"force.{exc.field} = {exc.value!r} forced outside {exc.allowed}")
+        except (ValueError, ArithmeticError) as exc:
+            raise ConfigError("force", fo.as_dict(), f"parameters the stability analysis "
+                              f"accepts ({exc.__class__.__name__})") from None
+    can = s["drivers.can"]
+    if can.interface == "socketcand" and not _is_loopback(can.host) and \
+            not s["security"].allow_remote:
+        raise ConfigError("drivers.can.host", can.host,
+                          "a loopback address (127.0.0.0/8, ::1) unless security.allow_remote = true")
+    if len(set(can.node_ids)) != 3:
+        raise ConfigError("drivers.can.node_ids", list(can.node_ids), "three different node ids")
+    ft = s["drivers.ft"]
+    if ft.enabled:
+        from drivers import ft_protocol as ftp
+
+        try:
+            ftp.check_stream_config(ft.rate_hz, ft.baud)
+        except ConfigError as exc:
+            raise ConfigError(f"drivers.ft.{exc.field.replace('-', '_')}", exc.value,
+                              exc.allowed) from None
+    cal = s["calibration"]
+    if cal.file is not None:
+        _check_calibration(cal.file)
+    return warnings
+
+
+def _check_calibration(path: str) -> None:
+    import json
+
+    from drivers.can_drives import DriveCalibration
+
+    try:
+        with open(path, "rb") as f:
+            d = json.loads(f.read(1 << 20).decode("utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ConfigError("calibration.file", path, f"a readable JSON file ({exc.__class__.__name__})") from None
+    try:
+        DriveCalibration.from_dict(d.get("drives", d) if isinstance(d, dict) else d)
+    except ConfigError as exc:
+        raise ConfigError(f"calibration.{exc.field}", exc.value, exc.allowed) from None
+    except (TypeError, KeyError, ValueError, AttributeError) as exc:
+        raise ConfigError("calibration.file", path, f"a drive calibration "
+                          f"(counts_per_rad, zero_offset_counts, rated_torque): {exc}") from None

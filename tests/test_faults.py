@@ -1,0 +1,73 @@
+"""Fault injection: one lockstep HIL episode per fault kind (virtual transport; the emulator
+kill over socketcand, a real process), asserting the documented reaction and reason code, no
+crash, complete telemetry. Plus scenario validation."""
+import os
+
+import pytest
+
+from firmware_py.errors import ConfigError
+from hil.faults import KINDS, STALE_KINDS, Fault, Scenario, load_scenario, parse_scenario, run_campaign
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ALL = os.path.join(HERE, "..", "examples", "faults", "all.toml")
+
+
+@pytest.fixture(scope="module")
+def all_scenario():
+    return load_scenario(ALL, 0.005)
+
+
+def test_all_toml_covers_every_kind(all_scenario):
+    assert sorted({f.kind for f in all_scenario.faults}) == sorted(KINDS)
+
+
+@pytest.mark.parametrize("kind", list(KINDS))
+def test_fault_reaction(kind, all_scenario, tmp_path):
+    fault = next(f for f in all_scenario.faults if f.kind == kind)
+    r = run_campaign(Scenario([fault], 1), controller="pd", trajectory="circle", cycles=1,
+                     transport="virtual", telemetry_dir=str(tmp_path))
+    assert r["crashes"] == 0 and r["hangs"] == 0
+    line = r["faults"][0]
+    spec = KINDS[kind]
+    assert line["injected"] > 0
+    assert line["detected"], line
+    assert line["reaction"] == line["expected_reaction"], line
+    assert line["expected_reaction"] == spec.reaction or kind in STALE_KINDS
+    assert line["reason"] == spec.reason, line
+    assert line["recovered"] == (spec.rearm or line["reaction"] != "safe stop"), line
+    assert line["telemetry_cycles_lost"] == 0 and line["telemetry_rows"] == line["cycles_run"]
+    if line["reaction"] != "safe stop":
+        assert line["cycles_run"] == 800            # the whole circle ran
+    tel = os.path.join(tmp_path, os.listdir(tmp_path)[0])
+    assert not os.stat(tel).st_mode & 0o022          # not group/world-writable
+
+
+@pytest.mark.parametrize("doc, field", [
+    ({"fault": [{"kind": "nope", "at": 1}]}, "fault[0].kind"),
+    ({"fault": [{"kind": "can_drop"}]}, "fault[0].at"),
+    ({"fault": [{"kind": "can_drop", "at": 1, "rate": 2.0}]}, "fault[0].rate"),
+    ({"fault": [{"kind": "can_drop", "at": 1, "bogus": 1}]}, "fault[0].bogus"),
+    ({"fault": [{"kind": "nan", "at": 1, "value": "x"}]}, "fault[0].value"),
+    ({"fault": [{"kind": "can_drop", "at": 1.5}]}, "fault[0].at"),
+    ({"fault": []}, "faults.fault"),
+    ({"x": 1}, "faults.x"),
+])
+def test_scenario_errors(doc, field):
+    with pytest.raises(ConfigError) as e:
+        parse_scenario(doc, 0.005)
+    assert e.value.field == field
+
+
+def test_scenario_time_and_json_round_trip():
+    sc = parse_scenario({"seed": 3, "fault": [{"kind": "can_bus_off", "at_s": 0.5,
+                                               "duration_s": 0.05}]}, 0.005)
+    assert sc.faults[0].at == 100 and sc.faults[0].duration == 10
+    assert Scenario.from_json(sc.to_json()).faults == sc.faults
+    assert isinstance(sc.faults[0], Fault)
+
+
+def test_stale_rule_long_drop_is_safe_stop(tmp_path):
+    r = run_campaign(Scenario([Fault("can_drop", 60, 3, {"rate": 1.0})], 1), controller="pd",
+                     trajectory="circle", cycles=1, transport="virtual", telemetry_dir=str(tmp_path))
+    line = r["faults"][0]
+    assert line["reaction"] == "safe stop" == line["expected_reaction"] and line["recovered"]
