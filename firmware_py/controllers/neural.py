@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from firmware_py.controllers.base import ModelBased
+from firmware_py.controllers import fast_rct
 from firmware_py.controllers.kernels import (ct_torque_at, delayed_model_torque, pd_torque)
 from firmware_py.errors import ConfigError, check_range
 from firmware_py.nn.network import Network
@@ -164,6 +165,8 @@ class NeuralScheme(ModelBased):
         self._jp[1] = [kd / kp, np.ones(3), kd]
         self._jp[2] = [1 / kp, 1 / kd, np.ones(3)]
         self._grad_pd = (kp + kd / T) if spec.grad_gain == "pd" else np.ones(3)
+        # fused compiled cycle for the specs fast_rct implements (None: the generic path below)
+        self._fast = fast_rct.attach(self)
 
     # -- helpers ---------------------------------------------------------------------------------
     def reset(self, meas, ref):
@@ -228,6 +231,9 @@ class NeuralScheme(ModelBased):
 
     # -- the cycle -------------------------------------------------------------------------------
     def update(self, t, period, meas, ref, tau_out):
+        if self._fast is not None:
+            self._fast(meas, ref, tau_out)
+            return
         spec, kp, kd, T = self.spec, self.gains.kp, self.gains.kd, self.period
         th = self.model.theta
         if self._have_prev:

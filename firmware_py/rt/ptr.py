@@ -1,0 +1,147 @@
+"""Pointer-passing for the hot path: compiled kernels that take array *addresses*.
+
+Why: numba turns every ndarray argument of a call from Python into a runtime ``MemInfo``,
+allocated with ``PyMem_RawMalloc`` and freed on return - one allocator call per array argument
+per call (see :mod:`firmware_py.rt.alloccount`), plus ~0.1-0.2 us of unboxing each. A kernel that
+receives the address of a preallocated int64 *address table* instead (a Python int, created
+once) and rebuilds its arrays with ``numba.carray`` (no MemInfo) makes no allocator call at all,
+and its call costs ~0.2 us through :func:`entry`.
+
+Rules (the price of raw pointers):
+
+* every array whose address is in a table must stay alive and must not be rebound while the
+  table is in use: the owner keeps a reference to each (``AddressTable.keep``);
+* arrays must be C-contiguous and of the dtype the kernel reads;
+* kernels using these intrinsics only run compiled: with ``FIRMWARE_PY_NOJIT=1`` (or without
+  numba) ``AVAILABLE`` is False and callers use their array-argument reference path.
+
+Numba cache: addresses are call arguments, never globals, so ``cache=True`` is safe (a frozen
+address would be stale in the next process).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from firmware_py._jit import NOJIT
+
+AVAILABLE = False
+f64p = f32p = i64p = None
+
+if not NOJIT:
+    try:
+        import numba
+        from numba import types
+        from numba.extending import intrinsic
+
+        def _make(nbtype):
+            @intrinsic
+            def cast(typingctx, addr):
+                if not isinstance(addr, types.Integer):
+                    return None
+                sig = types.CPointer(nbtype)(addr)
+
+                def codegen(context, builder, signature, args):
+                    return builder.inttoptr(args[0],
+                                            context.get_value_type(types.CPointer(nbtype)))
+                return sig, codegen
+            return cast
+
+        f64p = _make(types.float64)
+        f32p = _make(types.float32)
+        i64p = _make(types.int64)
+        AVAILABLE = True
+    except ImportError:   # pragma: no cover
+        AVAILABLE = False
+
+
+def source_stamp(*modules) -> str:
+    """Hash of the source files of ``modules`` (the kernels a cached kernel calls)."""
+    import hashlib
+    import inspect
+
+    h = hashlib.sha1()
+    for m in modules:
+        try:
+            with open(inspect.getsourcefile(m), "rb") as f:
+                h.update(f.read())
+        except (OSError, TypeError):
+            h.update(repr(m).encode())
+    return h.hexdigest()
+
+
+def gil_jit(fn=None, *, deps=()):
+    """njit(cache=True) holding the GIL (a 1 us kernel gains nothing from releasing it, and
+    re-acquiring it on return can hand the loop thread's turn to another thread).
+
+    ``deps``: modules whose kernels this one calls. Numba's cache key is the source stamp of
+    the kernel's *own* file only, so an edit to a called kernel in another file would leave a
+    stale cached machine code behind (a numba cache trap); the hash of the dependencies'
+    sources is folded into this kernel's cache stamp so such an edit recompiles it.
+    """
+    def deco(f):
+        if not AVAILABLE:
+            f.py_func = f
+            return f
+        disp = numba.njit(cache=True, nogil=False)(f)
+        if deps:
+            bind_cache(disp, source_stamp(*deps))
+        return disp
+    return deco if fn is None else deco(fn)
+
+
+def bind_cache(disp, stamp: str) -> None:
+    """Make ``stamp`` part of a cached dispatcher's cache key (see :func:`gil_jit`)."""
+    try:
+        cf = disp._cache._cache_file
+        cf._source_stamp = (cf._source_stamp, stamp)
+    except AttributeError:   # numba internals moved: caching still works, without the guard
+        pass
+
+
+class AddressTable:
+    """An int64 array of addresses (and sizes) of arrays a pointer kernel reads.
+
+    ``put(slot, array, dtype)`` stores ``array``'s address at ``slot`` after checking dtype and
+    contiguity, and keeps a reference; ``put_int(slot, value)`` stores a plain integer.
+    ``address`` is the table's own address (the one argument kernels receive).
+    """
+
+    def __init__(self, size: int):
+        self.table = np.zeros(int(size), np.int64)
+        self.keep: dict = {}
+
+    def put(self, slot: int, array: np.ndarray, dtype=np.float64, shape=None) -> None:
+        if not isinstance(array, np.ndarray):
+            raise TypeError(f"address table slot {slot}: not an ndarray")
+        if shape is not None and array.shape != tuple(shape):
+            raise TypeError(f"address table slot {slot}: shape {array.shape}, the kernel "
+                            f"reads {tuple(shape)}")
+        if array.dtype != np.dtype(dtype) or not array.flags.c_contiguous:
+            raise TypeError(f"address table slot {slot}: need a C-contiguous {np.dtype(dtype)} "
+                            f"array, got {array.dtype} contiguous={array.flags.c_contiguous}")
+        if not array.flags.writeable:
+            raise TypeError(f"address table slot {slot}: array is read-only")
+        self.table[slot] = array.ctypes.data
+        self.keep[slot] = array
+
+    def put_int(self, slot: int, value: int) -> None:
+        self.table[slot] = int(value)
+        self.keep.pop(slot, None)
+
+    def same(self, slot: int, array) -> bool:
+        return self.keep.get(slot) is array
+
+    @property
+    def address(self) -> int:
+        return int(self.table.ctypes.data)
+
+
+def entry(kernel, *example_args):
+    """The compiled entry point of ``kernel`` for the types of ``example_args`` (compiling or
+    loading from cache now). Calling it skips the dispatcher's type resolution; the caller must
+    then always pass arguments of exactly those types (Python ints and floats here)."""
+    if not AVAILABLE:
+        return kernel
+    sig = tuple(numba.typeof(a) for a in example_args)
+    kernel.compile(sig)
+    return kernel.overloads[sig].entry_point

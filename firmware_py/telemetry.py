@@ -1,0 +1,378 @@
+"""Per-cycle telemetry: a preallocated record ring the loop fills, a thread that writes it out.
+
+The loop calls :meth:`Telemetry.record` once per cycle (every ``decimation`` cycles): one
+compiled call copies the cycle's record straight into the next slot of a
+:class:`~firmware_py.rt.ring.RingBuffer` in ``mode="spsc"``. It never blocks and never allocates:
+when the ring is full the *new* record is dropped and counted (``dropped``), the loop carries on.
+A non-real-time :class:`TelemetryWriter` thread drains the ring every ``period`` seconds into one
+or more sinks:
+
+* :class:`CsvSink`: a CSV PlotJuggler opens as is: first column ``t`` in seconds (the cycle's
+  deadline time k T: strictly increasing, overrun skip-ahead only widens the step), unique
+  column names, one header row, every record complete.
+* :class:`McapSink`: an MCAP file (Foxglove): one JSON message per record on ``/telemetry``
+  with a JSON Schema; log time = start epoch + t.
+
+Record columns (:func:`columns`): t, cycle, q_1..3, qdot_1..3, q_d_1..3, qdot_d_1..3, tau_1..3
+(sent), tau_raw_1..3 (controller output before the safety layer), f_e_x/y/z (measured force),
+f_d_x/y/z (desired), nn_1..n (network output, if any), t_read_us, t_update_us, t_write_us,
+t_cycle_us (the cycle's work), latency_us (wake-up latency), missed (cycles skipped before the
+next one), safety_flags (bit set of :class:`firmware_py.safety.Reason`), seq (encoder sequence).
+
+:func:`read_log` reads either format back into {column: array}.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+
+import numpy as np
+
+from firmware_py.errors import ConfigError
+from firmware_py.rt.ring import RingBuffer
+from firmware_py.rt.ringpush import _gil_jit, storage
+
+log = logging.getLogger("firmware_py.telemetry")
+
+TIMING = ("t_read_us", "t_update_us", "t_write_us", "t_cycle_us", "latency_us")
+GROUPS = (("q", ("q_1", "q_2", "q_3")), ("qdot", ("qdot_1", "qdot_2", "qdot_3")),
+          ("q_d", ("q_d_1", "q_d_2", "q_d_3")), ("qdot_d", ("qdot_d_1", "qdot_d_2", "qdot_d_3")),
+          ("tau", ("tau_1", "tau_2", "tau_3")), ("tau_raw", ("tau_raw_1", "tau_raw_2", "tau_raw_3")),
+          ("f_e", ("f_e_x", "f_e_y", "f_e_z")), ("f_d", ("f_d_x", "f_d_y", "f_d_z")))
+INTEGER_COLUMNS = ("cycle", "missed", "safety_flags", "seq")
+
+
+def columns(n_nn: int = 0) -> list:
+    cols = ["t", "cycle"]
+    for _, names in GROUPS:
+        cols.extend(names)
+    cols.extend(f"nn_{i + 1}" for i in range(n_nn))
+    cols.extend(TIMING)
+    cols.extend(("missed", "safety_flags", "seq"))
+    assert len(cols) == len(set(cols))
+    return cols
+
+
+@_gil_jit
+def record_kernel(buf, ctr, t, k, q, qd, rq, rqd, tau, tau_raw, fe, fd, nn, tm, missed, flags,
+                  seq):
+    """Copy one record into the next free slot of the spsc ring (buf, ctr); False = dropped."""
+    cap = buf.shape[0]
+    w = ctr[0]
+    if w - ctr[1] >= cap:
+        ctr[2] += 1
+        return False
+    s = w % cap
+    buf[s, 0] = t
+    buf[s, 1] = k
+    for i in range(3):
+        buf[s, 2 + i] = q[i]
+        buf[s, 5 + i] = qd[i]
+        buf[s, 8 + i] = rq[i]
+        buf[s, 11 + i] = rqd[i]
+        buf[s, 14 + i] = tau[i]
+        buf[s, 17 + i] = tau_raw[i]
+        buf[s, 20 + i] = fe[i]
+        buf[s, 23 + i] = fd[i]
+    o = 26
+    for i in range(nn.shape[0]):
+        buf[s, o + i] = nn[i]
+    o += nn.shape[0]
+    for i in range(5):
+        buf[s, o + i] = tm[i]
+    buf[s, o + 5] = missed
+    buf[s, o + 6] = flags
+    buf[s, o + 7] = seq
+    ctr[0] = w + 1
+    return True
+
+
+class Telemetry:
+    """The loop side: a typed record ring (``capacity`` records of ``len(columns)`` float64)."""
+
+    def __init__(self, n_nn: int = 0, capacity: int = 8192, decimation: int = 1):
+        if isinstance(decimation, bool) or int(decimation) != decimation or decimation < 1:
+            raise ConfigError("decimation", decimation, "an integer >= 1")
+        self.columns = columns(int(n_nn))
+        self.n_nn = int(n_nn)
+        self.width = len(self.columns)
+        self.ring = RingBuffer(int(capacity), self.width, mode="spsc")
+        self._buf, self._ctr = storage(self.ring)
+        self.decimation = float(decimation)
+        self._phase = 0.0
+        self._nn = np.zeros(self.n_nn, np.float32)
+        self.writer: TelemetryWriter | None = None
+        self.sinks: list = []
+
+    @staticmethod
+    def for_controller(controller, capacity: int = 8192, decimation: int = 1) -> "Telemetry":
+        net = getattr(controller, "net", None)
+        n = 0 if net is None else int(net.ws.phi.shape[0])
+        return Telemetry(n, capacity, decimation)
+
+    @property
+    def dropped(self) -> int:
+        return self.ring.dropped
+
+    @property
+    def pushed(self) -> int:
+        return self.ring.pushed
+
+    def record(self, t, k, meas, ref, tau, tau_raw, nn, tm, missed, flags, seq) -> bool:
+        """Push one cycle's record (allocation-free, never blocks). ``nn``: the network output
+        (float32/float64 array of length n_nn) or None."""
+        if self.decimation > 1.0:
+            self._phase += 1.0
+            if self._phase < self.decimation:
+                return True
+            self._phase = 0.0
+        return record_kernel(self._buf, self._ctr, t, k, meas.q, meas.qd, ref.q, ref.qd, tau,
+                             tau_raw, meas.wrench, ref.f, self._nn if nn is None else nn, tm,
+                             missed, flags, seq)
+
+    # -- writer thread ---------------------------------------------------------------------------
+    def start_writer(self, sinks, period: float = 0.05, on_drain=None, cpus=None, priority=None):
+        """Start the non-real-time thread that drains the ring into ``sinks`` (``priority``:
+        SCHED_FIFO priority of that thread, see realtime.set_helper_priority; None: OTHER)."""
+        self.sinks = list(sinks)
+        self.writer = TelemetryWriter(self, self.sinks, period, on_drain, cpus=cpus,
+                                      priority=priority)
+        self.writer.start()
+        return self.writer
+
+    def stop_writer(self) -> None:
+        if self.writer is not None:
+            self.writer.stop()
+            self.writer = None
+
+    def drain_to(self, sinks, chunk: int = 4096) -> int:
+        """Drain everything pending into ``sinks`` from the calling thread (no writer thread)."""
+        buf = np.zeros((chunk, self.width))
+        total = 0
+        while True:
+            n = self.ring.drain(buf)
+            if n:
+                for s in sinks:
+                    s.write(buf[:n])
+            total += n
+            if n < chunk:
+                return total
+
+
+class TelemetryWriter(threading.Thread):
+    """Drains a :class:`Telemetry` ring into sinks every ``period`` s; ``stop()`` drains the rest
+    and closes the sinks. Runs at SCHED_OTHER (it demotes itself: threads inherit the creator's
+    real-time policy; with ``priority`` it runs at SCHED_FIFO of that priority instead, see
+    :func:`firmware_py.rt.realtime.set_helper_priority`) and optionally on ``cpus``."""
+
+    def __init__(self, telemetry: Telemetry, sinks, period=0.05, on_drain=None, chunk=256,
+                 cpus=None, priority=None):
+        super().__init__(name="telemetry-writer", daemon=True)
+        self.tel = telemetry
+        self.sinks = sinks
+        self.period = float(period)
+        self.on_drain = on_drain
+        self.chunk = int(chunk)
+        self.cpus = cpus
+        self.priority = priority
+        self._stop_ev = threading.Event()
+        self.written = 0
+        self.error: BaseException | None = None
+
+    def run(self):
+        from firmware_py.rt.realtime import set_helper_priority
+
+        set_helper_priority(self.priority)
+        if self.cpus:
+            try:
+                os.sched_setaffinity(0, self.cpus)
+            except OSError:
+                pass
+        buf = np.zeros((self.chunk, self.tel.width))
+        try:
+            while not self._stop_ev.is_set():
+                self._drain(buf)
+                self._stop_ev.wait(self.period)
+            self._drain(buf)
+        except BaseException as e:   # a failing sink must not take the loop down
+            self.error = e
+            log.error("telemetry writer stopped: %s", e)
+        finally:
+            for s in self.sinks:
+                try:
+                    s.close()
+                except Exception as e:
+                    log.error("telemetry sink close failed: %s", e)
+
+    def _drain(self, buf):
+        while True:
+            n = self.tel.ring.drain(buf)
+            if n:
+                for s in self.sinks:
+                    s.write(buf[:n])
+                self.written += n
+            if self.on_drain is not None:
+                self.on_drain()
+            if n < buf.shape[0]:
+                return
+
+    def stop(self, timeout: float = 10.0):
+        self._stop_ev.set()
+        self.join(timeout)
+
+
+# -- sinks -----------------------------------------------------------------------------------------
+
+class CsvSink:
+    """CSV for PlotJuggler: header row, time first (``%.6f`` s), integers as integers."""
+
+    def __init__(self, path, cols):
+        self.path = str(path)
+        self.cols = list(cols)
+        self._f = open(self.path, "w", buffering=1 << 16)
+        self._f.write(",".join(self.cols) + "\n")
+        fmts = ["%.6f"] + ["%d" if c in INTEGER_COLUMNS else "%.9g" for c in self.cols[1:]]
+        self._fmt = ",".join(fmts) + "\n"
+        self.rows = 0
+
+    def write(self, rows: np.ndarray) -> None:
+        # row by row: every C call that holds the GIL stays ~10 us (rows.tolist() of a whole
+        # chunk holds it for hundreds of us, and the loop waits for the GIL at each wake-up)
+        fmt, w = self._fmt, self._f.write
+        for i in range(rows.shape[0]):
+            w(fmt % tuple(rows[i].tolist()))
+        self.rows += rows.shape[0]
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+
+class McapSink:
+    """MCAP (Foxglove): JSON messages with a JSON Schema on topic ``/telemetry``."""
+
+    TOPIC = "/telemetry"
+
+    def __init__(self, path, cols, epoch_ns: int | None = None):
+        try:
+            from mcap.writer import Writer
+        except ImportError as e:   # pragma: no cover
+            raise ConfigError("log format", "mcap", "pip install mcap") from e
+        self.path = str(path)
+        self.cols = list(cols)
+        self.epoch_ns = time.time_ns() if epoch_ns is None else int(epoch_ns)
+        self._f = open(self.path, "wb")
+        self._w = Writer(self._f)
+        self._w.start(profile="", library="firmware_py")
+        self._layout = _message_layout(self.cols)
+        props = {}
+        for name, idx in self._layout:
+            if isinstance(idx, list):
+                props[name] = {"type": "array", "items": {"type": "number"}}
+            else:
+                props[name] = {"type": "integer" if name in INTEGER_COLUMNS else "number"}
+        schema = {"type": "object", "title": "firmware_py.Telemetry", "properties": props}
+        sid = self._w.register_schema(name="firmware_py.Telemetry", encoding="jsonschema",
+                                      data=json.dumps(schema).encode())
+        self._ch = self._w.register_channel(topic=self.TOPIC, message_encoding="json",
+                                            schema_id=sid)
+        self.rows = 0
+
+    def write(self, rows: np.ndarray) -> None:
+        lay, ch, add, ep = self._layout, self._ch, self._w.add_message, self.epoch_ns
+        for i in range(rows.shape[0]):
+            r = rows[i].tolist()          # row by row: short GIL holds (see CsvSink.write)
+            msg = {}
+            for name, idx in lay:
+                if isinstance(idx, list):
+                    msg[name] = [r[i] for i in idx]
+                elif name in INTEGER_COLUMNS:
+                    msg[name] = int(r[idx])
+                else:
+                    msg[name] = r[idx]
+            ns = ep + int(round(r[0] * 1e9))
+            add(channel_id=ch, log_time=ns, publish_time=ns, data=json.dumps(msg).encode(),
+                sequence=self.rows)
+            self.rows += 1
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._w.finish()
+            self._f.close()
+
+
+def _message_layout(cols):
+    """[(field, index | [indices])]: vector groups as arrays, everything else as scalars."""
+    pos = {c: i for i, c in enumerate(cols)}
+    out, used = [], set()
+    for c in cols:
+        if c in used:
+            continue
+        group = next((g for g, names in GROUPS if c in names), None)
+        if group is not None:
+            names = dict(GROUPS)[group]
+            out.append((group, [pos[n] for n in names]))
+            used.update(names)
+        elif c.startswith("nn_"):
+            nn = [n for n in cols if n.startswith("nn_")]
+            out.append(("nn", [pos[n] for n in nn]))
+            used.update(nn)
+        else:
+            out.append((c, pos[c]))
+            used.add(c)
+    return out
+
+
+def sinks_for(path, cols, fmt: str | None = None) -> list:
+    """Sinks for a log path: ``.csv`` -> CSV, ``.mcap`` -> MCAP (``fmt`` overrides; "both"
+    writes PATH.csv and PATH.mcap)."""
+    path = str(path)
+    fmt = fmt or ("mcap" if path.endswith(".mcap") else "csv" if path.endswith(".csv") else None)
+    if fmt == "csv":
+        return [CsvSink(path, cols)]
+    if fmt == "mcap":
+        return [McapSink(path, cols)]
+    if fmt == "both":
+        stem = path.rsplit(".", 1)[0] if path.endswith((".csv", ".mcap")) else path
+        return [CsvSink(stem + ".csv", cols), McapSink(stem + ".mcap", cols)]
+    raise ConfigError("log", path, "a path ending in .csv or .mcap")
+
+
+def read_log(path) -> dict:
+    """{column: float64 array} from a CSV or MCAP telemetry log."""
+    path = str(path)
+    if not os.path.exists(path):
+        raise ConfigError("log", path, "an existing .csv or .mcap telemetry file")
+    if path.endswith(".mcap"):
+        return _read_mcap(path)
+    with open(path) as f:
+        header = f.readline().strip().split(",")
+    if not header or header[0] != "t":
+        raise ConfigError("log", path, "a telemetry CSV whose first column is t")
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    if data.shape[0] == 0:
+        data = np.zeros((0, len(header)))
+    return {c: data[:, i] for i, c in enumerate(header)}
+
+
+def _read_mcap(path) -> dict:
+    from mcap.reader import make_reader
+
+    rows = []
+    with open(path, "rb") as f:
+        for _schema, _ch, msg in make_reader(f).iter_messages(topics=[McapSink.TOPIC]):
+            rows.append(json.loads(msg.data))
+    if not rows:
+        raise ConfigError("log", path, "an MCAP file with /telemetry messages")
+    out = {}
+    for key, val in rows[0].items():
+        if isinstance(val, list):
+            names = dict(GROUPS).get(key) or [f"nn_{i + 1}" for i in range(len(val))]
+            for i, n in enumerate(names):
+                out[n] = np.array([r[key][i] for r in rows], float)
+        else:
+            out[key] = np.array([r[key] for r in rows], float)
+    return out
