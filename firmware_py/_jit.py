@@ -5,14 +5,21 @@ them. ``jit`` compiles with ``numba.njit(cache=True)`` unless ``FIRMWARE_PY_NOJI
 the uncompiled function is always reachable as ``kernel.py_func`` and is the reference the
 tests compare against.
 
-Numba cache trap: module-level constants are frozen into the compiled code and are not part of
-the cache key. Kernels therefore take every parameter as an argument, never a global.
+Numba cache traps, and what we do about them:
+- module-level constants are frozen into the compiled code and are not part of the cache key:
+  kernels take every parameter as an argument, never a global;
+- a cached kernel is keyed on its own file only, so editing a kernel it calls in another module
+  leaves a stale compiled copy: the cache directory is keyed on a hash of every source file of
+  the packages (``NUMBA_CACHE_DIR`` set by the user wins).
 """
 from __future__ import annotations
 
+import hashlib
 import os
 
 NOJIT = os.environ.get("FIRMWARE_PY_NOJIT", "") not in ("", "0")
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PACKAGES = ("firmware_py", "hil", "drivers", "calibration")
 
 
 def _identity(fn):
@@ -20,11 +27,42 @@ def _identity(fn):
     return fn
 
 
+def source_hash() -> str:
+    """Hash of every .py file of the packages (names and contents)."""
+    h = hashlib.sha256()
+    for pkg in PACKAGES:
+        base = os.path.join(_ROOT, pkg)
+        for d, dirs, files in sorted(os.walk(base)):
+            dirs.sort()
+            for f in sorted(files):
+                if f.endswith(".py"):
+                    p = os.path.join(d, f)
+                    h.update(os.path.relpath(p, _ROOT).encode())
+                    with open(p, "rb") as fh:
+                        h.update(fh.read())
+    return h.hexdigest()[:16]
+
+
+def _cache_dir() -> str | None:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = os.path.join(base, "firmware_py", "numba-" + source_hash())
+    try:
+        os.makedirs(path, mode=0o755, exist_ok=True)
+    except OSError:
+        return None
+    return path if os.access(path, os.W_OK) else None
+
+
 if NOJIT:
     jit = _identity
 else:
     try:
         import numba
+
+        if "NUMBA_CACHE_DIR" not in os.environ:
+            _dir = _cache_dir()
+            if _dir is not None:
+                numba.config.CACHE_DIR = _dir
 
         def jit(fn):
             return numba.njit(cache=True, fastmath=False, nogil=True)(fn)
