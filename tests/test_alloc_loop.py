@@ -171,25 +171,24 @@ def test_counter_counts_each_domain():
     assert after["raw"]["free"] - before["raw"]["free"] >= 1
 
 
-def test_memory_drivers_of_drivers_package_allocate_per_read():
-    """drivers/memory.py (not the executive's): a growing int sequence and out[:] = ... create
-    objects every cycle; rt/loopback.py shows the two-line fix. Strict xfail: fixing memory.py
-    turns this into a failure that says so."""
+def test_memory_drivers_make_no_python_object_per_cycle():
+    """drivers/memory.py: np.copyto and an 8-bit wrapping sequence, so a read/write cycle
+    creates no Python object even after the counter has passed CPython's small-int cache."""
     from drivers.memory import MemoryAmplifier, MemoryEncoder
 
     plant = Plant(true_robot(), 0.005)
     enc, amp = MemoryEncoder(plant), MemoryAmplifier(plant)
-    enc.seq = 1000
     q, qd, tau = np.zeros(3), np.zeros(3), np.zeros(3)
+    for _ in range(1000):        # past 256: a growing int counter would allocate from here on
+        enc.read(q, qd)
 
     def cycle():
         enc.read(q, qd)
         amp.write(tau)
 
     r = alloccount.measure(cycle, 1000)
-    if r["objects"] == 0:
-        pytest.fail("drivers/memory.py no longer allocates: drop this test's expectation")
-    assert r["objects"] >= 1000
+    assert r["objects"] == 0, r
+    assert 0 <= enc.seq <= 255
 
 
 def test_loop_counts_are_exact_with_the_reference_path_too():

@@ -43,6 +43,19 @@ class ForceController(CartesianController):
     name = "force"
     needs_positive_fd = True
 
+
+    def _init_impedance(self, reference, ke_hat, dxr, nn):
+        """Reference law (7.22-7.29) and impedance B = m K_D, K = m K_P shared by TBIC/PBIC."""
+        if reference not in REFERENCES:
+            raise ConfigError("reference", reference, "one of " + ", ".join(REFERENCES))
+        if reference == "known" and ke_hat is None:
+            raise ConfigError("ke_hat", ke_hat, "a stiffness > 0 N/m (reference='known')")
+        self.reference = reference
+        self.ke_hat = None if ke_hat is None else check_positive("ke_hat", ke_hat)
+        self.dxr = float(dxr)
+        self.b = self.m * self.kd
+        self.k = self.m * self.kp
+        self.nn = bool(nn)
     def __init__(self, model, gains, period, *, task=None, m=1.0, inner="ct", f_on=0.5,
                  latch=True, feedforward=True, **kw):
         super().__init__(model, gains, period, task=task, inner=inner, **kw)
@@ -210,16 +223,7 @@ class TorqueImpedance(ForceController, _NNMixin):
     def __init__(self, model, gains, period, *, reference="sensed", ke_hat=None, dxr=0.0,
                  nn=False, eta=0.08, alpha=0.9, hidden=6, init="zero", seed=0, **kw):
         super().__init__(model, gains, period, **kw)
-        if reference not in REFERENCES:
-            raise ConfigError("reference", reference, "one of " + ", ".join(REFERENCES))
-        if reference == "known" and ke_hat is None:
-            raise ConfigError("ke_hat", ke_hat, "a stiffness > 0 N/m (reference='known')")
-        self.reference = reference
-        self.ke_hat = None if ke_hat is None else check_positive("ke_hat", ke_hat)
-        self.dxr = float(dxr)
-        self.b = self.m * self.kd
-        self.k = self.m * self.kp
-        self.nn = bool(nn)
+        self._init_impedance(reference, ke_hat, dxr, nn)
         if self.nn:
             self.name = "tbnnic"
             self._init_nn(3, eta, alpha, hidden, init, seed)
@@ -287,16 +291,7 @@ class PositionImpedance(ForceController, _NNMixin):
         if nn:
             kw.setdefault("feedforward", False)
         super().__init__(model, gains, period, **kw)
-        if reference not in REFERENCES:
-            raise ConfigError("reference", reference, "one of " + ", ".join(REFERENCES))
-        if reference == "known" and ke_hat is None:
-            raise ConfigError("ke_hat", ke_hat, "a stiffness > 0 N/m (reference='known')")
-        self.reference = reference
-        self.ke_hat = None if ke_hat is None else check_positive("ke_hat", ke_hat)
-        self.dxr = float(dxr)
-        self.b = self.m * self.kd
-        self.k = self.m * self.kp
-        self.nn = bool(nn)
+        self._init_impedance(reference, ke_hat, dxr, nn)
         self.Xa = np.zeros(3)
         self.Xda = np.zeros(3)
         self.Xdda = np.zeros(3)
