@@ -16,7 +16,7 @@ force acts along the nominal normal (frictionless), which for the profiles here 
 differs from the local normal by <= 17 degrees. The robot feels -F_e: tau_contact = -J^T F_e.
 
 Everything the kernel needs is packed in one float64 vector (layout ``E_*``) so the plant can
-evaluate contact inside its RK4 sub-steps (:func:`hil.plant.rk4_advance` with an environment): a stiff
+evaluate contact inside its RK4 sub-steps (:func:`hil.plant.rk4_advance_contact`): a stiff
 contact (k_e up to 1e5 N/m) sampled once per 5 ms control period would not be integrable.
 The stiffness may change with time (profiles (7.43), (7.85), (7.93), (8.45)): ``prepare(t)``
 writes k_e(t) into the vector before each integration interval.

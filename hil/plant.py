@@ -20,7 +20,7 @@ from firmware_py.errors import check_positive
 from firmware_py.model import RobotModel, RobotParams
 from firmware_py.model.dynamics import forward_dynamics_lumped
 from firmware_py.model.kinematics import forward_kinematics, jacobian
-from hil.environment import E_SIZE, contact_force
+from hil.environment import contact_force
 
 DEFAULT_V_EPS = 2e-3        # rad/s: width of the smoothed Coulomb sign
 DEFAULT_D11_FLOOR = 1e-3    # kg m^2: keeps joint 1 invertible at r = 0 (thesis I1 = 0)
@@ -34,6 +34,40 @@ def substeps_for(params: RobotParams, period: float, v_eps: float = DEFAULT_V_EP
     lam = slope / MIN_EFFECTIVE_INERTIA                 # fastest friction pole, 1/s
     dt = max_substep if lam == 0 else min(max_substep, 2.0 / lam)   # RK4 is stable to 2.78
     return max(1, math.ceil(period / dt - 1e-9))
+
+
+@jit
+def rk4_advance(th, p, x, tau, dt, n_sub, v_eps, d11_floor, w):
+    """Advance x = [q(3), qd(3)] by n_sub RK4 steps of dt under constant torque ``tau``.
+
+    ``w`` is a (6, 3) scratch array: rows q_tmp, qd_tmp, a1, a2, a3, a4.
+    """
+    qt, vt, a1, a2, a3, a4 = w[0], w[1], w[2], w[3], w[4], w[5]
+    h2 = 0.5 * dt
+    for _ in range(n_sub):
+        q = x[0:3]
+        v = x[3:6]
+        forward_dynamics_lumped(th, p, q, v, tau, v_eps, d11_floor, a1)
+        for i in range(3):
+            qt[i] = q[i] + h2 * v[i]
+            vt[i] = v[i] + h2 * a1[i]
+        forward_dynamics_lumped(th, p, qt, vt, tau, v_eps, d11_floor, a2)
+        # velocities at the stages: k1 = v, k2 = v + h2 a1, k3 = v + h2 a2, k4 = v + dt a3
+        for i in range(3):
+            qt[i] = q[i] + h2 * (v[i] + h2 * a1[i])
+            vt[i] = v[i] + h2 * a2[i]
+        forward_dynamics_lumped(th, p, qt, vt, tau, v_eps, d11_floor, a3)
+        for i in range(3):
+            qt[i] = q[i] + dt * (v[i] + h2 * a2[i])
+            vt[i] = v[i] + dt * a3[i]
+        forward_dynamics_lumped(th, p, qt, vt, tau, v_eps, d11_floor, a4)
+        for i in range(3):
+            vi = v[i]
+            k2 = vi + h2 * a1[i]
+            k3 = vi + h2 * a2[i]
+            k4 = vi + dt * a3[i]
+            x[i] = q[i] + dt / 6.0 * (vi + 2.0 * k2 + 2.0 * k3 + k4)
+            x[3 + i] = vi + dt / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i])
 
 
 @jit
@@ -58,46 +92,33 @@ def _contact_torque(p, env, q, qd, tau, cw, out):
 
 
 @jit
-def _stage_torque(p, env, has_env, q, v, tau, cw, tt):
-    """tt <- the torque acting at this RK4 stage: the held command, minus J^T F_e in contact."""
-    if has_env:
-        _contact_torque(p, env, q, v, tau, cw, tt)
-    else:
-        for i in range(3):
-            tt[i] = tau[i]
+def rk4_advance_contact(th, p, x, tau, dt, n_sub, v_eps, d11_floor, w, env, cw, tt):
+    """:func:`rk4_advance` with the contact force of ``env`` evaluated at every RK4 stage.
 
-
-@jit
-def rk4_advance(th, p, x, tau, dt, n_sub, v_eps, d11_floor, w, env, cw, tt, has_env):
-    """Advance x = [q(3), qd(3)] by n_sub RK4 steps of dt under constant torque ``tau``.
-
-    With ``has_env`` the contact force of ``env`` is evaluated at every RK4 stage, so the
-    contact torque -J^T F_e(q, qd) follows the state inside the interval and stiff contact stays
-    integrable. ``w`` (6, 3) scratch: rows q_tmp, qd_tmp, a1, a2, a3, a4; ``cw`` (6, 3) and
-    ``tt`` (3,) scratch of the contact torque.
+    ``cw`` (6, 3) and ``tt`` (3,) are scratch. The command ``tau`` is held; the contact torque
+    -J^T F_e(q, qd) follows the state inside the interval, so stiff contact stays integrable.
     """
     qt, vt, a1, a2, a3, a4 = w[0], w[1], w[2], w[3], w[4], w[5]
     h2 = 0.5 * dt
     for _ in range(n_sub):
         q = x[0:3]
         v = x[3:6]
-        _stage_torque(p, env, has_env, q, v, tau, cw, tt)
+        _contact_torque(p, env, q, v, tau, cw, tt)
         forward_dynamics_lumped(th, p, q, v, tt, v_eps, d11_floor, a1)
         for i in range(3):
             qt[i] = q[i] + h2 * v[i]
             vt[i] = v[i] + h2 * a1[i]
-        _stage_torque(p, env, has_env, qt, vt, tau, cw, tt)
+        _contact_torque(p, env, qt, vt, tau, cw, tt)
         forward_dynamics_lumped(th, p, qt, vt, tt, v_eps, d11_floor, a2)
-        # velocities at the stages: k1 = v, k2 = v + h2 a1, k3 = v + h2 a2, k4 = v + dt a3
         for i in range(3):
             qt[i] = q[i] + h2 * (v[i] + h2 * a1[i])
             vt[i] = v[i] + h2 * a2[i]
-        _stage_torque(p, env, has_env, qt, vt, tau, cw, tt)
+        _contact_torque(p, env, qt, vt, tau, cw, tt)
         forward_dynamics_lumped(th, p, qt, vt, tt, v_eps, d11_floor, a3)
         for i in range(3):
             qt[i] = q[i] + dt * (v[i] + h2 * a2[i])
             vt[i] = v[i] + dt * a3[i]
-        _stage_torque(p, env, has_env, qt, vt, tau, cw, tt)
+        _contact_torque(p, env, qt, vt, tau, cw, tt)
         forward_dynamics_lumped(th, p, qt, vt, tt, v_eps, d11_floor, a4)
         for i in range(3):
             vi = v[i]
@@ -129,7 +150,6 @@ class Plant:
         self.fe = 0.0
         self._cw = np.zeros((6, 3))
         self._tt = np.zeros(3)
-        self._no_env = np.zeros(E_SIZE)   # the no-contact call shares the contact kernel
         self.period = check_positive("period", period)
         self.v_eps = check_positive("v_eps", v_eps)
         self.d11_floor = float(d11_floor)
@@ -167,12 +187,12 @@ class Plant:
         np.add(self.tau_cmd, self.tau_ext, out=self._tau)
         if self.contact is None:
             rk4_advance(self.model.theta, self.model.p, self.x, self._tau, h, n, self.v_eps,
-                        self.d11_floor, self._work, self._no_env, self._cw, self._tt, False)
+                        self.d11_floor, self._work)
         else:
             self.contact.prepare(self.t)
-            rk4_advance(self.model.theta, self.model.p, self.x, self._tau, h, n, self.v_eps,
-                        self.d11_floor, self._work, self.contact.params, self._cw, self._tt,
-                        True)
+            rk4_advance_contact(self.model.theta, self.model.p, self.x, self._tau, h, n,
+                                self.v_eps, self.d11_floor, self._work, self.contact.params,
+                                self._cw, self._tt)
         self.t += h * n
         if self.contact is not None:
             self.update_contact()
