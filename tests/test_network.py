@@ -2,12 +2,8 @@
 momentum, initialisation, compiled == reference, checkpoint, allocation-free steps."""
 from __future__ import annotations
 
-import gc
 import io
-import itertools
 import math
-import sys
-import tracemalloc
 
 import numpy as np
 import pytest
@@ -402,32 +398,9 @@ def test_set_state_is_validated_and_all_or_nothing():
 
 # -- zero allocation ----------------------------------------------------------------------------
 
-def _growth(fn, n):
-    """(live pymalloc blocks, tracemalloc bytes) grown by n calls after warm-up; see the docstring
-    of tests/test_ring.py::_growth for the method (gc.collect then disable, warm-up,
-    itertools.repeat loop, compare against n = 0)."""
-    gc.collect()
-    gc.disable()
-    try:
-        for _ in itertools.repeat(None, 200):
-            fn()
-        b0 = sys.getallocatedblocks()
-        for _ in itertools.repeat(None, n):
-            fn()
-        b1 = sys.getallocatedblocks()
-        tracemalloc.start()
-        try:
-            for _ in itertools.repeat(None, 200):
-                fn()
-            m0 = tracemalloc.get_traced_memory()[0]
-            for _ in itertools.repeat(None, n):
-                fn()
-            m1 = tracemalloc.get_traced_memory()[0]
-        finally:
-            tracemalloc.stop()
-    finally:
-        gc.enable()
-    return b1 - b0, m1 - m0
+# one measuring method for both allocation suites: tests/test_ring.py::_growth (its docstring
+# describes it)
+from test_ring import _growth  # noqa: E402
 
 
 @pytest.mark.parametrize("recurrent", [False, True])
