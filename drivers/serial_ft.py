@@ -7,7 +7,8 @@ different baud (nothing decodes) are :class:`~firmware_py.errors.ConfigError` na
 ``rate_hz`` or ``baud``. ``read(wrench_out)`` never blocks (unless ``read_timeout`` > 0 asks it to
 wait, bounded, for a frame newer than the last one returned): it takes whatever bytes have
 arrived, feeds the resynchronising :class:`~drivers.ft_protocol.FrameParser` and reports the
-newest frame (sequence = number of frames received so far, -1 before the first). ``tare()``
+newest frame (sequence = the frame's own 16-bit sequence number, -1 before the first: the
+safety layer's FORCE_STALE check sees a stopped or repeating sensor). ``tare()``
 asks the sensor for its bias (blocking up to a timeout: a set-up step, not a loop call);
 ``set_rate`` / ``set_baud`` reconfigure it (``set_baud`` reopens the port at the new speed).
 """
@@ -121,7 +122,9 @@ class SerialForceSensor(ForceSensor):
         self._returned = self.frames
         self.calibration.to_si(self.latest.counts, self._si)
         wrench_out[:] = self._si
-        return self.frames - 1
+        # the sensor's own frame counter (uint16, wraps): a sensor that repeats a frame, or
+        # stops, shows as an unchanged sequence (a count of frames received would not)
+        return self.latest.seq
 
     def tare(self, samples: int = ftp.TARE_SAMPLES_DEFAULT, timeout: float | None = None) -> None:
         """Sensor-side bias over ``samples`` samples; waits until it is applied (bounded)."""

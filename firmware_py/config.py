@@ -22,11 +22,17 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
                   rate_hz (1..10000), cycles (>= 1)
     [nn]          eta (0, 10], alpha [0, 1), n_hidden 1..256, allow_unstable
     [force]       m, b, ke, lam (> 0), eta (> 0), realisation, allow_unstable
-    [limits]      q_min, q_max (3 rad), qd_max, tau_max, tau_rate_max (3 > 0), stale_hold (>= 0)
+    [limits]      q_min, q_max (3 rad), qd_max, tau_max, tau_rate_max (3 > 0), stale_hold (>= 0),
+                  encoder_jump_margin (rad >= 0), force_frozen_frames (>= 0, 0: off),
+                  force_hold_max (>= 0), force_fresh_cycles (>= 1)
+    [recovery]    resume (bool), fresh_cycles (>= 1), wait_cycles (>= 1), blend_s (>= 0),
+                  max_resumes (>= 0): re-arm and resume after a re-armable safe stop
+    [faults]      scenario (an existing fault scenario TOML), duration_s (soak, > 0), seed
     [drivers.can] interface (socketcand|slcan|virtual|socketcan), channel, host, port, bitrate,
-                  node_ids (3 distinct 1..127)
+                  node_ids (3 distinct 1..127), attach (bool: nnctl hil attaches to the bus
+                  instead of starting the emulator)
     [drivers.ft]  enabled, port, baud, rate_hz
-    [calibration] file (an existing JSON file)
+    [calibration] file (an existing JSON drive calibration, or the .toml of nnctl calibrate)
     [telemetry]   path (.csv|.mcap), decimation (>= 1), capacity (>= 16)
     [checkpoint]  path, period_s (> 0), keep (1..100)
     [security]    allow_remote (bool)
@@ -208,6 +214,22 @@ SCHEMA: dict = {
         "tau_max": (_vec((1, 3), _pos, "numbers > 0 (N m)"), (600.0,) * 3, False),
         "tau_rate_max": (_vec((1, 3), _pos, "numbers > 0 (N m/s)"), (1e4,) * 3, False),
         "stale_hold": (_int(0, 1000), 2, False),
+        "encoder_jump_margin": (_num(0.0, 10.0, unit="rad"), 0.05, False),
+        "force_frozen_frames": (_int(0, 100_000), 10, False),
+        "force_hold_max": (_int(0, 1_000_000), 200, False),
+        "force_fresh_cycles": (_int(1, 100_000), 10, False),
+    },
+    "recovery": {
+        "resume": (_bool, True, False),
+        "fresh_cycles": (_int(1, 100_000), 5, False),
+        "wait_cycles": (_int(1, 10_000_000), 400, False),
+        "blend_s": (_num(0.0, 60.0, unit="s"), 1.0, False),
+        "max_resumes": (_int(0, 1000), 3, False),
+    },
+    "faults": {
+        "scenario": (_path((".toml",), must_exist=True), None, False),
+        "duration_s": (_num(0.0, 86_400.0, lo_open=True, unit="s"), None, False),
+        "seed": (_int(0, 2**32 - 1), 0, False),
     },
     "drivers.can": {
         "interface": (_choice(("socketcand", "slcan", "virtual", "socketcan")), "socketcand", False),
@@ -218,6 +240,7 @@ SCHEMA: dict = {
         "port": (_int(1, 65535), 29536, False),
         "bitrate": (None, 1_000_000, False),   # set below
         "node_ids": (_vec((3,), _int(1, 127), "integers 1..127"), (1, 2, 3), False),
+        "attach": (_bool, False, False),     # nnctl hil: attach to host:port / channel
     },
     "drivers.ft": {
         "enabled": (_bool, False, False),
@@ -226,7 +249,7 @@ SCHEMA: dict = {
         "rate_hz": (_int(1, 10_000), 1000, False),
     },
     "calibration": {
-        "file": (_path((".json",), must_exist=True), None, False),
+        "file": (_path((".json", ".toml"), must_exist=True), None, False),
     },
     "telemetry": {
         "path": (_path((".csv", ".mcap")), None, False),
@@ -301,10 +324,48 @@ class DeploymentConfig:
         """The :class:`firmware_py.safety.SafetyConfig` of the deployment ([limits])."""
         from firmware_py.safety import SafetyConfig
 
-        lim = self.sections["limits"]
+        lim, rec = self.sections["limits"], self.sections["recovery"]
         return SafetyConfig.deployment(q_min=lim.q_min, q_max=lim.q_max, qd_max=lim.qd_max,
                                        tau_max=lim.tau_max, tau_rate_max=lim.tau_rate_max,
-                                       stale_hold=lim.stale_hold)
+                                       stale_hold=lim.stale_hold,
+                                       encoder_jump_margin=lim.encoder_jump_margin,
+                                       force_frozen_frames=lim.force_frozen_frames,
+                                       force_hold_max=lim.force_hold_max,
+                                       force_fresh_cycles=lim.force_fresh_cycles,
+                                       resume=rec.resume, resume_fresh_cycles=rec.fresh_cycles,
+                                       resume_wait_cycles=rec.wait_cycles,
+                                       resume_blend_s=rec.blend_s, max_resumes=rec.max_resumes)
+
+    def hil_options(self) -> dict:
+        """What ``nnctl hil --config`` takes from the file (CLI flags left at their defaults
+        are replaced by these): run_hil keyword arguments plus ``faults`` / ``duration`` /
+        ``seed`` of the [faults] section."""
+        s = self.sections
+        c, can, ft, tel, fa = (s["controller"], s["drivers.can"], s["drivers.ft"],
+                               s["telemetry"], s["faults"])
+        out = {"controller": c.name, "trajectory": c.trajectory, "cycles": c.cycles,
+               "rate": c.rate_hz, "gains": self.gains(), "safety": self.safety_config(),
+               "uncertainty": s["robot"].uncertainty, "bitrate": can.bitrate,
+               "node_ids": tuple(can.node_ids), "ft": bool(ft.enabled), "ft_baud": ft.baud,
+               "ft_port": ft.port, "telemetry_path": tel.path,
+               "calibration": s["calibration"].file,
+               "faults": fa.scenario, "duration": fa.duration_s, "seed": fa.seed}
+        if can.interface in ("socketcand", "slcan", "virtual"):
+            out["transport"] = can.interface
+        else:
+            raise ConfigError("drivers.can.interface", can.interface,
+                              "socketcand, slcan or virtual for nnctl hil")
+        if can.attach:          # the robot / a running `nnctl emulate`; else start the emulator
+            if can.interface == "socketcand":
+                out["channel"] = f"{can.host}:{can.port}"
+            elif can.interface == "slcan":
+                out["channel"] = can.channel
+            else:
+                raise ConfigError("drivers.can.attach", True, "false with interface = virtual")
+        nn = s["nn"]
+        if nn.eta is not None and _has_learning_rate(c.name):
+            out["options"] = {"eta": nn.eta}
+        return out
 
     def gains(self):
         from firmware_py.controllers import Gains, gains_preset
@@ -315,6 +376,15 @@ class DeploymentConfig:
         if c.gains is not None:
             return gains_preset(c.gains)
         return None
+
+
+def _has_learning_rate(name: str) -> bool:
+    """The scheme learns on line (an ``eta`` keyword): [nn] applies to it."""
+    from firmware_py import controllers as ctl
+    from firmware_py.model import RobotModel, nominal
+
+    c = ctl.make(name, RobotModel(nominal()), ctl.gains_preset("ch4"), 0.005)
+    return getattr(c, "net", None) is not None and hasattr(c, "eta")
 
 
 # ----------------------------------------------------------------------------- loading
@@ -464,6 +534,15 @@ def _cross_checks(s: dict) -> list:
 
 def _check_calibration(path: str) -> None:
     import json
+
+    if path.lower().endswith(".toml"):        # the file of nnctl calibrate (checksummed, versioned)
+        from calibration.file import load
+
+        try:
+            load(path)
+        except ConfigError as exc:
+            raise ConfigError("calibration.file", path, exc.allowed) from None
+        return
 
     from drivers.can_drives import DriveCalibration
 

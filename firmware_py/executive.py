@@ -45,8 +45,9 @@ from firmware_py.rt import cycle as C
 from firmware_py.rt import ptr
 from firmware_py.rt.cycle import load_reference, recorder_push
 from firmware_py.rt.ring import RingBuffer
-from firmware_py.safety import (Reason, SafetyConfig, SafetyLayer, end_cycle_kernel,
-                                fallback_for, mark_kernel, sent_kernel)
+from firmware_py.safety import (_FCODE, HOLD, REARMABLE, STOP, DriveMonitor, Reason,
+                                SafetyConfig, SafetyLayer, end_cycle_kernel, fallback_for,
+                                mark_kernel, sent_kernel)
 from firmware_py.trajectories import TrajectoryTable
 
 log = logging.getLogger("firmware_py.executive")
@@ -78,6 +79,59 @@ def all_finite(a):
         if not math.isfinite(a[j]):
             return False
     return True
+
+
+@jit
+def blend_reference(tab, kf, bs, q, qd, qdd):
+    """Rejoin after a re-arm: q_r = q0 + s(tau) (q_d(k) - q0), tau = (k - k0) / n_b, with the
+    quintic s = 10 tau^3 - 15 tau^4 + 6 tau^5 (s' = s'' = 0 at both ends): the reference starts
+    at rest at the arm's position q0 and ends on the trajectory with its velocity and
+    acceleration, no step in q, qd or qdd. bs = [k0, n_b, T, q0(3)]. Overwrites (q, qd, qdd)
+    and returns 1 while blending; 0 (untouched) once tau >= 1."""
+    nb = bs[1]
+    tau = (kf - bs[0]) / nb
+    if tau >= 1.0:
+        return 0
+    if tau < 0.0:
+        tau = 0.0
+    i = np.int64(kf) % tab.shape[0]
+    tb = nb * bs[2]
+    u = 1.0 - tau
+    s = tau * tau * tau * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+    ds = 30.0 * tau * tau * u * u / tb
+    dds = 60.0 * tau * u * (1.0 - 2.0 * tau) / (tb * tb)
+    for j in range(3):
+        d = tab[i, j] - bs[3 + j]
+        v = tab[i, 3 + j]
+        q[j] = bs[3 + j] + s * d
+        qd[j] = s * v + ds * d
+        qdd[j] = s * tab[i, 6 + j] + 2.0 * ds * v + dds * d
+    return 1
+
+
+if ptr.AVAILABLE:
+    from numba import carray as _carray
+
+    from firmware_py.rt.ptr import f64p as _f64p
+    from firmware_py.rt.ptr import gil_jit as _gil_jit
+    from firmware_py.rt.ptr import i64p as _i64p
+
+    @_gil_jit
+    def _blend_ptr(addr, kf):
+        """blend_reference over an address table [tab, n, bs, ref q, qd, qdd] (no MemInfo)."""
+        P = _carray(_i64p(addr), 6)
+        tab = _carray(_f64p(P[0]), (P[1], 9))
+        bs = _carray(_f64p(P[2]), 6)
+        return blend_reference(tab, kf, bs, _carray(_f64p(P[3]), 3), _carray(_f64p(P[4]), 3),
+                               _carray(_f64p(P[5]), 3))
+else:
+    _blend_ptr = None
+
+
+def _can_hold_position(controller) -> bool:
+    """The force controller's degrade hook (firmware_py/force: enter/leave_position_hold)."""
+    return callable(getattr(controller, "enter_position_hold", None)) and \
+        callable(getattr(controller, "leave_position_hold", None))
 
 
 class Recorder:
@@ -133,7 +187,7 @@ class Watchdog(threading.Thread):
         timer = time.perf_counter
         while not self._stop_ev.wait(poll):
             idle = timer() - self.ex._heartbeat
-            if idle > self.timeout and self.ex._running:
+            if idle > self.timeout and self.ex._running and not self.ex._wd_pause:
                 self.fired = True
                 self.ex.emergency_stop(Reason.WATCHDOG_TIMEOUT, idle)
                 return
@@ -160,7 +214,8 @@ class Executive:
 
     def __init__(self, controller: Controller, hardware, table: TrajectoryTable, clock: Clock,
                  recorder: Recorder | None = None, *, safety=None, telemetry=None,
-                 realtime=None, timing_capacity: int = 1 << 17, fast: bool = True):
+                 realtime=None, timing_capacity: int = 1 << 17, fast: bool = True,
+                 drive_monitor="auto"):
         self.controller = controller
         self.hw = hardware
         self.table = table
@@ -180,6 +235,14 @@ class Executive:
         cfg = self.safety.config
         self.fallback = fallback_for(controller) if cfg.nn_guard else None
         self._net = getattr(controller, "net", None)
+        self.safety.set_position_hold_capable(_can_hold_position(controller))
+        self._mon = DriveMonitor.for_amplifier(hardware.amplifier) if drive_monitor == "auto" \
+            else drive_monitor
+        self._bs = np.zeros(6)              # blend state [k0, n_b, T, q0]
+        self._bs[2] = self.period
+        self.recoveries: list = []
+        self._recovering = self._blending = self._wd_pause = False
+        self._rec_fresh = self._rec_wait = self._rearm_fail = 0
         self.telemetry = telemetry
         self.realtime = realtime
         self.timing = RingBuffer(int(timing_capacity), len(TIMING_COLUMNS))
@@ -280,6 +343,13 @@ class Executive:
         self._k_nn = ptr.entry(C.nn, a0)
         self._k_filt = ptr.entry(C.filt, a0)
         self._k_post = ptr.entry(C.post, a0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1)
+        b = self._bptrs = ptr.AddressTable(6)
+        b.put(0, self._tab, np.float64, (self._tab.shape[0], 9))
+        b.put_int(1, self._tab.shape[0])
+        for slot, a in ((2, self._bs), (3, r.q), (4, r.qd), (5, r.qdd)):
+            b.put(slot, a)
+        self._baddr = b.address
+        self._k_blend = ptr.entry(_blend_ptr, self._baddr, 1.0)
 
     def _check_table(self):
         t, m, r = self._ptrs, self.meas, self.ref
@@ -307,7 +377,9 @@ class Executive:
 
     # -- stopping ----------------------------------------------------------------------------------
     def safe_stop(self, reason: str, code: int = 0):
-        """Zero torque, then the brake request, through the drivers; the loop stops."""
+        """Zero torque, then the brake request, through the drivers; the loop stops (or, for a
+        REARMABLE code with ``SafetyConfig.resume``, waits for fresh data, re-arms and
+        resumes: :meth:`_recovery_step`)."""
         with self._stop_lock:
             self.tau[:] = 0.0
             try:
@@ -316,16 +388,49 @@ class Executive:
                 self.hw.amplifier.brake()
             if self.stopped_reason is None:
                 self.stopped_reason = reason
+                kf = float(self.ls[C.L_K])
+                cfg = self.safety.config
+                recover = bool(cfg.resume and code and Reason(int(code)) in REARMABLE
+                               and not self._stop_request
+                               and len(self.recoveries) < cfg.max_resumes)
                 if code:
-                    kf = float(self.ls[C.L_K])
                     self.safety.mark(kf, int(code), -1.0)    # value -1: the stop itself
-                    self.safety.end_cycle(kf)
+                    if not recover:       # recovering: the cycle's record counts it
+                        self.safety.end_cycle(kf)
                 log.error("safe stop at cycle %d: %s", self.k, reason)
+                if recover:
+                    self._recovering = True
+                    self._rec_fresh = self._rec_wait = self._rearm_fail = 0
+                    self.recoveries.append({"reason": Reason(int(code)).name,
+                                            "stop_cycle": int(kf), "stop": reason,
+                                            "resume_cycle": None, "waited_cycles": None,
+                                            "blend_cycles": None, "recovered": False})
+
+    def fault_stop(self, code, detail: str):
+        """A stop detected outside the cycle's own checks (the HIL runner: emulator process
+        gone): safe stop with reason ``code``; while recovering, it ends the recovery unless
+        ``code`` is re-armable."""
+        code = Reason(int(code))
+        reason = f"{code.name}: {detail}"
+        if self._recovering and code not in REARMABLE:
+            self._give_up(reason)
+            self.stopped_reason = reason
+            self.safety.mark(float(self.ls[C.L_K]), int(code), -1.0)
+            self.safety.end_cycle(float(self.ls[C.L_K]))
+            log.error("safe stop at cycle %d: %s", self.k, reason)
+        self.safe_stop(reason, code)
+
+    @property
+    def drive_monitor(self):
+        """The :class:`~firmware_py.safety.DriveMonitor` polled each cycle (None: the amplifier
+        driver reports no faults)."""
+        return self._mon
 
     def emergency_stop(self, code=Reason.STOP_REQUESTED, value: float = 0.0):
         """From any thread: safe stop now and end the loop (watchdog, operator stop)."""
         code = Reason(int(code))
         self._stop_request = int(code)
+        self._recovering = False
         detail = (f"no cycle completed for {value * 1e3:.1f} ms" if code == Reason.WATCHDOG_TIMEOUT
                   else "stop requested")
         self.safe_stop(f"{code.name}: {detail}", code)
@@ -338,17 +443,158 @@ class Executive:
         self.safe_stop(self.safety.stop_reason(self.meas), self.safety.stop_code)
 
     def _requested_stop(self) -> bool:
+        self._recovering = False
         if self.stopped_reason is None:
             code = Reason(self._stop_request)
             self.safe_stop(f"{code.name}: stop requested", code)
         return False
+
+    def _stopped_cycle(self, now, w0, w1, seq) -> bool:
+        """End of a cycle that stopped: recorded and paced like any other when the executive
+        will try to recover (telemetry stays complete), else the loop ends here."""
+        if not self._recovering:
+            return False
+        w = self._timer()
+        self._post(now, w0, w1, w, w, seq)
+        self.clock.sleep_until(self.ls.item(C.L_DL))
+        return True
+
+    def _drive_stop(self, code, now, w0, seq) -> bool:
+        self.safe_stop(f"{Reason(code).name}: {self._mon.detail()}", code)
+        return self._stopped_cycle(now, w0, w0, seq)
+
+    # -- recovery ----------------------------------------------------------------------------------
+    @property
+    def recovering(self) -> bool:
+        """Stopped, waiting for fresh data to re-arm (the drives are braked, torque 0)."""
+        return self._recovering
+
+    def _recovery_step(self) -> bool:
+        """One cycle while stopped: read, check (counted as usual), zero torque, record. After
+        ``resume_fresh_cycles`` consecutive cycles whose data pass every input check the drives
+        are re-armed and the run resumes; after ``resume_wait_cycles`` it gives up."""
+        cfg = self.safety.config
+        now = self._now()
+        w0 = self._timer()
+        self._heartbeat = w0
+        meas, hw = self.meas, self.hw
+        seq = hw.encoder.read(meas.q, meas.qd)
+        meas.seq = seq
+        fseq = -2
+        if self._fs is not None:
+            fseq = self._fs.read(meas.wrench)
+        age = -1.0
+        if self._stamped:
+            stamp = getattr(hw.encoder, "stamp", None)
+            if stamp is not None:
+                age = now - stamp
+        action = self._pre(seq, fseq, age, now)
+        w1 = self._timer()
+        ok = action != HOLD and action != STOP
+        self._rec_fresh = self._rec_fresh + 1 if ok else 0
+        self._rec_wait += 1
+        self.tau[:] = 0.0
+        hw.amplifier.write(self.tau)        # braked: zero torque, the drives hold
+        w3 = self._timer()
+        self._post(now, w0, w1, w3, w3, seq)
+        if self._rec_fresh >= cfg.resume_fresh_cycles:
+            self._rearm_and_resume()
+        elif self._rec_wait >= cfg.resume_wait_cycles:
+            self._give_up(f"no {cfg.resume_fresh_cycles} consecutive valid samples within "
+                          f"{cfg.resume_wait_cycles} cycles")
+            return False
+        if self._stop_request:
+            return self._requested_stop()
+        if not self._recovering and self.stopped_reason is not None:
+            return False
+        self.clock.sleep_until(self.ls.item(C.L_DL))
+        return True
+
+    def _give_up(self, why: str) -> None:
+        self._recovering = False
+        if self.recoveries:
+            self.recoveries[-1]["gave_up"] = why
+        log.error("not re-armed after %s: %s", self.stopped_reason, why)
+
+    def _rearm_and_resume(self) -> None:
+        """Re-arm the drives (bounded: the driver's enable timeout; the watchdog thread is
+        paused meanwhile, the drives are braked), re-initialise the controller (delay lines,
+        momentum; NN weights kept), blend from the arm's position back onto the trajectory."""
+        cfg = self.safety.config
+        self._wd_pause = True
+        try:
+            self.hw.amplifier.enable()
+        except Exception as exc:  # noqa: BLE001 - a drive that does not re-arm: stay stopped
+            self._rearm_fail += 1
+            self._rec_fresh = 0
+            log.error("re-arm failed (%d): %s: %s", self._rearm_fail, type(exc).__name__, exc)
+            if self._rearm_fail >= 3:
+                self._give_up(f"enable() failed 3 times ({type(exc).__name__}: {exc})")
+            return
+        finally:
+            self._heartbeat = self._timer()
+            self._wd_pause = False
+        if self._mon is not None:
+            self._mon.rearmed()
+        k = float(self.ls[C.L_K])
+        nb = int(round(cfg.resume_blend_s / self.period))
+        bs = self._bs
+        bs[0], bs[1] = k, max(1, nb)
+        bs[3:6] = self.meas.q
+        self._blending = nb > 0
+        self._reference(k)
+        if self._blending:
+            self._blend(k)
+        self._reinit_controller()
+        self.safety.clear_episode()
+        self.ls[C.L_WDC] = 0.0
+        rec = self.recoveries[-1]
+        waited = int(k) - rec["stop_cycle"]
+        rec.update(resume_cycle=int(k), waited_cycles=waited, blend_cycles=nb, recovered=True)
+        self.safety.mark(k, int(Reason.RESUMED), float(waited), float(nb))
+        log.warning("cycle %d: re-armed after %s (%d cycles stopped); blending back onto the "
+                    "trajectory over %d cycles", int(k), rec["reason"], waited, nb)
+        self.stopped_reason = None
+        self._recovering = False
+
+    def _blend(self, kf) -> int:
+        if self.fast:
+            return self._k_blend(self._baddr, float(kf))
+        return blend_reference(self._tab, float(kf), self._bs, self.ref.q, self.ref.qd,
+                               self.ref.qdd)
+
+    def _reinit_controller(self) -> None:
+        c = self.active
+        net = getattr(c, "net", None)
+        keep = None if net is None else net.state.theta.copy()
+        c.reset(self.meas, self.ref)            # delay lines, momentum, memory: from now
+        if keep is not None:
+            np.copyto(net.state.theta, keep)    # what it learned stays
+        if getattr(c, "position_hold", False):
+            c.leave_position_hold()
+
+    def _position_hold(self, action) -> None:
+        """Force data bad beyond stale_hold (enter) / fresh again (leave): rare, may allocate."""
+        c = self.active
+        if action == 3:
+            why = Reason(int(self.safety.st[_FCODE])).name
+            c.enter_position_hold(why)
+            log.warning("cycle %d: %s: force control degraded to position hold", self.k, why)
+        else:
+            c.leave_position_hold()
+            log.warning("cycle %d: force data fresh again: force control resumed", self.k)
 
     # -- the loop ----------------------------------------------------------------------------------
     def start(self):
         self._reset_counters()
         self.stopped_reason = None
         self._stop_request = 0
+        self.recoveries = []
+        self._recovering = self._blending = False
+        self.safety.set_position_hold_capable(_can_hold_position(self.active))
         self.safety.reset()
+        if self._mon is not None:
+            self._mon.rearmed()
         if self.fast:
             self._check_table()
         self.meas.seq = self.hw.encoder.read(self.meas.q, self.meas.qd)
@@ -371,7 +617,7 @@ class Executive:
         if self._stop_request:
             return self._requested_stop()
         if self.stopped_reason is not None:
-            return False
+            return self._recovery_step() if self._recovering else False
         if not self.fast:
             return self._step_ref()
         now = self._now()
@@ -391,19 +637,27 @@ class Executive:
             if stamp is not None:
                 age = now - stamp
         action = self._k_pre(addr, seq, fseq, age, now)      # reference row, input checks
+        if self._blending and not self._k_blend(self._baddr, self.ls.item(C.L_K)):
+            self._blending = False
+        if self._mon is not None:
+            code = self._mon.poll()        # statusword fault / EMCY / heartbeat lost
+            if code:
+                return self._drive_stop(code, now, w0, seq)
         w1 = timer()
         # -- update
-        if action == 0:
+        if action == 0 or action > 2:
+            if action > 2:
+                self._position_hold(action)
             ls = self.ls
             self.active.update(ls.item(C.L_TNOW), ls.item(C.L_DT), meas, self.ref, self.tau_raw)
             if self._nn_armed and self._k_nn(addr):
                 self._fall_back()
             if self._k_filt(addr):
                 self._stop_from_safety()
-                return False
+                return self._stopped_cycle(now, w0, w1, seq)
         elif action == 2:
             self._stop_from_safety()
-            return False
+            return self._stopped_cycle(now, w0, w1, seq)
         # action 1: hold the last command (tau unchanged, controller not run)
         w2 = timer()
         if self._stop_request:
@@ -413,9 +667,33 @@ class Executive:
         w3 = timer()
         # -- account, record, pace
         if self._k_post(addr, now, self._now(), w0, w1, w2, w3, seq):
-            return self._watchdog_stop()
+            return self._watchdog_stop(now, w0, seq)
         self.clock.sleep_until(self.ls.item(C.L_DL))
         return True
+
+    def _pre(self, seq, fseq, age, now) -> int:
+        """Reference row, latency, input checks (either path)."""
+        if self.fast:
+            return self._k_pre(self._addr, seq, fseq, age, now)
+        return self._pre_ref(seq, fseq, age, now)
+
+    def _post(self, now, w0, w1, w2, w3, seq) -> bool:
+        """Last command, skip-ahead, watchdog, counts, timing, telemetry, recorder, next
+        deadline (either path); True: watchdog stop due."""
+        if self.fast:
+            return bool(self._k_post(self._addr, now, self._now(), w0, w1, w2, w3, seq))
+        return self._post_ref(now, w0, w1, w2, w3, seq)
+
+    def _pre_ref(self, seq, fseq, age, now) -> int:
+        ls = self.ls
+        kf = ls.item(C.L_K)
+        ls[C.L_TNOW] = kf * self.period
+        lat = now - ls.item(C.L_DL)
+        ls[C.L_LAT] = lat
+        if lat > ls.item(C.L_LATMAX):
+            ls[C.L_LATMAX] = lat
+        load_reference(self._tab, kf, self.ref.q, self.ref.qd, self.ref.qdd)
+        return self.safety.check_inputs(kf, seq, self.meas, age, fseq)
 
     def _step_ref(self) -> bool:
         """The same cycle with the array kernels called from Python (reference path)."""
@@ -424,14 +702,6 @@ class Executive:
         w0 = timer()
         self._heartbeat = w0
         meas, ref, hw, safety, ls = self.meas, self.ref, self.hw, self.safety, self.ls
-        kf = ls.item(C.L_K)
-        T = self.period
-        t = kf * T
-        ls[C.L_TNOW] = t
-        lat = now - ls.item(C.L_DL)
-        ls[C.L_LAT] = lat
-        if lat > ls.item(C.L_LATMAX):
-            ls[C.L_LATMAX] = lat
         seq = hw.encoder.read(meas.q, meas.qd)
         meas.seq = seq
         fseq = -2
@@ -442,24 +712,44 @@ class Executive:
             stamp = getattr(hw.encoder, "stamp", None)
             if stamp is not None:
                 age = now - stamp
-        load_reference(self._tab, kf, ref.q, ref.qd, ref.qdd)
-        action = safety.check_inputs(kf, seq, meas, age, fseq)
+        action = self._pre_ref(seq, fseq, age, now)
+        kf = ls.item(C.L_K)
+        if self._blending and not blend_reference(self._tab, kf, self._bs, ref.q, ref.qd,
+                                                  ref.qdd):
+            self._blending = False
+        if self._mon is not None:
+            code = self._mon.poll()
+            if code:
+                return self._drive_stop(code, now, w0, seq)
         w1 = timer()
-        if action == 0:
-            self.active.update(t, ls.item(C.L_DT), meas, ref, self.tau_raw)
+        if action == 0 or action > 2:
+            if action > 2:
+                self._position_hold(action)
+            self.active.update(ls.item(C.L_TNOW), ls.item(C.L_DT), meas, ref, self.tau_raw)
             if self._nn_armed and safety.check_nn(kf, self._net):
                 self._fall_back()
             if not safety.filter(self.tau_raw, self.tau):
                 self._stop_from_safety()
-                return False
+                return self._stopped_cycle(now, w0, w1, seq)
         elif action == 2:
             self._stop_from_safety()
-            return False
+            return self._stopped_cycle(now, w0, w1, seq)
         w2 = timer()
         if self._stop_request:
             return self._requested_stop()
         hw.amplifier.write(self.tau)
         w3 = timer()
+        if self._post_ref(now, w0, w1, w2, w3, seq):
+            return self._watchdog_stop(now, w0, seq)
+        self.clock.sleep_until(ls.item(C.L_DL))
+        return True
+
+    def _post_ref(self, now, w0, w1, w2, w3, seq) -> bool:
+        meas, ref, safety, ls = self.meas, self.ref, self.safety, self.ls
+        kf = ls.item(C.L_K)
+        T = self.period
+        t = ls.item(C.L_TNOW)
+        lat = ls.item(C.L_LAT)
         end = self._now()
         st, evb, evc = safety.st, safety._evbuf, safety._evctr
         sent_kernel(st, self.tau)
@@ -498,16 +788,17 @@ class Executive:
         ls[C.L_CYC] = ls.item(C.L_CYC) + 1.0
         ls[C.L_FLAGS] = flags
         ls[C.L_MISS_LAST] = missed
-        if ls.item(C.L_WDC) >= ls.item(C.L_WDLIM):
-            return self._watchdog_stop()
-        self.clock.sleep_until(nd)
-        return True
+        return ls.item(C.L_WDC) >= ls.item(C.L_WDLIM)
 
-    def _watchdog_stop(self) -> bool:
+    def _watchdog_stop(self, now=0.0, w0=0.0, seq=0) -> bool:
+        """The cycle was already recorded: a recovering stop only paces to the next deadline."""
         ls = self.ls
         self.safe_stop(f"WATCHDOG_CYCLE: {ls[C.L_WDLIM]:.0f} consecutive cycles over the "
                        f"{ls[C.L_BUDGET] * 1e6:.0f} us budget", Reason.WATCHDOG_CYCLE)
-        return False
+        if not self._recovering:
+            return False
+        self.clock.sleep_until(self.ls.item(C.L_DL))
+        return True
 
     def _fall_back(self):
         """NN divergence: the base controller takes over from this cycle on (rare: may allocate)."""
@@ -516,6 +807,7 @@ class Executive:
         fb.reset(self.meas, self.ref)
         fb.update(ls.item(C.L_TNOW), ls.item(C.L_DT), self.meas, self.ref, self.tau_raw)
         self.active = fb
+        self.safety.set_position_hold_capable(_can_hold_position(fb))
         self.safety.fallback_reason = (f"NN_DIVERGED at cycle {self.k}: "
                                        f"dropped to the {fb.name} base controller")
 
@@ -541,6 +833,11 @@ class Executive:
             cc.reset(m, r)
             for i in range(cycles):
                 cc.update(i * T, T, m, r, tau)
+        bq, bqd, bqdd, bs = np.zeros(3), np.zeros(3), np.zeros(3), np.array([0.0, 2.0, T, 0, 0, 0])
+        blend_reference(self._tab, 1.0, bs, bq, bqd, bqdd)     # the re-arm path, compiled now
+        s = SafetyLayer(self.safety.config, T, 4)              # and the stop's own calls
+        s.mark(0.0, 11, -1.0)
+        s.end_cycle(0.0)
         if not self.fast:
             s = SafetyLayer(self.safety.config, T, 4)
             s.check_inputs(0.0, 1, m, -1.0, -2 if self._fs is None else 1)
@@ -658,6 +955,7 @@ class Executive:
             "safety": self.safety.summary(),
             "controller": getattr(self.active, "name", type(self.active).__name__),
             "stopped_reason": self.stopped_reason,
+            "recoveries": [dict(r) for r in self.recoveries],
             "path": "fast" if self.fast else "reference",
         }
         if self.telemetry is not None:

@@ -61,6 +61,13 @@ class Reason(enum.IntEnum):
     WATCHDOG_CYCLE = 12      # count (stop after watchdog_cycles): cycle over its budget
     WATCHDOG_TIMEOUT = 13    # stop: the loop stalled (watchdog thread)
     STOP_REQUESTED = 14      # stop: request_stop() from outside the loop
+    ENCODER_JUMP = 15        # stop: fresh sample moved more than qd_max * elapsed + margin
+    FORCE_FROZEN = 16        # hold / position hold, then stop: force values bit-identical for
+    #                          force_frozen_frames reads while the frame counter advances
+    DRIVE_FAULT = 17         # stop: a drive reports a fault (statusword fault bit, EMCY)
+    EMULATOR_LOST = 18       # stop: the link is lost (drives / emulator stopped answering)
+    POSITION_HOLD = 19       # degrade: force control dropped to position hold (bad force data)
+    RESUMED = 20             # count: the loop resumed after a re-armed safe stop
 
 
 N_REASONS = len(Reason)
@@ -72,7 +79,19 @@ ACTIONS = {
     Reason.FORCE_STALE: "hold last command", Reason.NN_DIVERGED: "fall back to base controller",
     Reason.DEADLINE_MISSED: "skip ahead", Reason.WATCHDOG_CYCLE: "count",
     Reason.WATCHDOG_TIMEOUT: "safe stop", Reason.STOP_REQUESTED: "safe stop",
+    Reason.ENCODER_JUMP: "safe stop", Reason.FORCE_FROZEN: "hold last command",
+    Reason.DRIVE_FAULT: "safe stop", Reason.EMULATOR_LOST: "safe stop",
+    Reason.POSITION_HOLD: "force control degraded to position hold",
+    Reason.RESUMED: "re-armed, resumed (blend back onto the trajectory)",
 }
+
+#: Safe stops the executive may recover from by itself (``SafetyConfig.resume``): the drives
+#: are re-armed once the data is fresh again. Not here: a jumped encoder (must be
+#: re-referenced), a lost link, limits (operator), a NaN command, the watchdog thread, an
+#: operator stop.
+REARMABLE = frozenset({Reason.SENSOR_STALE, Reason.SENSOR_MISSING, Reason.SENSOR_NONFINITE,
+                       Reason.FORCE_STALE, Reason.FORCE_FROZEN, Reason.DRIVE_FAULT,
+                       Reason.WATCHDOG_CYCLE})
 
 # NN divergence kinds (event aux value)
 NN_OK, NN_OUTPUT_NONFINITE, NN_OUTPUT_BOUND, NN_WEIGHTS_NONFINITE, NN_WEIGHT_BOUND = 0, 1, 2, 3, 4
@@ -113,6 +132,15 @@ class SafetyConfig:
     watchdog_budget: float | None = None     # s of work per cycle (None: the period)
     watchdog_cycles: int | None = None       # consecutive over-budget cycles -> stop
     watchdog_timeout: float | None = None    # s without a cycle -> watchdog-thread stop
+    encoder_jump_margin: float = 0.05        # rad beyond qd_max * elapsed (inf: no check)
+    force_frozen_frames: int = 0             # identical force reads -> FORCE_FROZEN (0: off)
+    force_hold_max: int = 200                # bad force cycles in position hold -> stop
+    force_fresh_cycles: int = 10             # fresh force cycles to leave position hold
+    resume: bool = False                     # re-arm and resume after a REARMABLE stop
+    resume_fresh_cycles: int = 5             # fresh, valid samples before the re-arm
+    resume_wait_cycles: int = 400            # give up (stay stopped) after this many
+    resume_blend_s: float = 1.0              # s of quintic blend back onto the trajectory
+    max_resumes: int = 3                     # per run
 
     def __post_init__(self):
         for name in ("q_min", "q_max", "qd_max", "tau_max", "tau_rate_max"):
@@ -136,6 +164,21 @@ class SafetyConfig:
             v = getattr(self, name)
             if not (v > 0) or math.isnan(v):
                 raise ConfigError(name, v, "a number > 0 (inf: no bound)")
+        m = self.encoder_jump_margin
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or math.isnan(m) or m < 0:
+            raise ConfigError("encoder_jump_margin", m, "a number >= 0 (rad; inf: no check)")
+        for name, lo in (("force_frozen_frames", 0), ("force_hold_max", 0),
+                         ("force_fresh_cycles", 1), ("resume_fresh_cycles", 1),
+                         ("resume_wait_cycles", 1), ("max_resumes", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(name, v, f"an integer >= {lo}")
+        if not isinstance(self.resume, bool):
+            raise ConfigError("resume", self.resume, "true or false")
+        b = self.resume_blend_s
+        if isinstance(b, bool) or not isinstance(b, (int, float)) or not (math.isfinite(b)
+                                                                         and b >= 0):
+            raise ConfigError("resume_blend_s", b, "a finite number >= 0 (s)")
 
     @staticmethod
     def deployment(**overrides) -> "SafetyConfig":
@@ -144,11 +187,15 @@ class SafetyConfig:
         10 kg payload needs ~540 N m on joint 2 in the rectangular steps), 1e4 N m/s (the
         first cycle's jump to holding torque takes 3 cycles at 200 Hz), stale samples bridged
         for 2 cycles, the NN guard on (|phi| <= 1e3, ||w|| <= 1e3), a watchdog stop after 3
-        consecutive over-budget cycles and after 50 ms without a cycle."""
+        consecutive over-budget cycles and after 50 ms without a cycle; encoder jumps beyond
+        qd_max * elapsed + 0.05 rad stop; 10 bit-identical force reads are a frozen sensor (a
+        real sensor's noise never repeats exactly); re-arm and resume after a REARMABLE stop
+        (5 fresh samples, then a 1 s blend back onto the trajectory, at most 3 per run)."""
         base = dict(q_min=(-2.8, -1.0, -3.0), q_max=(2.8, 2.5, 0.5), qd_max=(4.0,) * 3,
                     tau_max=(600.0,) * 3, tau_rate_max=(1e4,) * 3, stale_hold=2,
                     nn_guard=True, nn_output_bound=1e3, nn_weight_bound=1e3,
-                    watchdog_cycles=3, watchdog_timeout=0.05)
+                    watchdog_cycles=3, watchdog_timeout=0.05, force_frozen_frames=10,
+                    resume=True)
         base.update(overrides)
         return SafetyConfig(**base)
 
@@ -162,14 +209,27 @@ class SafetyConfig:
 # -- kernels ---------------------------------------------------------------------------------------
 # State vector ``st`` (float64; integers up to 2^53 are exact) shared by the kernels:
 _FLAGS, _PREV, _HOLD, _FHOLD, _STALE_HOLD, _STOP, _LAST_SEQ, _LAST_FSEQ, _MAX_AGE = range(9)
-_SELF_POSTED, _TAU_PREV, _STOP_VALUE, _ST_SIZE = 9, 10, 13, 16
+_SELF_POSTED, _TAU_PREV, _STOP_VALUE = 9, 10, 13
+# encoder plausibility: baseline sample q_last (23..25) taken _ENC_N cycles ago (missed
+# deadlines included: mark_kernel accumulates them in _MISSED_ACC); allowance per cycle
+# qd_max T (20..22) plus _JUMP_MARGIN
+_ENC_HAVE, _ENC_N, _MISSED_ACC, _JUMP_MARGIN, _JUMP_RATE, _Q_LAST = 16, 17, 18, 19, 20, 23
+# force: frozen-value detector (N, repeats so far, last wrench 28..33), position-hold degrade
+_FFROZEN_N, _FSAME, _W_LAST = 26, 27, 28
+_FDEG_ON, _FDEG, _FHOLD_MAX, _FFRESH, _FFRESH_NEED, _FCODE = 34, 35, 36, 37, 38, 39
+_JUMP_VALUE, _JUMP_JOINT, _ST_SIZE = 40, 41, 42
 # Bit numbers below are the Reason codes; they are literals inside the kernels because numba
 # freezes module globals at compile time (a test checks each against Reason).
+
+# check_inputs actions
+RUN, HOLD, STOP, ENTER_POSITION_HOLD, LEAVE_POSITION_HOLD = 0, 1, 2, 3, 4
 
 
 @jit
 def check_inputs_kernel(q, qd, wrench, lim, st, seq, fseq, age):
-    """0: run the controller, 1: hold the last command, 2: safe stop (st[_STOP] = reason).
+    """0: run the controller, 1: hold the last command, 2: safe stop (st[_STOP] = reason),
+    3: enter position hold, then run, 4: leave position hold, then run (force degrade, only
+    with st[_FDEG_ON] set: the controller can hold position without the force sensor).
 
     seq: encoder sequence (< 0: no sample); fseq: force-sensor sequence, -2 if there is none;
     age: now - sample stamp in s, or -1 when unknown."""
@@ -187,24 +247,63 @@ def check_inputs_kernel(q, qd, wrench, lim, st, seq, fseq, age):
                 flags |= 1 << 5
     if bad_meas:
         flags = 1 << 8          # limits of a NaN sample mean nothing
+    fresh = False
     if seq < 0:
         flags |= 1 << 7
     elif seq == st[6]:
         flags |= 1 << 6
     elif age > st[8]:
         flags |= 1 << 6
+    else:
+        fresh = True
     st[6] = seq
+    # encoder plausibility: a fresh sample may not move further than qd_max over the time
+    # since the baseline sample (+ margin); a jump is not taken as the new baseline
+    st[17] += 1.0 + st[18]
+    st[18] = 0.0
+    if fresh and not bad_meas:
+        jump = False
+        if st[16] > 0.0:
+            n = st[17]
+            for i in range(3):
+                d = abs(q[i] - st[23 + i])
+                if d > st[20 + i] * n + st[19]:
+                    jump = True
+                    if d > st[40]:
+                        st[40] = d
+                        st[41] = i
+        if jump:
+            flags |= 1 << 15
+        else:
+            for i in range(3):
+                st[23 + i] = q[i]
+            st[16] = 1.0
+            st[17] = 0.0
+    fcode = 0
     if fseq != -2:
-        fbad = fseq < 0 or fseq == st[7]
+        if fseq < 0 or fseq == st[7]:
+            fcode = 9
         for i in range(wrench.shape[0]):
             if not math.isfinite(wrench[i]):
-                fbad = True
-        if fbad:
-            flags |= 1 << 9
+                fcode = 9
+        if fcode == 0 and st[26] > 0.0:     # counter advances: do the values?
+            same = True
+            for i in range(wrench.shape[0]):
+                if wrench[i] != st[28 + i]:
+                    same = False
+                st[28 + i] = wrench[i]
+            st[27] = st[27] + 1.0 if same else 0.0
+            if st[27] >= st[26]:
+                fcode = 16
+        st[7] = fseq
+        if fcode:
+            flags |= 1 << fcode
             st[3] += 1.0
+            st[39] = fcode
+            st[37] = 0.0
         else:
             st[3] = 0.0
-        st[7] = fseq
+            st[37] += 1.0
     st[0] = float(np.int64(st[0]) | flags)
     if flags & ((1 << 4) | (1 << 5)):
         st[5] = 4.0 if flags & (1 << 4) else 5.0
@@ -212,6 +311,10 @@ def check_inputs_kernel(q, qd, wrench, lim, st, seq, fseq, age):
     if flags & (1 << 8):            # a NaN/Inf sample is invalid, not late: stop now
         st[5] = 8.0
         st[13] = 1.0
+        return 2
+    if flags & (1 << 15):
+        st[5] = 15.0
+        st[13] = st[17]
         return 2
     if flags & ((1 << 6) | (1 << 7)):
         st[2] += 1.0
@@ -221,12 +324,28 @@ def check_inputs_kernel(q, qd, wrench, lim, st, seq, fseq, age):
             return 2
         return 1
     st[2] = 0.0
-    if flags & (1 << 9):
+    if fcode:
+        if st[35] > 0.0:                    # in position hold: bounded
+            if st[3] > st[36]:
+                st[5] = st[39]
+                st[13] = st[3]
+                return 2
+            st[0] = float(np.int64(st[0]) | (1 << 19))
+            return 0
         if st[3] > st[4]:
-            st[5] = 9.0
+            if st[34] > 0.0:                # degrade instead of a stop
+                st[35] = 1.0
+                st[0] = float(np.int64(st[0]) | (1 << 19))
+                return 3
+            st[5] = st[39]
             st[13] = st[3]
             return 2
         return 1
+    if st[35] > 0.0:                        # in position hold, force fresh again
+        if st[37] >= st[38]:
+            st[35] = 0.0
+            return 4
+        st[0] = float(np.int64(st[0]) | (1 << 19))
     return 0
 
 
@@ -297,6 +416,8 @@ def mark_kernel(st, evbuf, evctr, k, code, value, aux):
     a value: deadline misses, watchdog, NN divergence, stops)."""
     st[0] = float(np.int64(st[0]) | (1 << code))
     st[9] = float(np.int64(st[9]) | (1 << code))
+    if code == 11:                  # skipped cycles: the encoder-jump allowance grows with them
+        st[18] += value
     _push_event(evbuf, evctr, k, code, value, aux)
 
 
@@ -382,17 +503,43 @@ class SafetyLayer:
         self.nn_out_bound = float(cfg.nn_output_bound)
         self.nn_w_bound = float(cfg.nn_weight_bound)
         self.fallback_reason: str | None = None
+        self.position_hold_capable = False      # set by the executive (force degrade)
         self.reset()
 
     def reset(self) -> None:
-        st = self.st
+        st, c = self.st, self.config
         st[:] = 0.0
-        st[_STALE_HOLD] = self.config.stale_hold
+        st[_STALE_HOLD] = c.stale_hold
         st[_LAST_SEQ] = st[_LAST_FSEQ] = -1.0
-        st[_MAX_AGE] = math.inf if self.config.max_sample_age is None else self.config.max_sample_age
+        st[_MAX_AGE] = math.inf if c.max_sample_age is None else c.max_sample_age
+        st[_JUMP_MARGIN] = c.encoder_jump_margin
+        st[_JUMP_RATE:_JUMP_RATE + 3] = np.asarray(c.qd_max) * self.period
+        st[_FFROZEN_N] = c.force_frozen_frames
+        st[_FHOLD_MAX] = c.force_hold_max
+        st[_FFRESH_NEED] = c.force_fresh_cycles
+        st[_FDEG_ON] = 1.0 if self.position_hold_capable else 0.0
         self.counts[:] = 0
         self.events.clear()
         self.fallback_reason = None
+
+    def set_position_hold_capable(self, on: bool) -> None:
+        """The active controller can (or can no longer) hold position without the force
+        sensor: bad force data then degrades to position hold instead of stopping."""
+        self.position_hold_capable = bool(on)
+        self.st[_FDEG_ON] = 1.0 if on else 0.0
+        if not on:
+            self.st[_FDEG] = 0.0
+
+    @property
+    def position_hold(self) -> bool:
+        return self.st[_FDEG] > 0.0
+
+    def clear_episode(self) -> None:
+        """After a re-arm: forget the stop and the hold / degrade counters (counts, events,
+        the encoder baseline and the rate limiter's reference stay)."""
+        st = self.st
+        for i in (_HOLD, _FHOLD, _STOP, _STOP_VALUE, _FDEG, _FFRESH, _JUMP_VALUE, _JUMP_JOINT):
+            st[i] = 0.0
 
     # -- per cycle (allocation-free) -------------------------------------------------------------
     def check_inputs(self, k, seq, meas, age, fseq) -> int:
@@ -440,7 +587,18 @@ class SafetyLayer:
         elif code == Reason.SENSOR_NONFINITE:
             detail = "encoder sample is NaN/Inf"
         elif code == Reason.FORCE_STALE:
-            detail = f"no valid force-sensor sample for {n} cycles"
+            detail = (f"no valid force-sensor sample for {n} cycles (frame counter stopped, "
+                      f"no sample or NaN/Inf)" + self._hold_note())
+        elif code == Reason.FORCE_FROZEN:
+            detail = (f"force values bit-identical for {int(self.st[_FSAME])} reads while the "
+                      f"frame counter advances (force_frozen_frames = {c.force_frozen_frames})"
+                      + self._hold_note())
+        elif code == Reason.ENCODER_JUMP:
+            j = int(self.st[_JUMP_JOINT])
+            allow = self.st[_JUMP_RATE + j] * n + c.encoder_jump_margin
+            detail = (f"joint {j + 1} moved {self.st[_JUMP_VALUE]:.4f} rad in {n} cycle(s), "
+                      f"more than qd_max T n + margin = {allow:.4f} rad: re-reference the "
+                      f"encoder")
         elif code == Reason.POSITION_LIMIT:
             q = "" if meas is None else f"q = {np.round(meas.q, 4).tolist()} "
             detail = f"{q}outside [{list(c.q_min)}, {list(c.q_max)}]"
@@ -450,6 +608,12 @@ class SafetyLayer:
         else:
             detail = ACTIONS.get(code, "")
         return f"{code.name}: {detail}"
+
+    def _hold_note(self) -> str:
+        if self.position_hold_capable:
+            return (f"; in position hold for longer than force_hold_max = "
+                    f"{self.config.force_hold_max} cycles")
+        return f" (stale_hold = {self.config.stale_hold})"
 
     def flags_names(self, flags) -> list:
         f = int(flags)
@@ -488,4 +652,49 @@ def describe_event(k, code, value, aux) -> str:
                 f"{value:.0f} cycle(s), skipped ahead (no catch-up)")
     if code == Reason.WATCHDOG_CYCLE:
         return f"cycle {k}: WATCHDOG_CYCLE: cycle work took {value:.0f} us > budget {aux:.0f} us"
+    if code == Reason.RESUMED:
+        return (f"cycle {k}: RESUMED: drives re-armed after {value:.0f} cycle(s) stopped, "
+                f"blending back onto the trajectory over {aux:.0f} cycles")
     return f"cycle {k}: {code.name}: {act}"
+
+
+class DriveMonitor:
+    """Per cycle: has the drive set reported a fault, or lost its link? Reads only what the
+    driver keeps anyway (no allocation): ``fault`` (first fault text since enable(), None: all
+    good: statusword fault bit, EMCY, left operation enabled) and ``stats.heartbeat_timeouts``
+    (a drive stopped answering: the link is lost). Returns 0, DRIVE_FAULT or EMULATOR_LOST.
+    (A bus error alone is not a lost link: the samples go stale and the stale rule applies.)"""
+
+    def __init__(self, drives):
+        self.drives = drives
+        stats = getattr(drives, "stats", None)
+        self._stats = stats if hasattr(stats, "heartbeat_timeouts") else None
+        self._hb0 = 0
+        self.rearmed()
+
+    @staticmethod
+    def for_amplifier(amp):
+        """A monitor when the amplifier driver reports faults (``fault`` attribute), else None."""
+        try:
+            getattr(amp, "fault")
+        except AttributeError:
+            return None
+        return DriveMonitor(amp)
+
+    def rearmed(self) -> None:
+        """Baseline after enable(): earlier heartbeat timeouts / bus errors are history."""
+        self._hb0 = self._stats.heartbeat_timeouts if self._stats is not None else 0
+
+    def poll(self) -> int:
+        d = self.drives
+        if self._stats is not None and self._stats.heartbeat_timeouts != self._hb0:
+            return 18
+        if d.fault is not None:
+            return 17
+        return 0
+
+    def detail(self) -> str:
+        d = self.drives
+        if self._stats is not None and self._stats.heartbeat_timeouts != self._hb0:
+            return f"link lost: {d.fault or 'heartbeat timeout'}"
+        return f"drive fault: {d.fault}"

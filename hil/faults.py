@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from drivers import ft_protocol as ftp
 from firmware_py.errors import ConfigError
 
 
@@ -53,11 +54,14 @@ class Kind:
     needs: str = ""      # "ft", "nn", "process"
 
 
+_RESUMED = ("re-armed (5 fresh samples, enable()) and resumed: controller re-initialised, "
+            "NN weights kept, 1 s quintic blend back onto the trajectory")
+
 KINDS: dict[str, Kind] = {
     "can_drop": Kind("emulator", "TPDO missing at the read deadline: sequence unchanged",
                      "hold", "SENSOR_STALE",
                      "next complete TPDO set: controller runs again (<= stale_hold cycles held); "
-                     "longer: safe stop, re-armed once TPDOs flow", True,
+                     "longer: safe stop, " + _RESUMED, True,
                      {"rate": (1.0, 0.0, 1.0)}),
     "can_delay": Kind("emulator", "TPDOs arrive after the read deadline (tpdo_late), sequence "
                       "unchanged", "hold", "SENSOR_STALE", "as can_drop", True,
@@ -69,39 +73,46 @@ KINDS: dict[str, Kind] = {
                         "cycle's: the late (older) set is discarded as tpdo_late",
                         "hold", "SENSOR_STALE", "as can_drop", True),
     "can_bus_off": Kind("emulator", "no frame in either direction: TPDOs missing",
-                        "safe stop", "SENSOR_STALE",
-                        "after bus-on: drives re-armed by enable() (fault reset)", True),
-    "serial_corrupt": Kind("emulator", "CRC mismatch: frame discarded by the parser, force "
-                           "sequence unchanged", "hold", "FORCE_STALE",
-                           "next valid frame", True, {"rate": (1.0, 0.0, 1.0)}, "ft"),
-    "serial_truncate": Kind("emulator", "partial frame: the parser resynchronises, sequence "
-                            "unchanged", "hold", "FORCE_STALE", "next valid frame", True,
-                            {"keep_bytes": (10, 1, 31)}, "ft"),
-    "serial_disconnect": Kind("emulator", "no bytes: force sequence unchanged",
+                        "safe stop", "SENSOR_STALE", "after bus-on: " + _RESUMED, True),
+    "serial_corrupt": Kind("emulator", "CRC mismatch: frame discarded by the parser, the "
+                           "sensor's frame counter does not advance", "hold", "FORCE_STALE",
+                           "next valid frame; longer than stale_hold: safe stop (a force "
+                           "controller: position hold), then as can_bus_off", True,
+                           {"rate": (1.0, 0.0, 1.0)}, "ft"),
+    "serial_truncate": Kind("emulator", "partial frame: the parser resynchronises, frame "
+                            "counter unchanged", "hold", "FORCE_STALE", "as serial_corrupt",
+                            True, {"keep_bytes": (10, 1, 31)}, "ft"),
+    "serial_disconnect": Kind("emulator", "no bytes: frame counter unchanged",
                               "safe stop", "FORCE_STALE",
-                              "sensor streams again: re-armed", True, {}, "ft"),
-    "serial_frozen": Kind("emulator", "the same frame repeated (same sequence number)",
-                          "safe stop", "FORCE_STALE", "fresh frames: re-armed", True, {}, "ft"),
-    "encoder_jump": Kind("emulator", "position step beyond qd_max T + margin between two "
-                         "samples (plausibility guard): sample rejected, sequence held",
-                         "safe stop", "SENSOR_STALE",
+                              "sensor streams again: " + _RESUMED, True, {}, "ft"),
+    "serial_frozen": Kind("emulator", "the same frame repeated: the sensor's own frame counter "
+                          "(SerialForceSensor's sequence) stops", "safe stop", "FORCE_STALE",
+                          "fresh frames: " + _RESUMED, True, {}, "ft"),
+    "ft_stuck": Kind("emulator", "frame counter advances but the values repeat bit-identically "
+                     "(stuck ADC): force_frozen_frames (10) identical reads", "safe stop",
+                     "FORCE_FROZEN", "values move again: " + _RESUMED, True, {}, "ft"),
+    "encoder_jump": Kind("emulator", "fresh sample moved more than qd_max x elapsed time + "
+                         "encoder_jump_margin (0.05 rad) since the last accepted sample "
+                         "(safety layer, from the data alone)", "safe stop", "ENCODER_JUMP",
                          "not re-armed: the encoder must be re-referenced (calibration)", False,
                          {"joint": (1, 0, 2), "rad": (0.2, -10.0, 10.0)}),
-    "amp_fault": Kind("emulator", "statusword fault bit + EMCY (0x2310 overcurrent)",
-                      "safe stop", "DRIVE_FAULT", "fault reset + re-arm by enable()", True,
+    "amp_fault": Kind("emulator", "statusword fault bit + EMCY (0x2310 overcurrent): the "
+                      "drive set's fault, polled by the executive each cycle", "safe stop",
+                      "DRIVE_FAULT", "fault reset by enable(): " + _RESUMED, True,
                       {"joint": (0, 0, 2), "code": (0x2310, 1, 0xFFFF)}),
     "nan": Kind("controller", "q or qd NaN/Inf at the driver boundary", "safe stop",
-                "SENSOR_NONFINITE", "finite samples again: re-armed", True,
+                "SENSOR_NONFINITE", "finite samples again: " + _RESUMED, True,
                 {"joint": (0, 0, 2), "value": ("nan", None, None)}),
-    "emulator_kill": Kind("controller", "SIGKILL of the emulator: first missing TPDO set, "
-                          "the runner sees the process gone", "safe stop", "EMULATOR_LOST",
+    "emulator_kill": Kind("controller", "SIGKILL of the emulator: the runner sees the process "
+                          "gone at the first missing TPDO set (on the robot: heartbeat lost)",
+                          "safe stop", "EMULATOR_LOST",
                           "none (restart the emulator / robot): not re-armed", False, {},
                           "process"),
     "deadline_overrun": Kind("controller", "cycle work beyond the period (watchdog budget); in "
                              "real time also the deadline (skip ahead)", "count",
                              "WATCHDOG_CYCLE",
-                             "next cycle on time; >= watchdog_cycles in a row: safe stop", True,
-                             {"extra_ms": (12.0, 0.0, 40.0)}),
+                             "next cycle on time; >= watchdog_cycles in a row: safe stop, then "
+                             + _RESUMED, True, {"extra_ms": (12.0, 0.0, 40.0)}),
     "nn_divergence": Kind("controller", "NN output or weight norm beyond its bound (or "
                           "NaN) after the learning rate is raised", "fallback", "NN_DIVERGED",
                           "base controller (PD / computed torque) for the rest of the run", True,
@@ -244,6 +255,7 @@ class EmulatorFaults:
         self._last_ft = None
         self._amp_done = set()
         self._tpdo_ids = None
+        self._stuck = None              # counts held by ft_stuck
 
     def _active(self, kind):
         for i, f in enumerate(self.faults):
@@ -348,6 +360,15 @@ class EmulatorFaults:
         if i is not None and self._last_ft is not None:
             self.injected[i] += 1
             return self._last_ft
+        i, f = self._active("ft_stuck")
+        if i is not None and self._last_ft is not None and len(data) == ftp.FRAME_LEN:
+            # this frame's counter and status, the values of the last frame before the fault
+            self.injected[i] += 1
+            if self._stuck is None:
+                self._stuck = ftp.decode_frame(self._last_ft).counts
+            fr = ftp.decode_frame(bytes(data))
+            return ftp.frame_bytes(fr.seq, self._stuck, fr.status)
+        self._stuck = None
         i, f = self._active("serial_truncate")
         if i is not None:
             self.injected[i] += 1
@@ -368,24 +389,17 @@ class EmulatorFaults:
 
 # ===================================================================== controller side
 class MasterFaults:
-    """Wraps the encoder (the CanDriveSet) in the master: controller-side faults, plus the
-    encoder plausibility guard (a jump beyond ``qd_max T + margin`` is rejected: the previous
-    sample and sequence are returned, which the safety layer sees as stale)."""
+    """Wraps the encoder (the CanDriveSet) in the master: the controller-side faults. (The
+    detection of every fault is the safety layer's, from the data alone: nothing here filters.)"""
 
-    def __init__(self, inner, faults, *, period: float, qd_max=4.0, margin: float = 0.05,
-                 controller=None, kill=None):
+    def __init__(self, inner, faults, *, period: float, controller=None, kill=None, **_):
         self.inner = inner
         self.faults = [f for f in faults if KINDS[f.kind].side == "controller"]
-        self.jump_limit = float(np.max(qd_max)) * period + margin
+        self.period = float(period)
         self.controller = controller
         self.kill = kill
         self.ex = None
         self.injected = [0] * len(self.faults)
-        self.rejected = 0
-        self._q = np.zeros(3)
-        self._qd = np.zeros(3)
-        self._seq = None
-        self._nan_done = False
         self._killed = False
 
     def __getattr__(self, name):       # everything else goes to the driver
@@ -420,43 +434,11 @@ class MasterFaults:
             elif f.kind == "emulator_kill" and not self._killed and self.kill is not None:
                 self._killed = True
                 self.injected[i] += 1
-                self.kill()
-        # plausibility guard: reject a position jump (keep the last accepted sample)
-        if self._seq is not None and seq != self._seq and np.all(np.isfinite(q_out)):
-            if np.max(np.abs(q_out - self._q)) > self.jump_limit:
-                self.rejected += 1
-                q_out[:] = self._q
-                qd_out[:] = self._qd
-                return self._seq
-        if seq != self._seq and np.all(np.isfinite(q_out)):
-            self._q[:] = q_out
-            self._qd[:] = qd_out
-            self._seq = seq
-        return seq
+                # from another thread: reaping the process must not stall this cycle (the
+                # watchdog would see the loop hang instead of the link going away)
+                import threading
 
-
-class ForceGuard:
-    """Wraps the force sensor: a wrench bit-identical to the previous one is a frozen sensor
-    (a noisy sensor never repeats exactly): the previous sequence is returned, so the safety
-    layer sees it as stale (FORCE_STALE). (SerialForceSensor's sequence counts frames received,
-    not the sensor's own frame counter, so a repeating sensor would look fresh.)"""
-
-    def __init__(self, inner):
-        self.inner = inner
-        self._w = np.full(6, np.nan)
-        self._seq = -1
-        self.frozen = 0
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def read(self, wrench) -> int:
-        seq = self.inner.read(wrench)
-        if seq >= 0 and seq != self._seq and np.array_equal(wrench, self._w):
-            self.frozen += 1
-            return self._seq
-        self._w[:] = wrench
-        self._seq = seq
+                threading.Thread(target=self.kill, name="fault-kill", daemon=True).start()
         return seq
 
 
@@ -490,19 +472,32 @@ def try_rearm(ds, max_cycles: int = 400, fresh_needed: int = 5) -> tuple[bool, i
 
 # ===================================================================== report
 STALE_KINDS = ("can_drop", "can_delay", "can_reorder", "can_bus_off", "serial_corrupt",
-               "serial_truncate", "serial_disconnect", "serial_frozen")
+               "serial_truncate", "serial_disconnect", "serial_frozen", "ft_stuck")
+
+
+def expected_reaction(fault: Fault, stale_hold: int = 2, frozen_frames: int = 10) -> str:
+    """The table's reaction for this fault's duration: the stale-type kinds are bridged for
+    stale_hold cycles, then a safe stop; ft_stuck is seen only after frozen_frames repeats."""
+    spec = KINDS[fault.kind]
+    if fault.kind not in STALE_KINDS:
+        return spec.reaction
+    bad = fault.duration - (frozen_frames - 1 if fault.kind == "ft_stuck" else 0)
+    if bad <= 0:
+        return "ignore"
+    return "hold" if bad <= stale_hold else "safe stop"
 
 
 def episode_report(fault: Fault, result: dict, injected: int, *, rearmed=None,
-                   max_error=None, stale_hold: int = 2) -> dict:
+                   max_error=None, stale_hold: int = 2, frozen_frames: int = 10) -> dict:
     """One line of the --faults report from a run's result."""
     spec = KINDS[fault.kind]
-    expected = spec.reaction
-    if fault.kind in STALE_KINDS:       # bridged for stale_hold cycles, then a safe stop
-        expected = "hold" if fault.duration <= stale_hold else "safe stop"
-    counts = ((result.get("loop") or {}).get("executive") or {}).get("safety", {}).get("counts", {})
-    stop = result.get("safe_stop") or result.get("stopped_reason") or ""
-    fallback = ((result.get("loop") or {}).get("executive") or {}).get("safety", {}).get("fallback")
+    expected = expected_reaction(fault, stale_hold, frozen_frames)
+    exs = ((result.get("loop") or {}).get("executive") or {})
+    counts = exs.get("safety", {}).get("counts", {})
+    recs = exs.get("recoveries") or (result.get("fault_run") or {}).get("recoveries") or []
+    stop = result.get("safe_stop") or result.get("stopped_reason") or \
+        (recs[0]["stop"] if recs else "")
+    fallback = exs.get("safety", {}).get("fallback")
     late = (result.get("bus") or {}).get("tpdo_late", 0)
     observed_reason = "NONE"
     if stop:
@@ -522,17 +517,21 @@ def episode_report(fault: Fault, result: dict, injected: int, *, rearmed=None,
         detected = late > 0
     else:
         detected = observed_reason != "NONE"
+    resume_cycle = None
     if reaction == "safe stop":
-        recovered = bool(rearmed)
+        recovered = bool(rearmed) or bool(recs and recs[0].get("recovered"))
+        if recs and recs[0].get("recovered"):
+            resume_cycle = recs[0]["resume_cycle"]
     else:
-        recovered = result.get("completed", True) and reaction != "safe stop"
+        recovered = result.get("completed", True)
+    expected_reason = spec.reason if expected != "ignore" else "NONE"
     return {"kind": fault.kind, "at": fault.at, "duration": fault.duration,
             "injected": int(injected), "detected": bool(detected), "reaction": reaction,
             "reason": observed_reason, "expected_reaction": expected,
-            "expected_reason": spec.reason,
-            "as_documented": reaction == expected and observed_reason == spec.reason,
-            "recovered": bool(recovered), "max_error": max_error,
-            "stop": stop or None}
+            "expected_reason": expected_reason,
+            "as_documented": reaction == expected and observed_reason == expected_reason,
+            "recovered": bool(recovered), "resume_cycle": resume_cycle,
+            "resumes": len(recs), "max_error": max_error, "stop": stop or None}
 
 
 def reaction_table_md() -> str:
@@ -587,7 +586,7 @@ def _csv_rows(path) -> int | None:
 def run_campaign(scenario: Scenario, *, controller: str, trajectory: str, cycles: int = 1,
                  rate: float = 200.0, transport: str = "virtual", clock: str = "lockstep",
                  seed: int = 0, telemetry_dir: str | None = None, gains=None,
-                 episode_timeout: float = 120.0, progress=None) -> dict:
+                 episode_timeout: float = 120.0, progress=None, safety=None) -> dict:
     """One HIL run per fault (an episode: the drives are enabled afresh, the fault is
     injected at its cycle, the reaction observed, then re-armed if the table says so). Never
     raises for a fault's consequences: an exception is a crash, counted."""
@@ -596,8 +595,10 @@ def run_campaign(scenario: Scenario, *, controller: str, trajectory: str, cycles
     from firmware_py.safety import SafetyConfig
     from hil.runner import run_hil
 
-    safety = SafetyConfig.deployment(watchdog_timeout=None) if clock == "lockstep" else \
-        SafetyConfig.deployment()
+    if safety is None:
+        safety = SafetyConfig.deployment()
+    if clock == "lockstep":     # simulated time: no wall-clock watchdog thread
+        safety = safety.with_(watchdog_timeout=None)
     T = 1.0 / rate
     out = {"faults": [], "telemetry_cycles_lost": 0, "crashes": 0, "hangs": 0,
            "controller": controller, "trajectory": trajectory, "transport": transport,
@@ -627,9 +628,9 @@ def run_campaign(scenario: Scenario, *, controller: str, trajectory: str, cycles
                 (fr.get("master_injected") or [0])[0]
             r["completed"] = r.get("safe_stop") is None and r.get("stopped_reason") is None
             line = episode_report(fault, r, inj, rearmed=fr.get("rearmed"),
-                                  max_error=_max_error(fr, fault, T))
-            if fault.kind == "encoder_jump":
-                line["detected"] = line["detected"] and fr.get("encoder_rejected", 0) > 0
+                                  max_error=_max_error(fr, fault, T), stale_hold=safety.stale_hold,
+                                  frozen_frames=safety.force_frozen_frames)
+            line["completed"] = bool(r["completed"])
             rows = _csv_rows(tel_path)
             tel = fr.get("telemetry") or {}
             ran = int(fr.get("cycles_run", 0))
@@ -682,7 +683,8 @@ def summarise(lines: list) -> list:
 
 def run_soak(duration_s: float, *, seed: int = 0, kinds=None, progress=None, **kw) -> dict:
     """Random faults for ``duration_s`` of wall time: one episode per fault (random kind,
-    random start cycle 40..200, random duration 1..4 cycles), aggregated per kind."""
+    random start cycle 40..200, random duration 1..4 cycles; ft_stuck 20..60, it is seen only
+    after force_frozen_frames repeats), aggregated per kind."""
     rng = np.random.default_rng(seed)
     kinds = list(kinds or KINDS)
     t_end = time.perf_counter() + duration_s
@@ -692,7 +694,8 @@ def run_soak(duration_s: float, *, seed: int = 0, kinds=None, progress=None, **k
     while time.perf_counter() < t_end:
         kind = kinds[int(rng.integers(len(kinds)))]
         spec = KINDS[kind]
-        dur = 1000 if kind == "nn_divergence" else int(rng.integers(1, 5))
+        dur = 1000 if kind == "nn_divergence" else int(rng.integers(20, 61)) \
+            if kind == "ft_stuck" else int(rng.integers(1, 5))
         f = Fault(kind, int(rng.integers(40, 200)), dur,
                   {p: d for p, (d, _, _) in spec.params.items()})
         r = run_campaign(Scenario([f], seed + n, f"soak(seed={seed})"), seed=seed + n,

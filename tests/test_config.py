@@ -184,3 +184,48 @@ def test_fuzz_each_key(sk, v):
         parse_config(text)
     except ConfigError as e:
         assert e.field.startswith(sec) or e.field == "config", (e.field, text)
+
+
+MIN_PD = '[robot]\nid = "r1"\n[controller]\nname = "pd"\n'
+
+
+def test_limits_and_recovery_reach_the_safety_config():
+    c = parse_config(MIN_PD + "[limits]\nforce_frozen_frames = 0\nencoder_jump_margin = 0.1\n"
+                     "[recovery]\nresume = false\nblend_s = 0.25\nfresh_cycles = 7\n")
+    s = c.safety_config()
+    assert (s.force_frozen_frames, s.encoder_jump_margin, s.resume, s.resume_blend_s,
+            s.resume_fresh_cycles) == (0, 0.1, False, 0.25, 7)
+    assert parse_config(MIN_PD).safety_config().resume            # deployment default: resume
+
+
+@pytest.mark.parametrize("extra,field", [
+    ("[recovery]\nblend_s = -1\n", "recovery.blend_s"),
+    ("[recovery]\nresume = 1\n", "recovery.resume"),
+    ("[limits]\nforce_hold_max = 1.5\n", "limits.force_hold_max"),
+    ("[faults]\nscenario = \"/nonexistent.toml\"\n", "faults.scenario"),
+    ("[drivers.can]\ninterface = \"virtual\"\nattach = true\n", "drivers.can.attach"),
+    ("[drivers.can]\ninterface = \"socketcan\"\n", "drivers.can.interface"),
+])
+def test_new_keys_are_named_errors(extra, field):
+    with pytest.raises(ConfigError) as e:
+        parse_config(MIN_PD + extra).hil_options()
+    assert e.value.field == field
+
+
+def test_hil_options_from_the_example():
+    o = load_config(EXAMPLE).hil_options()
+    assert (o["controller"], o["trajectory"], o["transport"], o["rate"]) == \
+        ("rct1", "circle", "socketcand", 200.0)
+    assert o["options"] == {"eta": 0.0005} and "channel" not in o       # starts the emulator
+    assert parse_config(MIN_PD + "[nn]\neta = 0.001\n").hil_options().get("options") is None  # pd
+    a = parse_config(MIN_PD + "[drivers.can]\nattach = true\nport = 1234\n").hil_options()
+    assert a["channel"] == "127.0.0.1:1234"
+
+
+def test_cli_config_bad_file_is_exit_2(tmp_path, capsys):
+    from firmware_py.cli.main import main
+
+    p = tmp_path / "d.toml"
+    p.write_text(MIN_PD + "[recovery]\nmax_resumes = -3\n")
+    assert main(["hil", "--config", str(p)]) == 2
+    assert "recovery.max_resumes" in capsys.readouterr().err

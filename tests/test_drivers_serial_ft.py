@@ -56,7 +56,7 @@ def test_stream_read_is_nonblocking_and_scaled(sensor_rig):
         for _ in range(100):
             seq = s.read(w)
         assert (time.perf_counter() - t0) / 100 < 1e-3          # no waiting in read()
-        assert seq == s.frames - 1 and s.parser.crc_errors == 0
+        assert seq == s.latest.seq and s.parser.crc_errors == 0   # the sensor's own counter
     finally:
         s.close()
 
@@ -148,3 +148,23 @@ def test_resynchronises_on_a_corrupted_stream(sensor_rig):
         assert w[0] == pytest.approx(3.0)                   # only CRC-valid frames reach read()
     finally:
         s.close()
+
+
+def test_sequence_is_the_sensors_frame_counter_so_a_repeated_frame_looks_stale():
+    """read() reports the frame's own 16-bit sequence: a sensor re-sending one frame (frozen)
+    gives an unchanged sequence, which the safety layer's FORCE_STALE check sees."""
+    import serial
+
+    port = serial.serial_for_url("loop://", timeout=0)
+    s = SerialForceSensor("loop://", start=False, serial_factory=lambda *a, **k: port)
+    w = np.zeros(6)
+    assert s.read(w) == -1                                   # nothing yet
+    port.write(ftp.frame_bytes(41, (1, 2, 3, 4, 5, 6)))
+    assert s.read(w) == 41
+    frame = ftp.frame_bytes(42, (7, 8, 9, 1, 2, 3))
+    port.write(frame)
+    assert s.read(w) == 42
+    port.write(frame)                                        # the same frame again
+    assert s.read(w) == 42 and s.frames == 3                 # received, but not new
+    port.write(ftp.frame_bytes(0xFFFF, (0,) * 6) + ftp.frame_bytes(0, (0,) * 6))
+    assert s.read(w) == 0                                    # wraps like the sensor's counter

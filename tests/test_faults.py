@@ -6,6 +6,7 @@ import os
 import pytest
 
 from firmware_py.errors import ConfigError
+from firmware_py.safety import REARMABLE, Reason
 from hil.faults import KINDS, STALE_KINDS, Fault, Scenario, load_scenario, parse_scenario, run_campaign
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -36,8 +37,11 @@ def test_fault_reaction(kind, all_scenario, tmp_path):
     assert line["reason"] == spec.reason, line
     assert line["recovered"] == (spec.rearm or line["reaction"] != "safe stop"), line
     assert line["telemetry_cycles_lost"] == 0 and line["telemetry_rows"] == line["cycles_run"]
-    if line["reaction"] != "safe stop":
-        assert line["cycles_run"] == 800            # the whole circle ran
+    if line["reaction"] != "safe stop" or spec.rearm:
+        assert line["cycles_run"] == 800            # the whole circle ran (resumed if stopped)
+    if line["reaction"] == "safe stop":
+        assert (line["resume_cycle"] is not None) == spec.rearm, line
+        assert spec.rearm == (Reason[spec.reason] in REARMABLE)    # table == executive
     tel = os.path.join(tmp_path, os.listdir(tmp_path)[0])
     assert not os.stat(tel).st_mode & 0o022          # not group/world-writable
 
@@ -71,3 +75,10 @@ def test_stale_rule_long_drop_is_safe_stop(tmp_path):
                      trajectory="circle", cycles=1, transport="virtual", telemetry_dir=str(tmp_path))
     line = r["faults"][0]
     assert line["reaction"] == "safe stop" == line["expected_reaction"] and line["recovered"]
+
+
+def test_reaction_table_doc_is_generated_from_kinds():
+    from hil.faults import reaction_table_md
+
+    doc = open(os.path.join(HERE, "..", "docs", "reliability.md")).read()
+    assert reaction_table_md() in doc

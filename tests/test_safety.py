@@ -18,7 +18,8 @@ from firmware_py.controllers.base import Controller
 from firmware_py.errors import ConfigError
 from firmware_py.executive import Clock, Executive
 from firmware_py.model import RobotModel, nominal, true_robot
-from firmware_py.safety import (N_REASONS, Reason, SafetyConfig, SafetyLayer,
+from firmware_py.safety import (_ENC_HAVE, _FFROZEN_N, _JUMP_RATE, _Q_LAST, _ST_SIZE, _W_LAST,
+                                N_REASONS, Reason, SafetyConfig, SafetyLayer,
                                 check_inputs_kernel, end_cycle_kernel, filter_kernel,
                                 mark_kernel, nn_check)
 from firmware_py.telemetry import Telemetry
@@ -333,10 +334,18 @@ def test_reason_codes_in_kernels_match_the_enum():
     """The kernels use literal bit numbers (numba freezes globals): check each against Reason."""
     lim = np.array([[-1.0] * 3, [1.0] * 3, [2.0] * 3, [10.0] * 3, [1.0] * 3])
 
-    def inputs(q=(0, 0, 0), qd=(0, 0, 0), seq=5, last=4, fseq=-2, age=-1.0):
-        st = np.zeros(16)
+    def inputs(q=(0, 0, 0), qd=(0, 0, 0), seq=5, last=4, fseq=-2, age=-1.0, q_last=None,
+               w=None, frozen_n=0.0):
+        st = np.zeros(_ST_SIZE)
         st[4], st[6], st[7], st[8] = 0.0, last, 3, 0.001
-        a = check_inputs_kernel(np.array(q, float), np.array(qd, float), np.zeros(6), lim, st,
+        st[_JUMP_RATE:_JUMP_RATE + 3] = 0.01
+        st[_FFROZEN_N] = frozen_n
+        if q_last is not None:
+            st[_ENC_HAVE], st[_Q_LAST:_Q_LAST + 3] = 1.0, q_last
+        if w is not None:
+            st[_W_LAST:_W_LAST + 6] = w
+        a = check_inputs_kernel(np.array(q, float), np.array(qd, float),
+                                np.zeros(6) if w is None else np.array(w, float), lim, st,
                                 seq, fseq, age)
         return a, int(st[0]), int(st[5])
 
@@ -348,7 +357,12 @@ def test_reason_codes_in_kernels_match_the_enum():
     assert inputs(q=(np.nan, 0, 0))[1:] == (1 << Reason.SENSOR_NONFINITE, Reason.SENSOR_NONFINITE)
     assert inputs(age=0.01)[1] == 1 << Reason.SENSOR_STALE
     assert inputs(fseq=3)[1:] == (1 << Reason.FORCE_STALE, Reason.FORCE_STALE)
-    st = np.zeros(16)
+    assert inputs(q=(0.05, 0, 0), q_last=(0, 0, 0))[1:] == (1 << Reason.ENCODER_JUMP,
+                                                             Reason.ENCODER_JUMP)
+    assert inputs(q=(0.005, 0, 0), q_last=(0, 0, 0)) == (0, 0, 0)
+    assert inputs(fseq=4, w=[1.0] * 6, frozen_n=1.0)[1:] == (1 << Reason.FORCE_FROZEN,
+                                                              Reason.FORCE_FROZEN)
+    st = np.zeros(_ST_SIZE)
     out = np.zeros(3)
     assert filter_kernel(np.array([np.nan, 0, 0]), lim, st, out) == 1
     assert int(st[0]) == 1 << Reason.NONFINITE_TORQUE and int(st[5]) == Reason.NONFINITE_TORQUE
