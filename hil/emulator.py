@@ -29,8 +29,14 @@ Classical CAN bit timing (:mod:`hil.can_timing`) is enforced with ``enforce_timi
 on in real time): every frame occupies the bus for its exact stuffed bit time at ``bitrate``
 and the emulator's transmissions wait for the bus. The bus load is reported either way.
 
-Contact hook: ``contact`` (e.g. :class:`hil.environment.Environment`) is handed to the plant;
-the force it reports is what the F/T sensor measures (plus bias and noise).
+Contact: ``contact`` (e.g. :class:`hil.environment.Environment`; ``nnctl emulate --contact``)
+is handed to the plant, which evaluates the contact force in every RK4 stage. The F/T sensor
+streams the true contact force in the *sensor frame* (:func:`hil.imperfections.sensor_rotation`
+of the true joint angles: x along link 3) with a relative noise (``ft_noise_pct``, uniform
++-, per component and sample) and then the sensor's own bias and white noise (tared in free
+space by the master). In lockstep it is sampled at each SYNC; in real time the wrench follows
+the physics at every event and the sensor free-runs. The hidden truth (surface, k_e) is in
+``stats()["contact"]`` and the true force per SYNC in ``truth()["f_contact"]``.
 """
 from __future__ import annotations
 
@@ -92,7 +98,7 @@ class Emulator:
                  imperfections: Imperfections | None = None, bitrate: int = 1_000_000,
                  enforce_timing: bool | None = None, heartbeat_period: float = 0.1,
                  rpdo_timeout: int = 20, contact=None, ft=None, truth_capacity: int = 1 << 17,
-                 time_fn=time.perf_counter):
+                 time_fn=time.perf_counter, ft_noise_pct: float = 0.0, seed: int | None = 0):
         if clock not in CLOCKS:
             raise ConfigError("clock", clock, "one of " + ", ".join(CLOCKS))
         self.period = check_positive("period", period)
@@ -108,6 +114,12 @@ class Emulator:
         self.qd0 = np.array(qd0, float)
         self.contact = contact
         self.ft = ft
+        if not (isinstance(ft_noise_pct, (int, float)) and 0.0 <= ft_noise_pct <= 0.5):
+            raise ConfigError("ft-noise-pct", ft_noise_pct, "a fraction in [0, 0.5] (0.01 = 1 %)")
+        self.ft_noise_pct = float(ft_noise_pct)
+        self._noise_rng = np.random.default_rng(None if seed is None else [int(seed), 31337])
+        self._nrel = np.zeros(3)
+        self._R = np.zeros((3, 3))
         self.bitrate = check_bitrate(bitrate)
         self.enforce_timing = (not self.lockstep) if enforce_timing is None else bool(enforce_timing)
         self.heartbeat_period = check_positive("heartbeat_period", heartbeat_period)
@@ -177,6 +189,7 @@ class Emulator:
         self.truth_q = np.zeros((self.truth_capacity, 3))
         self.truth_qd = np.zeros((self.truth_capacity, 3))
         self.truth_tau = np.zeros((self.truth_capacity, 3))
+        self.truth_f = np.zeros((self.truth_capacity, 3)) if self.contact is not None else None
         self.truth_n = 0
         self.wrench = np.zeros(6)
         for node in self.nodes:
@@ -464,18 +477,7 @@ class Emulator:
         if self.started:
             self.syncs_running += 1
             self._record()
-        if self.contact is not None:
-            f = getattr(self.plant, "f_contact", None)
-            if f is not None:
-                self.wrench[0:3] = f
-        if self.imp.tool_mass > 0.0:     # a tool on the sensor: its weight, in the sensor frame
-            from hil.imperfections import add_tool_wrench
-
-            if self.contact is None:
-                self.wrench[0:3] = 0.0
-            self.wrench[3:6] = 0.0
-            add_tool_wrench(self.plant.q, self.imp.tool_mass, self.imp.tool_cog,
-                            self.params.g, self.wrench)
+        self._update_wrench()
         p = self.plant
         tx = self._tx
         for node in self.nodes:
@@ -500,6 +502,31 @@ class Emulator:
         if self.lockstep:
             self._heartbeats_due(self.emu_time, now)
 
+    def _update_wrench(self) -> None:
+        """The wrench at the sensor now (sensor frame): contact force (+ relative noise) and the
+        tool's weight; the sensor adds its bias and white noise when it samples."""
+        w = self.wrench
+        if self.contact is not None:
+            from hil.imperfections import sensor_rotation
+
+            R = sensor_rotation(self.plant.q, self._R)
+            np.dot(R.T, self.plant.f_contact, out=w[0:3])
+            if self.ft_noise_pct > 0.0:
+                n = self._nrel
+                self._noise_rng.random(out=n)
+                n *= 2.0 * self.ft_noise_pct
+                n += 1.0 - self.ft_noise_pct
+                w[0:3] *= n
+            w[3:6] = 0.0          # the contact acts at the sensor origin (the tool tip)
+        if self.imp.tool_mass > 0.0:     # a tool on the sensor: its weight, in the sensor frame
+            from hil.imperfections import add_tool_wrench
+
+            if self.contact is None:
+                w[0:3] = 0.0
+            w[3:6] = 0.0
+            add_tool_wrench(self.plant.q, self.imp.tool_mass, self.imp.tool_cog,
+                            self.params.g, w)
+
     def _record(self) -> None:
         k = self.truth_n
         if k < self.truth_capacity:
@@ -508,6 +535,8 @@ class Emulator:
             self.truth_q[k] = p.q
             self.truth_qd[k] = p.qd
             self.truth_tau[k] = self.tau
+            if self.truth_f is not None:
+                self.truth_f[k] = p.f_contact
             self.truth_n = k + 1
 
     def _rpdo_timeout(self, node: DriveNode, now: float) -> None:
@@ -541,6 +570,8 @@ class Emulator:
         nxt = now + 0.05
         if not self.lockstep:
             self._advance_to(now)
+            if self.contact is not None and self.started:
+                self._update_wrench()      # the free-running F/T sensor samples the present
             self._heartbeats_due(now - self.t_session, now)
             nxt = min(nxt, self.t_session + self._next_hb)
             if self.started and self.rpdo_timeout > 0:
@@ -585,12 +616,30 @@ class Emulator:
                     "max_queue_delay_us": self.bus.max_queue_delay * 1e6},
             "imperfections": self.imp.as_dict(),
             "ft": self.ft.stats() if self.ft is not None else None,
+            "contact": self.contact_truth(),
         }
+
+    def contact_truth(self) -> dict | None:
+        """The hidden environment (for scoring an identification; the master never sees it)."""
+        env = self.contact
+        if env is None:
+            return None
+        d = env.describe()
+        d = {k: (v.tolist() if isinstance(v, np.ndarray) else
+                 float(v) if isinstance(v, np.floating) else v) for k, v in d.items()}
+        d["ke_n_per_m"] = env.ke(self.plant.t)
+        d["ft_noise_pct"] = self.ft_noise_pct
+        d["max_fe"] = float(np.max(np.linalg.norm(self.truth_f[:self.truth_n], axis=1))) \
+            if self.truth_f is not None and self.truth_n else 0.0
+        return d
 
     def truth(self) -> dict:
         n = self.truth_n
-        return {"t": self.truth_t[:n].copy(), "q": self.truth_q[:n].copy(),
-                "qd": self.truth_qd[:n].copy(), "tau": self.truth_tau[:n].copy()}
+        out = {"t": self.truth_t[:n].copy(), "q": self.truth_q[:n].copy(),
+               "qd": self.truth_qd[:n].copy(), "tau": self.truth_tau[:n].copy()}
+        if self.truth_f is not None:
+            out["f_contact"] = self.truth_f[:n].copy()
+        return out
 
 
 # ================================================================================ transports
@@ -834,12 +883,85 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="poll without sleeping while connected (uses a whole CPU)")
     p.add_argument("--faults-json", default=None,
                    help="fault scenario (hil.faults.Scenario JSON) to inject")
+    p.add_argument("--tool", default=None, metavar="KG,X,Y,Z",
+                   help="a tool on the F/T sensor: mass (kg) and centre of gravity (m, sensor "
+                        "frame); its weight is in the sensed wrench (nnctl calibrate tool)")
+    add_contact_arguments(p)
+
+
+def add_contact_arguments(p: argparse.ArgumentParser) -> None:
+    """The contact environment in the emulator (hil/environment.py; docs/hil.md)."""
+    from hil.environment import ALL_SURFACES, PROFILES
+
+    g = p.add_argument_group("contact environment (hidden from the master)")
+    g.add_argument("--contact", default="none",
+                   help="surface kind: none (default), " + ", ".join(ALL_SURFACES))
+    g.add_argument("--contact-p0", default=None, metavar="X,Y,Z",
+                   help="a point of the surface, m (default: the kind's)")
+    g.add_argument("--contact-normal", default=None, metavar="NX,NY,NZ",
+                   help="surface normal pointing into the environment (the push direction)")
+    g.add_argument("--contact-tangent", default=None, metavar="TX,TY,TZ",
+                   help="tangent along which the profile varies (crack, sine, curved)")
+    g.add_argument("--contact-ke", default="10000",
+                   help="stiffness, N/m, or a profile: " + ", ".join(PROFILES))
+    g.add_argument("--contact-be", type=float, default=0.0, help="contact damping, N s/m")
+    g.add_argument("--contact-radius", type=float, default=1.0,
+                   help="curved sheet: radius of curvature, m (default 1)")
+    g.add_argument("--contact-centre", type=float, default=0.0,
+                   help="tangential coordinate of the curved apex / crack / sine phase, m")
+    g.add_argument("--ft-noise-pct", type=float, default=0.0,
+                   help="relative F/T noise on the contact force, uniform +-, fraction (0.01 = 1 %%)")
+
+
+def _tool_from_args(args) -> dict:
+    """Imperfection overrides of ``--tool KG,X,Y,Z`` ({} without it)."""
+    text = getattr(args, "tool", None)
+    if text is None:
+        return {}
+    try:
+        v = [float(x) for x in str(text).split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 4 or not all(math.isfinite(x) for x in v) or not 0 < v[0] <= 50:
+        raise ConfigError("tool", text, "KG,X,Y,Z: a mass in (0, 50] kg and a centre of gravity (m)")
+    return {"tool_mass": v[0], "tool_cog": tuple(v[1:])}
+
+
+def contact_from_args(args):
+    """The Environment of ``--contact ...`` (None for ``none``); ConfigError on bad input."""
+    kind = getattr(args, "contact", "none")
+    if kind in (None, "none"):
+        return None
+    from hil.environment import ALL_SURFACES, Environment
+
+    if kind not in ALL_SURFACES:
+        raise ConfigError("contact", kind, "none or one of " + ", ".join(ALL_SURFACES))
+    ke = args.contact_ke
+    try:
+        ke = float(ke)
+    except (TypeError, ValueError):
+        pass                                  # a profile name: Environment checks it
+    kw = {}
+    for name, attr in (("p0", "contact_p0"), ("normal", "contact_normal"),
+                       ("tangent", "contact_tangent")):
+        v = getattr(args, attr)
+        if v is not None:
+            kw[name] = _floats3("contact-" + name, v)
+    if kind == "curved":
+        kw["radius"] = args.contact_radius
+    if kind in ("curved", "crack", "sine"):
+        kw["centre"] = args.contact_centre
+    try:
+        return Environment(kind, ke, args.contact_be, **kw)
+    except ConfigError as exc:
+        raise ConfigError("contact-" + exc.field.replace("_", "-"), exc.value, exc.allowed) from None
 
 
 def make_emulator(*, clock="lockstep", period=0.005, q0=(0.0, 0.0, 0.0), qd0=(0.0, 0.0, 0.0),
                   seed=0, imperfections="default", bitrate=1_000_000, enforce_timing=None,
                   uncertainty=True, ft=False, ft_rate=1000, ft_baud=921_600, contact=None,
-                  truth_capacity=1 << 17, imperfection_overrides: dict | None = None):
+                  truth_capacity=1 << 17, imperfection_overrides: dict | None = None,
+                  ft_noise_pct: float = 0.0):
     """An Emulator with seeded imperfections and (optionally) its F/T sensor pty.
     ``imperfection_overrides``: fields replacing the seeded ones (e.g. a tool, calibration)."""
     imp = Imperfections.seeded(seed, imperfections, **(imperfection_overrides or {}))
@@ -852,7 +974,8 @@ def make_emulator(*, clock="lockstep", period=0.005, q0=(0.0, 0.0, 0.0), qd0=(0.
     try:
         emu = Emulator(period=period, clock=clock, q0=q0, qd0=qd0, uncertainty=uncertainty,
                        imperfections=imp, bitrate=bitrate, enforce_timing=enforce_timing,
-                       ft=sensor, contact=contact, truth_capacity=truth_capacity)
+                       ft=sensor, contact=contact, truth_capacity=truth_capacity,
+                       ft_noise_pct=ft_noise_pct, seed=seed)
     except BaseException:
         if sensor is not None:
             sensor.close()
@@ -886,11 +1009,16 @@ def build(args):
         table = trajectories.make(args.trajectory, chapter=args.chapter).table(args.period)
         q0, qd0 = tuple(table.q[0]), tuple(table.qd[0])
     enforce = {"auto": None, "on": True, "off": False}[args.enforce_timing]
+    contact = contact_from_args(args)
+    noise_pct = getattr(args, "ft_noise_pct", 0.0)
+    if not (math.isfinite(noise_pct) and 0.0 <= noise_pct <= 0.5):
+        raise ConfigError("ft-noise-pct", noise_pct, "a fraction in [0, 0.5] (0.01 = 1 %)")
     emu, ft = make_emulator(clock=args.clock, period=args.period, q0=q0, qd0=qd0, seed=args.seed,
                             imperfections=args.imperfections, bitrate=args.bitrate,
                             enforce_timing=enforce, uncertainty=not args.no_uncertainty,
                             ft=args.ft, ft_rate=args.ft_rate, ft_baud=args.ft_baud,
-                            truth_capacity=args.truth_capacity)
+                            truth_capacity=args.truth_capacity, contact=contact,
+                            ft_noise_pct=noise_pct, imperfection_overrides=_tool_from_args(args))
     if getattr(args, "faults_json", None):
         from hil.faults import attach_emulator_faults
 

@@ -8,6 +8,8 @@ as a function of the tangential coordinate ``u = (x - p0) . t``:
 * ``tilted`` : s = 0, the plane of the thesis's circle (45 degrees about y, through (0.5, 0, 0.6))
 * ``crack``  : a triangular crack, s = depth * max(0, 1 - |u - c| / w) (depth 0.02 m, w = 0.1 m)
 * ``sine``   : s = A sin(2 pi (u - c) / wavelength) (A = 0.01 m, wavelength 0.2 m)
+* ``curved`` : a cylindrical sheet of radius R bulging towards the tool, apex at u = c:
+  s = R - sqrt(R^2 - (u - c)^2) (|u - c| < R; default R = 1 m: 7.8 mm drop 12.5 cm off the apex)
 
 Penetration d = (x - p0) . n - s(u); in contact (d > 0) the tool exerts on the environment
 F_e = f_e n with f_e = k_e d + b_e d' (clamped at >= 0: a surface pushes, never pulls), and 0
@@ -33,8 +35,10 @@ from firmware_py.model import RobotModel, nominal
 
 # packed layout
 E_KIND, E_P0, E_N, E_T, E_KE, E_BE, E_A1, E_A2, E_A3, E_SIZE = 0, 1, 4, 7, 10, 11, 12, 13, 14, 15
-KIND_PLANE, KIND_CRACK, KIND_SINE = 0, 1, 2
-SURFACES = ("flat", "tilted", "crack", "sine")
+KIND_PLANE, KIND_CRACK, KIND_SINE, KIND_CURVED = 0, 1, 2, 3
+SURFACES = ("flat", "tilted", "crack", "sine")      # the Ch. 7 / 8.2.5 simulation surfaces
+#: every kind an Environment accepts: + the 8.2.6 experiment's curved steel sheet (hil/scenarios.py)
+ALL_SURFACES = SURFACES + ("curved",)
 
 # geometry defaults (docs/force.md; fixed once published)
 WALL_X = 0.55                       # m: the flat wall / crack wall / sine wall plane x = WALL_X
@@ -42,6 +46,7 @@ WALL_Z = 0.50                       # m: height of the tool path along the wall
 TILT_CENTRE = (0.50, 0.0, 0.60)     # the circle centre of trajectories.Circle
 CRACK_DEPTH, CRACK_HALF_WIDTH = 0.02, 0.10
 SINE_AMPLITUDE, SINE_WAVELENGTH = 0.01, 0.20
+CURVED_RADIUS = 1.0                 # m: the curved sheet's radius of curvature
 
 
 @jit
@@ -59,6 +64,13 @@ def surface_offset(env, u):
         amp, lam, c = env[12], env[13], env[14]
         k = 2.0 * math.pi / lam
         return amp * math.sin(k * (u - c)), amp * k * math.cos(k * (u - c))
+    if kind == 3:
+        r, c = env[12], env[14]
+        a = u - c
+        if abs(a) >= 0.999 * r:          # past the sheet's edge: keep the edge's height
+            a = 0.999 * r if a > 0 else -0.999 * r
+        root = math.sqrt(r * r - a * a)
+        return r - root, a / root
     return 0.0, 0.0
 
 
@@ -122,14 +134,16 @@ class Environment:
     ``ke``: a number > 0 (N/m) or a profile name of :data:`PROFILES` or a callable t -> k_e.
     ``be``: contact damping (N s/m, default 0). ``origin_shift``: moves the surface along its
     normal (m). Geometry overrides: ``p0``, ``normal``, ``tangent``, ``depth``, ``half_width``,
-    ``centre`` (tangential coordinate of the crack / sine phase), ``amplitude``, ``wavelength``.
+    ``centre`` (tangential coordinate of the crack / sine phase / curved apex), ``amplitude``,
+    ``wavelength``, ``radius`` (curved sheet).
     """
 
     def __init__(self, surface: str = "flat", ke=1000.0, be: float = 0.0, *, p0=None,
                  normal=None, tangent=None, depth=CRACK_DEPTH, half_width=CRACK_HALF_WIDTH,
-                 centre=0.0, amplitude=SINE_AMPLITUDE, wavelength=SINE_WAVELENGTH):
-        if surface not in SURFACES:
-            raise ConfigError("environment", surface, "one of " + ", ".join(SURFACES))
+                 centre=0.0, amplitude=SINE_AMPLITUDE, wavelength=SINE_WAVELENGTH,
+                 radius=CURVED_RADIUS):
+        if surface not in ALL_SURFACES:
+            raise ConfigError("environment", surface, "one of " + ", ".join(ALL_SURFACES))
         self.surface = surface
         if callable(ke):
             self.profile = ke
@@ -164,7 +178,8 @@ class Environment:
             raise ConfigError("tangent", tangent, "a 3-vector not parallel to the normal")
         t_ = t_ / np.linalg.norm(t_)
         env = np.zeros(E_SIZE)
-        env[E_KIND] = {"crack": KIND_CRACK, "sine": KIND_SINE}.get(surface, KIND_PLANE)
+        env[E_KIND] = {"crack": KIND_CRACK, "sine": KIND_SINE,
+                       "curved": KIND_CURVED}.get(surface, KIND_PLANE)
         env[E_P0:E_P0 + 3] = p0
         env[E_N:E_N + 3] = n
         env[E_T:E_T + 3] = t_
@@ -176,6 +191,9 @@ class Environment:
         elif surface == "sine":
             env[E_A1] = check_positive("amplitude", amplitude)
             env[E_A2] = check_positive("wavelength", wavelength)
+            env[E_A3] = float(centre)
+        elif surface == "curved":
+            env[E_A1] = check_positive("radius", radius)
             env[E_A3] = float(centre)
         self.params = env
         self.prepare(0.0)
@@ -243,4 +261,6 @@ class Environment:
         if self.surface == "sine":
             d.update(amplitude=self.params[E_A1], wavelength=self.params[E_A2],
                      centre=self.params[E_A3])
+        if self.surface == "curved":
+            d.update(radius=self.params[E_A1], centre=self.params[E_A3])
         return d

@@ -346,8 +346,12 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             rt_priority: int | None = None, busy_poll: bool = False,
             node_ids=(1, 2, 3), channel: str | None = None, ft_port: str | None = None,
             ft_baud: int = 921_600, faults=None, safety=None,
-            telemetry_path: str | None = None) -> dict:
+            telemetry_path: str | None = None, model=None, setup=None,
+            sync_offset: float = 0.0) -> dict:
     """Run one scheme on one trajectory against the emulator; the JSON-ready result.
+
+    ``model``: what the model-based controllers know (:class:`hil.simulation.RunSetup`; None:
+    the nominal model), e.g. ``CalibrationFile.robot_params()``.
 
     ``channel`` attaches to a bus that is already there instead of starting the emulator: the
     SLCAN adapter's tty, or ``HOST:PORT`` of a socketcand server (``nnctl emulate``, or the
@@ -370,7 +374,9 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
 
     check_bitrate(bitrate)
     try:
-        setup = RunSetup(controller, trajectory, gains=gains, cycles=cycles, T=T, options=options)
+        # ``setup``: a prepared run (e.g. hil.force_hil.ForceSetup: force scenario, own scoring)
+        setup = setup or RunSetup(controller, trajectory, gains=gains, cycles=cycles, T=T,
+                                  options=options, model=model)
     except ConfigError as exc:
         if exc.field == "T":
             raise ConfigError("rate", rate, f"a rate whose period divides the trajectory cycle "
@@ -449,8 +455,8 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             endpoints = {"virtual": channel, **({"ft": ft_dev.path} if ft_dev else {})}
         else:
             argv = ["--transport", transport, "--port", "0", "--clock", clock, "--period", repr(T),
-                    "--q0", ",".join(repr(float(v)) for v in table.q[0]),
-                    "--qd0", ",".join(repr(float(v)) for v in table.qd[0]),
+                    "--q0", ",".join(repr(float(v)) for v in getattr(setup, "q0", table.q[0])),
+                    "--qd0", ",".join(repr(float(v)) for v in getattr(setup, "qd0", table.qd[0])),
                     "--seed", str(seed), "--imperfections", imperfections,
                     "--bitrate", str(bitrate), "--report", report_path, "--truth", truth_path,
                     "--truth-capacity", str(n_steps + 64),
@@ -461,6 +467,7 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
                 argv.append("--no-uncertainty")
             if faults is not None:
                 argv += ["--faults-json", faults.to_json()]
+            argv += list(getattr(setup, "emulator_argv", list)())   # e.g. a contact environment
             proc = EmulatorProcess(argv)
             endpoints = proc.info["endpoints"]
             proc_info = proc.info
@@ -492,6 +499,8 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             sensor = SerialForceSensor(endpoints["ft"], baud=ft_baud, rate_hz=ft_rate,
                                        read_timeout=0.2 if clock == "lockstep" else 0.0)
             sensor.tare(50)
+            if hasattr(setup, "wrap_force_sensor"):     # e.g. sensor frame -> base frame, k_e
+                sensor = setup.wrap_force_sensor(sensor, ds)
         hw = Hardware(ds, ds if torque_offset is None else OffsetAmplifier(ds, torque_offset),
                       sensor)
         rec = Recorder(n_steps + 1)
@@ -508,9 +517,12 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             qd_max = safety.qd_max if safety is not None else (4.0,) * 3
             master_faults = MasterFaults(ds, faults.faults, period=T, qd_max=qd_max,
                                          controller=setup.controller, kill=_kill_emulator)
-            from hil.faults import ForceGuard
+            # no filtering here: the safety layer detects every fault from the data itself
+            hw = Hardware(master_faults, hw.amplifier, sensor)
+        if sync_offset:     # measurement predicted to the actuation instant (docs/schemes.md)
+            from firmware_py.controllers.sync_offset import SyncOffsetEncoder
 
-            hw = Hardware(master_faults, ds, ForceGuard(sensor) if sensor is not None else None)
+            hw.encoder = SyncOffsetEncoder(hw.encoder, sync_offset, T)
         if telemetry_path is not None:
             from firmware_py.telemetry import Telemetry, sinks_for
 
@@ -533,32 +545,42 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
         health = {"stale": 0, "consecutive": 0}
         max_consecutive = 4 if clock == "lockstep" else max(20, int(0.25 / T))
 
+        def lost(msg):      # fault runs: a safe stop with its reason code, not an exception
+            if faults is None:
+                raise HilError(msg)
+            from firmware_py.safety import Reason
+
+            ex.fault_stop(Reason.EMULATOR_LOST, msg)
+
         def hook():
             st = ds.stats.stale_reads
             if st != health["stale"]:
                 health["stale"] = st
                 health["consecutive"] += 1
                 if thread is not None and thread.error is not None:
-                    raise HilError(f"emulator thread failed: {thread.error!r}")
+                    return lost(f"emulator thread failed: {thread.error!r}")
                 if proc is not None and not proc.alive():
-                    raise HilError(f"emulator exited with code {proc.proc.returncode} during the "
-                                   f"run{proc._tail()}")
-                if health["consecutive"] >= max_consecutive or ds.last_bus_error:
+                    return lost(f"emulator exited with code {proc.proc.returncode} during the "
+                                f"run{proc._tail()}")
+                # while the executive waits to re-arm it bounds the wait itself
+                if (health["consecutive"] >= max_consecutive or ds.last_bus_error) and \
+                        not getattr(ex, "recovering", False):
                     if proc is not None:
                         try:
                             code = proc.proc.wait(timeout=1.0)
-                            raise HilError(f"emulator exited with code {code} during the "
-                                           f"run{proc._tail()}")
                         except subprocess.TimeoutExpired:
-                            pass
+                            code = None
+                        if code is not None:
+                            return lost(f"emulator exited with code {code} during the "
+                                        f"run{proc._tail()}")
                     if health["consecutive"] >= max_consecutive:
-                        raise HilError(f"drives stopped answering: {health['consecutive']} cycles "
-                                       f"without TPDOs" + (f" (bus error: {ds.last_bus_error})"
-                                                           if ds.last_bus_error else ""))
+                        return lost(f"drives stopped answering: {health['consecutive']} cycles "
+                                    f"without TPDOs" + (f" (bus error: {ds.last_bus_error})"
+                                                        if ds.last_bus_error else ""))
             else:
                 health["consecutive"] = 0
-            if ds.fault is not None:
-                raise StopRun(ds.fault)
+            if ds.fault is not None and getattr(ex, "drive_monitor", None) is None:
+                raise StopRun(ds.fault)     # (the executive's DriveMonitor stops it itself)
 
         loop_clock.hook = hook
         stopped = None
@@ -593,8 +615,11 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
                 rearmed, waited = try_rearm(ds)
             if tel is not None and tel.writer is not None:
                 tel.stop_writer()
+            recs = [dict(r) for r in getattr(ex, "recoveries", [])]
+            if recs and rearmed is None:      # re-armed and resumed by the executive
+                rearmed = all(r["recovered"] for r in recs)
             fault_run = {"master_injected": list(master_faults.injected),
-                         "encoder_rejected": master_faults.rejected,
+                         "recoveries": recs,
                          "rearmed": rearmed, "rearm_cycles": waited,
                          "cycles_run": int(ex.cycles), "k_end": int(ex.k),
                          "t": rec.t[:rec.n].copy(), "q": rec.q[:rec.n].copy(),
@@ -644,8 +669,12 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             extra = [truth["q"][:rec.n], truth["qd"][:rec.n]]
         dense, dense_extra, filled = densify(rec, table, n_steps, T, extra) if stopped is None \
             else (rec, extra, 0)
-        result = tracking_result(setup, dense, uncertainty=uncertainty, stopped_reason=stopped)
-        if dense_extra is not None and dense.n > table.n:
+        if hasattr(setup, "score"):          # a prepared setup scores itself (force scenarios)
+            result = setup.score(dense, truth=truth, emu_report=emu_report,
+                                 stopped_reason=stopped, uncertainty=uncertainty)
+        else:
+            result = tracking_result(setup, dense, uncertainty=uncertainty, stopped_reason=stopped)
+        if dense_extra is not None and dense.n > table.n and not hasattr(setup, "score"):
             true = tracking_result(setup, dense, uncertainty=uncertainty, q=dense_extra[0],
                                    qd=dense_extra[1])
             result["cycles_true"] = true["cycles"]
@@ -662,6 +691,7 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
         missed = skipped + d["stale_reads"]
         result["hil"] = {"transport": transport, "clock": clock, "rate_hz": rate,
                          "bitrate": bitrate, "seed": seed, "imperfections": imperfections,
+                         "sync_offset_s": float(sync_offset),
                          "endpoints": endpoints, "wall_s": wall, "sched": sched,
                          "emulator_sched": (proc_info or {}).get("sched", sched),
                          "load_average": _loadavg(), "cpu_steal_pct": steal,

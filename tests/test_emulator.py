@@ -462,7 +462,12 @@ def test_contact_hook_feeds_the_force_sensor():
         bus = Bus(emu)
         bus.nmt_start()
         arm(bus)
-        assert emu.wrench[0] == pytest.approx(10.0, rel=1e-3)   # 1000 N/m x 10 mm, on the F/T
+        # 1000 N/m x 10 mm along +x (base), streamed in the sensor frame (x along link 3)
+        from hil.imperfections import sensor_rotation
+
+        f_base = sensor_rotation(emu.plant.q) @ emu.wrench[0:3]
+        assert f_base == pytest.approx([10.0, 0.0, 0.0], rel=1e-3, abs=1e-9)
+        assert emu.stats()["contact"]["ke_n_per_m"] == 1000.0      # the hidden truth
         n = ft.frames_sent
         bus.sync()
         assert ft.frames_sent == n + 1                  # one F/T frame per SYNC in lockstep

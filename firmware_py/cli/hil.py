@@ -14,13 +14,16 @@ def register(sub):
                        description="Start the emulator process, run the controller through the "
                        "CAN drives (CiA 402 PDOs) against it, print tracking metrics plus loop "
                        "and bus statistics, shut everything down.")
-    p.add_argument("--controller", required=True, help="scheme: " + ", ".join(sorted(CONTROLLERS)))
-    p.add_argument("--trajectory", required=True, help="one of " + ", ".join(TRAJECTORIES))
+    p.add_argument("--controller", help="scheme: " + ", ".join(sorted(CONTROLLERS)) +
+                   " (required unless --scenario)")
+    p.add_argument("--trajectory", help="one of " + ", ".join(TRAJECTORIES) +
+                   " (required unless --scenario)")
     add_gain_args(p)
     p.add_argument("--cycles", type=int, default=2, help="trajectory cycles to run (default 2)")
     p.add_argument("--rate", type=finite_float, default=200.0, help="control rate, Hz (default 200)")
     p.add_argument("--transport", default="socketcand", help="socketcand (default), slcan or virtual")
-    p.add_argument("--clock", default="lockstep", help="lockstep (default) or realtime")
+    p.add_argument("--clock", default=None,
+                   help="lockstep (default) or realtime (the default with --scenario)")
     p.add_argument("--can-log", default=None, metavar="FILE.blf|.asc",
                    help="log every CAN frame with python-can's can.Logger (format by suffix)")
     p.add_argument("--seed", type=int, default=0, help="seed of the emulator's imperfections")
@@ -37,14 +40,70 @@ def register(sub):
     p.add_argument("--no-uncertainty", action="store_true", help="plant = nominal model")
     p.add_argument("--calibration", default=None, metavar="CALIB.toml",
                    help="calibration file (nnctl calibrate): encoder zero offsets, amplifier "
-                        "gains and offsets for the drivers")
+                        "gains and offsets for the drivers; identified payload and friction for "
+                        "the model-based controllers")
+    p.add_argument("--sync-offset", type=finite_float, default=0.0, metavar="S",
+                   help="predict each sample S seconds ahead, to when its torque acts "
+                        "(real-time clock: ~0.0008; docs/schemes.md, 'Actuation latency')")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--faults", default=None, metavar="SCENARIO.toml",
                    help="fault campaign: one episode per [[fault]] of the scenario "
                         "(docs/reliability.md); 'random' with --duration: soak")
     p.add_argument("--duration", type=finite_float, default=None, metavar="S",
                    help="soak: random faults for S seconds of wall time")
+    p.add_argument("--scenario", default=None, metavar="fig-8.15|fig-8.16",
+                   help="the 8.2.6 PUMA force experiment (raic on a hidden surface; "
+                        "docs/hil.md): replaces --controller/--trajectory")
+    p.add_argument("--plot", default=None, metavar="FILE.png", help="--scenario: force/position plot")
+    p.add_argument("--config", default=None, metavar="DEPLOY.toml",
+                   help="deployment file (firmware_py.config, examples/deploy.toml): controller, "
+                        "gains, eta, limits and recovery, drivers, calibration, telemetry, "
+                        "[faults]; a flag left at its default takes the file's value")
     p.set_defaults(func=run)
+
+
+# flag -> key of DeploymentConfig.hil_options() (a flag at its parser default takes the file's)
+_CONFIG_FLAGS = {"controller": "controller", "trajectory": "trajectory", "cycles": "cycles",
+                 "rate": "rate", "transport": "transport", "bitrate": "bitrate", "ft": "ft",
+                 "ft_baud": "ft_baud", "ft_port": "ft_port", "channel": "channel",
+                 "faults": "faults", "duration": "duration", "seed": "seed"}
+_FLAG_DEFAULTS = {"controller": None, "trajectory": None, "cycles": 2, "rate": 200.0,
+                  "transport": "socketcand", "bitrate": 1_000_000, "ft": False,
+                  "ft_baud": 921_600, "ft_port": None, "channel": None, "faults": None,
+                  "duration": None, "seed": 0}
+
+
+def apply_config(args) -> dict:
+    """Fill ``args`` from ``--config`` (flags given on the command line win); returns the
+    run_hil keywords with no flag: safety, telemetry_path, options, gains, calibration."""
+    from firmware_py.config import load_config
+
+    cfg = load_config(args.config)             # a bad file: ConfigError naming the field
+    opts = cfg.hil_options()
+    for flag, key in _CONFIG_FLAGS.items():
+        if getattr(args, flag, None) == _FLAG_DEFAULTS[flag] and opts.get(key) is not None:
+            setattr(args, flag, opts[key])
+    if args.node_ids == "1,2,3":
+        args.node_ids = ",".join(map(str, opts["node_ids"]))
+    if opts["uncertainty"] is False:
+        args.no_uncertainty = True
+    extra = {"safety": opts["safety"], "telemetry_path": opts["telemetry_path"],
+             "options": opts.get("options")}
+    if args.gains is None and args.kp is None and args.kd is None and opts["gains"] is not None:
+        extra["gains"] = opts["gains"]
+    cal = opts["calibration"]
+    if cal is not None and args.calibration is None:
+        if cal.lower().endswith(".toml"):
+            args.calibration = cal
+        else:                                  # a JSON drive calibration
+            import json
+
+            from drivers.can_drives import DriveCalibration
+
+            with open(cal, "rb") as f:
+                d = json.loads(f.read(1 << 20).decode("utf-8"))
+            extra["calibration"] = DriveCalibration.from_dict(d.get("drives", d))
+    return extra
 
 
 def run_faults(args, gains) -> int:
@@ -56,7 +115,8 @@ def run_faults(args, gains) -> int:
     if not math.isfinite(rate) or not 1 <= rate <= 10_000:
         raise ConfigError("rate", rate, "a control rate in 1..10000 Hz")
     kw = dict(controller=args.controller, trajectory=args.trajectory, cycles=args.cycles,
-              rate=rate, transport=args.transport, clock=args.clock, gains=gains)
+              rate=rate, transport=args.transport, clock=args.clock, gains=gains,
+              safety=getattr(args, "_config", {}).get("safety"))
     progress = None if args.json else (lambda ln: print(
         f"{ln['kind']:<18} injected {ln.get('injected')!s:>5}  detected {ln['detected']!s:<5} "
         f"{ln['reaction']:<10} {ln['reason']:<17} recovered {ln['recovered']}", flush=True))
@@ -79,6 +139,14 @@ def run_faults(args, gains) -> int:
 
 
 def run(args) -> int:
+    if args.scenario is not None:
+        from hil.force_hil import run_cli
+
+        return run_cli(args)
+    args.clock = args.clock or "lockstep"
+    args._config = apply_config(args) if getattr(args, "config", None) else {}
+    if args._config and args.clock == "lockstep":     # simulated time: no wall-clock watchdog
+        args._config["safety"] = args._config["safety"].with_(watchdog_timeout=None)
     from hil.runner import HilError, run_hil
     from hil.simulation import default_gains
 
@@ -86,19 +154,21 @@ def run(args) -> int:
         raise ConfigError("controller", args.controller, "one of " + ", ".join(sorted(CONTROLLERS)))
     if args.trajectory not in TRAJECTORIES:
         raise ConfigError("trajectory", args.trajectory, "one of " + ", ".join(TRAJECTORIES))
-    gains = gains_from_args(args, default_gains(CONTROLLERS[args.controller][1]))
+    gains = args._config.get("gains") or \
+        gains_from_args(args, default_gains(CONTROLLERS[args.controller][1]))
     try:
         node_ids = tuple(int(x) for x in args.node_ids.split(","))
     except ValueError:
         raise ConfigError("node-ids", args.node_ids, "three comma-separated node ids 1..127") from None
     if args.faults is not None or args.duration is not None:
         return run_faults(args, gains)
-    calibration = torque_offset = None
+    calibration, torque_offset, model = args._config.get("calibration"), None, None
     if args.calibration is not None:
         from calibration import file as cf
 
         cal = cf.load(args.calibration)       # a bad file: named error, exit 2
         calibration, torque_offset = cal.drive_calibration(), cal.torque_offset()
+        model = cal.robot_params()            # identified payload/friction (nominal if none)
     try:
         r = run_hil(args.controller, args.trajectory, cycles=args.cycles, rate=args.rate,
                     transport=args.transport, clock=args.clock, can_log=args.can_log,
@@ -106,7 +176,10 @@ def run(args) -> int:
                     uncertainty=not args.no_uncertainty, bitrate=args.bitrate, ft=args.ft,
                     node_ids=node_ids, channel=args.channel, ft_port=args.ft_port,
                     ft_baud=args.ft_baud, calibration=calibration,
-                    torque_offset=torque_offset)
+                    torque_offset=torque_offset, model=model, sync_offset=args.sync_offset,
+                    safety=args._config.get("safety"),
+                    telemetry_path=args._config.get("telemetry_path"),
+                    options=args._config.get("options"))
     except HilError as exc:
         print(f"nnctl hil: error: {exc}", file=sys.stderr)
         return 1

@@ -1,0 +1,465 @@
+"""The 8.2.6 force experiment in HIL: ``nnctl hil --scenario fig-8.15|fig-8.16``.
+
+One control path: :func:`hil.runner.run_hil` runs it with a :class:`ForceSetup` in place of the
+joint-space :class:`hil.simulation.RunSetup` (the same Executive, the real drivers: CanDriveSet
+over socketcand / SLCAN and the SerialForceSensor over the emulator's pty, the same ``raic``
+controller class as :func:`hil.force_simulation.simulate_force`). What the setup adds:
+
+* ``emulator_argv``: the hidden contact environment and the relative F/T noise
+  (``nnctl emulate --contact ...``);
+* ``q0``/``qd0``: the start pose above the surface (the table itself starts at z'_e);
+* ``wrap_force_sensor``: a :class:`WristForceSensor` between the serial sensor and the
+  executive: it rotates the sensor-frame wrench into the base frame with the measured joint
+  angles (what the controllers expect in ``meas.wrench``), and feeds the on-line k_e
+  estimator (:class:`calibration.environment.OnlineStiffness`, (7.25)) and a preallocated log;
+* ``score``: the force metrics, the x tracking and the estimate vs the emulator's hidden truth.
+
+:func:`simulate_scenario` runs the same scenario offline (plant + memory drivers), for quick
+checks and the estimator's unit test.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from calibration.environment import OnlineStiffness
+from drivers.base import ForceSensor
+from firmware_py._jit import jit
+from firmware_py.errors import ConfigError
+from firmware_py.model import RobotModel, nominal
+from firmware_py.model.kinematics import forward_kinematics, jacobian
+from hil import scenarios as scn
+
+SCENARIO_NAMES = tuple(scn.SCENARIOS)
+BAND_FRAC = 0.05            # settling band: +-5 % of f_d (1 N at 20 N)
+
+
+# -- the wrist sensor, in the base frame ---------------------------------------------------------
+@jit
+def wrist_to_base(q, w_sensor, w_out):
+    """w_out <- the sensor-frame wrench rotated into the base frame (R(q) of
+    :func:`hil.imperfections.sensor_rotation`: x along link 3, y along the joint-2/3 axis)."""
+    c1, s1 = math.cos(q[0]), math.sin(q[0])
+    c23, s23 = math.cos(q[1] + q[2]), math.sin(q[1] + q[2])
+    for o in (0, 3):
+        a, b, c = w_sensor[o], w_sensor[o + 1], w_sensor[o + 2]
+        w_out[o] = c1 * c23 * a - s1 * b - c1 * s23 * c
+        w_out[o + 1] = s1 * c23 * a + c1 * b - s1 * s23 * c
+        w_out[o + 2] = s23 * a + c23 * c
+
+
+class WristForceSensor(ForceSensor):
+    """A wrist F/T sensor seen in the base frame, with the on-line k_e estimate and a log.
+
+    ``inner``: the sensor driver (sensor frame unless ``sensor_frame=False``); ``q``/``qd``: the
+    arrays the encoder driver keeps its latest measurement in (read before the sensor in every
+    cycle); ``frame``: the task frame rows [n, t1, t2]; ``time_fn``: the loop clock.
+    Allocation-free per read.
+    """
+
+    def __init__(self, inner, q, qd, frame, time_fn, *, model: RobotModel | None = None,
+                 estimator: OnlineStiffness | None = None, capacity: int = 1 << 15,
+                 sensor_frame: bool = True):
+        self.inner = inner
+        self.q, self.qd = q, qd
+        self.R = np.ascontiguousarray(frame, float)
+        self.time_fn = time_fn
+        self.model = model or RobotModel(nominal())
+        self.estimator = estimator or OnlineStiffness()
+        self.sensor_frame = bool(sensor_frame)
+        self._ws = np.zeros(6)
+        self._x = np.zeros(3)
+        self._J = np.zeros((3, 3))
+        self.log_t = np.zeros(capacity)
+        self.log_f = np.zeros(capacity)        # measured force along n, N
+        self.log_x = np.zeros((capacity, 3))   # tip position from the measured q, m
+        self.log_v = np.zeros(capacity)        # normal velocity, m/s
+        self.log_k = np.zeros(capacity)        # k_e estimate so far, N/m (NaN: none yet)
+        self.n = 0
+
+    def read(self, wrench_out) -> int:
+        seq = self.inner.read(self._ws)
+        if self.sensor_frame:
+            wrist_to_base(self.q, self._ws, wrench_out)
+        else:
+            wrench_out[:] = self._ws
+        R, x, J, qd = self.R, self._x, self._J, self.qd
+        forward_kinematics(self.model.p, self.q, x)
+        jacobian(self.model.p, self.q, J)
+        f = R[0, 0] * wrench_out[0] + R[0, 1] * wrench_out[1] + R[0, 2] * wrench_out[2]
+        xn = R[0, 0] * x[0] + R[0, 1] * x[1] + R[0, 2] * x[2]
+        u = R[1, 0] * x[0] + R[1, 1] * x[1] + R[1, 2] * x[2]
+        vn = 0.0
+        for i in range(3):
+            vn += R[0, i] * (J[i, 0] * qd[0] + J[i, 1] * qd[1] + J[i, 2] * qd[2])
+        t = self.time_fn()
+        k = self.estimator.update(t, xn, u, f, vn)
+        i = self.n
+        if i < self.log_t.shape[0]:
+            self.log_t[i] = t
+            self.log_f[i] = f
+            self.log_x[i] = x
+            self.log_v[i] = vn
+            self.log_k[i] = k
+            self.n = i + 1
+        return seq
+
+    def cycles(self):
+        """(t from the first cycle, f, x) of the loop's reads (the executive's start() read,
+        entry 0, is dropped)."""
+        n = self.n
+        if n < 2:
+            return np.zeros(0), np.zeros(0), np.zeros((0, 3))
+        return self.log_t[1:n] - self.log_t[1], self.log_f[1:n], self.log_x[1:n]
+
+    def tare(self, *a, **kw):
+        return self.inner.tare(*a, **kw)
+
+    def close(self):
+        close = getattr(self.inner, "close", None)
+        if close is not None:
+            close()
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def warm_up_kernels() -> None:
+    """Compile / load the sensor wrapper's and the estimator's kernels (scratch buffers)."""
+    from calibration.environment import rls_update
+
+    q, w, o = np.zeros(3), np.zeros(6), np.zeros(6)
+    wrist_to_base(q, w, o)
+    p = nominal().vec
+    forward_kinematics(p, q, np.zeros(3))
+    jacobian(p, q, np.zeros((3, 3)))
+    rls_update(np.zeros(4), np.eye(4), np.ones(4), 1.0, 1.0, np.zeros(4))
+
+
+# -- the setup run_hil takes ---------------------------------------------------------------------
+class ForceSetup:
+    """Everything a HIL force run needs before any hardware exists (the extension point of
+    :func:`hil.runner.run_hil`: controller, table, n_steps, T, q0/qd0, final_reference, score,
+    emulator_argv, wrap_force_sensor)."""
+
+    controller_name = "raic"
+
+    def __init__(self, scenario: str, *, T: float = 0.005, eta: float | None = None,
+                 noise_pct: float | None = None, force_unstable: bool = False):
+        self.scenario = scn.get(scenario)
+        sc = self.scenario
+        self.T = T
+        self.noise_pct = sc.noise_pct if noise_pct is None else float(noise_pct)
+        if not (math.isfinite(self.noise_pct) and 0.0 <= self.noise_pct <= 0.5):
+            raise ConfigError("noise-pct", noise_pct, "a fraction in [0, 0.5] (0.01 = 1 %)")
+        self.model = RobotModel(nominal())
+        self.table, self.start, self.ze_hat = scn.task_table(sc, T)
+        self.n_steps = self.table.n - 1
+        self.controller = scn.make_controller(sc, self.model, T, self.table, eta=eta,
+                                              force_unstable=force_unstable)
+        self.eta = self.controller.eta
+        self.q0 = self.model.ik(self.start)
+        self.qd0 = np.zeros(3)
+        self.env = scn.environment(sc)
+        self.sensor = None
+
+    # run_hil hooks --------------------------------------------------------------------------------
+    def final_reference(self):
+        from hil.simulation import _ref_at
+
+        return _ref_at(self.table, self.n_steps)
+
+    def emulator_argv(self) -> list:
+        env = self.env
+        v3 = lambda a: ",".join(repr(float(x)) for x in a)   # noqa: E731
+        argv = ["--contact", env.surface, "--contact-p0", v3(env.p0),
+                "--contact-normal", v3(env.normal), "--contact-tangent", v3(env.tangent),
+                "--contact-ke", repr(float(self.scenario.ke)),
+                "--contact-be", repr(float(self.scenario.be)),
+                "--ft-noise-pct", repr(self.noise_pct)]
+        if env.surface == "curved":
+            argv += ["--contact-radius", repr(float(self.scenario.radius)),
+                     "--contact-centre", repr(float(scn.TRAVEL / 2))]
+        return argv
+
+    def make_estimator(self) -> OnlineStiffness:
+        # threshold from the sensor's noise at the task force: 1 % of 20 N plus the white noise
+        return OnlineStiffness(noise=self.noise_pct * self.scenario.fd + 0.05, f_min=1.0)
+
+    def wrap_force_sensor(self, sensor, drives):
+        self.sensor = WristForceSensor(sensor, drives.q, drives.qd, self.table.frame,
+                                       drives.time_fn, model=self.model,
+                                       estimator=self.make_estimator(),
+                                       capacity=self.n_steps + 64)
+        warm_up_kernels()       # before enable(): a first call compiling in-loop faults the drives
+        return self.sensor
+
+    def score(self, rec, *, truth=None, emu_report=None, stopped_reason=None, **_) -> dict:
+        s = self.sensor
+        t, f, x = s.cycles()
+        hidden = (emu_report or {}).get("contact")
+        fe_true = t_true = None
+        if truth is not None and "f_contact" in truth:
+            t_true = truth["t"]
+            fe_true = truth["f_contact"] @ self.table.frame[0]
+        return score_run(self, t, f, x, s.estimator, hidden=hidden,
+                         t_true=t_true, fe_true=fe_true, stopped_reason=stopped_reason)
+
+
+# -- scoring ---------------------------------------------------------------------------------------
+def _window(t, lo, hi):
+    return (t >= lo) & (t <= hi)
+
+
+def force_block(t, f, sc, table_T):
+    """Overshoot, settling, motion band and steady error of one force trace."""
+    from hil.force_simulation import force_metrics
+
+    fd = np.full(len(t), float(sc.fd))
+    m = force_metrics(t, f, fd, None, band_frac=BAND_FRAC, band_min=0.0, hold=0.5,
+                      contact_level=1.0)
+    mv = _window(t, sc.approach_s, sc.approach_s + sc.move_s)
+    hold = _window(t, sc.approach_s - 1.0, sc.approach_s)
+    end = t >= sc.approach_s + sc.move_s
+    dev = (f[mv] - sc.fd) / sc.fd if mv.any() else np.zeros(0)
+    return {
+        "contact_s": m["contact_s"],
+        "overshoot_pct": m["overshoot_pct"],
+        "peak_n": float(np.max(f)) if len(f) else None,
+        "settling_s": m["settling_s"],
+        "settling_band_pct": 100 * BAND_FRAC,
+        "motion_max_dev_pct": float(100 * np.max(np.abs(dev))) if dev.size else None,
+        "motion_min_n": float(np.min(f[mv])) if mv.any() else None,
+        "motion_max_n": float(np.max(f[mv])) if mv.any() else None,
+        "motion_rms_error_n": float(np.sqrt(np.mean((f[mv] - sc.fd) ** 2))) if mv.any() else None,
+        "steady_error_n": float(np.mean(sc.fd - f[hold])) if hold.any() else None,
+        "final_error_n": float(np.mean(sc.fd - f[end])) if end.any() else None,
+    }
+
+
+def score_run(setup: ForceSetup, t, f, x, estimator, *, hidden=None, t_true=None, fe_true=None,
+              stopped_reason=None) -> dict:
+    sc, table = setup.scenario, setup.table
+    k = np.minimum(np.rint(t / setup.T).astype(np.int64), table.n - 1)
+    ex = table.x[k, 0] - x[:, 0]
+    ey = table.x[k, 1] - x[:, 1]
+    mv = _window(t, sc.approach_s, sc.approach_s + sc.move_s)
+    fin = t >= sc.approach_s + sc.move_s
+    travel = (float(x[fin, 0].mean() - x[t <= sc.approach_s, 0].mean())
+              if fin.any() and (t <= sc.approach_s).any() else None)
+    out = {
+        "scenario": sc.name, "title": sc.title,
+        "controller": "raic", "controller_title": "robust adaptive impedance (8.11-8.18, "
+                                                  "8.35-8.42), time-delay inner loop",
+        "impedance": {"M": scn.IMPEDANCE_M, "B_xyz": list(scn.IMPEDANCE_B),
+                      "K_xyz": list(scn.IMPEDANCE_K), "K_contact_n": 0.0},
+        "gains": {"kp": setup.controller.gains.kp.tolist(), "kd": setup.controller.gains.kd.tolist(),
+                  "frame": "[n = -z, x, y]"},
+        "eta": setup.eta, "T": setup.T, "fd_n": sc.fd,
+        "stability": scn.stability_report(sc, setup.T, setup.eta),
+        "task": {"surface_z_told_m": setup.ze_hat, "location_error_m": sc.location_error,
+                 "standoff_m": sc.standoff, "approach_s": sc.approach_s, "move_s": sc.move_s,
+                 "travel_m": scn.TRAVEL, "noise_pct": setup.noise_pct},
+        "force": force_block(t, f, sc, setup.T),
+        "position_x": {
+            "rms_error_mm": float(1e3 * np.sqrt(np.mean(ex[mv] ** 2))) if mv.any() else None,
+            "max_error_mm": float(1e3 * np.max(np.abs(ex[mv]))) if mv.any() else None,
+            "final_error_mm": float(1e3 * np.mean(ex[fin])) if fin.any() else None,
+            "travel_m": travel,
+            "y_max_error_mm": float(1e3 * np.max(np.abs(ey[mv]))) if mv.any() else None},
+        "thesis": {"overshoot_pct": 60.0, "settling_s": 2.0, "motion_band_pct": 20.0,
+                   "note": sc.thesis},
+        "cycles_logged": int(len(t)),
+    }
+    hk = hs = None
+    if hidden is not None:
+        hk = hidden.get("ke_n_per_m")
+        if math.isfinite(estimator.u_c):
+            from hil.environment import Environment
+
+            kw = {"p0": hidden["p0"], "normal": hidden["normal"], "tangent": hidden["tangent"]}
+            if hidden["surface"] == "curved":
+                kw.update(radius=hidden["radius"], centre=hidden["centre"])
+            env = Environment(hidden["surface"], float(hk), **kw)
+            n = np.array(hidden["normal"])
+            uu = estimator.u_c - float(np.array(hidden["tangent"]) @ env.p0)
+            hs = float(n @ env.p0 + env.offset(uu))
+        out["hidden"] = {"ke_n_per_m": hk, "surface": hidden.get("surface"),
+                         "p0": hidden.get("p0"), "ft_noise_pct": hidden.get("ft_noise_pct")}
+    out["ke_online"] = estimator.report(hk, hs)
+    if fe_true is not None and len(fe_true):
+        out["force_true"] = force_block(t_true - t_true[0], fe_true, sc, setup.T)
+    if stopped_reason:
+        out["safe_stop"] = stopped_reason
+    diag = setup.controller.diagnostics()
+    if diag:
+        out["diagnostics"] = diag
+    return out
+
+
+# -- entry points --------------------------------------------------------------------------------
+def run_scenario_hil(scenario: str, *, clock: str = "realtime", transport: str = "socketcand",
+                     rate: float = 200.0, eta: float | None = None,
+                     noise_pct: float | None = None, seed: int = 0, plot: str | None = None,
+                     **kw) -> dict:
+    """``nnctl hil --scenario``: the scenario through :func:`hil.runner.run_hil`."""
+    from hil.runner import run_hil
+
+    if scenario not in scn.SCENARIOS:
+        raise ConfigError("scenario", scenario, "one of " + ", ".join(scn.SCENARIOS))
+    if transport not in ("socketcand", "slcan"):
+        raise ConfigError("transport", transport, "socketcand or slcan (the contact environment "
+                          "lives in the emulator process)")
+    if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0):
+        raise ConfigError("rate", rate, "a control rate in Hz")
+    if plot is not None:
+        from firmware_py.plots import _atomic_savefig  # noqa: F401 - fail before the run
+        import os
+
+        if os.path.splitext(plot)[1].lower() != ".png" or \
+                not os.path.isdir(os.path.dirname(os.path.abspath(plot))):
+            raise ConfigError("plot", plot, "FILE.png in an existing directory")
+    setup = ForceSetup(scenario, T=1.0 / rate, eta=eta, noise_pct=noise_pct)
+    r = run_hil("raic", scenario, rate=rate, transport=transport, clock=clock, seed=seed,
+                ft=True, setup=setup, **kw)
+    if plot is not None:
+        figure(setup, r, plot)
+    return r
+
+
+def simulate_scenario(scenario: str, *, T: float = 0.005, eta: float | None = None,
+                      noise_pct: float | None = None, seed: int = 0, noise_abs: float = 0.05,
+                      uncertainty: bool = True) -> dict:
+    """The scenario offline: plant (contact in every RK4 stage) + memory drivers + the same
+    executive and controller; the F/T model samples the true force with the relative noise."""
+    from drivers.base import Hardware
+    from drivers.memory import MemoryAmplifier, MemoryEncoder, MemoryForceSensor
+    from firmware_py.executive import Executive
+    from firmware_py.model import true_robot
+    from hil.force_sensor_model import ForceSensorModel
+    from hil.force_simulation import ContactClock
+    from hil.plant import Plant
+
+    setup = ForceSetup(scenario, T=T, eta=eta, noise_pct=noise_pct)
+    params = true_robot() if uncertainty else nominal()
+    plant = Plant(params, T, q0=setup.q0, qd0=setup.qd0, contact=setup.env)
+    enc = MemoryEncoder(plant)
+    fs = MemoryForceSensor()
+    model = ForceSensorModel(setup.noise_pct, 0.0, seed=seed)
+    rng = np.random.default_rng([seed, 7])
+
+    class _Clock(ContactClock):
+        def sample(self):
+            super().sample()
+            if noise_abs:
+                self.source[0:3] += rng.normal(0.0, noise_abs, 3)
+
+    clock = _Clock(plant, model, fs.source)
+    clock.sample()
+    qbuf, qdbuf = plant.q, plant.qd      # the encoder reads the plant's state exactly
+    sensor = WristForceSensor(fs, qbuf, qdbuf, setup.table.frame, clock.now, model=setup.model,
+                              estimator=setup.make_estimator(), capacity=setup.n_steps + 8,
+                              sensor_frame=False)
+    setup.sensor = sensor
+    ex = Executive(setup.controller, Hardware(enc, MemoryAmplifier(plant), sensor), setup.table,
+                   clock)
+    ex.run(setup.n_steps)
+    hidden = {"ke_n_per_m": setup.scenario.ke, **setup.env.describe()}
+    hidden = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in hidden.items()}
+    hidden["ft_noise_pct"] = setup.noise_pct
+    t, f, x = sensor.cycles()
+    return score_run(setup, t, f, x, sensor.estimator, hidden=hidden,
+                     stopped_reason=ex.stopped_reason)
+
+
+def figure(setup: ForceSetup, r: dict, path: str) -> None:
+    """Force (top) and x tracking (bottom) against time, like the thesis's Figs. 8.15/8.16."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from firmware_py.plots import _atomic_savefig
+
+    s, sc = setup.sensor, setup.scenario
+    t, f_log, x_log = s.cycles()
+    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    ax[0].plot(t, -f_log, lw=0.8, label="f_z measured")
+    ax[0].axhline(-sc.fd, color="k", ls="--", lw=0.8, label="f_d = -20 N")
+    for b in (0.8, 1.2):
+        ax[0].axhline(-sc.fd * b, color="grey", ls=":", lw=0.8)
+    ax[0].set_ylabel("force on the robot, z (N)")
+    ax[0].legend(fontsize=8)
+    f = r["force"]
+    ax[0].set_title(f"{sc.title}: eta = {setup.eta:g}, overshoot {f['overshoot_pct']:.0f} %, "
+                    f"settling {f['settling_s']} s, motion +-{f['motion_max_dev_pct']:.0f} %"
+                    if f["overshoot_pct"] is not None else sc.title, fontsize=9)
+    k = np.minimum(np.rint(t / setup.T).astype(np.int64), setup.table.n - 1)
+    ax[1].plot(t, x_log[:, 0] * 1e3, lw=1.0, label="x")
+    ax[1].plot(t, setup.table.x[k, 0] * 1e3, "k--", lw=0.8, label="x_d")
+    ax[1].set_ylabel("x (mm)")
+    ax[1].legend(fontsize=8)
+    ax[2].plot(t, x_log[:, 2] * 1e3, lw=1.0, label="z tip")
+    ax[2].axhline(setup.ze_hat * 1e3, color="r", ls=":", lw=0.8, label="z'_e told")
+    ax[2].set_ylabel("z (mm)")
+    ax[2].set_xlabel("t (s)")
+    ax[2].legend(fontsize=8)
+    fig.tight_layout()
+    _atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def run_cli(args) -> int:
+    """``nnctl hil --scenario NAME [--clock ...] [--json] [--plot FILE.png]``."""
+    import sys
+
+    from firmware_py.cli.common import emit_json
+    from hil.runner import HilError
+
+    if args.faults is not None or args.duration is not None:
+        raise ConfigError("scenario", args.scenario, "a run without --faults / --duration")
+    if args.controller not in (None, "raic"):
+        raise ConfigError("controller", args.controller, "raic (or none) with --scenario")
+    try:
+        r = run_scenario_hil(args.scenario, clock=args.clock or "realtime",
+                             transport=args.transport, rate=args.rate, seed=args.seed,
+                             plot=args.plot, imperfections=args.imperfections,
+                             bitrate=args.bitrate, can_log=args.can_log,
+                             uncertainty=not args.no_uncertainty)
+    except HilError as exc:
+        print(f"nnctl hil: error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        emit_json(r)
+        return 0
+    print(summary(r))
+    return 0
+
+
+def summary(r: dict) -> str:
+    """The telemetry-free text summary of a scenario run."""
+    f, p, k, h, loop = r["force"], r["position_x"], r["ke_online"], r["hil"], r["loop"]
+
+    def g(v, fmt="{:.1f}"):
+        return "-" if v is None else fmt.format(v)
+
+    lat = loop["latency_us"]
+    lines = [
+        f"{r['scenario']}: {r['title']}  raic eta = {r['eta']:g}  HIL {h['transport']} "
+        f"{h['clock']} {h['rate_hz']:g} Hz",
+        f"force: contact at {g(f['contact_s'], '{:.2f}')} s, overshoot {g(f['overshoot_pct'])} % "
+        f"(peak {g(f['peak_n'])} N), settling to +-{f['settling_band_pct']:g} % in "
+        f"{g(f['settling_s'], '{:.2f}')} s, motion max |f - f_d|/f_d {g(f['motion_max_dev_pct'])} %"
+        f", steady error {g(f['steady_error_n'], '{:.2f}')} N   (thesis: ~60 %, ~2 s, +-20 %)",
+        f"x tracking during the move: rms {g(p['rms_error_mm'], '{:.2f}')} mm, max "
+        f"{g(p['max_error_mm'], '{:.2f}')} mm, travel {g(p['travel_m'], '{:.4f}')} m",
+        f"k_e on-line: {g(k['ke'], '{:.0f}')} N/m (+-{g(k['ke_sigma'], '{:.0f}')}) vs hidden "
+        f"{g(k.get('hidden_ke'), '{:.0f}')} N/m: {g(k.get('ke_error_pct'), '{:+.2f}')} %; surface "
+        f"{g(k.get('surface_error_mm'), '{:+.3f}')} mm off",
+        f"loop: {h['cycles_run']} cycles in {h['wall_s']:.2f} s, missed {loop['missed']}, latency "
+        f"us p50 {lat.get('p50', 0):.0f} p99 {lat.get('p99', 0):.0f} max {lat.get('max', 0):.0f}",
+    ]
+    if "safe_stop" in r:
+        lines.append("SAFE STOP: " + r["safe_stop"])
+    return "\n".join(lines)
