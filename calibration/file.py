@@ -134,6 +134,37 @@ class CalibrationFile:
         v = self.get("payload", "mass")
         return None if v is None else float(v.estimate)
 
+    def robot_params(self, base=None):
+        """The nominal model with the identified tip payload (``payload.mass``) and friction
+        (``friction.coulomb`` / ``friction.viscous``) put in: what every model-based controller
+        should know once ``nnctl calibrate payload`` has run. Values the file lacks stay as in
+        ``base`` (default :func:`firmware_py.model.nominal`): a file without them gives
+        ``base`` itself. The identified link masses (``payload.link_masses``) are not used:
+        they absorb the amplifier gain errors of an uncalibrated drive (docs/calibration.md)."""
+        from firmware_py.model import nominal
+
+        base = base if base is not None else nominal()
+        v = self.get("payload", "mass")
+        c = self.get("friction", "coulomb")
+        w = self.get("friction", "viscous")
+        return base.with_payload_friction(
+            payload=None if v is None else float(v.estimate),
+            coulomb=None if c is None else c.as_list(),
+            viscous=None if w is None else w.as_list(),
+            name=f"{base.name}+{self.robot_id}")
+
+    def tool(self):
+        """(mass kg, cog m in the sensor frame) of the tool on the F/T sensor, or None."""
+        m, c = self.get("tool", "mass"), self.get("tool", "cog")
+        if m is None or c is None:
+            return None
+        return float(m.estimate), tuple(c.as_list())
+
+    def force_bias(self):
+        """The F/T sensor's bias (6, N and N m, tare cleared), or None."""
+        v = self.get("force_sensor", "bias")
+        return None if v is None else v.as_list()
+
     # -------------------------------------------------------------------------- text
     def to_toml(self) -> str:
         body = [f'schema = "{SCHEMA}"', f"schema_version = {SCHEMA_VERSION}",
@@ -274,15 +305,18 @@ def _check_consumers(cal: CalibrationFile, path) -> None:
     """The values the drivers and controllers consume must have their shape and range."""
     rules = {("encoders", "zero_offset_counts"): (3, None), ("encoders", "counts_per_rad_check"): (3, 0),
              ("encoders", "direction"): (3, None), ("amplifiers", "gain"): (3, 0),
-             ("amplifiers", "offset"): (3, None), ("payload", "mass"): (1, -1e-12)}
+             ("amplifiers", "offset"): (3, None), ("payload", "mass"): (1, -1e-12),
+             ("friction", "coulomb"): (3, -1e-12), ("friction", "viscous"): (3, -1e-12),
+             ("tool", "mass"): (1, 0), ("tool", "cog"): (3, None),
+             ("force_sensor", "bias"): (6, None)}
     for (sec, name), (n, lo) in rules.items():
         v = cal.get(sec, name)
         if v is None:
             continue
         vals = v.as_list()
         if len(vals) != n or (lo is not None and not all(x > lo for x in vals)):
-            raise CalibrationCorrupt(path, f"{sec}.{name}: {n} value(s)" +
-                                     (f" > {max(lo, 0):g}" if lo is not None else ""))
+            bound = "" if lo is None else (" > 0" if lo >= 0 else " >= 0")
+            raise CalibrationCorrupt(path, f"{sec}.{name}: {n} value(s){bound}")
     d = cal.get("encoders", "direction")
     if d is not None and not all(x in (-1.0, 1.0) for x in d.as_list()):
         raise CalibrationCorrupt(path, "encoders.direction: +1 or -1 per joint")

@@ -119,10 +119,21 @@ def run(procedure: str, cal: cf.CalibrationFile, *, seed: int = 0, transport: st
         for i, nm in enumerate(NAMES[:2]):
             _row(rows, nm, th[i], (truth.M2, truth.M3)[i], TOL["payload_rel"] * (truth.M2, truth.M3)[i])
     elif P == "environment":
-        from calibration.environment import identify_in_force_task
-
         ke = float(math.exp(np.random.default_rng([seed, 7]).uniform(math.log(1e3), math.log(2e4))))
-        r = identify_in_force_task(ke=ke, seed=seed, noise_pct=0.01)
+        if transport == "virtual":      # offline: the force-task log of simulate_force
+            from calibration.environment import identify_in_force_task
+
+            r = identify_in_force_task(ke=ke, seed=seed, noise_pct=0.01)
+        else:                           # the emulator process with the wall in it, real drivers
+            from calibration import stiffness
+            from firmware_py.model import RobotModel, nominal
+
+            q0 = RobotModel(nominal()).ik(np.array(stiffness.START))
+            with Session(seed=seed, transport=transport, imperfections=imperfections, ft=True,
+                         q0=tuple(q0), contact=("flat", ke, 0.01),
+                         calibration=cal.drive_calibration(),
+                         torque_offset=cal.torque_offset()) as s:
+                r = stiffness.identify(s)
         cal.set("environment", "ke", r["ke"], r["uncertainty"], "N/m", P)
         _row(rows, "ke", r["ke"], ke, TOL["ke_rel"] * ke)
     else:

@@ -1,11 +1,14 @@
 """A calibration session: the real drivers against a freshly started emulator (or a bus).
 
 :class:`Session` starts the emulator (lockstep; ``virtual``: a thread on python-can's virtual
-bus, ``socketcand``: the ``python -m hil.emulator`` process on 127.0.0.1), opens
+bus, ``socketcand``: the ``python -m hil.emulator`` process on 127.0.0.1, a tool passed as
+``--tool``), opens
 :class:`drivers.can_drives.CanDriveSet` (and with ``ft`` the :class:`SerialForceSensor`),
 enables the drives and offers one control cycle at a time (:meth:`Session.cycle`) plus a
 servo (:meth:`Session.servo`: computed torque on the nominal model + PID) that the procedures
-use to hold poses and follow set-points. ``hidden`` are the emulator's drawn imperfections:
+use to hold poses and follow set-points. ``contact`` = (surface kind, k_e N/m, relative F/T
+noise) puts a contact environment (:class:`hil.environment.Environment`, default geometry) into
+the emulator. ``hidden`` are the emulator's drawn imperfections:
 known only because the emulator is ours, used to score the estimates, never by a procedure.
 """
 from __future__ import annotations
@@ -26,14 +29,11 @@ class Session:
     def __init__(self, *, seed: int = 0, transport: str = "virtual", imperfections: str = "default",
                  q0=(0.0, 0.0, 0.0), period: float = 0.005, ft: bool = False, tool: bool = False,
                  calibration: DriveCalibration | None = None, torque_offset=None,
-                 uncertainty: bool = True):
+                 uncertainty: bool = True, contact=None):
         from hil.imperfections import Imperfections, draw_tool
 
         if transport not in TRANSPORTS:
             raise ConfigError("transport", transport, "one of " + ", ".join(TRANSPORTS))
-        if tool and transport != "virtual":
-            raise ConfigError("transport", transport, "virtual for the tool procedure (the "
-                              "emulator process has no tool option yet)")
         self.T = period
         self.t = 0.0
         self.seed = seed
@@ -47,7 +47,8 @@ class Session:
         self.thread = self.proc = self.sensor = self.ds = None
         self._tmp = None
         try:
-            self._start(transport, imperfections, q0, ft, overrides, calibration, uncertainty)
+            self._start(transport, imperfections, q0, ft, overrides, calibration, uncertainty,
+                        contact)
         except BaseException:
             self.close()
             raise
@@ -58,15 +59,22 @@ class Session:
         self.ds.read(self.q, self.qd)
         self._read_ft()
 
-    def _start(self, transport, imperfections, q0, ft, overrides, calibration, uncertainty):
+    def _start(self, transport, imperfections, q0, ft, overrides, calibration, uncertainty,
+               contact):
         common = dict(calibration=calibration, read_timeout=0.5, time_fn=lambda: self.t,
                       enable_timeout=5.0, probe_timeout=0.2)
         if transport == "virtual":
             from hil.emulator import EmulatorThread, make_emulator
 
+            env = noise_pct = None
+            if contact is not None:
+                from hil.environment import Environment
+
+                env, noise_pct = Environment(contact[0], contact[1]), contact[2]
             emu, ft_dev = make_emulator(period=self.T, q0=q0, seed=self.seed,
                                         imperfections=imperfections, ft=ft,
-                                        uncertainty=uncertainty,
+                                        uncertainty=uncertainty, contact=env,
+                                        ft_noise_pct=noise_pct or 0.0,
                                         imperfection_overrides=overrides, truth_capacity=1 << 16)
             channel = f"nnctl-calibrate-{os.getpid()}-{id(emu)}"
             self.thread = EmulatorThread(emu, channel, ft=ft_dev).start()
@@ -81,6 +89,12 @@ class Session:
                     "--exit-on-disconnect", "--exit-on-stdin-eof"] + ([] if ft else ["--no-ft"])
             if not uncertainty:
                 argv.append("--no-uncertainty")
+            if contact is not None:    # a surface in the process (hidden from the procedure)
+                argv += ["--contact", contact[0], "--contact-ke", repr(float(contact[1])),
+                         "--ft-noise-pct", repr(float(contact[2]))]
+            if overrides:          # the tool drawn for this seed, mounted on the process's sensor
+                argv += ["--tool", ",".join(repr(float(v)) for v in
+                                            (overrides["tool_mass"], *overrides["tool_cog"]))]
             self.proc = EmulatorProcess(argv)
             ep = self.proc.info["endpoints"]
             sc = ep["socketcand"]

@@ -43,13 +43,17 @@ def _check(report, name, ok, detail=""):
     return ok
 
 
-def open_drives(cfg, T, time_fn):
+def open_drives(cfg, T, time_fn, cal_file=None):
+    """The CAN drive set; with a calibration file (``load_calibration``) its zero offsets and
+    torque constants."""
     from drivers.can_drives import CanDriveSet, DriveCalibration
 
     can = cfg.sections["drivers.can"]
     calib = DriveCalibration()
     cal = cfg.sections.get("calibration")
-    if cal is not None and getattr(cal, "file", None):
+    if cal_file is not None:
+        calib = cal_file.drive_calibration()
+    elif cal is not None and getattr(cal, "file", None):
         calib = _drive_calibration(cal.file, cfg.robot.id)
     kw = dict(node_ids=tuple(can.node_ids), calibration=calib, read_timeout=0.8 * T,
               enable_timeout=5.0, probe_timeout=0.2, time_fn=time_fn)
@@ -59,16 +63,65 @@ def open_drives(cfg, T, time_fn):
     return CanDriveSet(interface=can.interface, channel=can.channel, bitrate=can.bitrate, **kw)
 
 
-def _drive_calibration(path, robot_id):
-    """DriveCalibration (zero offsets, torque constants) from a calibration file."""
+def load_calibration(cfg):
+    """The ``[calibration] file`` of ``nnctl calibrate`` (.toml) as a CalibrationFile of this
+    robot, or None (no file, or a legacy JSON drive calibration: drives only)."""
     from calibration.file import load
 
-    cal = load(path)              # named ConfigError("calibration", ...) if corrupt or foreign
-    rid = cal.robot_id
-    if rid != robot_id:
-        raise ConfigError("calibration.file", path, f"a calibration of robot '{robot_id}' "
-                          f"(this file is for '{rid}')")
-    return cal.drive_calibration()
+    sec = cfg.sections.get("calibration")
+    path = getattr(sec, "file", None) if sec is not None else None
+    if not path or not str(path).lower().endswith(".toml"):
+        return None
+    cal = load(path)              # named ConfigError("calibration", ...) if corrupt
+    if cal.robot_id != cfg.robot.id:
+        raise ConfigError("calibration.file", path, f"a calibration of robot '{cfg.robot.id}' "
+                          f"(this file is for '{cal.robot_id}')")
+    return cal
+
+
+def _drive_calibration(path, robot_id):
+    """DriveCalibration (zero offsets, torque constants) from a legacy JSON drive calibration
+    (``{"drives": {...}}`` or the DriveCalibration fields; firmware_py.config validates it)."""
+    import json
+
+    from drivers.can_drives import DriveCalibration
+
+    with open(path, "rb") as f:
+        d = json.loads(f.read(1 << 20).decode("utf-8"))
+    return DriveCalibration.from_dict(d.get("drives", d))
+
+
+def open_force_sensor(cfg, ds, cal_file, q_now):
+    """(encoder, F/T sensor of ``[drivers.ft]``, a line for the pre-flight report); sensor and
+    line None if the sensor is disabled. With the tool values of the calibration file the sensor is wrapped in
+    :class:`drivers.tool_compensation.ToolCompensation` (the controllers see the contact wrench
+    only) and the returned encoder is the compensation's; otherwise it is ``ds``. With the
+    file's ``force_sensor.bias`` the sensor's own tare is cleared (the bias was measured that
+    way); without, the sensor is tared here, at ``q_now`` (the arm at rest, out of contact)."""
+    ft = cfg.sections.get("drivers.ft")
+    if ft is None or not ft.enabled:
+        return ds, None, None
+    from drivers.serial_ft import SerialForceSensor
+    from drivers.tool_compensation import ToolCompensation
+
+    sensor = SerialForceSensor(ft.port, baud=ft.baud, rate_hz=ft.rate_hz)
+    try:
+        comp = None if cal_file is None else ToolCompensation.from_calibration(cal_file, ds, sensor)
+        if comp is None:
+            sensor.tare()
+            return ds, sensor, f"{ft.port}: tared, no tool compensation (no tool in the calibration)"
+        if cal_file.force_bias() is not None:
+            sensor.clear_tare()
+            how = "calibrated bias"
+        else:
+            comp.tare(q=q_now)
+            how = "tared at the start pose"
+        return comp.encoder, comp.force_sensor, (f"{ft.port}: tool {comp.mass:.4g} kg at "
+                                                 f"{', '.join(f'{c:.4g}' for c in comp.cog)} m "
+                                                 f"compensated, {how}")
+    except BaseException:
+        sensor.close()
+        raise
 
 
 START_TOLERANCE = 0.05  # rad: the arm must rest this close to the trajectory's first sample
@@ -118,12 +171,16 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
         options = {k: getattr(nn, a) for k, a in (("eta", "eta"), ("alpha", "alpha"),
                                                   ("hidden", "n_hidden"))
                    if getattr(nn, a, None) is not None}
+    cal_file = load_calibration(cfg)
+    # the model-based schemes know the identified payload and friction (nominal without a file)
     setup = RunSetup(c.name, c.trajectory or "circle", gains=cfg.gains(), cycles=c.cycles or 1,
-                     T=T, options=options)
+                     T=T, options=options,
+                     model=None if cal_file is None else cal_file.robot_params())
     n_steps = setup.n_steps if duration is None else max(1, int(round(duration / T)))
     clock = RealtimeClock()
     rt = RealtimeSession(RealtimeConfig(priority=20, require=False))
-    ds = open_drives(cfg, T, clock.now)
+    ds = open_drives(cfg, T, clock.now, cal_file)
+    encoder, sensor = ds, None
     status = {"armed": False, "stopped": None}
     code = EXIT_OK
     old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -134,6 +191,20 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
     try:
         rt.apply()
         checks = preflight(cfg, ds, waive_rt, rt, q_start=setup.table.q[0])
+        ft = cfg.sections.get("drivers.ft")
+        if ft is not None and ft.enabled and all(ch["ok"] for ch in checks):
+            q_now, qd_now = np.zeros(3), np.zeros(3)
+            ds.read(q_now, qd_now)
+            try:
+                encoder, sensor, detail = open_force_sensor(cfg, ds, cal_file, q_now)
+                if detail is not None:
+                    _check(checks, "force sensor", True, detail)
+            except ConfigError as exc:
+                _check(checks, "force sensor", False, str(exc))
+        if cal_file is not None and setup.model.params.payload > 0:
+            p = setup.model.params
+            _check(checks, "model", True, f"identified payload {p.payload:.4g} kg, friction "
+                   f"{', '.join(f'{a:.3g}+{b:.3g} qd' for a, b in zip(p.coulomb, p.viscous))}")
         for ch in checks:
             out(f"pre-flight {ch['check']:<12} {'ok  ' if ch['ok'] else 'FAIL'} {ch['detail']}")
         if not all(ch["ok"] for ch in checks):
@@ -143,7 +214,14 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
             return EXIT_OK
         from firmware_py.executive import Recorder
 
-        hw = Hardware(ds, ds, None)
+        offset = None if cal_file is None else cal_file.torque_offset()
+        if offset is not None:
+            from hil.runner import OffsetAmplifier
+
+            amp = OffsetAmplifier(ds, offset)       # the amplifiers' measured offsets
+        else:
+            amp = ds
+        hw = Hardware(encoder, amp, sensor)
         rec = Recorder(n_steps + 1)
         ex = Executive(setup.controller, hw, setup.table, clock, rec,
                        safety=cfg.safety_config())
@@ -183,6 +261,8 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
             if status["armed"]:
                 out("drives braked and disabled")
         finally:
+            if sensor is not None:
+                sensor.close()
             ds.close()
             rt.restore()
 

@@ -14,7 +14,7 @@ from firmware_py import trajectories
 from firmware_py.errors import ConfigError
 from firmware_py.executive import Clock, Executive, Recorder
 from firmware_py.metrics import cycle_errors, ideal_response
-from firmware_py.model import RobotModel, nominal, true_robot
+from firmware_py.model import RobotModel, RobotParams, nominal, true_robot
 from hil.plant import Plant
 
 
@@ -43,10 +43,12 @@ class RunSetup:
 
     Shared by :func:`simulate` and the HIL job (:mod:`hil.runner`) so both run the same
     controller with the same settings and are scored by :func:`tracking_result`.
+    ``model``: what the model-based schemes know (a :class:`RobotParams` or :class:`RobotModel`,
+    e.g. ``CalibrationFile.robot_params()``); None is the thesis's nominal model.
     """
 
     def __init__(self, controller: str, trajectory: str, *, gains=None, cycles: int = 2,
-                 T: float = 0.005, options: dict | None = None):
+                 T: float = 0.005, options: dict | None = None, model=None):
         if controller not in ctl.CONTROLLERS:
             raise ConfigError("controller", controller, "one of " + ", ".join(sorted(ctl.CONTROLLERS)))
         if int(cycles) != cycles or cycles < 1:
@@ -57,12 +59,29 @@ class RunSetup:
         self.gains = gains or ctl.gains_preset(default_gains(self.chapter))
         self.T = T
         self.table = trajectories.make(trajectory, chapter=self.chapter).table(T)
-        self.model = RobotModel(nominal())
+        self.model = _controller_model(model)
         self.controller = ctl.make(controller, self.model, self.gains, T, **(options or {}))
         self.n_steps = self.table.n * int(cycles)
 
     def final_reference(self):
         return _ref_at(self.table, self.n_steps)
+
+
+def _controller_model(model) -> RobotModel:
+    if model is None:
+        return RobotModel(nominal())
+    if isinstance(model, RobotModel):
+        return model
+    if isinstance(model, RobotParams):
+        return RobotModel(model)
+    raise ConfigError("model", type(model).__name__, "RobotParams, RobotModel or None")
+
+
+def model_summary(model: RobotModel) -> dict:
+    """The JSON ``model`` entry of a run on a non-nominal model (what the controllers knew)."""
+    p = model.params
+    return {"name": p.name, "payload": p.payload, "coulomb": list(p.coulomb),
+            "viscous": list(p.viscous)}
 
 
 def tracking_result(setup: RunSetup, rec: Recorder, *, uncertainty: bool,
@@ -92,6 +111,8 @@ def tracking_result(setup: RunSetup, rec: Recorder, *, uncertainty: bool,
         "reference": "q_f (4.30)" if chapter == 4 else "q_d",
         "cycles": errs,
     }
+    if setup.model.params != nominal():     # extra key only off the default (JSON stays as it was)
+        result["model"] = model_summary(setup.model)
     if stopped_reason:
         result["safe_stop"] = stopped_reason
     diag = setup.controller.diagnostics()
@@ -105,9 +126,11 @@ def tracking_result(setup: RunSetup, rec: Recorder, *, uncertainty: bool,
 
 def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T: float = 0.005,
              uncertainty: bool = True, friction=(5.0, 8.0), payload: float = 10.0,
-             options: dict | None = None, keep_log: bool = False) -> dict:
-    """Run one scheme on one trajectory; return the JSON-ready result of ``nnctl simulate``."""
-    setup = RunSetup(controller, trajectory, gains=gains, cycles=cycles, T=T, options=options)
+             options: dict | None = None, keep_log: bool = False, model=None) -> dict:
+    """Run one scheme on one trajectory; return the JSON-ready result of ``nnctl simulate``.
+    ``model``: the controllers' model (:class:`RunSetup`); the plant is ``true_robot`` as ever."""
+    setup = RunSetup(controller, trajectory, gains=gains, cycles=cycles, T=T, options=options,
+                     model=model)
     table, n_steps = setup.table, setup.n_steps
     true_params = true_robot(payload, *friction) if uncertainty else nominal()
     plant = Plant(true_params, T, q0=table.q[0], qd0=table.qd[0])

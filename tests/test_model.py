@@ -183,3 +183,23 @@ def test_unforced_frictionless_plant_conserves_energy(q, qd):
     for _ in range(2000):      # 10 s
         plant.advance()
     assert abs(plant.energy() - e0) / scale < 1e-6
+
+
+@settings(max_examples=50, deadline=None)
+@given(q=vec3, qd=vel3, mp=st.floats(0.0, 20.0), kc=st.floats(0.0, 10.0), kv=st.floats(0.0, 10.0))
+def test_payload_and_friction_enter_as_in_the_true_robot(q, qd, mp, kc, kv):
+    """with_payload_friction (a calibration into the nominal model) gives the same dynamics as
+    true_robot with those values; None keeps a value, no change is the same object."""
+    base = nominal()
+    assert base.with_payload_friction() is base
+    ident = RobotModel(base.with_payload_friction(payload=mp, coulomb=[kc] * 3, viscous=kv))
+    ref = RobotModel(true_robot(mp, kc, kv))
+    assert np.array_equal(ident.p, ref.p) and np.array_equal(ident.theta, ref.theta)
+    assert np.allclose(ident.inverse_dynamics(q, qd, qd, with_friction=True),
+                       ref.inverse_dynamics(q, qd, qd, with_friction=True))
+    only = base.with_payload_friction(payload=mp)
+    assert only.payload == mp and only.coulomb == base.coulomb and only.viscous == base.viscous
+    with pytest.raises(ConfigError, match="robot.viscous"):
+        base.with_payload_friction(viscous=[1.0, -kv - 1.0, 1.0])
+    with pytest.raises(ConfigError, match="robot.payload"):
+        base.with_payload_friction(payload=-mp - 1.0)

@@ -58,6 +58,10 @@ def register(sub):
     p.add_argument("--ct-eval", choices=["midpoint", "sample"], default=None,
                    help="model-based schemes: evaluate the model at the hold midpoint "
                         "(default) or at the sample")
+    p.add_argument("--calibration", default=None, metavar="CALIB.toml",
+                   help="joint schemes: the model-based controllers use the payload and friction "
+                        "identified in this calibration file (nnctl calibrate payload) instead of "
+                        "the nominal model; the plant is unchanged")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", metavar="FILE.png", default=None,
                    help="joint errors over time and tip path vs desired")
@@ -110,6 +114,9 @@ def run(args) -> int:
     from hil.simulation import default_gains, simulate
 
     if args.controller in FORCE_CONTROLLERS:
+        if args.calibration is not None:
+            raise ConfigError("calibration", args.calibration, "joint schemes only (the force "
+                              "schemes' model is set by the force simulation)")
         return run_force(args)
     if args.trajectory is None:
         raise ConfigError("trajectory", None, "one of " + ", ".join(TRAJECTORIES)
@@ -131,10 +138,15 @@ def run(args) -> int:
         if v is not None:
             options[name] = v
     friction = (5.0, 8.0) if args.friction == "thesis" else (0.5, 0.8)
+    model = None
+    if args.calibration is not None:
+        from calibration import file as cf
+
+        model = cf.load(args.calibration).robot_params()   # a bad file: named error, exit 2
     try:
         result = simulate(args.controller, args.trajectory, gains=gains, cycles=args.cycles, T=T,
                           uncertainty=not args.no_uncertainty, friction=friction,
-                          options=options, keep_log=bool(args.plot))
+                          options=options, keep_log=bool(args.plot), model=model)
     except TypeError as exc:  # an option the scheme does not take
         name = str(exc).split("got an unexpected keyword argument ")[-1].strip("'\"")
         raise ConfigError("option", "--" + name.replace("_", "-"),

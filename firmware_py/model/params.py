@@ -70,6 +70,23 @@ class RobotParams:
     def replace(self, **changes) -> "RobotParams":
         return dataclasses.replace(self, **changes)
 
+    def with_payload_friction(self, payload=None, coulomb=None, viscous=None,
+                              name: str | None = None) -> "RobotParams":
+        """These parameters with an identified tip payload (kg) and friction per joint
+        (Coulomb N m, viscous N m s/rad; three values, or one for all joints) put in; ``None``
+        keeps the present value. The way a calibration enters the nominal model
+        (:meth:`calibration.file.CalibrationFile.robot_params`); invalid values are the same
+        named errors as in the constructor."""
+        changes = {}
+        if payload is not None:
+            changes["payload"] = float(payload)
+        for f, v in (("coulomb", coulomb), ("viscous", viscous)):
+            if v is not None:
+                changes[f] = (float(v),) * 3 if isinstance(v, (int, float)) else tuple(v)
+        if not changes:
+            return self
+        return self.replace(name=name or f"{self.name}+identified", **changes)
+
     @property
     def reach(self) -> float:
         return self.L2 + self.L3
