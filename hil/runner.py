@@ -730,7 +730,14 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
                                      emu_report else None)
             result["fault_run"] = fault_run
         return result
-    except DriveError as exc:
+    except (DriveError, ConfigError) as exc:
+        # a drive that does not answer because the emulator died is the emulator's failure,
+        # not a configuration error: say so (exit 1), with the emulator's last output
+        if proc is not None and _exited(proc.proc, 0.5):
+            raise HilError(f"emulator exited with code {proc.proc.returncode} during start-up "
+                           f"({exc}){proc._tail()}") from None
+        if isinstance(exc, ConfigError):
+            raise
         raise HilError(str(exc)) from None
     finally:
         import gc
@@ -760,6 +767,15 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             os.rmdir(tmpdir)
         except OSError:
             pass
+
+
+def _exited(popen, wait_s: float) -> bool:
+    """True if the process has exited (waiting up to ``wait_s`` for a kill to land)."""
+    try:
+        popen.wait(timeout=wait_s)
+        return True
+    except subprocess.TimeoutExpired:
+        return False
 
 
 def _readonly_like(orig, dup, depth: int = 0) -> None:

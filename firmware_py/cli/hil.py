@@ -45,6 +45,10 @@ def register(sub):
     p.add_argument("--sync-offset", type=finite_float, default=0.0, metavar="S",
                    help="predict each sample S seconds ahead, to when its torque acts "
                         "(real-time clock: ~0.0008; docs/schemes.md, 'Actuation latency')")
+    p.add_argument("--eta", type=finite_float, default=None,
+                   help="NN schemes: update rate (scheme default; overrides --config's nn.eta)")
+    p.add_argument("--alpha", type=finite_float, default=None,
+                   help="NN schemes: momentum (overrides --config's nn.alpha)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--faults", default=None, metavar="SCENARIO.toml",
                    help="fault campaign: one episode per [[fault]] of the scenario "
@@ -104,6 +108,16 @@ def apply_config(args) -> dict:
                 d = json.loads(f.read(1 << 20).decode("utf-8"))
             extra["calibration"] = DriveCalibration.from_dict(d.get("drives", d))
     return extra
+
+
+def _nn_options(args) -> dict | None:
+    """Controller options: the config file's, then --eta/--alpha (for the schemes that learn)."""
+    opts = dict(args._config.get("options") or {})
+    for k in ("eta", "alpha"):
+        v = getattr(args, k, None)
+        if v is not None:
+            opts[k] = v
+    return opts or None
 
 
 def run_faults(args, gains) -> int:
@@ -179,10 +193,16 @@ def run(args) -> int:
                     torque_offset=torque_offset, model=model, sync_offset=args.sync_offset,
                     safety=args._config.get("safety"),
                     telemetry_path=args._config.get("telemetry_path"),
-                    options=args._config.get("options"))
+                    options=_nn_options(args))
     except HilError as exc:
         print(f"nnctl hil: error: {exc}", file=sys.stderr)
         return 1
+    except TypeError as exc:  # an option the scheme does not take (as nnctl simulate)
+        if "unexpected keyword argument" not in str(exc):
+            raise
+        name = str(exc).split("got an unexpected keyword argument ")[-1].strip("'\"")
+        raise ConfigError("option", "--" + name.replace("_", "-"),
+                          f"an option that '{args.controller}' takes") from None
     if args.json:
         emit_json(r)
         return 0
