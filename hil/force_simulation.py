@@ -317,3 +317,45 @@ def simulate_cartesian(scheme: str = "none", *, cycles: int = 2, T: float = 0.00
         result["_log"] = {"t": np.arange(steps + 1) * T, "err": np.linalg.norm(ex_, axis=1),
                           "phi": phi}
     return result
+
+
+BENCH_TASK_CONTROLLERS = tuple(sorted(FORCE_CONTROLLERS)) + tuple(
+    "cart-" + s for s in ("none", "s1", "s2", "s3", "s4", "fel", "rct"))
+
+
+def bench_rig(name: str, T: float = 0.005):
+    """(controller, step) for ``nnctl bench``: a force controller on the tilted-plane circle
+    (or "cart-<scheme>" on the 45-degree circle) run 300 cycles closed loop into contact, then
+    ``step()`` = one ``update`` on the last measurement (the learning laws keep learning)."""
+    from firmware_py.controllers.base import Measurement, Reference
+
+    model = RobotModel(nominal())
+    if name.startswith("cart-"):
+        from firmware_py.cartesian.schemes import CartesianScheme
+        from firmware_py.cartesian.table import circle_table
+
+        scheme = name[5:]
+        table = circle_table(T)
+        eta = {"s4": 1e-5, "fel": 1e-6, "rct": 8e-7}.get(scheme, 0.01)
+        g = Gains.of(1e4, 500.0) if scheme in ("fel", "rct") else Gains.of(100.0, 20.0)
+        c = CartesianScheme(model, g, T, task=table, scheme=scheme, eta=eta)
+        plant = Plant(true_robot(10.0, 5.0, 8.0), T, q0=table.q[0], qd0=table.qd[0])
+    else:
+        env = Environment("tilted", 1000.0, 0.0)
+        table, start = make_task("circle", T, 4.0, 5.0, 0.0)
+        c = force_pkg.make(name, model, T, table)
+        plant = Plant(true_robot(10.0, 5.0, 8.0), T, q0=model.ik(start), contact=env)
+    m, r, tau = Measurement(), Reference(), np.zeros(3)
+    np.copyto(m.q, plant.q)
+    np.copyto(m.qd, plant.qd)
+    c.reset(m, r)
+    for k in range(300):
+        np.copyto(m.q, plant.q)
+        np.copyto(m.qd, plant.qd)
+        if plant.contact is not None:
+            m.wrench[:3] = plant.f_contact
+        c.update(k * T, T, m, r, tau)
+        plant.command(tau)
+        plant.advance()
+    t = 300 * T
+    return c, lambda: c.update(t, T, m, r, tau)

@@ -124,13 +124,17 @@ def test_fused_and_generic_paths_can_alternate_cycle_by_cycle():
 @needs_jit
 def test_fused_step_rebinds_other_measurement_arrays_and_survives_copies():
     """A deep copy or unpickled copy rebinds its fused step to its *own* arrays: running it
-    leaves the original untouched and agrees with the copy's generic path. (Network's views
-    into its buffer do not survive deepcopy/pickle - the copy's state.theta is detached from
-    its kernel buffer - so copies are compared with copies, not with the original.)"""
+    leaves the original untouched, agrees with the copy's generic path, and - Network re-cuts
+    its views into the copy's buffer (nn/network.py __setstate__) - a copy of a fresh
+    controller reproduces the original's run bit for bit."""
     c, ref = pair("rct1", eta=2e-5, init="uniform", seed=8)
+    fresh = [clone(c) for clone in (copy.deepcopy, lambda x: pickle.loads(pickle.dumps(x)))]
     a = closed_loop(c)
     np.testing.assert_array_equal(a, closed_loop(ref))
     mem = c.net._packed[0].copy()
+    for c3 in fresh:
+        assert np.shares_memory(c3.net.state.theta, c3.net._packed[0])
+        np.testing.assert_array_equal(closed_loop(c3), a)
     for clone in (copy.deepcopy, lambda x: pickle.loads(pickle.dumps(x))):
         c2, c2_ref = clone(c), clone(c)
         fast_rct.detach(c2_ref)

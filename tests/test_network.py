@@ -10,7 +10,7 @@ import pytest
 
 from firmware_py._jit import NOJIT
 from firmware_py.errors import ConfigError
-from firmware_py.nn.network import Network
+from firmware_py.nn.network import Network, NetworkState
 
 
 # 10,000 calls of the compiled path; the pure-Python reference (FIRMWARE_PY_NOJIT=1) runs ~100x
@@ -413,3 +413,49 @@ def test_steps_allocate_nothing(recurrent):
                lambda: net.update_forward(v, 0.01, 0.9, x, out),
                lambda: net.input_vjp(v, g), lambda: net.input_jacobian(J)):
         assert _growth(fn, N_ALLOC) == _growth(fn, 0)
+
+
+# -- copies ----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("recurrent", [False, True])
+@pytest.mark.parametrize("use_jit", [True, False])
+def test_deepcopy_and_pickle_keep_the_views_in_the_copys_own_buffer(recurrent, use_jit):
+    """The copy's named views cut its own buffer (the one its kernels run on): mutating the
+    copy's weights changes the copy's outputs, never the original's, and the copy continues
+    bit-exactly where the original was (primed flag, momentum, recurrent memory)."""
+    import copy
+    import pickle
+
+    a = Network(4, 5, 3, recurrent=recurrent, init="uniform", seed=4, use_jit=use_jit)
+    x, v = np.array([0.3, -0.2, 0.5, 0.1], np.float32), np.array([0.1, -0.2, 0.05], np.float32)
+    o = np.zeros(3, np.float32)
+    a.forward(x, o)
+    a.update(v, 0.05, 0.9)
+    for clone in (copy.deepcopy, lambda n: pickle.loads(pickle.dumps(n))):
+        b = clone(a)
+        assert b._primed and b.use_jit == a.use_jit
+        assert not np.shares_memory(b._packed[0], a._packed[0])
+        for name in NetworkState._names + ("x", "y", "phi"):
+            view = getattr(b.state, name, None)
+            view = getattr(b.ws, name) if view is None else view
+            assert view.size == 0 or np.shares_memory(view, b._packed[0]), name
+        # same continuation as the original ...
+        oa, ob = np.zeros(3, np.float32), np.zeros(3, np.float32)
+        a2 = clone(a)
+        a2.update_forward(v, 0.05, 0.9, x, oa)
+        b.update_forward(v, 0.05, 0.9, x, ob)
+        np.testing.assert_array_equal(oa, ob)
+        # ... and the copy's weights are its own: mutate them, the copy's output moves, the
+        # original (its state, and its output from that state) does not
+        before = a.get_state()
+        ref = clone(a)
+        out_ref, out_b, out_a = (np.zeros(3, np.float32) for _ in range(3))
+        ref.forward(x, out_ref)
+        b.state.W2[...] += 0.5
+        b.state.b2[...] -= 0.25
+        b.forward(x, out_b)
+        assert np.all(np.abs(out_b - out_ref) > 1e-3)
+        for k, arr in before.items():
+            np.testing.assert_array_equal(a.get_state()[k], arr)
+        clone(a).forward(x, out_a)
+        np.testing.assert_array_equal(out_a, out_ref)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from firmware_py.cartesian.kernels import C_HAVE, C_SIGMA, C_SING, C_SIZE
 from firmware_py.controllers.base import Controller
 from firmware_py.controllers.kernels import hold_midpoint
 from firmware_py.errors import ConfigError, check_positive
@@ -37,10 +38,25 @@ def sigma_min(J) -> float:
     return float(np.linalg.svd(J, compute_uv=False)[-1])
 
 
+def _scalar(slot, kind=float, doc=""):
+    """An attribute kept in the controller's float64 scalar array ``_sc`` (the fused compiled
+    step reads and writes the same slot, so both paths share the state)."""
+    def get(self):
+        return kind(self._sc[slot])
+
+    def put(self, v):
+        self._sc[slot] = float(v)
+    return property(get, put, doc=doc)
+
+
 class CartesianController(Controller):
     """Base: kinematics per cycle, the Cartesian reference from ``task``, V -> tau."""
 
     name = "cartesian"
+    _sc_size = C_SIZE       # scalar-state slots (subclasses extend, cartesian.kernels.C_*)
+    _have_prev = _scalar(C_HAVE, bool)
+    singular_events = _scalar(C_SING, int, "cycles the singularity guard acted")
+    sigma_seen = _scalar(C_SIGMA, float, "smallest sigma_min(J) seen")
 
     def __init__(self, model, gains, period, *, task=None, inner="ct", singular="damp",
                  sigma0=0.03, lam=None, k_hold=20.0, ct_eval="midpoint"):
@@ -89,6 +105,7 @@ class CartesianController(Controller):
         self._qd_hist = RingBuffer(self.delay, 3)
         self._tau_d = np.zeros(3)
         self._qd_d = np.zeros(3)
+        self._sc = np.zeros(self._sc_size)
         self._have_prev = False
         self.singular_events = 0
         self.sigma_seen = np.inf

@@ -28,7 +28,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from firmware_py.cartesian.base import CartesianController
+from firmware_py.cartesian.base import CartesianController, _scalar
+from firmware_py.cartesian.kernels import C_SIZE
 from firmware_py.errors import ConfigError
 from firmware_py.force.controllers import _NNMixin
 from firmware_py.model import dyn
@@ -37,7 +38,12 @@ SCHEMES = ("none", "s1", "s2", "s3", "s4", "fel", "rct")
 
 
 class CartesianScheme(CartesianController, _NNMixin):
+    """``update`` runs the fused compiled step of :mod:`firmware_py.cartesian.fused` when numba
+    is there (no allocation per cycle), else the numpy code below (the reference)."""
+
     name = "cartesian-ct"
+    _sc_size = C_SIZE + 1
+    _nn_started = _scalar(C_SIZE, bool)
 
     def __init__(self, model, gains, period, *, task=None, scheme="s3", filter=1, eta=0.01,
                  alpha=0.9, hidden=6, init="zero", seed=0, taps=None, **kw):
@@ -65,6 +71,9 @@ class CartesianScheme(CartesianController, _NNMixin):
         self._phi_prev2 = np.zeros(3)
         self._Dinv = np.zeros((3, 3))
         self.phi_phys = np.zeros(3)
+        from firmware_py.cartesian import fused
+
+        self._fast = fused.attach(self)
 
     def reset(self, meas, ref):
         super().reset(meas, ref)
@@ -73,6 +82,9 @@ class CartesianScheme(CartesianController, _NNMixin):
         self._phi_prev2[:] = 0.0
 
     def update(self, t, period, meas, ref, tau_out):
+        if self._fast is not None:
+            self._fast(t, meas, ref, tau_out)
+            return
         self.sense(t, meas, ref)
         kp, kd, T = self.kp, self.kd, self.period
         E = ref.x - self.X
@@ -128,4 +140,5 @@ class CartesianScheme(CartesianController, _NNMixin):
         d = super().diagnostics()
         d["scheme"] = self.scheme
         d["filter"] = self.filter
+        d["path"] = "fused" if self._fast is not None else "reference"
         return self._nn_diag(d) if self.scheme != "none" else d

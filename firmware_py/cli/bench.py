@@ -160,6 +160,31 @@ def bench_controller(name: str, steps: int, alloc_steps: int, T: float = 0.005) 
     return out
 
 
+def bench_task_controller(name: str, steps: int, alloc_steps: int, T: float = 0.005) -> dict:
+    """``update`` cost of a force controller (tilted-plane circle, wrench from the contact
+    plant) or a Cartesian scheme ("cart-<scheme>", the 45-degree circle), open loop on a
+    fixed measurement after a 300-cycle closed-loop run into contact."""
+    from firmware_py.rt.alloccount import available, measure
+    from hil.force_simulation import bench_rig
+
+    c, step = bench_rig(name, T)
+    clock = time.perf_counter_ns
+    ns = np.empty(steps, np.int64)
+    gc.collect()
+    gc.disable()
+    try:
+        for k in range(steps):
+            t0 = clock()
+            step()
+            ns[k] = clock() - t0
+    finally:
+        gc.enable()
+    out = _stats_us(ns)
+    out["allocs_per_step"] = measure(step, alloc_steps)["per_call"] if available() else None
+    out["fast_path"] = getattr(c, "_fast", None) is not None
+    return out
+
+
 # -- plant -----------------------------------------------------------------------------------------
 
 def bench_plant(steps: int = 3000, T: float = 0.005) -> dict:
@@ -199,7 +224,10 @@ def bench_plant(steps: int = 3000, T: float = 0.005) -> dict:
     finally:
         gc.enable()
     s, sr = _stats_us(ns), _stats_us(ns_rest)
-    return {"period_s": T, "substeps": plant.substeps,
+    # adaptive plant: "substeps" is the finest count per period; the *_mean keys what it took
+    return {"period_s": T, "substeps": plant.substeps, "adaptive": plant.adaptive,
+            "substeps_mean": plant.substeps_taken / (steps + 50),
+            "substeps_mean_at_rest": rest.substeps_taken / (steps + 50),
             "step_us": s, "step_at_rest_us": sr,
             "realtime_factor": T * 1e6 / s["median_us"],
             "realtime_factor_at_rest": T * 1e6 / sr["median_us"]}
@@ -342,12 +370,23 @@ def run(args) -> int:
                 f"{r['allocs_per_step'] if r['allocs_per_step'] is not None else float('nan'):>13.1f}"
                 f"  ({d.get('raw', 0):.0f} / {d.get('mem', 0):.0f} / {d.get('obj', 0):.0f})"
                 f"{'  fused' if r['fast_path'] else ''}")
+    if "controllers" in parts and not args.controllers:
+        from hil.force_simulation import BENCH_TASK_CONTROLLERS
+
+        result["task_controllers"] = {}
+        for name in BENCH_TASK_CONTROLLERS:       # force (Ch. 7, 8.2) and Cartesian (Ch. 6)
+            r = bench_task_controller(name, max(1000, args.steps // 4), args.alloc_steps)
+            result["task_controllers"][name] = r
+            say(f"{name:<18}{r['median_us']:>10.2f}{r['p99_us']:>9.2f}{r['p999_us']:>10.2f}"
+                f"{r['allocs_per_step'] if r['allocs_per_step'] is not None else float('nan'):>13.1f}"
+                f"{'  fused' if r['fast_path'] else ''}")
     if session is not None:
         session.restore()
     if "plant" in parts:
         p = bench_plant()
         result["plant"] = p
-        say(f"plant step (5 ms, {p['substeps']} RK4 sub-steps): closed loop median "
+        say(f"plant step (5 ms, adaptive RK4: {p['substeps_mean']:.1f} sub-steps closed loop, "
+            f"{p['substeps_mean_at_rest']:.1f} at rest): closed loop median "
             f"{p['step_us']['median_us']:.2f} us = {p['realtime_factor']:.0f}x real time; "
             f"at rest {p['step_at_rest_us']['median_us']:.2f} us = "
             f"{p['realtime_factor_at_rest']:.0f}x   (target >= 1000x)")

@@ -10,18 +10,45 @@ the environment, base frame); f_e = n . F_e.
 Contact: ``f_on`` (N) is the sensed normal force above which a law counts as in contact (the
 "f_e = 0" of (7.29), (7.67) below it, so no 1/f_e blows up at first touch); laws that switch
 gains on contact latch the contact mode (``latch``) so a bounce does not chatter the gains.
+
+Two paths run the same law: ``update`` calls the fused compiled step of
+:mod:`firmware_py.force.fused` (one call, no allocation) when numba is there, else the numpy
+code below (``_law`` per class), which stays the reference the tests compare against.
+
+Position hold (force-sensor fault degrade): :meth:`ForceController.enter_position_hold` makes
+the law ignore the measured wrench and hold the Cartesian point X_h it had when called,
+V = K_D (0 - Xdot) + K_P (X_h - X) + K_I int (X_h - X) dt per task-frame axis with the position
+gains ``gains`` and K_I = ``hold_ki`` (default K_P K_D / 4 per axis, a quarter of the
+s^3 + K_D s^2 + K_P s + K_I stability limit: without it an unmodelled payload makes the
+computed-torque hold sag, 5 cm for the 10 kg payload), no force feedforward, the network frozen.
+The integral starts at the value that reproduces the last commanded task acceleration. :meth:`ForceController.leave_position_hold` resumes
+force control *bumplessly*, meaning: the law restarts from the current state (contact latch
+re-armed from the sensed force, PBIC impedance filter at rest, NN input history refilled and
+its first step untrained, RAIC Omega and its delay lines cleared; learned weights kept), and
+for ``hold_blend`` seconds its task acceleration and force feedforward are blended linearly
+with the hold law, V = s V_force + (1 - s) V_hold, F_ff = s F_e, s rising from 1/N to 1 over
+the N = round(hold_blend / T) cycles: no torque step beyond one ramp increment.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from firmware_py.cartesian.base import CartesianController
+from firmware_py.cartesian.base import CartesianController, _scalar
+from firmware_py.cartesian.kernels import C_SIZE
 from firmware_py.errors import ConfigError, check_positive, check_range
 from firmware_py.force.reference import offset_known, offset_sensed
 from firmware_py.nn.network import Network
 from firmware_py.rt.ring import RingBuffer
 
 REFERENCES = ("sensed", "known", "fixed")
+
+# scalar-state slots of a force controller (after the Cartesian base's): contact latch, first
+# contact time (NaN = none yet), sensed / desired normal force, Delta x_r, RAIC's Omega, NN
+# started, position hold, capture the hold point at the next cycle, blend cycles left
+(F_INC, F_CT, F_FE, F_FD, F_DXR, F_OMEGA, F_NNS, F_HOLD, F_CAP, F_BLEND) = range(C_SIZE, C_SIZE + 10)
+F_SIZE = C_SIZE + 10
 
 
 def _vec3(name, v, allow_zero=True):
@@ -38,11 +65,26 @@ def _check_task(task):
 
 
 class ForceController(CartesianController):
-    """Common task-frame machinery of the force laws."""
+    """Common task-frame machinery of the force laws (and the position-hold degrade mode)."""
 
     name = "force"
     needs_positive_fd = True
+    _sc_size = F_SIZE
+    in_contact = _scalar(F_INC, bool)
+    fe = _scalar(F_FE, float)
+    fd = _scalar(F_FD, float)
+    dx_ref = _scalar(F_DXR, float)
+    omega = _scalar(F_OMEGA, float)
+    _nn_started = _scalar(F_NNS, bool)
 
+    @property
+    def contact_time(self):
+        v = float(self._sc[F_CT])
+        return None if math.isnan(v) else v
+
+    @contact_time.setter
+    def contact_time(self, v):
+        self._sc[F_CT] = math.nan if v is None else float(v)
 
     def _init_impedance(self, reference, ke_hat, dxr, nn):
         """Reference law (7.22-7.29) and impedance B = m K_D, K = m K_P shared by TBIC/PBIC."""
@@ -56,8 +98,9 @@ class ForceController(CartesianController):
         self.b = self.m * self.kd
         self.k = self.m * self.kp
         self.nn = bool(nn)
+
     def __init__(self, model, gains, period, *, task=None, m=1.0, inner="ct", f_on=0.5,
-                 latch=True, feedforward=True, **kw):
+                 latch=True, feedforward=True, hold_blend=0.1, hold_ki=None, **kw):
         super().__init__(model, gains, period, task=task, inner=inner, **kw)
         _check_task(task)
         if self.needs_positive_fd and not np.all(np.asarray(task.f) > 0):
@@ -67,10 +110,14 @@ class ForceController(CartesianController):
         self.f_on = check_positive("f_on", f_on)
         self.latch = bool(latch)
         self.feedforward = bool(feedforward)
+        self.hold_blend = check_range("hold_blend", hold_blend, 0.0, 10.0)
+        self.blend_cycles = int(round(self.hold_blend / self.period))
         self.R = np.array(task.frame, float)
         self.xe = float(task.xe)
         self.kp = np.array(self.gains.kp, float)
         self.kd = np.array(self.gains.kd, float)
+        self.hold_ki = (0.25 * self.kp * self.kd if hold_ki is None
+                        else _vec3("hold_ki", hold_ki))
         # frame quantities
         self.Xf = np.zeros(3)
         self.Vf = np.zeros(3)      # frame task acceleration
@@ -82,15 +129,114 @@ class ForceController(CartesianController):
         self.Xddr = np.zeros(3)
         self.V = np.zeros(3)
         self.Fe = np.zeros(3)
+        self.Fb = np.zeros(3)      # force feedforward while blending out of position hold
+        self.Vh = np.zeros(3)      # hold law (frame)
+        self.x_hold = np.zeros(3)  # hold point (base frame)
+        self.x_int = np.zeros(3)   # integral of the hold error (frame)
+        self.position_hold = False
+        self.hold_reason = None
         self.in_contact = False
         self.contact_time = None
         self.fe = 0.0
         self.fd = 0.0
+        self._fast = None
+
+    def _attach_fast(self):
+        """Called last by each concrete constructor (the fused step reads the final arrays)."""
+        from firmware_py.force import fused
+
+        self._fast = fused.attach(self)
 
     def reset(self, meas, ref):
+        """Start of a run: force control (position hold cleared), contact latch open."""
         super().reset(meas, ref)
         self.in_contact = False
         self.contact_time = None
+        self.position_hold = False
+        self.hold_reason = None
+        self._sc[F_HOLD] = 0.0
+        self._sc[F_CAP] = 0.0
+        self._sc[F_BLEND] = 0.0
+
+    # -- position hold (force-sensor fault degrade) -------------------------------------------------
+    def enter_position_hold(self, reason: str) -> None:
+        """From the next cycle on ignore the wrench and hold the Cartesian point of the last
+        cycle (of the first cycle if none ran yet). Idempotent: a second call keeps the first
+        hold point and reason."""
+        if self.position_hold:
+            return
+        self.position_hold = True
+        self.hold_reason = str(reason)
+        np.copyto(self.x_hold, self.X)
+        # bumpless entry: the integral starts where the hold law reproduces the last commanded
+        # task acceleration (the force law's compensation of gravity / model error carries
+        # over; its force feedforward J^T F_e is dropped with the wrench)
+        self.x_int[:] = 0.0
+        if self._have_prev:
+            x0 = (self.Vf + self.kd * self.Xdf) / self.hold_ki
+            if np.all(np.isfinite(x0)):
+                self.x_int[:] = x0
+        self._sc[F_CAP] = 0.0 if self._have_prev else 1.0
+        self._sc[F_BLEND] = 0.0
+        self._sc[F_HOLD] = 1.0
+
+    def leave_position_hold(self) -> None:
+        """Resume force control bumplessly (module docstring). No-op when not holding."""
+        if not self.position_hold:
+            return
+        self._restart_law()
+        self.position_hold = False
+        self._sc[F_HOLD] = 0.0
+        self._sc[F_BLEND] = float(self.blend_cycles)
+
+    def _restart_law(self):
+        """Force-law memory that would be stale after a hold (subclasses extend)."""
+        self.in_contact = False
+        if getattr(self, "net", None) is not None:
+            self._nn_started = False
+
+    # -- the cycle (reference path) -----------------------------------------------------------------
+    def update(self, t, period, meas, ref, tau_out):
+        if self._fast is not None:
+            self._fast(t, meas, ref, tau_out)
+            return
+        self.frame_state(t, meas, ref)
+        if self.position_hold:
+            self._hold_law(self.Vf, True)
+            self.apply(meas, tau_out, None)
+            return
+        self._law(t, meas, ref)
+        F = self.Fe if self.feedforward else None
+        nb = int(self._sc[F_BLEND])
+        if nb > 0:      # leaving a hold: V = s V_force + (1 - s) V_hold, F_ff = s F_e
+            s = 1.0 - (nb - 1) / self.blend_cycles
+            self._hold_law(self.Vh, False)
+            self.Vf *= s
+            self.Vh *= 1.0 - s
+            self.Vf += self.Vh
+            if F is not None:
+                np.multiply(F, s, out=self.Fb)
+                F = self.Fb
+            self._sc[F_BLEND] = nb - 1
+        self.apply(meas, tau_out, F)
+
+    def _law(self, t, meas, ref):
+        """Vf (and the network step) of this law, after ``frame_state``."""
+        raise NotImplementedError
+
+    def _hold_law(self, out, integrate):
+        """out <- K_P e + K_D (0 - Xdot_f) + K_I int e, e = X_h,f - X_f (frame): the hold law
+        (the integral advances only while holding, not while blending out)."""
+        if self._sc[F_CAP] > 0.5:
+            np.copyto(self.x_hold, self.X)
+            self._sc[F_CAP] = 0.0
+        np.dot(self.R, self.x_hold, out=out)
+        out -= self.Xf
+        if integrate:
+            self.x_int += self.period * out
+        out *= self.kp
+        out -= self.kd * self.Xdf
+        out += self.hold_ki * self.x_int
 
     def frame_state(self, t, meas, ref):
         self.sense(t, meas, ref)
@@ -98,26 +244,31 @@ class ForceController(CartesianController):
         np.dot(R, self.X, out=self.Xf)
         np.dot(R, self.Xd, out=self.Xdf)
         np.dot(R, self.Xdd_m, out=self.Xddf_m)
-        self.Fe[:] = meas.wrench[0:3]
-        np.dot(R, self.Fe, out=self.Ff)
-        self.fe = float(self.Ff[0])
         self.fd = float(ref.f[0])
         np.dot(R, ref.x, out=self.Xr)
         np.dot(R, ref.xd, out=self.Xdr)
         np.dot(R, ref.xdd, out=self.Xddr)
+        if self.position_hold:      # the wrench is not read: a faulty sensor cannot act
+            return
+        self.Fe[:] = meas.wrench[0:3]
+        np.dot(R, self.Fe, out=self.Ff)
+        self.fe = float(self.Ff[0])
         touching = self.fe > self.f_on
         if touching and self.contact_time is None:
             self.contact_time = t
         self.in_contact = (self.in_contact and self.latch) or touching
 
-    def apply(self, meas, tau_out):
+    def apply(self, meas, tau_out, F_ff):
         np.dot(self.R.T, self.Vf, out=self.V)
-        self.torque(meas, self.V, tau_out, self.Fe if self.feedforward else None)
+        self.torque(meas, self.V, tau_out, F_ff)
         self.finish(meas, tau_out)
 
     def diagnostics(self):
         d = super().diagnostics()
         d["contact_time"] = self.contact_time
+        d["position_hold"] = bool(self.position_hold)
+        d["position_hold_reason"] = self.hold_reason
+        d["path"] = "fused" if self._fast is not None else "reference"
         return d
 
 
@@ -136,16 +287,15 @@ class HybridForce(ForceController):
         self.ke_hat = check_positive("ke_hat", ke_hat)
         self.kp_f = float(self.kp[0] if kp_f is None else check_positive("kp_f", kp_f))
         self.kd_f = float(self.kd[0] if kd_f is None else check_positive("kd_f", kd_f))
+        self._attach_fast()
 
-    def update(self, t, period, meas, ref, tau_out):
-        self.frame_state(t, meas, ref)
+    def _law(self, t, meas, ref):
         Vf, Xr, Xf = self.Vf, self.Xr, self.Xf
         for i in (1, 2):
             Vf[i] = (self.Xddr[i] + self.kd[i] * (self.Xdr[i] - self.Xdf[i])
                      + self.kp[i] * (Xr[i] - Xf[i]))
         Vf[0] = (self.kd_f * (0.0 - self.ke_hat * self.Xdf[0])
                  + self.kp_f * (self.fd - self.fe)) / self.ke_hat
-        self.apply(meas, tau_out)
 
 
 # -- 7.3 / 7.6.1 torque-based impedance (and TBNNIC) ----------------------------------------------
@@ -229,6 +379,7 @@ class TorqueImpedance(ForceController, _NNMixin):
             self._init_nn(3, eta, alpha, hidden, init, seed)
         self._v = np.zeros(3)
         self.dx_ref = 0.0
+        self._attach_fast()
 
     def reset(self, meas, ref):
         super().reset(meas, ref)
@@ -243,8 +394,7 @@ class TorqueImpedance(ForceController, _NNMixin):
         return self.xe + offset_sensed(self.fd, self.fe, self.Xf[0], self.xe, self.k[0],
                                        self.f_on)
 
-    def update(self, t, period, meas, ref, tau_out):
-        self.frame_state(t, meas, ref)
+    def _law(self, t, meas, ref):
         Xr, Xdr, Xddr = self.Xr, self.Xdr, self.Xddr
         Xr[0] = self.normal_reference()
         Xdr[0] = 0.0
@@ -259,7 +409,6 @@ class TorqueImpedance(ForceController, _NNMixin):
         if self.nn:
             self._nn_step(Xr, self._v)
             Vf += self.phi
-        self.apply(meas, tau_out)
 
     def diagnostics(self):
         d = super().diagnostics()
@@ -299,6 +448,13 @@ class PositionImpedance(ForceController, _NNMixin):
             self.name = "pbnnic"
             self._init_nn(9, eta, alpha, hidden, init, seed, with_force=True)
         self._v9 = np.zeros(9)
+        self._attach_fast()
+
+    def _restart_law(self):
+        super()._restart_law()
+        self.Xa[:] = 0.0         # impedance filter at rest
+        self.Xda[:] = 0.0
+        self.Xdda[:] = 0.0
 
     normal_reference = TorqueImpedance.normal_reference
 
@@ -310,8 +466,7 @@ class PositionImpedance(ForceController, _NNMixin):
         if self.nn:
             self._reset_nn()
 
-    def update(self, t, period, meas, ref, tau_out):
-        self.frame_state(t, meas, ref)
+    def _law(self, t, meas, ref):
         Xr, Xdr, Xddr = self.Xr, self.Xdr, self.Xddr
         Xr[0] = self.normal_reference()
         Xdr[0] = 0.0
@@ -341,7 +496,6 @@ class PositionImpedance(ForceController, _NNMixin):
             for i in range(3):
                 Vf[i] = (Xddr[i] + phi[6 + i] + kd[i] * (Xdr[i] - self.Xdf[i] + phi[3 + i])
                          + kp[i] * (Xr[i] - self.Xf[i] + phi[i]) - self.Ff[i] / m[i])
-        self.apply(meas, tau_out)
 
     def diagnostics(self):
         d = super().diagnostics()
@@ -377,13 +531,13 @@ class NonlinearImpedance(ForceController, _NNMixin):
         self._init_nn(3, eta if law == "nn" else check_range("eta", eta, 0.0, 10.0), alpha,
                       hidden, init, seed)
         self._v = np.zeros(3)
+        self._attach_fast()
 
     def reset(self, meas, ref):
         super().reset(meas, ref)
         self._reset_nn()
 
-    def update(self, t, period, meas, ref, tau_out):
-        self.frame_state(t, meas, ref)
+    def _law(self, t, meas, ref):
         Xr, Xdr, Xddr = self.Xr, self.Xdr, self.Xddr
         Xr[0], Xdr[0], Xddr[0] = self.xe, 0.0, 0.0
         m, b, k = self.m, self.b, self.k
@@ -406,7 +560,6 @@ class NonlinearImpedance(ForceController, _NNMixin):
             self._v[i] = m[i] * (Xddr[i] - self.Xddf_m[i]) + imp
         self._nn_step(Xr, self._v)
         Vf += self.phi
-        self.apply(meas, tau_out)
 
     def diagnostics(self):
         d = super().diagnostics()
@@ -438,13 +591,13 @@ class SimpleRobustNN(ForceController, _NNMixin):
             self.kp_c[0] = 0.0
         self._init_nn(3, eta, alpha, hidden, init, seed)
         self._v = np.zeros(3)
+        self._attach_fast()
 
     def reset(self, meas, ref):
         super().reset(meas, ref)
         self._reset_nn()
 
-    def update(self, t, period, meas, ref, tau_out):
-        self.frame_state(t, meas, ref)
+    def _law(self, t, meas, ref):
         Xr, Xdr, Xddr = self.Xr, self.Xdr, self.Xddr
         Xr[0], Xdr[0], Xddr[0] = self.xe, 0.0, 0.0
         kp, kd = (self.kp_c, self.kd_c) if self.in_contact else (self.kp, self.kd)
@@ -463,7 +616,6 @@ class SimpleRobustNN(ForceController, _NNMixin):
             v[i] = (Xddr[i] - self.Xddf_m[i]) + kd[i] * ed + kp[i] * e_
         self._nn_step(Xr, v)
         Vf += self.phi
-        self.apply(meas, tau_out)
 
     def diagnostics(self):
         return self._nn_diag(super().diagnostics())
@@ -515,6 +667,13 @@ class RobustAdaptiveImpedance(ForceController):
         self._o = np.zeros(1)
         self._e = np.zeros(1)
         self.omega = 0.0
+        self._attach_fast()
+
+    def _restart_law(self):
+        super()._restart_law()
+        self._omega.clear()
+        self._ferr.clear()
+        self.omega = 0.0
 
     def reset(self, meas, ref):
         super().reset(meas, ref)
@@ -522,8 +681,7 @@ class RobustAdaptiveImpedance(ForceController):
         self._ferr.clear()
         self.omega = 0.0
 
-    def update(self, t, period, meas, ref, tau_out):
-        self.frame_state(t, meas, ref)
+    def _law(self, t, meas, ref):
         Xr, Xdr, Xddr = self.Xr, self.Xdr, self.Xddr
         m, b, k = self.m, self.b, self.k
         Vf = self.Vf
@@ -543,7 +701,6 @@ class RobustAdaptiveImpedance(ForceController):
         self._ferr.push(self._e)
         for i in (1, 2):
             Vf[i] = Xddr[i] + (b[i] * (Xdr[i] - self.Xdf[i]) + k[i] * (Xr[i] - self.Xf[i])) / m[i]
-        self.apply(meas, tau_out)
 
     def diagnostics(self):
         d = super().diagnostics()

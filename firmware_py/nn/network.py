@@ -125,7 +125,16 @@ class Network:
         m = self.model = NetworkModel(n_in, n_hidden, n_out, bool(recurrent), init, seed, float(scale))
         dims = (m.n_in, m.n_hidden, m.n_out, m.n_hidden if m.recurrent else 0)
         # one allocation for everything a step touches; kernels get (buffer, dims) only
-        self._mem = np.zeros(K.layout.py_func(*dims)[-1], _F32)
+        self.use_jit = bool(use_jit)
+        self._attach(np.zeros(K.layout.py_func(*dims)[-1], _F32))
+        self._primed = False  # a forward pass has run since reset/set_state: update() has activations
+        self.reset()
+
+    def _attach(self, mem: np.ndarray) -> None:
+        """Make ``mem`` the network's buffer: kernel arguments, named views, step functions."""
+        m = self.model
+        dims = (m.n_in, m.n_hidden, m.n_out, m.n_hidden if m.recurrent else 0)
+        self._mem = mem
         self._packed = (self._mem,) + dims  # trailing arguments of every kernel call
         # the same, as attributes: a call spelled out allocates nothing, "*self._packed" builds
         # an argument tuple per call
@@ -133,10 +142,20 @@ class Network:
         views = _views(self._mem, m)
         self.state = NetworkState(views)
         self.ws = NetworkWorkspace(views)
-        self.use_jit = bool(use_jit)
-        self._primed = False  # a forward pass has run since reset/set_state: update() has activations
         self._bind()
-        self.reset()
+
+    # -- copies: deepcopy / pickle carry the one buffer and re-cut the views into the copy's own
+    # (numpy copies a view as a detached array, which would leave state.theta outside the buffer
+    # the kernels use)
+    def __getstate__(self):
+        return {"model": self.model, "mem": self._mem, "use_jit": self.use_jit,
+                "primed": self._primed}
+
+    def __setstate__(self, st):
+        self.model = st["model"]
+        self.use_jit = bool(st["use_jit"])
+        self._attach(np.array(st["mem"], _F32, order="C"))    # always the copy's own buffer
+        self._primed = bool(st["primed"])
 
     def _bind(self):
         """Choose the step functions once (no per-call branching on the mode)."""
