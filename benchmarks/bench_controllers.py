@@ -54,7 +54,8 @@ def bench_plant(steps, T):
         t1 = clock()
         if k >= 50:
             ns[k - 50] = t1 - t0
-    return percentiles(ns), plant.substeps
+    # adaptive sub-steps: report the mean actually taken (plant.substeps is the finest count)
+    return percentiles(ns), plant.substeps_taken / (steps + 50)
 
 
 def main():
@@ -69,7 +70,8 @@ def main():
         print(f"{'controller ' + name:<24}{med:>12.2f}{p99:>12.2f}")
     (med, p99), nsub = bench_plant(max(1000, args.steps // 10), 0.005)
     print(f"{'plant step (5 ms)':<24}{med:>12.2f}{p99:>12.2f}   "
-          f"({nsub} RK4 sub-steps; {5000 / med:.0f}x real time at the median)")
+          f"(at rest: {nsub:.1f} RK4 sub-steps per period on average; "
+          f"{5000 / med:.0f}x real time at the median)")
 
 
 if __name__ == "__main__":
