@@ -123,9 +123,11 @@ class _CompensatedSensor(ForceSensor):
 class ToolCompensation:
     """An encoder and a force sensor whose reading has the tool's gravity wrench (and the
     sensor's bias) taken out. ``mass`` kg, ``cog`` m (sensor frame), ``bias`` (6, N and N m;
-    None: zero, e.g. a sensor that is tared with :meth:`tare`)."""
+    None: zero, e.g. a sensor that is tared with :meth:`tare`). ``q``: the (3,) array a driver
+    keeps its latest joint angles in (e.g. ``CanDriveSet.q``), read directly instead of through
+    :attr:`encoder` (a runner that builds its own Hardware from the driver)."""
 
-    def __init__(self, encoder, sensor, mass: float, cog, *, g: float = 9.81, bias=None):
+    def __init__(self, encoder, sensor, mass: float, cog, *, g: float = 9.81, bias=None, q=None):
         mass, g = float(mass), float(g)
         if not (math.isfinite(mass) and mass > 0):
             raise ConfigError("tool.mass", mass, "a finite mass > 0 kg")
@@ -139,8 +141,13 @@ class ToolCompensation:
             raise ConfigError("force_sensor.bias", bias, "six finite numbers (N, N m)")
         self.tool = np.array([mass, *cog, g])
         self.offset = off
-        self.q = np.zeros(3)
+        if q is not None and (not isinstance(q, np.ndarray) or q.shape != (3,)
+                              or q.dtype != np.float64):
+            raise ConfigError("q", q, "the driver's (3,) float64 joint-angle array")
+        self.q = np.zeros(3) if q is None else q
         self.encoder = _PoseEncoder(encoder, self.q)
+        if q is not None:
+            self.encoder.reads = 1          # the driver's array always holds a pose
         self.force_sensor = _CompensatedSensor(sensor, self)
         self._raw = sensor
 
@@ -169,7 +176,12 @@ class ToolCompensation:
             q = self.q
         q = np.array(q, float)
         self._raw.tare(*args, **kwargs)
-        tool_gravity_wrench(self.tool, q, self.offset)
+        self.tared_at(q)
+
+    def tared_at(self, q) -> None:
+        """The sensor has been tared (its own tare, by someone else) at the pose ``q``: the
+        offset becomes ``-W_g(q)``, the weight the tare took out. A set-up step."""
+        tool_gravity_wrench(self.tool, np.array(q, float), self.offset)
         np.negative(self.offset, out=self.offset)
 
     @classmethod

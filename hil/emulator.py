@@ -192,6 +192,8 @@ class Emulator:
         self.truth_f = np.zeros((self.truth_capacity, 3)) if self.contact is not None else None
         self.truth_n = 0
         self.wrench = np.zeros(6)
+        if self.imp.tool_mass > 0.0:     # a tool weighs on the sensor before the first SYNC too
+            self._update_wrench()        # (a start-up tare must see it)
         for node in self.nodes:
             node.reboot()
             node.rpdo_rx = node.rpdo_lost = node.rpdo_dup = node.saturated = node.emcy_tx = 0
@@ -570,7 +572,7 @@ class Emulator:
         nxt = now + 0.05
         if not self.lockstep:
             self._advance_to(now)
-            if self.contact is not None and self.started:
+            if (self.contact is not None or self.imp.tool_mass > 0.0) and self.started:
                 self._update_wrench()      # the free-running F/T sensor samples the present
             self._heartbeats_due(now - self.t_session, now)
             nxt = min(nxt, self.t_session + self._next_hb)

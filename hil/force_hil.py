@@ -14,6 +14,13 @@ controller class as :func:`hil.force_simulation.simulate_force`). What the setup
   estimator (:class:`calibration.environment.OnlineStiffness`, (7.25)) and a preallocated log;
 * ``score``: the force metrics, the x tracking and the estimate vs the emulator's hidden truth.
 
+A tool on the sensor (``tool``: emulator side, ``--tool KG,X,Y,Z``) adds its weight to the
+sensed wrench; the runner's start-up tare takes out the weight at the start pose only, and as
+q2 + q3 turn by ~33 deg along the path the rest shows as a force (:func:`tare_only_error`). A
+calibration file with the tool's mass and CoG (``calibration``, from ``nnctl calibrate tool``)
+puts a :class:`drivers.tool_compensation.ToolCompensation` *inside* the WristForceSensor: it
+subtracts the change of the tool's weight in the sensor frame, before the rotation.
+
 :func:`simulate_scenario` runs the same scenario offline (plant + memory drivers), for quick
 checks and the estimator's unit test.
 """
@@ -25,6 +32,7 @@ import numpy as np
 
 from calibration.environment import OnlineStiffness
 from drivers.base import ForceSensor
+from drivers.tool_compensation import ToolCompensation, tool_gravity_wrench
 from firmware_py._jit import jit
 from firmware_py.errors import ConfigError
 from firmware_py.model import RobotModel, nominal
@@ -135,6 +143,58 @@ def warm_up_kernels() -> None:
     forward_kinematics(p, q, np.zeros(3))
     jacobian(p, q, np.zeros((3, 3)))
     rls_update(np.zeros(4), np.eye(4), np.ones(4), 1.0, 1.0, np.zeros(4))
+    from drivers.tool_compensation import subtract_tool_wrench
+
+    subtract_tool_wrench(np.array([1.0, 0.0, 0.0, 0.0, 9.81]), np.zeros(6), q, np.zeros(6))
+
+
+# -- a tool on the sensor ------------------------------------------------------------------------
+TOOL_MASS_MAX = 50.0        # kg, as the emulator's --tool
+
+
+def parse_tool(text, seed: int = 0):
+    """``--tool``: None / "none" (no tool), "seed" (the tool ``nnctl calibrate tool
+    --emulator-seed SEED`` identifies: :func:`hil.imperfections.draw_tool`) or "KG,X,Y,Z"
+    (mass, CoG in the sensor frame, m) -> None or (mass, (x, y, z))."""
+    if text is None or (isinstance(text, str) and text.strip().lower() == "none"):
+        return None
+    allowed = "none, seed, or KG,X,Y,Z: a mass in (0, 50] kg and a CoG within 2 m (sensor frame)"
+    if isinstance(text, str) and text.strip().lower() == "seed":
+        from hil.imperfections import draw_tool
+
+        d = draw_tool(seed)
+        return float(d["tool_mass"]), tuple(float(c) for c in d["tool_cog"])
+    try:
+        v = [float(x) for x in (text.split(",") if isinstance(text, str) else
+                                (text[0], *text[1]))]
+    except (TypeError, ValueError, IndexError):
+        v = []
+    if len(v) != 4 or not all(math.isfinite(x) for x in v) or not 0 < v[0] <= TOOL_MASS_MAX \
+            or not all(abs(c) < 2.0 for c in v[1:]):
+        raise ConfigError("tool", text, allowed)
+    return v[0], tuple(v[1:])
+
+
+def tare_only_error(setup, mass: float, cog, q_tare=None, every: int = 10) -> dict:
+    """What a tare at ``q_tare`` (default: the start pose) leaves of a tool's weight along the
+    scenario's path: R(q) (W_g(q) - W_g(q_tare)) in the base frame at the table's poses,
+    along n and along the move (N)."""
+    tool = np.array([float(mass), *map(float, cog), setup.model.params.g])
+    q_t = setup.q0 if q_tare is None else np.asarray(q_tare, float)
+    w0, w, b = np.zeros(6), np.zeros(6), np.zeros(6)
+    tool_gravity_wrench(tool, q_t, w0)
+    R = setup.table.frame
+    rows = list(range(0, setup.table.n, every)) + [setup.table.n - 1]
+    fn, ft = np.zeros(len(rows)), np.zeros(len(rows))
+    for i, k in enumerate(rows):
+        q = setup.model.ik(setup.table.x[k])
+        tool_gravity_wrench(tool, q, w)
+        w -= w0
+        wrist_to_base(q, w, b)
+        fn[i] = R[0] @ b[0:3]
+        ft[i] = R[1] @ b[0:3]
+    return {"normal_max_abs_n": float(np.max(np.abs(fn))), "normal_end_n": float(fn[-1]),
+            "tangent_max_abs_n": float(np.max(np.abs(ft))), "tangent_end_n": float(ft[-1])}
 
 
 # -- the setup run_hil takes ---------------------------------------------------------------------
@@ -146,7 +206,11 @@ class ForceSetup:
     controller_name = "raic"
 
     def __init__(self, scenario: str, *, T: float = 0.005, eta: float | None = None,
-                 noise_pct: float | None = None, force_unstable: bool = False):
+                 noise_pct: float | None = None, force_unstable: bool = False,
+                 tool=None, calibration=None, calibration_path: str | None = None):
+        """``tool``: None or (mass kg, CoG m) of a tool on the emulator's sensor (its hidden
+        truth); ``calibration``: a :class:`calibration.file.CalibrationFile` whose tool values
+        the controller side compensates (None: tare only)."""
         self.scenario = scn.get(scenario)
         sc = self.scenario
         self.T = T
@@ -163,6 +227,11 @@ class ForceSetup:
         self.qd0 = np.zeros(3)
         self.env = scn.environment(sc)
         self.sensor = None
+        self.tool = None if tool is None else parse_tool((tool[0], tuple(tool[1])))
+        self.calibration = calibration
+        self.calibration_path = calibration_path
+        self.tool_cal = None if calibration is None else calibration.tool()
+        self.compensation = None        # the ToolCompensation, once the sensor exists
 
     # run_hil hooks --------------------------------------------------------------------------------
     def final_reference(self):
@@ -181,6 +250,8 @@ class ForceSetup:
         if env.surface == "curved":
             argv += ["--contact-radius", repr(float(self.scenario.radius)),
                      "--contact-centre", repr(float(scn.TRAVEL / 2))]
+        if self.tool is not None:
+            argv += ["--tool", ",".join(repr(float(v)) for v in (self.tool[0], *self.tool[1]))]
         return argv
 
     def make_estimator(self) -> OnlineStiffness:
@@ -188,6 +259,18 @@ class ForceSetup:
         return OnlineStiffness(noise=self.noise_pct * self.scenario.fd + 0.05, f_min=1.0)
 
     def wrap_force_sensor(self, sensor, drives):
+        """``sensor``: the serial driver, already tared by the runner in free space at the start
+        pose q0 (the emulator holds the arm there until enable). With tool values the wrist
+        sensor reads through a ToolCompensation (sensor frame, before the rotation) that takes
+        the pose from the drives' own q array; the tare wins over the file's
+        ``force_sensor.bias``: it removed the bias as it is now plus the weight at q0, so the
+        compensation subtracts W_g(q) - W_g(q0)."""
+        if self.tool_cal is not None:
+            m, cog = self.tool_cal
+            self.compensation = ToolCompensation(drives, sensor, m, cog, g=self.model.params.g,
+                                                 q=drives.q)
+            self.compensation.tared_at(self.q0)
+            sensor = self.compensation.force_sensor
         self.sensor = WristForceSensor(sensor, drives.q, drives.qd, self.table.frame,
                                        drives.time_fn, model=self.model,
                                        estimator=self.make_estimator(),
@@ -203,8 +286,24 @@ class ForceSetup:
         if truth is not None and "f_contact" in truth:
             t_true = truth["t"]
             fe_true = truth["f_contact"] @ self.table.frame[0]
-        return score_run(self, t, f, x, s.estimator, hidden=hidden,
-                         t_true=t_true, fe_true=fe_true, stopped_reason=stopped_reason)
+        out = score_run(self, t, f, x, s.estimator, hidden=hidden,
+                        t_true=t_true, fe_true=fe_true, stopped_reason=stopped_reason)
+        out["tool"] = self.tool_report()
+        return out
+
+    def tool_report(self) -> dict:
+        """The ``tool`` block: the emulator's tool, the compensation, what tare alone leaves."""
+        em = None if self.tool is None else {"mass_kg": self.tool[0], "cog_m": list(self.tool[1])}
+        comp = None
+        if self.tool_cal is not None:
+            comp = {"mass_kg": float(self.tool_cal[0]), "cog_m": list(self.tool_cal[1]),
+                    "source": self.calibration_path,
+                    "offset": "tare at the start pose (the file's force_sensor.bias unused)",
+                    "q_tare": self.q0.tolist()}
+        out = {"emulator": em, "compensation": comp, "tare_only_error": None}
+        if self.tool is not None:
+            out["tare_only_error"] = tare_only_error(self, *self.tool)
+        return out
 
 
 # -- scoring ---------------------------------------------------------------------------------------
@@ -302,8 +401,13 @@ def score_run(setup: ForceSetup, t, f, x, estimator, *, hidden=None, t_true=None
 def run_scenario_hil(scenario: str, *, clock: str = "realtime", transport: str = "socketcand",
                      rate: float = 200.0, eta: float | None = None,
                      noise_pct: float | None = None, seed: int = 0, plot: str | None = None,
-                     **kw) -> dict:
-    """``nnctl hil --scenario``: the scenario through :func:`hil.runner.run_hil`."""
+                     tool=None, calibration: str | None = None, **kw) -> dict:
+    """``nnctl hil --scenario``: the scenario through :func:`hil.runner.run_hil`.
+
+    ``tool``: a tool on the emulator's sensor (``--tool``: None, "seed", "KG,X,Y,Z" or
+    (mass, cog)); ``calibration``: a calibration file (``nnctl calibrate``): its tool values
+    compensate the sensor, its encoder / amplifier values (if any) go to the drivers as in a
+    joint-space ``nnctl hil --calibration``."""
     from hil.runner import run_hil
 
     if scenario not in scn.SCENARIOS:
@@ -320,7 +424,17 @@ def run_scenario_hil(scenario: str, *, clock: str = "realtime", transport: str =
         if os.path.splitext(plot)[1].lower() != ".png" or \
                 not os.path.isdir(os.path.dirname(os.path.abspath(plot))):
             raise ConfigError("plot", plot, "FILE.png in an existing directory")
-    setup = ForceSetup(scenario, T=1.0 / rate, eta=eta, noise_pct=noise_pct)
+    tool = tool if tool is None or isinstance(tool, str) else (tool[0], tuple(tool[1]))
+    tool = parse_tool(tool, seed)
+    cal = None
+    if calibration is not None:
+        from calibration import file as cf
+
+        cal = cf.load(calibration)           # a bad file: ConfigError naming the field
+        kw.setdefault("calibration", cal.drive_calibration())
+        kw.setdefault("torque_offset", cal.torque_offset())
+    setup = ForceSetup(scenario, T=1.0 / rate, eta=eta, noise_pct=noise_pct, tool=tool,
+                       calibration=cal, calibration_path=calibration)
     r = run_hil("raic", scenario, rate=rate, transport=transport, clock=clock, seed=seed,
                 ft=True, setup=setup, **kw)
     if plot is not None:
@@ -426,7 +540,9 @@ def run_cli(args) -> int:
                              transport=args.transport, rate=args.rate, seed=args.seed,
                              plot=args.plot, imperfections=args.imperfections,
                              bitrate=args.bitrate, can_log=args.can_log,
-                             uncertainty=not args.no_uncertainty)
+                             uncertainty=not args.no_uncertainty,
+                             tool=getattr(args, "tool", None),
+                             calibration=getattr(args, "calibration", None))
     except HilError as exc:
         print(f"nnctl hil: error: {exc}", file=sys.stderr)
         return 1
@@ -460,6 +576,22 @@ def summary(r: dict) -> str:
         f"loop: {h['cycles_run']} cycles in {h['wall_s']:.2f} s, missed {loop['missed']}, latency "
         f"us p50 {lat.get('p50', 0):.0f} p99 {lat.get('p99', 0):.0f} max {lat.get('max', 0):.0f}",
     ]
+    tl = r.get("tool") or {}
+    if tl.get("emulator") or tl.get("compensation"):
+        em, comp, err = tl.get("emulator"), tl.get("compensation"), tl.get("tare_only_error")
+        lines.append(
+            "tool: " + (f"{em['mass_kg']:.4g} kg on the sensor" if em else "none on the sensor")
+            + (f" (tare alone leaves up to {err['normal_max_abs_n']:.2f} N along n, "
+               f"{err['tangent_max_abs_n']:.2f} N along x on the path)" if err else "")
+            + "; " + (f"compensated: {comp['mass_kg']:.4g} kg from {comp['source']}"
+                      if comp else "not compensated (tare only)"))
+    ft = r.get("force_true")
+    if ft is not None:
+        lines.append(f"true contact force: overshoot {g(ft['overshoot_pct'])} %, settling "
+                     f"{g(ft['settling_s'], '{:.2f}')} s, motion max |f - f_d|/f_d "
+                     f"{g(ft['motion_max_dev_pct'])} %, steady error "
+                     f"{g(ft['steady_error_n'], '{:.2f}')} N, final error "
+                     f"{g(ft['final_error_n'], '{:.2f}')} N")
     if "safe_stop" in r:
         lines.append("SAFE STOP: " + r["safe_stop"])
     return "\n".join(lines)

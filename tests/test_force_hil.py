@@ -3,6 +3,7 @@ environment in the emulator, the wrist sensor's frame, the on-line k_e estimate 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import subprocess
 import sys
@@ -209,3 +210,177 @@ def test_scenario_lockstep_hil_identifies_ke(monkeypatch):
     assert abs(r["force_true"]["steady_error_n"]) < 0.05 * short.fd
     assert r["position_x"]["travel_m"] == pytest.approx(0.25, abs=0.002)
     assert r["loop"]["missed"] == 0 and r["bus"]["frames_lost"] == 0
+
+
+# -- a tool on the wrist sensor: tare only vs tool-gravity compensation --------------------------
+DEMO_TOOL = (1.5, (0.0, 0.0, 0.05))          # 1.5 kg, CoG 5 cm out along the sensor's z
+
+
+def _tool_file(path, mass, cog, bias=None):
+    from calibration import file as cf
+
+    cal = cf.CalibrationFile(robot_id="t")
+    cal.set("tool", "mass", mass, 1e-4, "kg", "tool")
+    cal.set("tool", "cog", list(cog), [1e-5] * 3, "m (sensor frame)", "tool")
+    if bias is not None:
+        cal.set("force_sensor", "bias", list(bias), [1e-3] * 6, "N, N m", "tool")
+    cf.save(cal, str(path))
+    return cf.load(str(path))
+
+
+def test_parse_tool():
+    from hil.force_hil import parse_tool
+    from hil.imperfections import draw_tool
+
+    assert parse_tool(None) is None and parse_tool("none") is None
+    assert parse_tool("1.5,0,0,0.05") == (1.5, (0.0, 0.0, 0.05))
+    d = draw_tool(17)
+    assert parse_tool("seed", 17) == (d["tool_mass"], d["tool_cog"])
+    for bad in ("1,2", "0,0,0,0", "-1,0,0,0", "51,0,0,0", "1,0,0,3", "1,nan,0,0", "a,b,c,d"):
+        with pytest.raises(ConfigError) as e:
+            parse_tool(bad)
+        assert e.value.field == "tool"
+    s = ForceSetup("fig-8.16", tool=DEMO_TOOL)
+    argv = s.emulator_argv()
+    assert argv[argv.index("--tool") + 1] == "1.5,0.0,0.0,0.05"
+    assert "--tool" not in ForceSetup("fig-8.16").emulator_argv()
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.floats(0.2, 5.0), st.tuples(*[st.floats(-0.1, 0.1)] * 3))
+def test_tare_only_error_is_the_rotated_weight(mass, cog):
+    """What a tare at q0 leaves: g_base m - R(q) R(q0)^T g_base m (the weight is fixed in the
+    base frame, the tared part turns with the sensor); along the scenario path, whose
+    q2 + q3 turns by ~33 deg, that is mg (1 - cos 33 deg) along n at the end."""
+    from hil.force_hil import tare_only_error
+
+    s = ForceSetup("fig-8.16")
+    gb = np.array([0.0, 0.0, -mass * 9.81])
+    q_end = s.model.ik(s.table.x[-1])
+    err = gb - sensor_rotation(q_end) @ sensor_rotation(s.q0).T @ gb
+    r = tare_only_error(s, mass, cog)
+    assert r["normal_end_n"] == pytest.approx(s.table.frame[0] @ err, rel=1e-9, abs=1e-9)
+    assert r["tangent_end_n"] == pytest.approx(s.table.frame[1] @ err, rel=1e-9, abs=1e-9)
+    dq = (q_end[1] + q_end[2]) - (s.q0[1] + s.q0[2])
+    assert r["normal_end_n"] == pytest.approx(mass * 9.81 * (1 - math.cos(dq)), rel=1e-9)
+    assert r["normal_max_abs_n"] > 0.15 * mass * 9.81      # it matters: 12 % of f_d at 1.5 kg
+
+
+class _TaredToolSensor:
+    """A sensor-frame F/T sensor carrying a tool, tared at q0: R^T f_contact + W_g(q) - W_g(q0)."""
+
+    def __init__(self, drives, mass, cog, q0):
+        from drivers.tool_compensation import tool_gravity_wrench
+
+        self.drives, self.tool = drives, np.array([mass, *cog, 9.81])
+        self.w0 = np.zeros(6)
+        tool_gravity_wrench(self.tool, np.asarray(q0, float), self.w0)
+        self.f_base = np.zeros(3)
+        self.seq = 0
+
+    def read(self, w):
+        from drivers.tool_compensation import tool_gravity_wrench
+
+        q = self.drives.q
+        tool_gravity_wrench(self.tool, q, w)
+        w -= self.w0
+        w[0:3] += sensor_rotation(q).T @ self.f_base
+        self.seq += 1
+        return self.seq
+
+
+def _wrapped(setup):
+    from types import SimpleNamespace
+
+    drives = SimpleNamespace(q=setup.q0.copy(), qd=np.zeros(3), time_fn=lambda: 0.0)
+    raw = _TaredToolSensor(drives, *DEMO_TOOL, setup.q0)
+    return drives, raw, setup.wrap_force_sensor(raw, drives)
+
+
+@functools.lru_cache(maxsize=1)
+def _demo_setups():
+    """(compensated, tare-only) setups of fig-8.16 with the demo tool; the file's bias is set
+    and must not be used (the start-up tare replaces it)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        cal = _tool_file(f"{d}/t.toml", *DEMO_TOOL, bias=[5.0] * 6)
+    return (ForceSetup("fig-8.16", tool=DEMO_TOOL, calibration=cal),
+            ForceSetup("fig-8.16", tool=DEMO_TOOL))
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(-0.4, 0.4), st.floats(-0.6, 0.6), st.lists(st.floats(-30, 30), min_size=3,
+                                                             max_size=3))
+def test_compensation_acts_in_the_sensor_frame_before_the_rotation(d2, d3, f):
+    """WristForceSensor over the calibrated ToolCompensation: at any pose the base-frame
+    reading is the contact force alone; tare only, it is off by the rotated weight change."""
+    comp, bare = _demo_setups()
+    w = np.zeros(6)
+    for setup, compensated in ((comp, True), (bare, False)):
+        drives, raw, sensor = _wrapped(setup)
+        drives.q[:] = setup.q0 + np.array([0.0, d2, d3])
+        raw.f_base[:] = f
+        sensor.read(w)
+        if compensated:
+            assert w[0:3] == pytest.approx(f, abs=1e-9)
+            assert setup.compensation.q is drives.q          # the pose of this very cycle
+        else:
+            gb = np.array([0.0, 0.0, -DEMO_TOOL[0] * 9.81])
+            err = gb - sensor_rotation(drives.q) @ sensor_rotation(setup.q0).T @ gb
+            assert w[0:3] == pytest.approx(np.array(f) + err, abs=1e-9)
+
+
+def test_compensated_wrist_read_allocates_nothing(tmp_path):
+    from test_ring import _growth
+
+    cal = _tool_file(tmp_path / "t.toml", *DEMO_TOOL)
+    setup = ForceSetup("fig-8.16", tool=DEMO_TOOL, calibration=cal)
+    drives, raw, sensor = _wrapped(setup)
+    raw.read = lambda w: 1                   # the fake's own arithmetic allocates; the path not
+    w = np.zeros(6)
+    _growth(lambda: sensor.read(w), 1000)   # one-time growth of the first window (without the
+    # compensation too: the log / estimator, not this path); per read there must be none
+    assert _growth(lambda: sensor.read(w), 2000) == _growth(lambda: sensor.read(w), 0)
+    assert sensor.n > 3000                   # every read went through the logging path
+
+
+def test_cli_tool_option_errors_are_exit_2():
+    for argv, field in ((["--scenario", "fig-8.16", "--tool", "1,2"], "tool"),
+                        (["--controller", "pd", "--trajectory", "circle", "--tool", "1,0,0,0"],
+                         "tool"),
+                        (["--scenario", "fig-8.16", "--calibration", "/nonexistent/c.toml"],
+                         "calibration")):
+        r = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "hil", *argv],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and field in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("compensated", [False, True])
+def test_scenario_lockstep_hil_tool_compensation(monkeypatch, tmp_path, compensated):
+    """fig-8.16 shortened (1 s approach, the 25 cm in 3 s, 1.5 s hold) through the real drivers
+    against the emulator process carrying a 1.5 kg tool (--tool): the sensor is tared at the
+    start pose. Tare only, the measured force (what raic holds at f_d) is off the emulator's true
+    contact force by the weight's change at the end of the path, ~2.4 N along n; with the
+    calibration file's tool the two agree (noise only)."""
+    short = dataclasses.replace(scn.SCENARIOS["fig-8.16"], approach_s=1.0, move_s=3.0,
+                                hold_s=1.5, blend_s=0.5)
+    monkeypatch.setitem(scn.SCENARIOS, "fig-8.16", short)
+    cal = str(tmp_path / "t.toml")
+    _tool_file(cal, *DEMO_TOOL)
+    r = run_scenario_hil("fig-8.16", clock="lockstep", tool="1.5,0,0,0.05",
+                         calibration=cal if compensated else None)
+    assert "safe_stop" not in r
+    tl = r["tool"]
+    assert tl["emulator"]["mass_kg"] == 1.5
+    assert (tl["compensation"] is not None) == compensated
+    expected = tl["tare_only_error"]["normal_end_n"]          # along n at the path's end
+    assert 2.0 < expected < 3.0
+    # measured - true during the hold after the move: the sensor's error along n
+    sensor_err = r["force_true"]["final_error_n"] - r["force"]["final_error_n"]
+    if compensated:
+        assert abs(sensor_err) < 0.1
+    else:
+        assert sensor_err == pytest.approx(expected, abs=0.15)
+    # before the move (the pose of the tare) both read the contact force alike
+    assert abs(r["force_true"]["steady_error_n"] - r["force"]["steady_error_n"]) < 0.15

@@ -41,7 +41,8 @@ def register(sub):
     p.add_argument("--calibration", default=None, metavar="CALIB.toml",
                    help="calibration file (nnctl calibrate): encoder zero offsets, amplifier "
                         "gains and offsets for the drivers; identified payload and friction for "
-                        "the model-based controllers")
+                        "the model-based controllers; with --scenario also the tool's mass and "
+                        "CoG (F/T tool-gravity compensation)")
     p.add_argument("--sync-offset", type=finite_float, default=0.0, metavar="S",
                    help="predict each sample S seconds ahead, to when its torque acts "
                         "(real-time clock: ~0.0008; docs/schemes.md, 'Actuation latency')")
@@ -59,6 +60,10 @@ def register(sub):
                    help="the 8.2.6 PUMA force experiment (raic on a hidden surface; "
                         "docs/hil.md): replaces --controller/--trajectory")
     p.add_argument("--plot", default=None, metavar="FILE.png", help="--scenario: force/position plot")
+    p.add_argument("--tool", default=None, metavar="KG,X,Y,Z|seed",
+                   help="--scenario: a tool on the emulator's F/T sensor (mass kg, CoG m in the "
+                        "sensor frame; 'seed': the one nnctl calibrate tool --emulator-seed SEED "
+                        "identifies); default none. --calibration's tool values compensate it")
     p.add_argument("--config", default=None, metavar="DEPLOY.toml",
                    help="deployment file (firmware_py.config, examples/deploy.toml): controller, "
                         "gains, eta, limits and recovery, drivers, calibration, telemetry, "
@@ -157,6 +162,8 @@ def run(args) -> int:
         from hil.force_hil import run_cli
 
         return run_cli(args)
+    if getattr(args, "tool", None) is not None:
+        raise ConfigError("tool", args.tool, "a tool only with --scenario (the force runs)")
     args.clock = args.clock or "lockstep"
     args._config = apply_config(args) if getattr(args, "config", None) else {}
     if args._config and args.clock == "lockstep":     # simulated time: no wall-clock watchdog
