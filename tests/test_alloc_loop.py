@@ -6,7 +6,10 @@ all three domains), so an object created and freed inside one cycle is seen (tra
 getallocatedblocks between cycles are not enough). "objects" = MEM + OBJ domains (every Python
 object: ints beyond 256, floats beyond the free list, tuples, views, numpy scalars); "raw" =
 PyMem_RawMalloc, which numba uses for the MemInfo of every ndarray argument of a compiled call
-made from Python.
+made from Python. Every controller runs a fused step (one compiled call on an address table:
+controllers/fast_rct.py, controllers/fused_joint.py), so with the plant not stepped by the
+loopback amplifier a cycle makes no allocator call in any domain, and with it stepped the raw
+calls are exactly the plant's own.
 """
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ import pytest
 
 from firmware_py import controllers as ctl
 from firmware_py import trajectories
+from firmware_py.controllers import fused_joint
 from firmware_py.controllers.neural import NeuralScheme
 from firmware_py.executive import Clock, Executive, Recorder
 from firmware_py.model import RobotModel, nominal, true_robot
@@ -74,12 +78,12 @@ def _params():
     return out
 
 
-def make_loop(name, recorder=False, nn_guard=True):
+def make_loop(name, recorder=False, nn_guard=True, step_plant=True):
     T = 0.005
     chapter = ctl.CONTROLLERS[name][1]
     tb = trajectories.make("circle", chapter=chapter).table(T)
     plant = Plant(true_robot(), T, q0=tb.q[0], qd0=tb.qd[0])
-    hw = loopback_hardware(plant, step_plant=True)
+    hw = loopback_hardware(plant, step_plant=step_plant)
     opts = {}
     c = ctl.make(name, RobotModel(nominal()), ctl.gains_preset(default_gains(chapter)), T)
     if getattr(c, "net", None) is not None and hasattr(c, "eta"):
@@ -89,6 +93,19 @@ def make_loop(name, recorder=False, nn_guard=True):
     ex = Executive(c, hw, tb, StepClock(), rec, telemetry=tel,
                    safety=SafetyConfig(nn_guard=nn_guard, tau_max=(1e4,) * 3))
     return ex, opts
+
+
+def _plant_raw_per_step():
+    """Raw-domain allocator calls of one stepped-plant amplifier write alone (the plant's own
+    compiled calls with array arguments)."""
+    T = 0.005
+    tb = trajectories.make("circle", chapter=5).table(T)
+    plant = Plant(true_robot(), T, q0=tb.q[0], qd0=tb.qd[0])
+    amp = loopback_hardware(plant, step_plant=True).amplifier
+    tau = np.zeros(3)
+    r = alloccount.measure(lambda: amp.write(tau), 2000)
+    assert r["domains"]["raw"] % r["n"] == 0, r
+    return r["domains"]["raw"] // r["n"]
 
 
 @pytest.mark.parametrize("name", _params())
@@ -104,9 +121,28 @@ def test_loop_makes_no_allocator_call_per_cycle(name):
         logging.disable(logging.NOTSET)
     assert r["blocks"] == 0, r                      # no growth
     assert r["objects"] == 0, r                     # no Python object, not even a transient one
-    # numba's MemInfo per array argument of the controller's own compiled calls (and of the
-    # plant's, stepped by the loopback amplifier): constant, freed on return
+    # numba's MemInfo per array argument of the plant's compiled calls (stepped by the loopback
+    # amplifier): constant, freed on return - and the controller adds none
     assert r["domains"]["raw"] % r["n"] == 0, r
+    if _expected_to_allocate(name) is None:
+        assert r["domains"]["raw"] == _plant_raw_per_step() * r["n"], r
+
+
+@pytest.mark.parametrize("name", _params())
+def test_loop_makes_no_allocator_call_at_all_without_the_plant(name):
+    """Plant not stepped by the amplifier (the robot's place): executive, controller (fused
+    step), safety layer, timing ring and telemetry push make no allocator call in any domain."""
+    logging.disable(logging.CRITICAL)
+    try:
+        ex, _ = make_loop(name, step_plant=False)
+        assert getattr(ex.controller, "_fast", None) is not None
+        ex.start()
+        r = alloccount.measure(ex.step, N if _expected_to_allocate(name) is None else 300)
+        assert ex.stopped_reason is None, ex.stopped_reason
+        assert ex.active is ex.controller          # no fallback to a base controller either
+    finally:
+        logging.disable(logging.NOTSET)
+    assert r["calls"] == 0 and r["blocks"] == 0, r
 
 
 def test_executive_telemetry_safety_recorder_make_no_call_at_all():
@@ -198,6 +234,7 @@ def test_loop_counts_are_exact_with_the_reference_path_too():
     tb = trajectories.make("circle", chapter=5).table(T)
     plant = Plant(true_robot(), T, q0=tb.q[0], qd0=tb.qd[0])
     c = ctl.make("pd", RobotModel(nominal()), ctl.gains_preset("high"), T)
+    fused_joint.detach(c)                   # the controller's reference path too
     ex = Executive(c, loopback_hardware(plant), tb, StepClock(), Recorder(20000),
                    telemetry=Telemetry.for_controller(c, 64), fast=False)
     ex.start()

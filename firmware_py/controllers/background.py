@@ -8,46 +8,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from firmware_py._jit import jit
+from firmware_py.controllers import fused_joint
 from firmware_py.controllers.base import Controller
-from firmware_py.controllers.kernels import pd_torque
+from firmware_py.controllers.kernels import (JACOBIAN_CLIP, TORQUE_SCALE,  # noqa: F401
+                                             add_squares, fd_jacobian, jacobian_t_error,
+                                             pd_torque)
 from firmware_py.errors import ConfigError, check_range
 from firmware_py.nn.network import Network
 from firmware_py.rt.ring import RingBuffer
-
-JACOBIAN_CLIP = 1.0     # rad / (N m): bound of the finite-difference ratio dq / dtau
-
-
-@jit
-def fd_jacobian(dq, dtau, clip, out):
-    """out_i = clip(dq_i / dtau_i) (3.10), 0 where the torque did not change."""
-    for i in range(dq.shape[0]):
-        d = dtau[i]
-        if abs(d) < 1e-9:
-            out[i] = 0.0
-        else:
-            r = dq[i] / d
-            out[i] = clip if r > clip else (-clip if r < -clip else r)
-
-
-@jit
-def add_squares(w, acc):
-    """acc[0] += sum(w^2), acc[1] += 1 (allocation-free running mean)."""
-    s = 0.0
-    for i in range(w.shape[0]):
-        s += w[i] * w[i]
-    acc[0] += s
-    acc[1] += 1.0
-
-
-@jit
-def jacobian_t_error(jac, e, scale, out):
-    """out_i = scale * sum_k jac[k, i] e_k: (dq^/dtau)^T e over the torque columns (3.12)."""
-    for i in range(out.shape[0]):
-        acc = 0.0
-        for k in range(e.shape[0]):
-            acc += jac[k, i] * e[k]
-        out[i] = scale * acc
 
 
 class DirectInverse(Controller):
@@ -77,6 +45,7 @@ class DirectInverse(Controller):
         self._t2 = np.zeros(3)
         self._j = np.zeros(3)
         self._n = 0
+        self._fast = fused_joint.attach(fused_joint.FusedDirectInverse, self)  # None: reference
 
     def reset(self, meas, ref):
         self.net.reset()
@@ -93,6 +62,9 @@ class DirectInverse(Controller):
         fd_jacobian(self._t1, self._t2, JACOBIAN_CLIP, self._j)
 
     def update(self, t, period, meas, ref, tau_out):
+        if self._fast is not None:
+            self._fast(meas, ref, tau_out)
+            return
         self._jacobian(meas)
         np.subtract(ref.q, meas.q, out=self._t1)                  # e = q_d - q
         np.multiply(self._j, self._t1, out=self._t1)              # J^T e (diagonal J)
@@ -114,9 +86,6 @@ class DirectInverse(Controller):
 
     def diagnostics(self):
         return {"eta": self.eta, "weight_norm": float(self.net.weight_norm())}
-
-
-TORQUE_SCALE = 0.01     # identifier inputs: torque / 100 N m, about the size of q in rad
 
 
 class IndirectInverse(Controller):
@@ -151,6 +120,14 @@ class IndirectInverse(Controller):
         self._sq = np.zeros(2)
         self._scale = np.full(3, TORQUE_SCALE)
         self._n = 0
+        self._fast = fused_joint.attach(fused_joint.FusedIndirectInverse, self)  # None: reference
+
+    def __setstate__(self, state):
+        # deepcopy / pickle copy a view as a detached array: re-cut the identifier input views
+        # into the copy's own _xi, else the copy's torque inputs would never reach its network
+        self.__dict__.update(state)
+        self._xi_tau = self._xi[0:3]
+        self._xi_q = self._xi[3:9]
 
     def reset(self, meas, ref):
         self.ctrl.reset()
@@ -162,6 +139,9 @@ class IndirectInverse(Controller):
         self._sq[:] = 0.0
 
     def update(self, t, period, meas, ref, tau_out):
+        if self._fast is not None:
+            self._fast(meas, ref, tau_out)
+            return
         # identifier: its last prediction q^(t) against the measured q(t), then predict anew
         np.copyto(self._w2, self._qhat)                 # float32 -> float64 (a mixed-type
         np.subtract(meas.q, self._w2, out=self._w)      # ufunc call allocates)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from firmware_py.controllers import fused_joint
 from firmware_py.controllers.base import ModelBased
 from firmware_py.controllers.kernels import craig_step
 from firmware_py.errors import check_positive
@@ -43,6 +44,7 @@ class CraigAdaptive(ModelBased):
         self._Y = np.zeros((3, 6))
         self._W = np.zeros((3, 9))
         self._D = np.zeros((3, 3))
+        self._fast = fused_joint.attach(fused_joint.FusedCraig, self)  # None: reference below
 
     def reset(self, meas, ref):
         self.theta_hat[:] = self.theta0
@@ -50,6 +52,9 @@ class CraigAdaptive(ModelBased):
         self._cfg[0] = 0.0
 
     def update(self, t, period, meas, ref, tau_out):
+        if self._fast is not None:
+            self._fast(meas, ref, tau_out)
+            return
         if self._have:
             np.subtract(meas.qd, self._qd_prev, out=self._qdd)
             np.multiply(self._qdd, self._inv_t, out=self._qdd)   # array operand: no allocation

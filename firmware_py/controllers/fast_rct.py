@@ -290,26 +290,16 @@ else:
 rct_step = nn_step   # the name the first version had
 
 
-class FusedScheme:
+class FusedScheme(ptr.FusedStep):
     """The fused cycle bound to one NeuralScheme (see the module docstring). Callable as
-    ``fast(meas, ref, tau_out)``; rebinds the I/O addresses when the caller passes other
-    Measurement/Reference arrays, and everything when copied or unpickled."""
+    ``fast(meas, ref, tau_out)``; binding, I/O rebinding and copies: :class:`ptr.FusedStep`."""
 
-    def __init__(self, controller):
-        self.c = controller
-        self._bound = False
+    SIZE = S_SIZE
+    IO = (S_MQ, S_MQD, S_RQ, S_RQD, S_RQDD, S_TAU)
 
-    def __getstate__(self):
-        return {"c": self.c}
-
-    def __setstate__(self, state):
-        self.c = state["c"]
-        self._bound = False
-
-    def _bind(self):
+    def _build(self, t):
         c = self.c
         net = c.net
-        t = self._t = ptr.AddressTable(S_SIZE)
         mem, n_in, n_h, n_out, n_r = net._packed
         t.put(S_MEM, mem, np.float32, (_nk.layout.py_func(n_in, n_h, n_out, n_r)[15],))
         for slot, v in ((S_NIN, n_in), (S_NH, n_h), (S_NOUT, n_out), (S_NR, n_r)):
@@ -354,31 +344,10 @@ class FusedScheme:
         t.put_int(S_HASD, 1 if "d" in spec.groups else 0)
         t.put_int(S_HASA, 1 if "a" in spec.groups else 0)
         self._bound_val = float(spec.bound)
-        self._addr = t.address
-        self._k = ptr.entry(nn_step, self._addr, True, True, 0.1, 0.1, 0.1, 0.1, 0.1)
-        self._bound = True
-
-    def _bind_io(self, meas, ref, tau_out):
-        t = self._t
-        for slot, a in ((S_MQ, meas.q), (S_MQD, meas.qd), (S_RQ, ref.q), (S_RQD, ref.qd),
-                        (S_RQDD, ref.qdd), (S_TAU, tau_out)):
-            t.put(slot, a, np.float64, (3,))
-        self._mq, self._mqd, self._rq = meas.q, meas.qd, ref.q
-        self._rqd, self._rqdd, self._tau = ref.qd, ref.qdd, tau_out
-
-    def prepare(self, meas, ref, tau_out) -> None:
-        """Bind (compile or load the kernel, build the address tables) now, not in cycle 1."""
-        if not self._bound:
-            self._bind()
-        self._bind_io(meas, ref, tau_out)
+        return ptr.entry(nn_step, t.address, True, True, 0.1, 0.1, 0.1, 0.1, 0.1)
 
     def __call__(self, meas, ref, tau_out):
-        if not self._bound:
-            self._bind()
-            self._bind_io(meas, ref, tau_out)
-        elif not (meas.q is self._mq and meas.qd is self._mqd and ref.q is self._rq
-                  and ref.qd is self._rqd and ref.qdd is self._rqdd and tau_out is self._tau):
-            self._bind_io(meas, ref, tau_out)
+        self.ready(meas, ref, tau_out)
         c = self.c
         have = c._have_prev
         net = c.net

@@ -4,7 +4,9 @@ from __future__ import annotations
 import math
 
 from firmware_py._jit import jit
+from firmware_py.model import dynamics as _dyn
 from firmware_py.model.dynamics import computed_torque_lumped, inertia_lumped, regressor_lumped
+from firmware_py.rt.ptr import gil_jit
 
 
 @jit
@@ -162,3 +164,79 @@ def delayed_model_torque(th, q, qd, q_prev, qd_prev, lam, half_t, qm, vm, a, out
             qm[i] = q_prev[i]
             vm[i] = qd_prev[i]
     computed_torque_lumped(th, qm, vm, a, out)
+
+
+# gil_jit(deps=...): this kernel inlines kernels of dynamics.py; its source is part of the
+# cache key (numba's own key is this file only: a stale cache was seen when dynamics.py
+# changed under a cached controllers/kernels.py)
+@gil_jit(deps=(_dyn,))
+def tdc_delayed(th, kp, kd, q, qd, qr, qdr, qddr, T, half_t, lag, nxt, have, use_now, ws, row,
+                tau):
+    """tau = D^ U + h^ + tau(t - lam) - tau_M(t - lam) (8.8) with lam = d T.
+
+    ``lag`` = [tau, q, qd] at t - lam; the torque tau(t - lam) was held over the interval
+    [t - lam, t - lam + T], so tau_M(t - lam) = D^ qdd + h^ with qdd the mean acceleration over
+    that interval, (qd(t - lam + T) - qd(t - lam)) / T, exactly the acceleration that torque
+    produced; the state at t - lam + T is ``nxt`` (d >= 2) or this cycle's q, qd (d = 1,
+    ``use_now``). With half_t > 0 the model is evaluated at the interval's midpoint, as the
+    computed-torque part is (kernels.hold_midpoint). ``ws`` (4, 3) scratch: qm, vm, u, w.
+    Writes this cycle's [tau, q, qd] into ``row`` (for the delay line).
+    """
+    qm, vm, u, w = ws[0], ws[1], ws[2], ws[3]
+    ct_torque(th, kp, kd, q, qd, qr, qdr, qddr, half_t, qm, vm, u, tau)
+    if have:
+        for i in range(3):
+            qn = q[i] if use_now else nxt[3 + i]
+            vn = qd[i] if use_now else nxt[6 + i]
+            u[i] = (vn - lag[6 + i]) / T
+            if half_t > 0.0:
+                qm[i] = 0.5 * (qn + lag[3 + i])
+                vm[i] = 0.5 * (vn + lag[6 + i])
+            else:
+                qm[i] = lag[3 + i]
+                vm[i] = lag[6 + i]
+        computed_torque_lumped(th, qm, vm, u, w)   # w = tau_M(t - lam)
+        for i in range(3):
+            tau[i] += lag[i] - w[i]
+    for i in range(3):
+        row[i] = tau[i]
+        row[3 + i] = q[i]
+        row[6 + i] = qd[i]
+
+
+# -- Chapter 3's background schemes (controllers/background.py) ------------------------------
+
+JACOBIAN_CLIP = 1.0     # rad / (N m): bound of the finite-difference ratio dq / dtau
+TORQUE_SCALE = 0.01     # identifier inputs: torque / 100 N m, about the size of q in rad
+# (module constants: passed to the kernels as arguments, never read by them as globals)
+
+@jit
+def fd_jacobian(dq, dtau, clip, out):
+    """out_i = clip(dq_i / dtau_i) (3.10), 0 where the torque did not change."""
+    for i in range(dq.shape[0]):
+        d = dtau[i]
+        if abs(d) < 1e-9:
+            out[i] = 0.0
+        else:
+            r = dq[i] / d
+            out[i] = clip if r > clip else (-clip if r < -clip else r)
+
+
+@jit
+def add_squares(w, acc):
+    """acc[0] += sum(w^2), acc[1] += 1 (allocation-free running mean)."""
+    s = 0.0
+    for i in range(w.shape[0]):
+        s += w[i] * w[i]
+    acc[0] += s
+    acc[1] += 1.0
+
+
+@jit
+def jacobian_t_error(jac, e, scale, out):
+    """out_i = scale * sum_k jac[k, i] e_k: (dq^/dtau)^T e over the torque columns (3.12)."""
+    for i in range(out.shape[0]):
+        acc = 0.0
+        for k in range(e.shape[0]):
+            acc += jac[k, i] * e[k]
+        out[i] = scale * acc
