@@ -819,9 +819,10 @@ class Executive:
         m.q[:], m.qd[:] = self.meas.q, self.meas.qd
         load_reference(self._tab, 0.0, r.q, r.qd, r.qdd)
         tau, out = np.zeros(3), np.zeros(3)
-        fast = getattr(self.controller, "_fast", None)
-        if fast is not None and hasattr(fast, "prepare"):
-            fast.prepare(self.meas, self.ref, self.tau_raw)   # bind the fused step (no I/O)
+        for c in (self.controller, self.fallback):    # bind the fused steps (no I/O): the
+            fast = getattr(c, "_fast", None)          # fallback's too, so taking over after an
+            if fast is not None and hasattr(fast, "prepare"):   # NN divergence allocates nothing
+                fast.prepare(self.meas, self.ref, self.tau_raw)
         for c in (self.controller, self.fallback):
             if c is None:
                 continue
