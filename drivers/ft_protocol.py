@@ -69,7 +69,8 @@ STATUS_TARE_ACTIVE = 0x08        # a tare (bias) is applied to the counts
 STATUS_OVERRUN = 0x10            # the sensor dropped samples (output rate too high for the baud)
 STATUS_SUPPLY_FAULT = 0x20
 STATUS_COMMAND_ERROR = 0x40      # the last command was rejected (bad value, unknown id)
-STATUS_RESERVED = 0x80           # always 0
+STATUS_SYNC_SAMPLE = 0x80        # sampled on a trigger (the SYNC in lockstep HIL), not on the
+                                 # sensor's own clock: one frame per trigger
 
 
 class FtFrame(NamedTuple):

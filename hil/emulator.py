@@ -117,7 +117,8 @@ class Emulator:
         if not (isinstance(ft_noise_pct, (int, float)) and 0.0 <= ft_noise_pct <= 0.5):
             raise ConfigError("ft-noise-pct", ft_noise_pct, "a fraction in [0, 0.5] (0.01 = 1 %)")
         self.ft_noise_pct = float(ft_noise_pct)
-        self._noise_rng = np.random.default_rng(None if seed is None else [int(seed), 31337])
+        self._noise_seed = None if seed is None else [int(seed), 31337]
+        self._noise_rng = np.random.default_rng(self._noise_seed)
         self._nrel = np.zeros(3)
         self._R = np.zeros((3, 3))
         self.bitrate = check_bitrate(bitrate)
@@ -192,6 +193,8 @@ class Emulator:
         self.truth_f = np.zeros((self.truth_capacity, 3)) if self.contact is not None else None
         self.truth_n = 0
         self.wrench = np.zeros(6)
+        if self.ft is not None:          # the F/T sensor free-runs until a lockstep run starts
+            self.ft.free_run()
         if self.imp.tool_mass > 0.0:     # a tool weighs on the sensor before the first SYNC too
             self._update_wrench()        # (a start-up tare must see it)
         for node in self.nodes:
@@ -456,6 +459,8 @@ class Emulator:
                 # first SYNC with every drive enabled: sample 0, no advance
                 self.started = True
                 self.t_start_wall = now
+                # the run's F/T noise from draw 0, however many SYNCs the set-up took
+                self._noise_rng = np.random.default_rng(self._noise_seed)
                 for j in range(3):
                     self._update_torque(j)
         else:

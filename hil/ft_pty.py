@@ -16,9 +16,14 @@ sensor ignores what the host sends. Output goes through a bounded non-blocking q
 host does not read, frames are dropped and the next one carries STATUS_OVERRUN.
 
 Timing: in real time the sensor free-runs on the wall clock. In lockstep the emulator calls
-:meth:`sample` once per SYNC (deterministic: one frame per control period, sampled with the
-plant); when no SYNC has arrived for ``idle_s`` the sensor free-runs on the wall clock again,
-so opening, taring and rate changes work before and after a run.
+:meth:`sample` once per SYNC of the run (deterministic: one frame per control period, sampled
+with the plant, flagged STATUS_SYNC_SAMPLE); from the first such SYNC until the session ends
+(:meth:`free_run`, the master disconnected) the sensor sends nothing else, however long the
+master takes between SYNCs. Before that it free-runs, so opening and taring work.
+
+Noise: SYNC samples draw from their own seeded stream, and each TARE restarts the stream of the
+free-running samples, so neither depends on how many frames were sent while the host was busy
+(wall-clock time): a lockstep run is the same bits every time.
 """
 from __future__ import annotations
 
@@ -34,8 +39,7 @@ class FtSensorPty:
     faults = None       # hil.faults.EmulatorFaults (fault injection hooks), None: no faults
 
     def __init__(self, *, rate_hz: int = 1000, baud: int = 921_600, bias=(0.0,) * 6,
-                 noise=(0.0,) * 6, seed: int = 0, idle_s: float = 0.02,
-                 corrupt_probability: float = 0.0):
+                 noise=(0.0,) * 6, seed: int = 0, corrupt_probability: float = 0.0):
         ftp.check_stream_config(rate_hz, baud)
         self.master, self.slave, self.path = open_raw_pty()
         self.out = NonBlockingWriter(self.master, limit=64 * ftp.FRAME_LEN)
@@ -43,7 +47,10 @@ class FtSensorPty:
         self.baud = baud
         self.bias = np.array(bias, float)
         self.noise = np.array(noise, float)
-        self.rng = np.random.default_rng(None if seed is None else seed + 7919)
+        self.seed = seed
+        self.rng = np.random.default_rng(None if seed is None else seed + 7919)   # free-running
+        self.rng_sync = np.random.default_rng(None if seed is None else [seed, 7919, 1])
+        self.tares = 0
         self.cal = ftp.FtCalibration()
         self.parser = ftp.CommandParser()
         self.streaming = True
@@ -56,10 +63,9 @@ class FtSensorPty:
         self.tare_bias = np.zeros(6)
         self.tare_active = False
         self.wrench = np.zeros(6)       # the true wrench, written by the emulator
-        self.idle_s = idle_s
         self.corrupt_probability = float(corrupt_probability)
         self._next_free = 0.0
-        self._last_sync_sample = -1e9
+        self.triggered = False          # lockstep run under way: sampled on SYNCs only
         self._frame = bytearray(ftp.FRAME_LEN)
         self._meas = np.zeros(6)
         self.frames_sent = 0
@@ -95,6 +101,10 @@ class FtSensorPty:
         elif c == ftp.CommandId.TARE:
             self.tare_target, self.tare_n = cmd.value, 0
             self.tare_acc[:] = 0.0
+            if not self.triggered:      # the bias must not depend on when the command came
+                self.tares += 1
+                self.rng = np.random.default_rng(
+                    None if self.seed is None else [self.seed, 7919, 2, self.tares])
         elif c == ftp.CommandId.CLEAR_TARE:
             self.tare_bias[:] = 0.0
             self.tare_active = False
@@ -118,13 +128,16 @@ class FtSensorPty:
 
     # ---------------------------------------------------------------------------- sampling
     def sample(self, now: float, lockstep: bool = False) -> None:
-        """Take one sample of ``self.wrench`` and send a frame (if streaming)."""
+        """Take one sample of ``self.wrench`` and send a frame (if streaming); ``lockstep``: the
+        sample of a SYNC (from now on the only ones, until :meth:`free_run`)."""
+        rng = self.rng
         if lockstep:
-            self._last_sync_sample = now
+            self.triggered = True
+            rng = self.rng_sync
         m = self._meas
         np.add(self.wrench, self.bias, out=m)
         if self.noise.any():
-            m += self.noise * self.rng.standard_normal(6)
+            m += self.noise * rng.standard_normal(6)
         status = 0
         if self.tare_target:
             self.tare_acc += m
@@ -141,6 +154,8 @@ class FtSensorPty:
         if not self.streaming:
             return
         status |= self.status_sticky
+        if lockstep:
+            status |= ftp.STATUS_SYNC_SAMPLE
         if self.overrun:
             status |= ftp.STATUS_OVERRUN
         counts = self.cal.to_counts(m)
@@ -148,12 +163,12 @@ class FtSensorPty:
             ftp.encode_frame(self._frame, self.seq, counts, status | ftp.STATUS_SATURATED)
         data = self._frame
         if not self.host_baud_matches():
-            data = bytes(self.rng.integers(0, 256, ftp.FRAME_LEN, dtype=np.uint8))
+            data = bytes(rng.integers(0, 256, ftp.FRAME_LEN, dtype=np.uint8))
             self.garbled = True
-        elif self.corrupt_probability and self.rng.random() < self.corrupt_probability:
+        elif self.corrupt_probability and rng.random() < self.corrupt_probability:
             data = bytearray(data)
-            i = int(self.rng.integers(0, ftp.FRAME_LEN))
-            data[i] ^= 1 << int(self.rng.integers(0, 8))
+            i = int(rng.integers(0, ftp.FRAME_LEN))
+            data[i] ^= 1 << int(rng.integers(0, 8))
         if self.faults is not None:
             data = self.faults.ft_data(data)
         if self.out.write(data):
@@ -164,9 +179,10 @@ class FtSensorPty:
             self.overrun = True
 
     def poll(self, now: float) -> float:
-        """Free-running sampling on the wall clock (unless SYNC-driven); returns the next due time."""
-        if now - self._last_sync_sample < self.idle_s:
-            return now + self.idle_s
+        """Free-running sampling on the wall clock (not once a lockstep run has started: then
+        SYNC-driven only); returns the next due time."""
+        if self.triggered:
+            return now + 0.05
         period = 1.0 / self.rate_hz
         if self._next_free <= now:
             if now - self._next_free > 0.1:
@@ -175,9 +191,14 @@ class FtSensorPty:
             self._next_free += period
         return self._next_free
 
+    def free_run(self) -> None:
+        """A new session (the master connected or left): back to free-running."""
+        self.triggered = False
+
     def stats(self) -> dict:
         return {"path": self.path, "rate_hz": self.rate_hz, "baud": self.baud,
                 "frames_sent": self.frames_sent, "frames_dropped": self.frames_dropped,
+                "sync_sampled": self.triggered,
                 "commands": self.commands, "tare_active": self.tare_active,
                 "host_baud": tty_baud(self.slave), "garbled": self.garbled}
 

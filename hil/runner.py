@@ -419,7 +419,7 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
     tmpdir = tempfile.mkdtemp(prefix="nnctl-hil-")
     report_path = os.path.join(tmpdir, "report.json")
     truth_path = os.path.join(tmpdir, "truth.npz")
-    proc = thread = logger = ds = sensor = proc_info = sched_before = None
+    proc = thread = logger = ds = sensor = ft_serial = proc_info = sched_before = None
     old_term = signal.getsignal(signal.SIGTERM)
 
     def on_term(signum, frame):
@@ -499,6 +499,7 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             sensor = SerialForceSensor(endpoints["ft"], baud=ft_baud, rate_hz=ft_rate,
                                        read_timeout=0.2 if clock == "lockstep" else 0.0)
             sensor.tare(50)
+            ft_serial = sensor
             if hasattr(setup, "wrap_force_sensor"):     # e.g. sensor frame -> base frame, k_e
                 sensor = setup.wrap_force_sensor(sensor, ds)
         hw = Hardware(ds, ds if torque_offset is None else OffsetAmplifier(ds, torque_offset),
@@ -540,6 +541,10 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
         sched = _set_sched(rt_priority)
         competitors = _rt_competitors(rt_priority) if rt_priority else []
         cpu0 = _cpu_times()
+        if ft_serial is not None and clock == "lockstep":
+            # each cycle reads the F/T frame sampled at the SYNC of its encoder data
+            drive_stats = ds.stats
+            ft_serial.follow_sync(lambda: drive_stats.syncs)
         ds.enable()               # from here on the arm moves (real time): start the loop at once
         stats0 = ds.stats.as_dict()
         health = {"stale": 0, "consecutive": 0}

@@ -168,3 +168,90 @@ def test_sequence_is_the_sensors_frame_counter_so_a_repeated_frame_looks_stale()
     assert s.read(w) == 42 and s.frames == 3                 # received, but not new
     port.write(ftp.frame_bytes(0xFFFF, (0,) * 6) + ftp.frame_bytes(0, (0,) * 6))
     assert s.read(w) == 0                                    # wraps like the sensor's counter
+
+
+def _loop_sensor(read_timeout=0.05):
+    import serial
+
+    port = serial.serial_for_url("loop://", timeout=0)
+    s = SerialForceSensor("loop://", start=False, serial_factory=lambda *a, **k: port,
+                          read_timeout=read_timeout)
+    return port, s
+
+
+def _sync_frame(seq, newton):
+    return ftp.frame_bytes(seq, (round(newton * 1e6),) * 6, ftp.STATUS_SYNC_SAMPLE)
+
+
+def test_follow_sync_reads_the_frame_of_the_encoders_sync():
+    """Lockstep: the frame sampled at the SYNC the master counts now (seq0 + SYNCs since the
+    first read), never an earlier one that arrives late; a missing frame is a stale read
+    (counted, bounded wait), a repeated one is stale at once; lost / extra SYNCs re-anchor."""
+    port, s = _loop_sensor(0.05)
+    w = np.zeros(6)
+    port.write(ftp.frame_bytes(9, (0,) * 6))               # free-running, dropped by the arming
+    syncs = [100]
+    s.follow_sync(lambda: syncs[0])
+    assert s.frames == 1
+    port.write(ftp.frame_bytes(10, (0,) * 6) + _sync_frame(11, 1.0))   # run starts at seq 11
+    assert s.read(w) == 11 and w[0] == 1.0
+    port.write(_sync_frame(12, 2.0))                       # already the next SYNC's frame...
+    assert s.read(w) == 11 and w[0] == 1.0                 # ...but no SYNC since: same sample
+    syncs[0] = 101
+    assert s.read(w) == 12 and w[0] == 2.0
+    syncs[0] = 102                                         # its frame does not come
+    t0 = time.monotonic()
+    assert s.read(w) == 12 and w[0] == 2.0                 # stale: the last sample, bounded
+    assert 0.04 < time.monotonic() - t0 < 0.5 and s.stale_reads == 1
+    syncs[0] = 103
+    port.write(_sync_frame(13, 3.0) + _sync_frame(14, 4.0))    # 102's (late), then 103's
+    assert s.read(w) == 14 and w[0] == 4.0 and s.late_frames == 1
+    syncs[0] = 104
+    port.write(_sync_frame(14, 4.0))                       # a frozen sensor re-sends its frame
+    t0 = time.monotonic()
+    assert s.read(w) == 14 and time.monotonic() - t0 < 0.03 and s.stale_reads == 2
+    syncs[0] = 105
+    port.write(_sync_frame(16, 6.0))                       # the counter ran on meanwhile
+    assert s.read(w) == 16 and s.resyncs == 0
+    # the sensor missed two SYNCs: its frames are 2 behind; three reads in a row see only
+    # older frames, then the newest is taken as this SYNC's (re-anchored)
+    for i, n in enumerate((108, 109, 110)):
+        syncs[0] = n
+        port.write(_sync_frame(17 + i, 7.0 + i))
+        got = s.read(w)
+    assert got == 19 and w[0] == 9.0 and s.resyncs == 1 and s.stale_reads == 4
+    syncs[0] = 111
+    port.write(_sync_frame(20, 10.0))
+    assert s.read(w) == 20 and s.resyncs == 1
+    syncs[0] = 112                                         # the master counted a SYNC short
+    port.write(_sync_frame(22, 12.0))
+    assert s.read(w) == 22 and s.resyncs == 2
+    st = s.stats()
+    assert st["follows_sync"] and st["stale_reads"] == 4 and st["late_frames"] == 4
+    s.close()
+
+
+def test_follow_sync_first_frame_late_or_after_lost_frames():
+    # the run's first frame arrives only with the second SYNC's: it is SYNC 50's (it follows
+    # the last free-running frame), so 51's is the next one
+    port, s = _loop_sensor(0.02)
+    w = np.zeros(6)
+    syncs = [50]
+    s.follow_sync(lambda: syncs[0])
+    port.write(ftp.frame_bytes(6, (0,) * 6))
+    assert s.read(w) == -1 and s.stale_reads == 1          # nothing for SYNC 50 yet
+    syncs[0] = 51
+    port.write(_sync_frame(7, 1.0) + _sync_frame(8, 2.0))
+    assert s.read(w) == 8 and w[0] == 2.0 and s.late_frames == 1
+    # after a gap (the first frames lost) the first one seen is taken as the present SYNC's
+    port, s = _loop_sensor(0.02)
+    s.follow_sync(lambda: syncs[0])
+    syncs[0] = 50
+    port.write(ftp.frame_bytes(6, (0,) * 6))
+    assert s.read(w) == -1
+    syncs[0] = 51
+    port.write(_sync_frame(9, 3.0))
+    assert s.read(w) == 9 and w[0] == 3.0
+    syncs[0] = 52
+    port.write(_sync_frame(10, 4.0))
+    assert s.read(w) == 10 and s.late_frames == 0 and s.resyncs == 0

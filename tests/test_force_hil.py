@@ -212,6 +212,53 @@ def test_scenario_lockstep_hil_identifies_ke(monkeypatch):
     assert r["loop"]["missed"] == 0 and r["bus"]["frames_lost"] == 0
 
 
+
+def test_scenario_lockstep_hil_is_deterministic(monkeypatch):
+    """Lockstep force HIL gives the same bits twice (fig-8.16 shortened to 2.5 s, the emulator
+    process over socketcand, F/T noise on): the F/T frame of each cycle is the one sampled at
+    that cycle's SYNC, whatever the wall clock did meanwhile (tare, warm-up, a slow cycle)."""
+    from drivers.serial_ft import SerialForceSensor
+    from hil import force_hil
+
+    short = dataclasses.replace(scn.SCENARIOS["fig-8.16"], approach_s=1.0, move_s=1.0,
+                                hold_s=0.5, blend_s=0.3)
+    monkeypatch.setitem(scn.SCENARIOS, "fig-8.16", short)
+    logs, seqs = [], []
+    score_run = force_hil.score_run
+
+    def keep_log(setup, t, f, x, estimator, **kw):
+        logs.append((t.copy(), f.copy(), x.copy(), kw["fe_true"].copy(),
+                     setup.sensor.log_k[:setup.sensor.n].copy()))
+        return score_run(setup, t, f, x, estimator, **kw)
+
+    read = SerialForceSensor.read
+
+    def keep_seq(self, w):
+        seq = read(self, w)
+        seqs[-1].append(seq)
+        return seq
+
+    monkeypatch.setattr(force_hil, "score_run", keep_log)
+    monkeypatch.setattr(SerialForceSensor, "read", keep_seq)
+    runs = []
+    for _ in range(2):
+        seqs.append([])
+        runs.append(run_scenario_hil("fig-8.16", clock="lockstep", seed=17))
+    a, b = runs
+    for r in runs:
+        assert "safe_stop" not in r and r["force"]["contact_s"] is not None
+        ft = r["ft"]
+        assert ft["follows_sync"] and ft["stale_reads"] == 0 and ft["resyncs"] == 0
+    for x, y in zip(*logs):
+        assert x.shape == y.shape and np.array_equal(x, y, equal_nan=True)
+    assert len(logs[0][1]) == 500 and np.std(logs[0][1]) > 1.0      # a real force trace
+    for key in ("force", "force_true", "ke_online", "position_x", "cycles_logged"):
+        assert a[key] == b[key], key
+    # one sensor frame per SYNC: start() and cycle 0 share SYNC 0's, then +1 per cycle
+    for s in seqs:
+        d = np.diff(np.array(s) & 0xFFFF) & 0xFFFF
+        assert d[0] == 0 and np.all(d[1:] == 1)
+
 # -- a tool on the wrist sensor: tare only vs tool-gravity compensation --------------------------
 DEMO_TOOL = (1.5, (0.0, 0.0, 0.05))          # 1.5 kg, CoG 5 cm out along the sensor's z
 
