@@ -36,6 +36,8 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
     [telemetry]   path (.csv|.mcap), decimation (>= 1), capacity (>= 16)
     [checkpoint]  path, period_s (> 0), keep (1..100)
     [security]    allow_remote (bool)
+    [realtime]    priority (SCHED_FIFO 1..99, default 20), cpus (1-8 CPU numbers: the loop's
+                  affinity, e.g. the isolated core)
 """
 from __future__ import annotations
 
@@ -264,6 +266,10 @@ SCHEMA: dict = {
     "security": {
         "allow_remote": (_bool, False, False),
     },
+    "realtime": {       # nnctl run: the loop thread's scheduling (docs/deploy.md, real-time host)
+        "priority": (_int(1, 99), 20, False),
+        "cpus": (None, None, False),          # set below
+    },
 }
 
 
@@ -278,7 +284,18 @@ def _bitrate_check(f, v):
         raise ConfigError(f, v, exc.allowed) from None
 
 
+def _cpus_check(f, v):
+    """1-8 distinct CPU numbers (no widening of one value to three, unlike the joint vectors)."""
+    if not isinstance(v, list) or not 1 <= len(v) <= 8:
+        raise ConfigError(f, v, "an array of 1 to 8 CPU numbers 0..1023")
+    out = tuple(_int(0, 1023)(f"{f}[{i}]", x) for i, x in enumerate(v))
+    if len(set(out)) != len(out):
+        raise ConfigError(f, v, "distinct CPU numbers")
+    return out
+
+
 SCHEMA["drivers.can"]["bitrate"] = (_bitrate_check, 1_000_000, False)
+SCHEMA["realtime"]["cpus"] = (_cpus_check, None, False)
 REQUIRED_SECTIONS = ("robot", "controller")
 
 

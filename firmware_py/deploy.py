@@ -178,7 +178,10 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
                      model=None if cal_file is None else cal_file.robot_params())
     n_steps = setup.n_steps if duration is None else max(1, int(round(duration / T)))
     clock = RealtimeClock()
-    rt = RealtimeSession(RealtimeConfig(priority=20, require=False))
+    rts = cfg.sections.get("realtime")
+    rt = RealtimeSession(RealtimeConfig(priority=rts.priority if rts is not None else 20,
+                                        cpus=rts.cpus if rts is not None else None,
+                                        require=False))
     ds = open_drives(cfg, T, clock.now, cal_file)
     encoder, sensor = ds, None
     status = {"armed": False, "stopped": None}

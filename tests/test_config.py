@@ -50,6 +50,9 @@ def test_minimal_defaults():
     ("[checkpoint]\nkeep = 0\n", "checkpoint.keep"),
     ("[calibration]\nfile = \"/nonexistent.json\"\n", "calibration.file"),
     ("[security]\nallow_remote = 1\n", "security.allow_remote"),
+    ("[realtime]\npriority = 0\n", "realtime.priority"),
+    ("[realtime]\ncpus = [-1]\n", "realtime.cpus[0]"),
+    ("[realtime]\ncpus = []\n", "realtime.cpus"),
 ])
 def test_named_errors(extra, field):
     e = err(MIN + extra)
@@ -229,3 +232,11 @@ def test_cli_config_bad_file_is_exit_2(tmp_path, capsys):
     p.write_text(MIN_PD + "[recovery]\nmax_resumes = -3\n")
     assert main(["hil", "--config", str(p)]) == 2
     assert "recovery.max_resumes" in capsys.readouterr().err
+
+
+def test_realtime_section_reaches_the_loop_settings():
+    c = parse_config(MIN + "[realtime]\npriority = 45\ncpus = [1]\n")
+    rt = c.sections.get("realtime")
+    assert rt.priority == 45 and rt.cpus == (1,)
+    assert parse_config(MIN).sections.get("realtime") is None or \
+        parse_config(MIN).sections.get("realtime").priority == 20
