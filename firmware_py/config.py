@@ -214,7 +214,7 @@ SCHEMA: dict = {
         "q_max": (_vec((3,), _finite, "finite numbers (rad)"), (2.8, 2.5, 0.5), False),
         "qd_max": (_vec((1, 3), _pos, "numbers > 0 (rad/s)"), (4.0,) * 3, False),
         "tau_max": (_vec((1, 3), _pos, "numbers > 0 (N m)"), (600.0,) * 3, False),
-        "tau_rate_max": (_vec((1, 3), _pos, "numbers > 0 (N m/s)"), (1e4,) * 3, False),
+        "tau_rate_max": (_vec((1, 3), _pos, "numbers > 0 (N m/s)"), (1e5,) * 3, False),
         "stale_hold": (_int(0, 1000), 2, False),
         "encoder_jump_margin": (_num(0.0, 10.0, unit="rad"), 0.05, False),
         "force_frozen_frames": (_int(0, 100_000), 10, False),

@@ -184,15 +184,16 @@ class SafetyConfig:
     def deployment(**overrides) -> "SafetyConfig":
         """HIL / robot defaults for the 3-link PUMA-560-like arm (our joint convention,
         docs/model.md): the thesis trajectories' envelope with margin, 4 rad/s, 600 N m (the
-        10 kg payload needs ~540 N m on joint 2 in the rectangular steps), 1e4 N m/s (the
-        first cycle's jump to holding torque takes 3 cycles at 200 Hz), stale samples bridged
+        10 kg payload needs ~540 N m on joint 2 in the rectangular steps), 1e5 N m/s (500 N m
+        per cycle at 200 Hz: 1e4 rate-limits the high-gain Ch. 5 loops into a VELOCITY_LIMIT
+        stop), stale samples bridged
         for 2 cycles, the NN guard on (|phi| <= 1e3, ||w|| <= 1e3), a watchdog stop after 3
         consecutive over-budget cycles and after 50 ms without a cycle; encoder jumps beyond
         qd_max * elapsed + 0.05 rad stop; 10 bit-identical force reads are a frozen sensor (a
         real sensor's noise never repeats exactly); re-arm and resume after a REARMABLE stop
         (5 fresh samples, then a 1 s blend back onto the trajectory, at most 3 per run)."""
         base = dict(q_min=(-2.8, -1.0, -3.0), q_max=(2.8, 2.5, 0.5), qd_max=(4.0,) * 3,
-                    tau_max=(600.0,) * 3, tau_rate_max=(1e4,) * 3, stale_hold=2,
+                    tau_max=(600.0,) * 3, tau_rate_max=(1e5,) * 3, stale_hold=2,
                     nn_guard=True, nn_output_bound=1e3, nn_weight_bound=1e3,
                     watchdog_cycles=3, watchdog_timeout=0.05, force_frozen_frames=10,
                     resume=True)

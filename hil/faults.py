@@ -610,6 +610,12 @@ def run_campaign(scenario: Scenario, *, controller: str, trajectory: str, cycles
         ctrl = controller
         if spec.needs == "nn" and controller in ("pd", "ct", "tdc", "craig"):
             ctrl = "rct2"       # rct1 trips VELOCITY_LIMIT at start under the deployment limits
+            if clock == "realtime":
+                # RCT's zero-weight start transient has no margin for the ~0.8 ms actuation
+                # latency of the real-time clock (docs/schemes.md, "Actuation latency"): under
+                # the deployment limits it trips VELOCITY_LIMIT before the fault; nn-fb (NN on
+                # top of computed torque) is insensitive to 1 ms of latency
+                ctrl = "nn-fb"
         tr = transport
         if spec.needs == "process" and tr == "virtual":
             tr = "socketcand"
