@@ -39,13 +39,18 @@ T_M, T_RX, T_RY, T_RZ, T_G = range(5)
 
 
 @jit
-def tool_gravity_wrench(tool, q, out):
-    """out[0:6] <- the tool's gravity wrench in the sensor frame at joint angles q."""
+def _weight(tool, q):
+    """(F_x, F_z) of the tool's weight in the sensor frame (F_y = 0)."""
     m, g = tool[0], tool[4]
     s23 = math.sin(q[1] + q[2])
     c23 = math.cos(q[1] + q[2])
-    fx = -m * g * s23
-    fz = -m * g * c23
+    return -m * g * s23, -m * g * c23
+
+
+@jit
+def tool_gravity_wrench(tool, q, out):
+    """out[0:6] <- the tool's gravity wrench in the sensor frame at joint angles q."""
+    fx, fz = _weight(tool, q)
     rx, ry, rz = tool[1], tool[2], tool[3]
     out[0] = fx
     out[1] = 0.0
@@ -58,11 +63,7 @@ def tool_gravity_wrench(tool, q, out):
 @jit
 def subtract_tool_wrench(tool, offset, q, wrench):
     """wrench <- wrench - offset - W_g(q), in place (no temporaries)."""
-    m, g = tool[0], tool[4]
-    s23 = math.sin(q[1] + q[2])
-    c23 = math.cos(q[1] + q[2])
-    fx = -m * g * s23
-    fz = -m * g * c23
+    fx, fz = _weight(tool, q)
     rx, ry, rz = tool[1], tool[2], tool[3]
     wrench[0] -= offset[0] + fx
     wrench[1] -= offset[1]

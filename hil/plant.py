@@ -31,6 +31,7 @@ import numpy as np
 from firmware_py._jit import jit
 from firmware_py.errors import ConfigError, check_positive
 from firmware_py.model import RobotModel, RobotParams
+from firmware_py.model.dynamics import terms_at
 from firmware_py.model.kinematics import forward_kinematics, jacobian
 from firmware_py.rt import ptr
 from hil.environment import contact_force
@@ -83,34 +84,27 @@ def _coulomb_sign(w, v_eps):
 
 @jit
 def accel(th, p, q, qd, tau, v_eps, d11_floor, out):
-    """out <- qdd = D^-1 (tau - h - tau_f): :func:`forward_dynamics_lumped` (same formulas, equal
-    to ~1e-15) with 4 trig calls instead of 7 (q2 + q3 and 2 q2 + q3 by angle sums), the cost
-    of the plant's inner loop. Returns the floored (D11, D22, D23, D33) for the step choice."""
-    A, B, C, G2, G3, I1 = th[0], th[1], th[2], th[3], th[4], th[5]
+    """out <- qdd = D^-1 (tau - h - tau_f): :func:`forward_dynamics_lumped` (the same formulas,
+    :func:`~firmware_py.model.dynamics.terms_at`; equal to ~1e-15) with 4 trig calls instead of 7
+    (q2 + q3 and 2 q2 + q3 by angle sums), the cost of the plant's inner loop. Returns the
+    floored (D11, D22, D23, D33) for the step choice."""
     s2, c2 = math.sin(q[1]), math.cos(q[1])
     s3, c3 = math.sin(q[2]), math.cos(q[2])
     s23 = s2 * c3 + c2 * s3
     c23 = c2 * c3 - s2 * s3
     s223 = s2 * c23 + c2 * s23
-    w1, w2, w3 = qd[0], qd[1], qd[2]
-    d11 = I1 + A * c2 * c2 + 2.0 * B * c2 * c23 + C * c23 * c23
+    d11, d22, d23, d33, h1, h2, h3 = terms_at(th, s2, c2, s3, c3, s23, c23, s223, qd)
     if d11 < d11_floor:
         d11 = d11_floor
-    d22 = A + 2.0 * B * c3 + C
-    d23 = B * c3 + C
-    d11_2 = -2.0 * (A * c2 * s2 + B * s223 + C * c23 * s23)   # dD11/dq2
-    d11_3 = -2.0 * (B * c2 * s23 + C * c23 * s23)             # dD11/dq3
-    h1 = w1 * (d11_2 * w2 + d11_3 * w3)
-    h2 = -B * s3 * (2.0 * w2 * w3 + w3 * w3) - 0.5 * d11_2 * w1 * w1 + G2 * c2 + G3 * c23
-    h3 = -0.5 * d11_3 * w1 * w1 + B * s3 * w2 * w2 + G3 * c23
+    w1, w2, w3 = qd[0], qd[1], qd[2]
     r1 = tau[0] - h1 - (p[9] * _coulomb_sign(w1, v_eps) + p[12] * w1)
     r2 = tau[1] - h2 - (p[10] * _coulomb_sign(w2, v_eps) + p[13] * w2)
     r3 = tau[2] - h3 - (p[11] * _coulomb_sign(w3, v_eps) + p[14] * w3)
     out[0] = r1 / d11
-    det = d22 * C - d23 * d23
-    out[1] = (C * r2 - d23 * r3) / det
+    det = d22 * d33 - d23 * d23
+    out[1] = (d33 * r2 - d23 * r3) / det
     out[2] = (d22 * r3 - d23 * r2) / det
-    return d11, d22, d23, C
+    return d11, d22, d23, d33
 
 
 # -- step choice ---------------------------------------------------------------------------------
@@ -181,32 +175,43 @@ def contact_step_limit(cw, pen, h, sp):
 
 # -- free motion -----------------------------------------------------------------------------------
 @jit
+def _rk4_stage(q, v, vprev, a, c, qt, vt):
+    """The state of the next RK4 stage: qt <- q + c vprev, vt <- v + c a (vprev: the previous
+    stage's velocity, v for stage 2, i.e. vt itself, read before it is overwritten)."""
+    for i in range(3):
+        qt[i] = q[i] + c * vprev[i]
+        vt[i] = v[i] + c * a[i]
+
+
+@jit
+def _rk4_update(x, dt, a1, a2, a3, a4):
+    """x <- x + dt/6 (k1 + 2 k2 + 2 k3 + k4), the stage velocities rebuilt from v and a1-a3."""
+    h2 = 0.5 * dt
+    for i in range(3):
+        qi = x[i]
+        vi = x[3 + i]
+        k2 = vi + h2 * a1[i]
+        k3 = vi + h2 * a2[i]
+        k4 = vi + dt * a3[i]
+        x[i] = qi + dt / 6.0 * (vi + 2.0 * k2 + 2.0 * k3 + k4)
+        x[3 + i] = vi + dt / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i])
+
+
+@jit
 def _rk4_finish(th, p, x, tau, dt, v_eps, d11_floor, w):
     """Stages 2-4 and the update of one RK4 step; stage 1 (qdd at x) is already in w[2]."""
     qt, vt, a1, a2, a3, a4 = w[0], w[1], w[2], w[3], w[4], w[5]
     h2 = 0.5 * dt
     q = x[0:3]
     v = x[3:6]
-    for i in range(3):
-        qt[i] = q[i] + h2 * v[i]
-        vt[i] = v[i] + h2 * a1[i]
-    accel(th, p, qt, vt, tau, v_eps, d11_floor, a2)
     # velocities at the stages: k1 = v, k2 = v + h2 a1, k3 = v + h2 a2, k4 = v + dt a3
-    for i in range(3):
-        qt[i] = q[i] + h2 * (v[i] + h2 * a1[i])
-        vt[i] = v[i] + h2 * a2[i]
+    _rk4_stage(q, v, v, a1, h2, qt, vt)
+    accel(th, p, qt, vt, tau, v_eps, d11_floor, a2)
+    _rk4_stage(q, v, vt, a2, h2, qt, vt)
     accel(th, p, qt, vt, tau, v_eps, d11_floor, a3)
-    for i in range(3):
-        qt[i] = q[i] + dt * (v[i] + h2 * a2[i])
-        vt[i] = v[i] + dt * a3[i]
+    _rk4_stage(q, v, vt, a3, dt, qt, vt)
     accel(th, p, qt, vt, tau, v_eps, d11_floor, a4)
-    for i in range(3):
-        vi = v[i]
-        k2 = vi + h2 * a1[i]
-        k3 = vi + h2 * a2[i]
-        k4 = vi + dt * a3[i]
-        x[i] = q[i] + dt / 6.0 * (vi + 2.0 * k2 + 2.0 * k3 + k4)
-        x[3 + i] = vi + dt / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i])
+    _rk4_update(x, dt, a1, a2, a3, a4)
 
 
 @jit
@@ -301,28 +306,16 @@ def _rk4_finish_contact(th, p, x, tau, dt, v_eps, d11_floor, w, env, cw, tt):
     h2 = 0.5 * dt
     q = x[0:3]
     v = x[3:6]
-    for i in range(3):
-        qt[i] = q[i] + h2 * v[i]
-        vt[i] = v[i] + h2 * a1[i]
+    _rk4_stage(q, v, v, a1, h2, qt, vt)
     _contact_torque(p, env, qt, vt, tau, cw, tt)
     accel(th, p, qt, vt, tt, v_eps, d11_floor, a2)
-    for i in range(3):
-        qt[i] = q[i] + h2 * (v[i] + h2 * a1[i])
-        vt[i] = v[i] + h2 * a2[i]
+    _rk4_stage(q, v, vt, a2, h2, qt, vt)
     _contact_torque(p, env, qt, vt, tau, cw, tt)
     accel(th, p, qt, vt, tt, v_eps, d11_floor, a3)
-    for i in range(3):
-        qt[i] = q[i] + dt * (v[i] + h2 * a2[i])
-        vt[i] = v[i] + dt * a3[i]
+    _rk4_stage(q, v, vt, a3, dt, qt, vt)
     _contact_torque(p, env, qt, vt, tau, cw, tt)
     accel(th, p, qt, vt, tt, v_eps, d11_floor, a4)
-    for i in range(3):
-        vi = v[i]
-        k2 = vi + h2 * a1[i]
-        k3 = vi + h2 * a2[i]
-        k4 = vi + dt * a3[i]
-        x[i] = q[i] + dt / 6.0 * (vi + 2.0 * k2 + 2.0 * k3 + k4)
-        x[3 + i] = vi + dt / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i])
+    _rk4_update(x, dt, a1, a2, a3, a4)
 
 
 @jit

@@ -1,26 +1,16 @@
 """nnctl run with a calibration .toml: identified model and the tool-compensated F/T sensor in
 the pre-flight (dry run against the emulator process with a tool on its sensor)."""
-import json
-import os
-import signal
 import subprocess
 import sys
 
 from calibration import file as cf
+from test_deploy import ENV, config_text, emulator_process
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-ENV = dict(os.environ, PYTHONPATH=ROOT)
 TOOL = (1.25, 0.004, -0.006, 0.07)
 
 
 def test_dry_run_with_calibration_file_and_tool(tmp_path):
-    emu = subprocess.Popen([sys.executable, "-m", "hil.emulator", "--port", "0", "--clock",
-                            "lockstep", "--period", "0.005", "--trajectory", "circle",
-                            "--tool", ",".join(map(str, TOOL)), "--exit-on-stdin-eof"],
-                           stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                           stderr=subprocess.DEVNULL, env=ENV, start_new_session=True, text=True)
-    try:
-        ep = json.loads(emu.stdout.readline())["endpoints"]
+    with emulator_process("--tool", ",".join(map(str, TOOL))) as ep:
         cal = cf.CalibrationFile(robot_id="puma560-lab1")
         cal.set("payload", "mass", 10.1, 0.05, "kg", "payload")
         cal.set("friction", "coulomb", [5.0] * 3, [0.1] * 3, "N m", "payload")
@@ -29,10 +19,7 @@ def test_dry_run_with_calibration_file_and_tool(tmp_path):
         cal.set("tool", "cog", TOOL[1:], [1e-4] * 3, "m", "tool")
         cal.set("force_sensor", "bias", [0.0] * 6, [1e-3] * 6, "N, N m", "tool")
         cf.save(cal, tmp_path / "calib.toml")
-        text = open(os.path.join(ROOT, "examples", "robot.toml")).read()
-        text = text.replace("port = 29536", f"port = {ep['socketcand']['port']}")
-        text = text.replace('path = "run.csv"', f'path = "{tmp_path / "run.csv"}"')
-        text = text.replace('path = "nn.npz"', f'path = "{tmp_path / "nn.npz"}"')
+        text = config_text(tmp_path, ep["socketcand"]["port"])
         text = text.replace("[drivers.ft]\nenabled = false", f'[drivers.ft]\nenabled = true\nport = "{ep["ft"]}"')
         text += f'\n[calibration]\nfile = "{tmp_path / "calib.toml"}"\n'
         (tmp_path / "robot.toml").write_text(text)
@@ -52,10 +39,3 @@ def test_dry_run_with_calibration_file_and_tool(tmp_path):
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 2, p.stdout + p.stderr
         assert "Traceback" not in p.stderr
-    finally:
-        emu.stdin.close()
-        try:
-            emu.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(emu.pid, signal.SIGKILL)
-            emu.wait()

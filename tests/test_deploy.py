@@ -1,4 +1,5 @@
 """nnctl run --config against nnctl emulate, as if it were the robot (issue: Deployment)."""
+import contextlib
 import json
 import os
 import signal
@@ -12,15 +13,16 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = dict(os.environ, PYTHONPATH=ROOT)
 
 
-@pytest.fixture
-def emulator():
+@contextlib.contextmanager
+def emulator_process(*options):
+    """``python -m hil.emulator`` (lockstep, circle) with ``options``; yields its endpoints and
+    stops it (stdin EOF, then SIGKILL of its group)."""
     p = subprocess.Popen([sys.executable, "-m", "hil.emulator", "--port", "0", "--clock",
-                          "lockstep", "--period", "0.005", "--trajectory", "circle", "--no-ft",
+                          "lockstep", "--period", "0.005", "--trajectory", "circle", *options,
                           "--exit-on-stdin-eof"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                          stderr=subprocess.DEVNULL, env=ENV, start_new_session=True, text=True)
     try:
-        info = json.loads(p.stdout.readline())
-        yield info["endpoints"]["socketcand"]["port"]
+        yield json.loads(p.stdout.readline())["endpoints"]
     finally:
         p.stdin.close()
         try:
@@ -30,13 +32,23 @@ def emulator():
             p.wait()
 
 
-def config(tmp_path, port):
+@pytest.fixture
+def emulator():
+    with emulator_process("--no-ft") as ep:
+        yield ep["socketcand"]["port"]
+
+
+def config_text(tmp_path, port):
+    """examples/robot.toml pointed at the emulator on ``port``, its logs in ``tmp_path``."""
     text = open(os.path.join(ROOT, "examples", "robot.toml")).read()
     text = text.replace("port = 29536", f"port = {port}")
     text = text.replace('path = "run.csv"', f'path = "{tmp_path / "run.csv"}"')
-    text = text.replace('path = "nn.npz"', f'path = "{tmp_path / "nn.npz"}"')
+    return text.replace('path = "nn.npz"', f'path = "{tmp_path / "nn.npz"}"')
+
+
+def config(tmp_path, port):
     p = tmp_path / "robot.toml"
-    p.write_text(text)
+    p.write_text(config_text(tmp_path, port))
     return p
 
 

@@ -13,9 +13,9 @@ import pytest
 from firmware_py import controllers as ctl
 from firmware_py import trajectories
 from firmware_py.controllers import fused_joint
-from firmware_py.model import RobotModel, nominal, true_robot
+from firmware_py.model import RobotModel, nominal
 from firmware_py.rt import alloccount, ptr
-from hil.plant import Plant
+from test_executive_fast import closed_loop as run_closed_loop
 
 T = 0.005
 pytestmark = pytest.mark.skipif(not ptr.AVAILABLE, reason="compiled kernels unavailable")
@@ -66,25 +66,9 @@ def state(c):
 
 
 def closed_loop(c, cycles=1, traj="circle", perturb=0.02):
-    """``c`` on the true plant (10 kg payload, friction); the (N, 3) torques."""
-    tb = trajectories.make(traj, chapter=ctl.CONTROLLERS[c.name][1]).table(T)
-    plant = Plant(true_robot(), T, q0=tb.q[0] + perturb, qd0=tb.qd[0])
-    m, r, tau = ctl.Measurement(), ctl.Reference(), np.zeros(3)
-    np.copyto(m.q, plant.q)
-    np.copyto(m.qd, plant.qd)
-    r.q[:], r.qd[:], r.qdd[:] = tb.q[0], tb.qd[0], tb.qdd[0]
-    c.reset(m, r)
-    out = np.zeros((cycles * tb.n, 3))
-    for k in range(cycles * tb.n):
-        i = k % tb.n
-        np.copyto(m.q, plant.q)
-        np.copyto(m.qd, plant.qd)
-        r.q[:], r.qd[:], r.qdd[:] = tb.q[i], tb.qd[i], tb.qdd[i]
-        c.update(k * T, T, m, r, tau)
-        out[k] = tau
-        plant.command(tau)
-        plant.advance()
-    return out
+    """``c`` on the true plant (10 kg payload, friction), its chapter's trajectory; the (N, 3)
+    torques."""
+    return run_closed_loop(c, cycles, traj, ctl.CONTROLLERS[c.name][1], perturb)
 
 
 def assert_same_state(a, b):

@@ -17,11 +17,13 @@ from firmware_py.rt import ring as _ring
 
 SCHEME_CODES = {"none": 0, "s1": 1, "s2": 2, "s3": 3, "s4": 4, "fel": 5, "rct": 6}
 
-(S_MQ, S_MQD, S_RX, S_RXD, S_RXDD, S_RF, S_TAU, S_TX, S_TXD, S_TXDD, S_TF, S_TABN, S_P, S_TH,
- S_SC, S_X, S_XD, S_XDDM, S_J, S_JD, S_XDP, S_QDP, S_TBUF, S_TIDX, S_QBUF, S_QIDX, S_DEL, S_W,
- S_A, S_LU, S_D, S_CFG, S_KP, S_KD, S_U, S_VV, S_ERR, S_F, S_PP, S_PP2, S_Y, S_MEM, S_NIN,
- S_NH, S_NOUT, S_NR, S_NX, S_NV, S_NPHI, S_PHI, S_HBUF, S_HIDX, S_TAPS, S_PMIN, S_PMAX,
- S_SIZE) = range(56)
+# address-table slots every task-space step has (TaskSpaceStep fills them; force/fused.py
+# extends the list), then this module's own
+(S_MQ, S_MQD, S_MW, S_RX, S_RXD, S_RXDD, S_RF, S_TAU, S_TX, S_TXD, S_TXDD, S_TF, S_TABN, S_P,
+ S_TH, S_SC, S_X, S_XD, S_XDDM, S_J, S_JD, S_XDP, S_QDP, S_TBUF, S_TIDX, S_QBUF, S_QIDX, S_DEL,
+ S_W, S_A, S_LU, S_D, S_CFG, S_KP, S_KD, S_MEM, S_NIN, S_NH, S_NOUT, S_NR, S_NX, S_NV, S_NPHI,
+ S_PHI, S_HBUF, S_HIDX, S_TAPS, S_PMIN, S_PMAX, TASK_SLOTS) = range(50)
+S_U, S_VV, S_ERR, S_F, S_PP, S_PP2, S_Y, S_SIZE = range(TASK_SLOTS, TASK_SLOTS + 8)
 # scheme cfg: code, filter, base ct, T, table T, periodic
 G_SCH, G_FIL, G_CT, G_T, G_TT, G_PER, G_SIZE = range(7)
 NNS = _ck.C_SIZE      # the scheme's "network started" scalar slot
@@ -154,25 +156,39 @@ else:
     cart_step = None
 
 
-class FusedCartesian:
-    """The fused cycle bound to one CartesianScheme (callable as ``fast(t, meas, ref, tau)``)."""
+class TaskSpaceStep(ptr.FusedStep):
+    """Base of the task-space fused steps (this module's, force/fused.py's), callable as
+    ``fast(t, meas, ref, tau_out)``. I/O: meas.q, meas.qd, meas.wrench, ref.x, ref.xd, ref.xdd,
+    ref.f, tau_out (one set for both: the Cartesian kernel ignores the wrench slot). The task's
+    rows are copied into the table, so a new ``controller.task`` rebuilds it.
+    :meth:`_put_common` fills the slots up to ``TASK_SLOTS`` but the network's (:meth:`_put_net`)."""
 
-    def __init__(self, controller):
-        self.c = controller
-        self._bound = False
+    IO = (S_MQ, S_MQD, S_MW, S_RX, S_RXD, S_RXDD, S_RF, S_TAU)
+    IO_SHAPES = ((3,), (3,), (6,), (3,), (3,), (3,), (3,), (3,))
+    W_ROWS = 8            # rows of the kernel's (W_ROWS, 3) scratch
+    SC_SHAPE = None       # shape of the scalar slots the kernel reads (None: not checked)
 
-    def __getstate__(self):
-        return {"c": self.c}
+    def io_arrays(self, meas, ref, tau_out) -> tuple:
+        return (meas.q, meas.qd, meas.wrench, ref.x, ref.xd, ref.xdd, ref.f, tau_out)
 
-    def __setstate__(self, state):
-        self.c = state["c"]
-        self._bound = False
+    def _stale(self) -> bool:
+        return self.c.task is not self._task
 
-    def _bind(self):
+    def ready(self, meas, ref, tau_out) -> None:
+        io = self._io
+        if not (self._bound and self.c.task is self._task and meas.q is io[0]
+                and meas.qd is io[1] and meas.wrench is io[2] and ref.x is io[3]
+                and ref.xd is io[4] and ref.xdd is io[5] and ref.f is io[6] and tau_out is io[7]):
+            self.prepare(meas, ref, tau_out)
+
+    def _put_common(self, t, cfg_extra=()) -> None:
+        """Task table, kinematics state, the inner loop's scratch, delay lines and its config
+        (cartesian/kernels.py's cfg[0:7], then ``cfg_extra``)."""
         c = self.c
-        t = self._t = ptr.AddressTable(S_SIZE)
         task = self._task = c.task
-        if task is None:        # reference driven by hand (tests): a one-row dummy, not loaded
+        # writable copies (AddressTable refuses the table's read-only arrays); no task: the
+        # reference is driven by hand (a one-row dummy, not loaded)
+        if task is None:
             self._tab = [np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1)]
         else:
             self._tab = [np.ascontiguousarray(a, float).copy() for a in (task.x, task.xd,
@@ -186,19 +202,15 @@ class FusedCartesian:
         self._th = np.array(c.model.theta, float)
         t.put(S_P, self._p, np.float64, (15,))
         t.put(S_TH, self._th, np.float64, (6,))
-        t.put(S_SC, c._sc, np.float64, (NNS + 1,))
+        t.put(S_SC, c._sc, np.float64, self.SC_SHAPE)
         for slot, a in ((S_X, c.X), (S_XD, c.Xd), (S_XDDM, c.Xdd_m), (S_XDP, c._Xd_prev),
-                        (S_QDP, c._qd_prev), (S_KP, c.kp), (S_KD, c.kd), (S_U, c.U),
-                        (S_VV, c.v), (S_ERR, c.err), (S_F, c.F), (S_PP, c._phi_prev),
-                        (S_PP2, c._phi_prev2)):
+                        (S_QDP, c._qd_prev), (S_KP, c.kp), (S_KD, c.kd)):
             t.put(slot, a, np.float64, (3,))
         for slot, a in ((S_J, c.J), (S_JD, c.Jd)):
             t.put(slot, a, np.float64, (3, 3))
-        self._W = np.zeros((8, 3))
+        self._W = np.zeros((self.W_ROWS, 3))
         self._mats = np.zeros((3, 3, 3))
-        self._y = np.zeros(3)
-        t.put(S_W, self._W, np.float64, (8, 3))
-        t.put(S_Y, self._y, np.float64, (3,))
+        t.put(S_W, self._W, np.float64, (self.W_ROWS, 3))
         t.put(S_A, self._mats[0], np.float64, (3, 3))
         t.put(S_LU, self._mats[1], np.float64, (3, 3))
         t.put(S_D, self._mats[2], np.float64, (3, 3))
@@ -208,14 +220,13 @@ class FusedCartesian:
             t.put(si, ring._idx, np.int64, (3,))
         self._cfg = np.array([c.sigma0, 1.0 if c.singular == "damp" else 0.0, c.k_hold,
                               c.half_t, 1.0 if c.inner == "tdc" else 0.0, float(c.delay), c.lam,
-                              SCHEME_CODES[c.scheme], c.filter, 1.0 if c.base == "ct" else 0.0,
-                              c.period, task.T if task else 1.0,
-                              1.0 if task is not None and task.periodic else 0.0], float)
-        t.put(S_CFG, self._cfg, np.float64, (7 + G_SIZE,))
-        nn = c.net
+                              *cfg_extra], float)
+        t.put(S_CFG, self._cfg, np.float64, (7 + len(cfg_extra),))
+
+    def _put_net(self, t, nn) -> None:
+        """The network's packed buffer, sizes, I/O buffers, output bounds and input history."""
+        c = self.c
         mem, n_in, n_h, n_out, n_r = nn._packed
-        if n_out != 3:
-            raise ValueError("cartesian fused step: the network must have 3 outputs")
         t.put(S_MEM, mem, np.float32)
         for slot, v in ((S_NIN, n_in), (S_NH, n_h), (S_NOUT, n_out), (S_NR, n_r),
                         (S_TAPS, c._hist.capacity)):
@@ -227,32 +238,33 @@ class FusedCartesian:
             t.put(slot, a, np.float64, (n_out,))
         t.put(S_HBUF, c._hist._buf, np.float64, (c._hist.capacity, 3))
         t.put(S_HIDX, c._hist._idx, np.int64, (3,))
-        self._net = nn
-        self._addr = t.address
-        self._k = ptr.entry(cart_step, self._addr, 0.1, 0.1, 0.1, True)
-        self._bound = True
 
-    def _bind_io(self, meas, ref, tau_out):
-        t = self._t
-        for slot, a in ((S_MQ, meas.q), (S_MQD, meas.qd), (S_RX, ref.x), (S_RXD, ref.xd),
-                        (S_RXDD, ref.xdd), (S_RF, ref.f), (S_TAU, tau_out)):
+
+class FusedCartesian(TaskSpaceStep):
+    """The fused cycle bound to one CartesianScheme."""
+
+    SIZE = S_SIZE
+    SC_SHAPE = (NNS + 1,)
+
+    def _build(self, t):
+        c = self.c
+        task = c.task
+        self._put_common(t, (SCHEME_CODES[c.scheme], c.filter, 1.0 if c.base == "ct" else 0.0,
+                             c.period, task.T if task else 1.0,
+                             1.0 if task is not None and task.periodic else 0.0))
+        for slot, a in ((S_U, c.U), (S_VV, c.v), (S_ERR, c.err), (S_F, c.F),
+                        (S_PP, c._phi_prev), (S_PP2, c._phi_prev2)):
             t.put(slot, a, np.float64, (3,))
-        self._mq, self._mqd, self._rx = meas.q, meas.qd, ref.x
-        self._rxd, self._rxdd, self._rf, self._tau = ref.xd, ref.xdd, ref.f, tau_out
-
-    def prepare(self, meas, ref, tau_out) -> None:
-        if not self._bound:
-            self._bind()
-        self._bind_io(meas, ref, tau_out)
+        self._y = np.zeros(3)
+        t.put(S_Y, self._y, np.float64, (3,))
+        nn = self._net = c.net
+        if nn._packed[3] != 3:
+            raise ValueError("cartesian fused step: the network must have 3 outputs")
+        self._put_net(t, nn)
+        return ptr.entry(cart_step, t.address, 0.1, 0.1, 0.1, True)
 
     def __call__(self, t, meas, ref, tau_out):
-        if not self._bound or self.c.task is not self._task:
-            self._bind()
-            self._bind_io(meas, ref, tau_out)
-        elif not (meas.q is self._mq and meas.qd is self._mqd and ref.x is self._rx
-                  and ref.xd is self._rxd and ref.xdd is self._rxdd and ref.f is self._rf
-                  and tau_out is self._tau):
-            self._bind_io(meas, ref, tau_out)
+        self.ready(meas, ref, tau_out)
         c = self.c
         net = self._net
         if self._k(self._addr, t, c.eta, c.alpha, net._primed):

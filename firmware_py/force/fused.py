@@ -17,7 +17,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from firmware_py.cartesian import fused as _cf
 from firmware_py.cartesian import kernels as _ck
+from firmware_py.cartesian.fused import (  # noqa: F401 - the slots the kernel reads
+    S_A, S_CFG, S_D, S_DEL, S_HBUF, S_HIDX, S_J, S_JD, S_KD, S_KP, S_LU, S_MEM, S_MQ, S_MQD,
+    S_MW, S_NH, S_NIN, S_NOUT, S_NPHI, S_NR, S_NV, S_NX, S_P, S_PHI, S_PMAX, S_PMIN, S_QBUF,
+    S_QDP, S_QIDX, S_RF, S_RX, S_RXD, S_RXDD, S_SC, S_TABN, S_TAPS, S_TAU, S_TBUF, S_TF,
+    S_TH, S_TIDX, S_TX, S_TXD, S_TXDD, S_W, S_X, S_XD, S_XDDM, S_XDP)
 from firmware_py.force import controllers as _fc
 from firmware_py.model import dynamics as _dyn
 from firmware_py.model import kinematics as _kin
@@ -33,14 +39,10 @@ LAWS = {"hybrid": 0, "tbic": 1, "tbnnic": 1, "pbic": 2, "pbnnic": 2, "nlimp": 3,
         "raic": 5}
 REF_CODES = {"sensed": 0, "known": 1, "fixed": 2}
 
-# address-table slots
-(S_MQ, S_MQD, S_MW, S_RX, S_RXD, S_RXDD, S_RF, S_TAU, S_TX, S_TXD, S_TXDD, S_TF, S_TABN,
- S_P, S_TH, S_SC, S_X, S_XD, S_XDDM, S_J, S_JD, S_XDP, S_QDP, S_TBUF, S_TIDX, S_QBUF, S_QIDX,
- S_DEL, S_W, S_A, S_LU, S_D, S_CFG, S_FCFG, S_R, S_XF, S_VF, S_FF, S_XDF, S_XDDF, S_XR, S_XDR,
- S_XDDR, S_V, S_FE, S_FB, S_VH, S_XH, S_KP, S_KD, S_M, S_B, S_K, S_XA, S_XDA, S_XDDA, S_LV,
- S_NLV, S_KPC, S_KDC, S_OBUF, S_OIDX, S_EBUF, S_EIDX, S_O1, S_E1, S_NN, S_MEM, S_NIN, S_NH,
- S_NOUT, S_NR, S_NX, S_NV, S_NPHI, S_PHI, S_HBUF, S_HIDX, S_TAPS, S_PMIN, S_PMAX, S_KI, S_XI,
- S_SIZE) = range(84)
+# address-table slots: the task-space ones of cartesian/fused.py, then the force laws' own
+(S_FCFG, S_R, S_XF, S_VF, S_FF, S_XDF, S_XDDF, S_XR, S_XDR, S_XDDR, S_V, S_FE, S_FB, S_VH, S_XH,
+ S_M, S_B, S_K, S_XA, S_XDA, S_XDDA, S_LV, S_NLV, S_KPC, S_KDC, S_OBUF, S_OIDX, S_EBUF, S_EIDX,
+ S_O1, S_E1, S_NN, S_KI, S_XI, S_SIZE) = range(_cf.TASK_SLOTS, _cf.TASK_SLOTS + 35)
 
 # fcfg[] slots (parameters, fixed after construction)
 (G_LAW, G_FON, G_LATCH, G_FF, G_XE, G_REF, G_KEHAT, G_DXR, G_KPF, G_KDF, G_NN, G_WF, G_FSC,
@@ -62,7 +64,7 @@ def detach(controller) -> None:
 if ptr.AVAILABLE:
     from numba import carray
 
-    @ptr.gil_jit(deps=(_ck, _nk, _ring, _kin, _dyn))
+    @ptr.gil_jit(deps=(_cf, _ck, _nk, _ring, _kin, _dyn))
     def force_step(addr, t, eta, alpha, primed):
         """One ForceController.update, fused; returns 1 if the network ran a forward pass."""
         P = carray(ptr.i64p(addr), S_SIZE)
@@ -325,72 +327,27 @@ else:
     force_step = None
 
 
-class FusedForce:
-    """The fused cycle bound to one force controller. Callable as ``fast(t, meas, ref, tau)``;
-    rebinds the I/O addresses when the caller passes other Measurement/Reference arrays, and
-    everything when copied or unpickled."""
+class FusedForce(_cf.TaskSpaceStep):
+    """The fused cycle bound to one force controller (binding, I/O rebinding, copies and a new
+    task: :class:`~firmware_py.cartesian.fused.TaskSpaceStep`)."""
 
-    def __init__(self, controller):
-        self.c = controller
-        self._bound = False
+    SIZE = S_SIZE
+    W_ROWS = 7
 
-    def __getstate__(self):
-        return {"c": self.c}
-
-    def __setstate__(self, state):
-        self.c = state["c"]
-        self._bound = False
-
-    def _bind(self):
+    def _build(self, t):
         c = self.c
-        t = self._t = ptr.AddressTable(S_SIZE)
-        task = self._task = c.task
-        # writable copies (AddressTable refuses the table's read-only arrays); no task: the
-        # reference is driven by hand (a one-row dummy, not loaded)
-        if task is None:
-            self._tab = [np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1)]
-        else:
-            self._tab = [np.ascontiguousarray(a, float).copy() for a in (task.x, task.xd,
-                                                                          task.xdd, task.f)]
-        n_tab = self._tab[3].shape[0]
-        for slot, a in zip((S_TX, S_TXD, S_TXDD), self._tab[:3]):
-            t.put(slot, a, np.float64, (n_tab, 3))
-        t.put(S_TF, self._tab[3], np.float64, (n_tab,))
-        t.put_int(S_TABN, n_tab if task is not None else 0)
-        self._p = np.array(c._p, float)
-        self._th = np.array(c.model.theta, float)
-        t.put(S_P, self._p, np.float64, (15,))
-        t.put(S_TH, self._th, np.float64, (6,))
-        t.put(S_SC, c._sc, np.float64)
-        for slot, a in ((S_X, c.X), (S_XD, c.Xd), (S_XDDM, c.Xdd_m), (S_XDP, c._Xd_prev),
-                        (S_QDP, c._qd_prev), (S_XF, c.Xf), (S_VF, c.Vf), (S_FF, c.Ff),
-                        (S_XDF, c.Xdf), (S_XDDF, c.Xddf_m), (S_XR, c.Xr), (S_XDR, c.Xdr),
-                        (S_XDDR, c.Xddr), (S_V, c.V), (S_FE, c.Fe), (S_FB, c.Fb), (S_VH, c.Vh),
-                        (S_XH, c.x_hold), (S_KP, c.kp), (S_KD, c.kd), (S_M, c.m),
-                        (S_KI, c.hold_ki), (S_XI, c.x_int)):
+        task = c.task
+        self._put_common(t)
+        for slot, a in ((S_XF, c.Xf), (S_VF, c.Vf), (S_FF, c.Ff), (S_XDF, c.Xdf),
+                        (S_XDDF, c.Xddf_m), (S_XR, c.Xr), (S_XDR, c.Xdr), (S_XDDR, c.Xddr),
+                        (S_V, c.V), (S_FE, c.Fe), (S_FB, c.Fb), (S_VH, c.Vh), (S_XH, c.x_hold),
+                        (S_M, c.m), (S_KI, c.hold_ki), (S_XI, c.x_int)):
             t.put(slot, a, np.float64, (3,))
         self._bk = np.array([getattr(c, "b", c.m * c.kd), getattr(c, "k", c.m * c.kp)], float)
         t.put(S_B, self._bk[0], np.float64, (3,))
         t.put(S_K, self._bk[1], np.float64, (3,))
-        for slot, a in ((S_J, c.J), (S_JD, c.Jd)):
-            t.put(slot, a, np.float64, (3, 3))
         self._R = np.array(c.R, float)
         t.put(S_R, self._R, np.float64, (3, 3))
-        self._scratch = np.zeros((7 + 9, 3))
-        self._W = self._scratch[:7]
-        self._mats = np.zeros((3, 3, 3))
-        t.put(S_W, self._W, np.float64, (7, 3))
-        t.put(S_A, self._mats[0], np.float64, (3, 3))
-        t.put(S_LU, self._mats[1], np.float64, (3, 3))
-        t.put(S_D, self._mats[2], np.float64, (3, 3))
-        t.put_int(S_DEL, c.delay)
-        for (sb, si), ring in (((S_TBUF, S_TIDX), c._tau_hist), ((S_QBUF, S_QIDX), c._qd_hist)):
-            t.put(sb, ring._buf, np.float64, (c.delay, 3))
-            t.put(si, ring._idx, np.int64, (3,))
-        self._cfg = np.array([c.sigma0, 1.0 if c.singular == "damp" else 0.0, c.k_hold,
-                              c.half_t, 1.0 if c.inner == "tdc" else 0.0, float(c.delay),
-                              c.lam], float)
-        t.put(S_CFG, self._cfg, np.float64, (7,))
         law = LAWS[c.name]
         nn = getattr(c, "net", None)
         g = self._g = np.zeros(G_SIZE)
@@ -426,48 +383,13 @@ class FusedForce:
             t.put(S_E1, c._e, np.float64, (1,))
         t.put_int(S_NN, 1 if nn is not None else 0)
         if nn is not None:
-            mem, n_in, n_h, n_out, n_r = nn._packed
-            t.put(S_MEM, mem, np.float32)
-            for slot, v in ((S_NIN, n_in), (S_NH, n_h), (S_NOUT, n_out), (S_NR, n_r),
-                            (S_TAPS, c._hist.capacity)):
-                t.put_int(slot, v)
-            t.put(S_NX, c._nx, np.float32, (n_in,))
-            t.put(S_NV, c._nv, np.float32, (n_out,))
-            t.put(S_NPHI, c._nphi, np.float32, (n_out,))
-            for slot, a in ((S_PHI, c.phi), (S_PMIN, c.phi_min), (S_PMAX, c.phi_max)):
-                t.put(slot, a, np.float64, (n_out,))
-            t.put(S_HBUF, c._hist._buf, np.float64, (c._hist.capacity, 3))
-            t.put(S_HIDX, c._hist._idx, np.int64, (3,))
+            self._put_net(t, nn)
         self._net = nn
         self._has_eta = hasattr(c, "eta")
-        self._addr = t.address
-        self._k = ptr.entry(force_step, self._addr, 0.1, 0.1, 0.1, True)
-        self._bound = True
-
-    def _bind_io(self, meas, ref, tau_out):
-        t = self._t
-        for slot, a in ((S_MQ, meas.q), (S_MQD, meas.qd), (S_RX, ref.x), (S_RXD, ref.xd),
-                        (S_RXDD, ref.xdd), (S_RF, ref.f), (S_TAU, tau_out)):
-            t.put(slot, a, np.float64, (3,))
-        t.put(S_MW, meas.wrench, np.float64, (6,))
-        self._io = (meas.q, meas.qd, meas.wrench, ref.x, ref.xd, ref.xdd, ref.f, tau_out)
-        self._mq, self._mqd, self._mw, self._rx = meas.q, meas.qd, meas.wrench, ref.x
-        self._rxd, self._rxdd, self._rf, self._tau = ref.xd, ref.xdd, ref.f, tau_out
-
-    def prepare(self, meas, ref, tau_out) -> None:
-        """Bind (compile or load the kernel, build the address tables) now, not in cycle 1."""
-        if not self._bound:
-            self._bind()
-        self._bind_io(meas, ref, tau_out)
+        return ptr.entry(force_step, t.address, 0.1, 0.1, 0.1, True)
 
     def __call__(self, t, meas, ref, tau_out):
-        if not self._bound or self.c.task is not self._task:
-            self._bind()
-            self._bind_io(meas, ref, tau_out)
-        elif not (meas.q is self._mq and meas.qd is self._mqd and meas.wrench is self._mw
-                  and ref.x is self._rx and ref.xd is self._rxd and ref.xdd is self._rxdd
-                  and ref.f is self._rf and tau_out is self._tau):
-            self._bind_io(meas, ref, tau_out)
+        self.ready(meas, ref, tau_out)
         c = self.c
         net = self._net
         if net is None:

@@ -32,12 +32,19 @@ def lumped(p, out):
 def _terms(th, q, qd):
     """(D11, D22, D23, D33, h1, h2, h3): the inertia entries and h = c + g, shared by every
     dynamics kernel so the formulas exist once."""
-    A, B, C, G2, G3, I1 = th[0], th[1], th[2], th[3], th[4], th[5]
     s2, c2 = math.sin(q[1]), math.cos(q[1])
     s3, c3 = math.sin(q[2]), math.cos(q[2])
     q23 = q[1] + q[2]
     s23, c23 = math.sin(q23), math.cos(q23)
     s223 = math.sin(q[1] + q23)   # s2 c23 + c2 s23
+    return terms_at(th, s2, c2, s3, c3, s23, c23, s223, qd)
+
+
+@jit
+def terms_at(th, s2, c2, s3, c3, s23, c23, s223, qd):
+    """:func:`_terms` from the sines and cosines of q2, q3, q2 + q3 and 2 q2 + q3 (the plant
+    gets them by angle sums, hil/plant.py)."""
+    A, B, C, G2, G3, I1 = th[0], th[1], th[2], th[3], th[4], th[5]
     w1, w2, w3 = qd[0], qd[1], qd[2]
     d11 = I1 + A * c2 * c2 + 2.0 * B * c2 * c23 + C * c23 * c23
     d22 = A + 2.0 * B * c3 + C

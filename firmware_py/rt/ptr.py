@@ -148,26 +148,31 @@ def entry(kernel, *example_args):
 
 
 class FusedStep:
-    """Base of a controller's fused cycle (controllers/fast_rct.py, controllers/fused_joint.py):
-    one compiled call on an :class:`AddressTable` of the controller's *own* arrays (so the fused
-    and the reference ``update`` are interchangeable cycle by cycle).
+    """Base of a controller's fused cycle (controllers/fast_rct.py, controllers/fused_joint.py,
+    cartesian/fused.py, force/fused.py): one compiled call on an :class:`AddressTable` of the
+    controller's *own* arrays (so the fused and the reference ``update`` are interchangeable
+    cycle by cycle).
 
-    A subclass sets ``SIZE`` (table length) and ``IO`` (the slots of meas.q, meas.qd, ref.q,
-    ref.qd, ref.qdd and tau_out, in that order), implements ``_build(table)`` - fill every other
-    slot from ``self.c`` and return the compiled entry (:func:`entry`) - and ``__call__``, which
-    calls ``self.ready(meas, ref, tau_out)`` and then ``self._k(self._addr, ...)``.
-    The table is built on first use (or by ``prepare``), rebuilt after a copy or unpickling
-    (addresses are per process and per object), and its I/O slots are rebound whenever the
-    caller passes other Measurement/Reference/torque arrays.
+    A subclass sets ``SIZE`` (table length) and ``IO`` (the slots of the arrays
+    :meth:`io_arrays` returns, by default meas.q, meas.qd, ref.q, ref.qd, ref.qdd and tau_out, in
+    that order; ``IO_SHAPES`` their shapes, (3,) each when None), implements ``_build(table)`` -
+    fill every other slot from ``self.c`` and return the compiled entry (:func:`entry`) - and
+    ``__call__``, which calls ``self.ready(meas, ref, tau_out)`` and then ``self._k(self._addr,
+    ...)``. The table is built on first use (or by ``prepare``), rebuilt after a copy or
+    unpickling (addresses are per process and per object) or when ``_stale()`` says its
+    contents are out of date, and its I/O slots are rebound whenever the caller passes other
+    arrays. A subclass with other I/O overrides ``io_arrays`` and ``ready`` (the per-cycle
+    check stays one inline expression: no call, no tuple).
     """
 
     SIZE = 0
     IO = ()
+    IO_SHAPES = None
 
     def __init__(self, controller):
         self.c = controller
         self._bound = False
-        self._mq = self._mqd = self._rq = self._rqd = self._rqdd = self._tau = None
+        self._io = (None,) * len(self.IO)   # the arrays the I/O slots point at
 
     def __getstate__(self):
         return {"c": self.c}
@@ -178,29 +183,38 @@ class FusedStep:
     def _build(self, table: AddressTable):   # pragma: no cover - abstract
         raise NotImplementedError
 
+    def _stale(self) -> bool:
+        """True if the bound table no longer matches the controller (checked off the hot path,
+        when ``ready`` found something to rebind)."""
+        return False
+
+    def io_arrays(self, meas, ref, tau_out) -> tuple:
+        return (meas.q, meas.qd, ref.q, ref.qd, ref.qdd, tau_out)
+
     def bind(self) -> None:
         """Build the address table and compile (or load) the kernel."""
         self._t = AddressTable(self.SIZE)
         self._addr = self._t.address
         self._k = self._build(self._t)
         self._bound = True
-        self._mq = None                     # I/O slots are empty: bind them on the next call
+        self._io = (None,) * len(self.IO)   # I/O slots are empty: bind them on the next call
 
     def bind_io(self, meas, ref, tau_out) -> None:
-        arrays = (meas.q, meas.qd, ref.q, ref.qd, ref.qdd, tau_out)
-        for slot, a in zip(self.IO, arrays):
-            self._t.put(slot, a, np.float64, (3,))
-        self._mq, self._mqd, self._rq, self._rqd, self._rqdd, self._tau = arrays
+        arrays = self.io_arrays(meas, ref, tau_out)
+        shapes = self.IO_SHAPES or ((3,),) * len(self.IO)
+        for slot, a, shape in zip(self.IO, arrays, shapes):
+            self._t.put(slot, a, np.float64, shape)
+        self._io = arrays
 
     def prepare(self, meas, ref, tau_out) -> None:
         """Bind now (compile or load the kernel, build the tables), not in cycle 1."""
-        if not self._bound:
+        if not self._bound or self._stale():
             self.bind()
         self.bind_io(meas, ref, tau_out)
 
     def ready(self, meas, ref, tau_out) -> None:
         """Per cycle: no work (and no allocation) unless the table or its I/O is not bound."""
-        if not (self._bound and meas.q is self._mq and meas.qd is self._mqd
-                and ref.q is self._rq and ref.qd is self._rqd and ref.qdd is self._rqdd
-                and tau_out is self._tau):
+        io = self._io
+        if not (self._bound and meas.q is io[0] and meas.qd is io[1] and ref.q is io[2]
+                and ref.qd is io[3] and ref.qdd is io[4] and tau_out is io[5]):
             self.prepare(meas, ref, tau_out)
