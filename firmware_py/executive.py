@@ -564,14 +564,9 @@ class Executive:
                                self.ref.qdd)
 
     def _reinit_controller(self) -> None:
-        c = self.active
-        net = getattr(c, "net", None)
-        keep = None if net is None else net.state.theta.copy()
-        c.reset(self.meas, self.ref)            # delay lines, momentum, memory: from now
-        if keep is not None:
-            np.copyto(net.state.theta, keep)    # what it learned stays
-        if getattr(c, "position_hold", False):
-            c.leave_position_hold()
+        # delay lines, momentum, memory start from now; what it learned stays (and a force
+        # controller's reset also leaves position hold)
+        self.active.restart(self.meas, self.ref)
 
     def _position_hold(self, action) -> None:
         """Force data bad beyond stale_hold (enter) / fresh again (leave): rare, may allocate."""
@@ -667,7 +662,7 @@ class Executive:
         w3 = timer()
         # -- account, record, pace
         if self._k_post(addr, now, self._now(), w0, w1, w2, w3, seq):
-            return self._watchdog_stop(now, w0, seq)
+            return self._watchdog_stop()
         self.clock.sleep_until(self.ls.item(C.L_DL))
         return True
 
@@ -740,7 +735,7 @@ class Executive:
         hw.amplifier.write(self.tau)
         w3 = timer()
         if self._post_ref(now, w0, w1, w2, w3, seq):
-            return self._watchdog_stop(now, w0, seq)
+            return self._watchdog_stop()
         self.clock.sleep_until(ls.item(C.L_DL))
         return True
 
@@ -790,7 +785,7 @@ class Executive:
         ls[C.L_MISS_LAST] = missed
         return ls.item(C.L_WDC) >= ls.item(C.L_WDLIM)
 
-    def _watchdog_stop(self, now=0.0, w0=0.0, seq=0) -> bool:
+    def _watchdog_stop(self) -> bool:
         """The cycle was already recorded: a recovering stop only paces to the next deadline."""
         ls = self.ls
         self.safe_stop(f"WATCHDOG_CYCLE: {ls[C.L_WDLIM]:.0f} consecutive cycles over the "

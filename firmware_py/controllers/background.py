@@ -129,6 +129,9 @@ class IndirectInverse(Controller):
         self._xi_tau = self._xi[0:3]
         self._xi_q = self._xi[3:9]
 
+    def learned(self) -> tuple:
+        return (self.ctrl.state.theta, self.ident.state.theta)
+
     def reset(self, meas, ref):
         self.ctrl.reset()
         self.ident.reset()

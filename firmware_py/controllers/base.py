@@ -88,6 +88,20 @@ class Controller(abc.ABC):
     def reset(self, meas: Measurement, ref: Reference) -> None:
         """Clear the state before the first cycle (called with the first sample)."""
 
+    def learned(self) -> tuple:
+        """The arrays holding what the controller learned on line (network weights, adaptive
+        estimates): kept by :meth:`restart`. Default: the network's weights, if it has one."""
+        net = getattr(self, "net", None)
+        return () if net is None else (net.state.theta,)
+
+    def restart(self, meas: Measurement, ref: Reference) -> None:
+        """Resume after a safe stop: :meth:`reset` (delay lines, momentum, filters start from
+        this sample) but keep :meth:`learned`. Not real-time (copies)."""
+        keep = [a.copy() for a in self.learned()]
+        self.reset(meas, ref)
+        for a, k in zip(self.learned(), keep):
+            np.copyto(a, k)
+
     @abc.abstractmethod
     def update(self, t: float, period: float, meas: Measurement, ref: Reference,
                tau_out: np.ndarray) -> None:

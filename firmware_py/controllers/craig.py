@@ -46,6 +46,9 @@ class CraigAdaptive(ModelBased):
         self._D = np.zeros((3, 3))
         self._fast = fused_joint.attach(fused_joint.FusedCraig, self)  # None: reference below
 
+    def learned(self) -> tuple:
+        return (self.theta_hat,)
+
     def reset(self, meas, ref):
         self.theta_hat[:] = self.theta0
         self._have = False
