@@ -54,7 +54,7 @@ def open_drives(cfg, T, time_fn, cal_file=None):
     if cal_file is not None:
         calib = cal_file.drive_calibration()
     elif cal is not None and getattr(cal, "file", None):
-        calib = _drive_calibration(cal.file, cfg.robot.id)
+        calib = drive_calibration_json(cal.file)
     kw = dict(node_ids=tuple(can.node_ids), calibration=calib, read_timeout=0.8 * T,
               enable_timeout=5.0, probe_timeout=0.2, time_fn=time_fn)
     if can.interface == "socketcand":
@@ -79,7 +79,7 @@ def load_calibration(cfg):
     return cal
 
 
-def _drive_calibration(path, robot_id):
+def drive_calibration_json(path):
     """DriveCalibration (zero offsets, torque constants) from a legacy JSON drive calibration
     (``{"drives": {...}}`` or the DriveCalibration fields; firmware_py.config validates it)."""
     import json

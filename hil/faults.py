@@ -392,7 +392,7 @@ class MasterFaults:
     """Wraps the encoder (the CanDriveSet) in the master: the controller-side faults. (The
     detection of every fault is the safety layer's, from the data alone: nothing here filters.)"""
 
-    def __init__(self, inner, faults, *, period: float, controller=None, kill=None, **_):
+    def __init__(self, inner, faults, *, period: float, controller=None, kill=None):
         self.inner = inner
         self.faults = [f for f in faults if KINDS[f.kind].side == "controller"]
         self.period = float(period)

@@ -515,8 +515,7 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
                 elif thread is not None:
                     thread.stop_event.set()
 
-            qd_max = safety.qd_max if safety is not None else (4.0,) * 3
-            master_faults = MasterFaults(ds, faults.faults, period=T, qd_max=qd_max,
+            master_faults = MasterFaults(ds, faults.faults, period=T,
                                          controller=setup.controller, kill=_kill_emulator)
             # no filtering here: the safety layer detects every fault from the data itself
             hw = Hardware(master_faults, hw.amplifier, sensor)
@@ -615,7 +614,10 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             from hil.faults import KINDS, try_rearm
 
             rearmed, waited = (None, 0)
+            # the runner re-arms only where the executive did not try itself (resume off): an
+            # executive that tried and gave up has not recovered, whatever the drives do later
             if stopped is not None and not stopped.startswith("EMULATOR_LOST") and \
+                    not getattr(ex, "recoveries", None) and \
                     all(KINDS[f.kind].rearm for f in faults.faults):
                 rearmed, waited = try_rearm(ds)
             if tel is not None and tel.writer is not None:

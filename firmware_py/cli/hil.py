@@ -105,13 +105,9 @@ def apply_config(args) -> dict:
         if cal.lower().endswith(".toml"):
             args.calibration = cal
         else:                                  # a JSON drive calibration
-            import json
+            from firmware_py.deploy import drive_calibration_json
 
-            from drivers.can_drives import DriveCalibration
-
-            with open(cal, "rb") as f:
-                d = json.loads(f.read(1 << 20).decode("utf-8"))
-            extra["calibration"] = DriveCalibration.from_dict(d.get("drives", d))
+            extra["calibration"] = drive_calibration_json(cal)
     return extra
 
 
