@@ -440,7 +440,6 @@ class CanDriveSet(Encoder, Amplifier):
             self._send_nmt(cp.NmtCommand.START, n)
         t_end = time.perf_counter() + self.enable_timeout
         seen = [False, False, False]
-        zero = (0.0, 0.0, 0.0)
         answered = 0          # SYNCs since some node answered
         while True:
             complete = self._sync_cycle(self.probe_timeout)

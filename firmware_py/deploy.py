@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 import signal
-import time
 
 import numpy as np
 
@@ -228,9 +227,7 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
         rec = Recorder(n_steps + 1)
         ex = Executive(setup.controller, hw, setup.table, clock, rec,
                        safety=cfg.safety_config())
-        from hil.runner import _warm_up
-
-        _warm_up(ex, setup)     # compile every kernel now: the first armed cycle runs at speed
+        ex.warmup()             # compile every kernel now: the first armed cycle runs at speed
         for s in old:
             signal.signal(s, on_signal)
         ds.enable()

@@ -198,6 +198,21 @@ class Watchdog(threading.Thread):
             self.join(1.0)
 
 
+def _readonly_like(orig, dup, depth: int = 0) -> None:
+    """Mark the copy's arrays read-only where the original's are: numba compiles a separate
+    specialisation for read-only arrays, which a plain deepcopy would leave uncompiled."""
+    d = getattr(orig, "__dict__", None)
+    if d is None or depth > 4:
+        return
+    for k, v in d.items():
+        cv = getattr(dup, k, None)
+        if isinstance(v, np.ndarray):
+            if not v.flags.writeable and isinstance(cv, np.ndarray):
+                cv.flags.writeable = False
+        elif hasattr(v, "__dict__") and not isinstance(v, type) and cv is not None:
+            _readonly_like(v, cv, depth + 1)
+
+
 class Executive:
     """Runs ``controller`` against ``hardware`` along a trajectory table at its period.
 
@@ -826,6 +841,7 @@ class Executive:
             except Exception as e:    # a controller that cannot be copied compiles on cycle 1
                 log.warning("warm-up skipped for %s: %s", getattr(c, "name", c), e)
                 continue
+            _readonly_like(c, cc)
             cc.reset(m, r)
             for i in range(cycles):
                 cc.update(i * T, T, m, r, tau)

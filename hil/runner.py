@@ -531,7 +531,7 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
         ex = Executive(setup.controller, hw, table, loop_clock, rec, safety=safety, telemetry=tel)
         if master_faults is not None:
             master_faults.ex = ex
-        _warm_up(ex, setup)        # before enable(): the drives time out without set-points
+        ex.warmup()      # every kernel now, before enable(): the drives time out without set-points
         import gc
 
         gc.collect()
@@ -783,45 +783,6 @@ def _exited(popen, wait_s: float) -> bool:
         return True
     except subprocess.TimeoutExpired:
         return False
-
-
-def _readonly_like(orig, dup, depth: int = 0) -> None:
-    """Mark the copy's arrays read-only where the original's are: numba compiles a separate
-    specialisation for read-only arrays, which a plain deepcopy would leave uncompiled."""
-    d = getattr(orig, "__dict__", None)
-    if d is None or depth > 4:
-        return
-    for k, v in d.items():
-        cv = getattr(dup, k, None)
-        if isinstance(v, np.ndarray):
-            if not v.flags.writeable and isinstance(cv, np.ndarray):
-                cv.flags.writeable = False
-        elif hasattr(v, "__dict__") and not isinstance(v, type) and cv is not None:
-            _readonly_like(v, cv, depth + 1)
-
-
-def _warm_up(ex, setup) -> None:
-    """Compile / load every kernel the loop calls before it starts (the first cycle at speed):
-    the executive's own warm-up where it has one, then the controller on a faithful copy."""
-    warm = getattr(ex, "warmup", None)
-    if warm is not None:
-        warm()
-    import copy
-
-    from firmware_py.controllers import Measurement, Reference
-
-    try:
-        c = copy.deepcopy(setup.controller)
-    except Exception:  # noqa: BLE001 - then the first cycle compiles
-        return
-    _readonly_like(setup.controller, c)
-    m, r = Measurement(), Reference()
-    m.q[:], m.qd[:] = setup.table.q[0], setup.table.qd[0]
-    r.q[:], r.qd[:], r.qdd[:] = setup.table.q[0], setup.table.qd[0], setup.table.qdd[0]
-    c.reset(m, r)
-    tau = np.zeros(3)
-    for i in range(3):
-        c.update(i * setup.T, setup.T, m, r, tau)
 
 
 def _get_sched():

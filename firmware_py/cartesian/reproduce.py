@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from firmware_py.reproduce import Reproduction
 
 W = "withheld"

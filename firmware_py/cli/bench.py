@@ -21,11 +21,8 @@ Wall-clock figures on a shared machine: read them with the ``load`` section.
 from __future__ import annotations
 
 import gc
-import itertools
-import json
 import logging
 import os
-import sys
 import tempfile
 import time
 

@@ -1,7 +1,6 @@
 """``nnctl calibrate PROCEDURE``: run one calibration procedure, update the calibration file."""
 from __future__ import annotations
 
-import sys
 
 from firmware_py.cli.common import emit_json
 from firmware_py.errors import ConfigError

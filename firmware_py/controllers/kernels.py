@@ -1,7 +1,6 @@
 """Compiled per-cycle kernels of the model-based and PD controllers (allocation-free)."""
 from __future__ import annotations
 
-import math
 
 from firmware_py._jit import jit
 from firmware_py.model import dynamics as _dyn

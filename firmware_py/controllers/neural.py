@@ -12,7 +12,6 @@ then the torque is formed with the new compensation.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 
 import numpy as np

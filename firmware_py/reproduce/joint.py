@@ -9,9 +9,8 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from firmware_py.controllers import CONTROLLERS, Gains
 from firmware_py.reproduce import Reproduction
-from firmware_py.reproduce.search import DEFAULT_GRIDS, log_grid, search
+from firmware_py.reproduce.search import DEFAULT_GRIDS, search
 from firmware_py.reproduce.tables import TABLES, Cell, W, th
 from hil.simulation import simulate
 
