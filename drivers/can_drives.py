@@ -1,16 +1,32 @@
-"""The three joint drives over CAN (CiA 402 process data) on any python-can bus.
+"""The three joint drives over CAN (standard CiA 301 / 402) on any python-can bus.
 
 :class:`CanDriveSet` is one python-can ``Bus`` with nodes 1..3 and implements both
 :class:`~drivers.base.Encoder` and :class:`~drivers.base.Amplifier` (``Hardware(ds, ds)``).
+
+Start-up (outside real time, :meth:`CanDriveSet.configure`, run by the first ``probe()`` /
+``enable()`` and again for a node that rebooted): NMT pre-operational, then per node with the
+``canopen`` library's SDO client (:mod:`drivers.canopen_config`): identity check (0x1000,
+0x1018; a mismatch is :class:`~drivers.canopen_config.IdentityMismatch`), the PDO mapping of
+the bus description (default: RPDO1 = 0x6040 + 0x6071, TPDO1 = 0x6064 + 0x606C, TPDO2 =
+0x6041 + 0x6077, TPDOs on every SYNC), heartbeat, RPDO deadline, mode 10 (cyclic synchronous
+torque, read back from 0x6061), and the torque limits 0x6072 / 0x6076 (:attr:`max_torque`,
+:attr:`rated_torque`, N m per joint).
+
 One control cycle on the bus (docs/protocols.md, docs/hil.md)::
 
-    read():  drain old frames -> SYNC -> wait (deadline) for TPDO1 of every node -> q, qd
-    write(): RxPDO1 per node: target torque (per mille of rated torque) + controlword + sequence
+    read():  drain old frames -> SYNC -> wait (deadline) for every TPDO of every node -> q, qd
+    write(): RPDO1 per node: controlword + target torque (per mille of rated torque)
+
+Freshness (docs/protocols.md, "Freshness"): a TPDO counts for this cycle only if it belongs to
+this cycle's SYNC window, i.e. its bus timestamp (``msg.timestamp``: the kernel's / the
+socketcand server's / the emulator's, on the wall clock) is at or after the instant this SYNC
+was sent, and it is received before the next SYNC. A TPDO stamped before this SYNC (a set
+delivered late) is never used. A node's sample is fresh when all its TPDOs of the window are in.
 
 A cycle is closed by ``write()``: a ``read()`` with no ``write()`` since the last SYNC returns
 the sample of that SYNC again (same sequence number) instead of sending a new SYNC, so every
 SYNC delimits exactly one torque hold interval (what the lockstep emulator relies on). A read
-never blocks longer than ``read_timeout``; a TPDO that misses its deadline leaves that joint's
+never blocks longer than ``read_timeout``; a TPDO that misses its window leaves that joint's
 previous value in place and the returned sequence number unchanged (stale data is visible).
 
 ``enable()`` runs NMT start and the CiA 402 arming sequence (shutdown -> switch on -> enable
@@ -20,7 +36,8 @@ fault), EMCY frames are recorded and set :attr:`fault`. Nothing here ever re-arm
 dropped out of operation enabled: that takes an explicit ``enable()``.
 
 Conversions come from :class:`DriveCalibration` (counts per rad, zero offsets, rated torque), a
-small dataclass with defaults, so a calibration procedure can load measured values later.
+small dataclass with defaults, so a calibration procedure can load measured values later; the
+calibration's rated torque must agree with the drive's 0x6076 within 25 % (a named error).
 """
 from __future__ import annotations
 
@@ -34,6 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers import can_protocol as cp
+from drivers import canopen_config as cc
 from drivers import cia402
 from drivers.base import Amplifier, Encoder, register
 from firmware_py.errors import ConfigError, check_positive
@@ -101,7 +119,8 @@ class DriveStats:
     syncs: int = 0
     tpdo_rx: int = 0
     tpdo_missing: int = 0      # TPDOs that did not arrive before the read deadline
-    tpdo_late: int = 0         # TPDOs that arrived after their deadline (drained before a SYNC)
+    tpdo_late: int = 0         # TPDOs of an earlier SYNC window (late or stamped before this SYNC)
+    tpdo_bad_length: int = 0   # TPDOs whose length is not the mapping's
     stale_reads: int = 0       # cycles with at least one missing TPDO
     rpdo_tx: int = 0
     torque_saturated: int = 0  # RxPDO torques clamped to the int16 per-mille range
@@ -113,6 +132,8 @@ class DriveStats:
     frames_tx: int = 0
     frames_rx: int = 0
     bus_errors: int = 0        # exceptions from the python-can bus (connection lost, ...)
+    configured: int = 0        # node configurations over SDO (boot, and after a reboot)
+    config_ms: float = 0.0     # duration of the last configuration
     read_us_max: float = 0.0
 
     def as_dict(self) -> dict:
@@ -121,6 +142,31 @@ class DriveStats:
 
 class DriveError(RuntimeError):
     """A drive could not be brought into operation (fault that does not reset, timeout)."""
+
+
+#: the calibration's rated torque may differ from the drive's 0x6076 by this factor at most
+RATED_TORQUE_TOLERANCE = 0.25
+
+
+class _TpdoSlot:
+    """One TPDO the master receives: its joint, its bit in the node's mask, the codec and where
+    the objects the master reads sit in the unpacked tuple (-1: not in this PDO)."""
+
+    __slots__ = ("joint", "bit", "struct", "size", "pos", "vel", "sw", "tq")
+
+    def __init__(self, joint, bit, codec):
+        self.joint, self.bit, self.struct, self.size = joint, bit, codec.struct, codec.size
+        self.pos, self.vel = codec.slot(0x6064), codec.slot(0x606C)
+        self.sw, self.tq = codec.slot(0x6041), codec.slot(0x6077)
+
+
+class _RpdoSlot:
+    __slots__ = ("struct", "cw", "tq", "values", "msg")
+
+    def __init__(self, codec, msg):
+        self.struct, self.msg = codec.struct, msg
+        self.cw, self.tq = codec.slot(0x6040), codec.slot(0x6071)
+        self.values = [0] * len(codec.entries)
 
 
 MODE_IDLE, MODE_ENABLED, MODE_BRAKED, MODE_DISABLED = "idle", "enabled", "braked", "disabled"
@@ -165,28 +211,47 @@ def _open_bus(interface, channel, bitrate, bus_kwargs):
 
 
 class CanDriveSet(Encoder, Amplifier):
-    """Joint drives 1..3 on one python-can bus: Encoder (TPDO) + Amplifier (RxPDO)."""
+    """Joint drives 1..3 on one python-can bus: Encoder (TPDOs) + Amplifier (RPDOs).
+
+    ``nodes``: the bus description (:class:`drivers.canopen_config.NodeSpec` per joint; default:
+    ``node_ids`` with our drive's EDS and the standard mapping). ``configure=False`` skips the
+    SDO start-up (a drive already configured the same way). ``bus_timestamps=False`` measures
+    the SYNC window by arrival (a bus whose timestamps are not on this host's wall clock)."""
 
     def __init__(self, bus=None, *, interface: str | None = None, channel=None,
-                 bitrate: int | None = None, node_ids=cp.JOINT_NODE_IDS,
+                 bitrate: int | None = None, node_ids=cp.JOINT_NODE_IDS, nodes=None,
                  calibration: DriveCalibration | None = None, read_timeout: float = 0.004,
                  heartbeat_timeout: float = 0.35, enable_timeout: float = 2.0,
                  probe_timeout: float = 0.05, time_fn=time.monotonic, listeners=(),
-                 bus_kwargs: dict | None = None, busy_wait: bool = False):
-        ids = tuple(node_ids)
-        if len(ids) != 3:
-            raise ConfigError("node_ids", node_ids, "three node ids (joints 1, 2, 3)")
-        self.node_ids = tuple(cp.check_node_id(n, "node_id") for n in ids)
-        if len(set(self.node_ids)) != 3:
-            raise ConfigError("node_ids", node_ids, "three different node ids")
+                 bus_kwargs: dict | None = None, busy_wait: bool = False,
+                 configure: bool = True, sdo_timeout: float = 0.5, bus_timestamps: bool = True):
+        if nodes is None:
+            ids = tuple(node_ids)
+            if len(ids) != 3:
+                raise ConfigError("node_ids", node_ids, "three node ids (joints 1, 2, 3)")
+            ids = tuple(cp.check_node_id(n, "node_id") for n in ids)
+            if len(set(ids)) != 3:
+                raise ConfigError("node_ids", node_ids, "three different node ids")
+            nodes = cc.default_nodes(ids)
+        nodes = tuple(nodes)
+        if len(nodes) != 3 or len({n.node_id for n in nodes}) != 3:
+            raise ConfigError("drivers.can.nodes", [n.node_id for n in nodes],
+                              "three nodes with different node ids (joints 1, 2, 3)")
+        self.nodes = nodes
+        self.node_ids = tuple(n.node_id for n in nodes)
         self.calibration = calibration or DriveCalibration()
         self.read_timeout = check_positive("read_timeout", read_timeout)
         self.heartbeat_timeout = check_positive("heartbeat_timeout", heartbeat_timeout)
         self.enable_timeout = check_positive("enable_timeout", enable_timeout)
         self.probe_timeout = check_positive("probe_timeout", probe_timeout)
+        self.sdo_timeout = check_positive("sdo_timeout", sdo_timeout)
         self.time_fn = time_fn
         self.busy_wait = bool(busy_wait)
+        self.bus_timestamps = bool(bus_timestamps)
         self.listeners = list(listeners)
+        # codecs of the mapping the start-up writes (checked here: 8 bytes, known objects)
+        tx_codecs = [spec.tpdo_codecs() for spec in nodes]
+        rx_codecs = [spec.rpdo_codecs() for spec in nodes]
         if bus is None:
             if interface is None:
                 raise ConfigError("interface", None, "a python-can bus object or an interface name")
@@ -197,35 +262,54 @@ class CanDriveSet(Encoder, Amplifier):
         self.bus = bus
         self.stats = DriveStats()
         self.masters = [cia402.Cia402Master() for _ in range(3)]
-        self.heartbeats = [cp.HeartbeatConsumer(n, self.heartbeat_timeout) for n in self.node_ids]
+        hb = [self.heartbeat_timeout if s.heartbeat_ms is None else
+              max(self.heartbeat_timeout, 3.5e-3 * s.heartbeat_ms) for s in nodes]
+        self.heartbeats = [cp.HeartbeatConsumer(n, t) for n, t in zip(self.node_ids, hb)]
         self.statusword = [0, 0, 0]
         self.state: list[cia402.State | None] = [None, None, None]
         self.emcy: deque = deque(maxlen=64)       # (time, node, error_code, register)
         self.faults: list[str] = []
         self.mode = MODE_IDLE
         self.seq = -1
-        self.tx_seq = 0
         self._need_sync = True
         self._closed = False
         self.last_bus_error: str | None = None
+        self.do_configure = bool(configure)
+        self._configured = [False, False, False]
+        self.identity: list[dict | None] = [None, None, None]
         # per-joint conversion constants and state (preallocated)
         cal = self.calibration
         self._cpr = np.array(cal.counts_per_rad)
         self._inv_cpr = 1.0 / self._cpr
         self._zero = np.array(cal.zero_offset_counts)
         self._permille_per_nm = 1000.0 / np.array(cal.rated_torque)
+        #: the drives' rated torque (0x6076) and max torque (0x6072 x rated), N m per joint:
+        #: the calibration's values until the start-up has read them
+        self.rated_torque = np.array(cal.rated_torque, float)
+        self.max_torque = np.full(3, np.nan)
         self.q = np.zeros(3)
         self.qd = np.zeros(3)
+        self.torque_actual = np.zeros(3)          # N m, from 0x6077 when mapped
         self._fresh = np.zeros(3, dtype=bool)
+        self._mask = [0, 0, 0]
+        self._full = [0, 0, 0]
+        self._t_sync = 0.0
         self._node_index = {n: j for j, n in enumerate(self.node_ids)}
-        self._tpdo_ids = {cp.tpdo1_cob_id(n): j for j, n in enumerate(self.node_ids)}
+        self._tpdo = {}
+        for j, (n, codecs) in enumerate(zip(self.node_ids, tx_codecs)):
+            for k, codec in enumerate(codecs):
+                self._tpdo[cp.tpdo_cob_id(n, k + 1)] = _TpdoSlot(j, 1 << k, codec)
+                self._full[j] |= 1 << k
         self._hb_ids = {cp.heartbeat_cob_id(n): j for j, n in enumerate(self.node_ids)}
         self._emcy_ids = {cp.emcy_cob_id(n): j for j, n in enumerate(self.node_ids)}
+        self._sdo_ids = {cp.SDO_TX_BASE + n for n in self.node_ids}
         import can
 
         self._sync_msg = can.Message(arbitration_id=cp.SYNC_COB_ID, data=b"", is_extended_id=False)
-        self._rpdo_msgs = [can.Message(arbitration_id=cp.rpdo1_cob_id(n), data=bytearray(cp.RPDO1_DLC),
-                                       is_extended_id=False) for n in self.node_ids]
+        self._rpdo = [[_RpdoSlot(c, can.Message(arbitration_id=cp.rpdo_cob_id(n, k + 1),
+                                                data=bytearray(c.size), is_extended_id=False))
+                       for k, c in enumerate(codecs)]
+                      for n, codecs in zip(self.node_ids, rx_codecs)]
         self._nmt_msg = can.Message(arbitration_id=cp.NMT_COB_ID, data=bytearray(cp.NMT_DLC),
                                     is_extended_id=False)
 
@@ -261,7 +345,8 @@ class CanDriveSet(Encoder, Amplifier):
         self._send(self._nmt_msg)
 
     def _dispatch(self, msg, in_cycle: bool) -> int:
-        """Process one received frame; returns the joint index of a TPDO accepted (else -1)."""
+        """Process one received frame; returns the joint index whose sample this TPDO completed
+        in this SYNC window (else -1)."""
         st = self.stats
         st.frames_rx += 1
         for lst in self.listeners:
@@ -270,37 +355,12 @@ class CanDriveSet(Encoder, Amplifier):
             st.other_rx += 1
             return -1
         cid = msg.arbitration_id
-        j = self._tpdo_ids.get(cid)
-        if j is not None:
-            try:
-                p = cp.decode_tpdo1(msg.data)
-            except cp.ProtocolError:
-                st.other_rx += 1
-                return -1
-            st.tpdo_rx += 1
-            self._set_status(j, p.statusword)
-            if not in_cycle:
-                st.tpdo_late += 1
-                return -1
-            self.q[j] = (p.position - self._zero[j]) * self._inv_cpr[j]
-            self.qd[j] = p.velocity * self._inv_cpr[j]
-            return j
+        slot = self._tpdo.get(cid)
+        if slot is not None:
+            return self._on_tpdo(slot, msg, in_cycle)
         j = self._hb_ids.get(cid)
         if j is not None:
-            try:
-                state = cp.decode_heartbeat(msg.data)
-            except cp.ProtocolError:
-                st.other_rx += 1
-                return -1
-            st.heartbeat_rx += 1
-            ev = self.heartbeats[j].on_heartbeat(state, self.time_fn())
-            if ev == cp.HeartbeatEvent.BOOTUP:
-                st.bootups += 1
-                if self.mode == MODE_ENABLED:
-                    self._fault(f"node {self.node_ids[j]}: rebooted (boot-up heartbeat) while enabled")
-            elif ev == cp.HeartbeatEvent.STATE_CHANGE and self.mode == MODE_ENABLED and \
-                    state != cp.NmtState.OPERATIONAL:
-                self._fault(f"node {self.node_ids[j]}: NMT state {state.name} while enabled")
+            self._on_heartbeat(j, msg)
             return -1
         j = self._emcy_ids.get(cid)
         if j is not None:
@@ -317,6 +377,50 @@ class CanDriveSet(Encoder, Amplifier):
             return -1
         st.other_rx += 1
         return -1
+
+    def _on_tpdo(self, slot: _TpdoSlot, msg, in_cycle: bool) -> int:
+        st = self.stats
+        data = msg.data
+        if len(data) != slot.size:
+            st.tpdo_bad_length += 1
+            return -1
+        st.tpdo_rx += 1
+        j = slot.joint
+        # the SYNC window: stamped at or after this SYNC was sent, received before the next
+        ts = msg.timestamp if self.bus_timestamps else 0.0
+        if not in_cycle or (ts and ts < self._t_sync) or self._mask[j] & slot.bit:
+            st.tpdo_late += 1
+            return -1
+        vals = slot.struct.unpack_from(data, 0)
+        if slot.pos >= 0:
+            self.q[j] = (vals[slot.pos] - self._zero[j]) * self._inv_cpr[j]
+        if slot.vel >= 0:
+            self.qd[j] = vals[slot.vel] * self._inv_cpr[j]
+        if slot.tq >= 0:
+            self.torque_actual[j] = vals[slot.tq] / self._permille_per_nm[j]
+        if slot.sw >= 0:
+            self._set_status(j, vals[slot.sw])
+        m = self._mask[j] | slot.bit
+        self._mask[j] = m
+        return j if m == self._full[j] else -1
+
+    def _on_heartbeat(self, j: int, msg) -> None:
+        st = self.stats
+        try:
+            state = cp.decode_heartbeat(msg.data)
+        except cp.ProtocolError:
+            st.other_rx += 1
+            return
+        st.heartbeat_rx += 1
+        ev = self.heartbeats[j].on_heartbeat(state, self.time_fn())
+        if ev == cp.HeartbeatEvent.BOOTUP:
+            st.bootups += 1
+            self._configured[j] = False     # it lost its mapping: configure it again
+            if self.mode == MODE_ENABLED:
+                self._fault(f"node {self.node_ids[j]}: rebooted (boot-up heartbeat) while enabled")
+        elif ev == cp.HeartbeatEvent.STATE_CHANGE and self.mode == MODE_ENABLED and \
+                state != cp.NmtState.OPERATIONAL:
+            self._fault(f"node {self.node_ids[j]}: NMT state {state.name} while enabled")
 
     def _set_status(self, j: int, sw: int) -> None:
         self.statusword[j] = sw
@@ -355,11 +459,14 @@ class CanDriveSet(Encoder, Amplifier):
         for j, hb in enumerate(self.heartbeats):
             if hb.poll(now) == cp.HeartbeatEvent.TIMEOUT:
                 self.stats.heartbeat_timeouts += 1
-                self._fault(f"node {self.node_ids[j]}: heartbeat lost (> {self.heartbeat_timeout:g} s)")
+                self._fault(f"node {self.node_ids[j]}: heartbeat lost (> {hb.timeout_s:g} s)")
         fresh = self._fresh
         fresh[:] = False
+        mask = self._mask
+        mask[0] = mask[1] = mask[2] = 0
         t_start = time.perf_counter()
         deadline = t_start + timeout
+        self._t_sync = time.time()        # the window opens: the SYNC's bus time (wall clock)
         self._send(self._sync_msg)
         self.stats.syncs += 1
         n_fresh = 0
@@ -398,11 +505,22 @@ class CanDriveSet(Encoder, Amplifier):
         return self.seq
 
     # ----------------------------------------------------------------------------- Amplifier
+    def _send_rpdo(self, j: int, cw: int, torque) -> None:
+        for r in self._rpdo[j]:
+            vals = r.values
+            if r.cw >= 0:
+                vals[r.cw] = cw
+            if r.tq >= 0:
+                t, flags = cp._clamp_int(torque, cp.INT16_MIN, cp.INT16_MAX, cp.SAT_TORQUE)
+                vals[r.tq] = t
+                if flags:
+                    self.stats.torque_saturated += 1
+            r.struct.pack_into(r.msg.data, 0, *vals)
+            self._send(r.msg)
+
     def _send_rpdos(self, tau) -> None:
         ppn = self._permille_per_nm
-        seq = self.tx_seq
         for j in range(3):
-            msg = self._rpdo_msgs[j]
             st = self.state[j]
             if self.mode == MODE_ENABLED:
                 if st == cia402.State.OPERATION_ENABLED:
@@ -416,11 +534,8 @@ class CanDriveSet(Encoder, Amplifier):
             else:
                 cw, torque = cia402.CONTROLWORD_DISABLE_VOLTAGE, 0
             self.masters[j].last_controlword = cw
-            if cp.encode_rpdo1(msg.data, torque, cw, seq):
-                self.stats.torque_saturated += 1
-            self._send(msg)
+            self._send_rpdo(j, cw, torque)
         self.stats.rpdo_tx += 3
-        self.tx_seq = (seq + 1) & 0xFF
         self._need_sync = True
 
     def write(self, tau) -> None:
@@ -428,12 +543,77 @@ class CanDriveSet(Encoder, Amplifier):
             return
         self._send_rpdos(tau)
 
+    # ------------------------------------------------------------------------- start-up (SDO)
+    def configure(self, *, missing_ok: bool = False) -> list:
+        """The standard start-up of every node not yet configured (outside real time): NMT
+        pre-operational, identity, PDO mapping, heartbeat, RPDO deadline, mode and the torque
+        limits over SDO with the canopen library, then the drive-set's own codecs take over.
+
+        Returns per joint whether its node answered. A node that does not answer raises
+        ConfigError('node_id', ...) unless ``missing_ok``; identity, mapping or mode refused:
+        :class:`drivers.canopen_config.IdentityMismatch` / ``NodeConfigError`` (ConfigError)."""
+        import can
+        import canopen
+        from canopen.network import MessageListener
+
+        todo = [j for j in range(3) if not self._configured[j]]
+        answered = [True, True, True]
+        if not todo or not self.do_configure:
+            self._configured = [True, True, True]
+            return answered
+        t0 = time.perf_counter()
+        for j in todo:
+            self._send_nmt(cp.NmtCommand.ENTER_PRE_OPERATIONAL, self.node_ids[j])
+        net = canopen.Network(self.bus)
+        sdo_ids = self._sdo_ids
+
+        def others(msg):      # heartbeats, EMCY, boot-ups meanwhile: the drive set's own logic
+            if msg.arbitration_id not in sdo_ids:
+                self._dispatch(msg, False)
+        notifier = can.Notifier(self.bus, [MessageListener(net), others], timeout=0.005)
+        try:
+            for j in todo:
+                spec = self.nodes[j]
+                try:
+                    ident, limits = cc.configure_node(net, spec, sdo_timeout=self.sdo_timeout)
+                except cc.NodeConfigError as exc:
+                    if "an SDO answer" in exc.allowed and exc.field.endswith("device_type"):
+                        answered[j] = False        # silent from the first request on
+                        continue
+                    raise
+                self.identity[j] = ident
+                self._limits(j, limits)
+                self._configured[j] = True
+                self.stats.configured += 1
+        finally:
+            notifier.stop(1.0)
+        self.stats.config_ms = (time.perf_counter() - t0) * 1e3
+        if not all(answered) and not missing_ok:
+            missing = [n for j, n in enumerate(self.node_ids) if not answered[j]]
+            answering = [n for j, n in enumerate(self.node_ids) if answered[j]]
+            raise ConfigError("node_id", missing[0], f"a drive that answers on the bus (SDO; "
+                              f"answering: {', '.join(map(str, answering)) or 'none'})")
+        return answered
+
+    def _limits(self, j: int, limits) -> None:
+        cal = self.calibration.rated_torque[j]
+        drive = limits.rated_torque
+        if abs(cal - drive) > RATED_TORQUE_TOLERANCE * drive:
+            raise ConfigError(f"calibration.rated_torque[{j}]", cal,
+                              f"within {RATED_TORQUE_TOLERANCE:.0%} of node "
+                              f"{self.node_ids[j]}'s rated torque 0x6076 = {drive:g} N m")
+        self.rated_torque[j] = drive
+        self.max_torque[j] = limits.max_torque
+
+    # ------------------------------------------------------------------------- device control
     def enable(self) -> None:
-        """NMT start + CiA 402 arming (with fault reset), one step per SYNC, bounded in time.
+        """Start-up if needed, NMT start + CiA 402 arming (with fault reset), one step per SYNC,
+        bounded in time.
 
         Raises ConfigError('node_id', ...) if a node never answers, DriveError if the drives do
         not reach operation enabled within ``enable_timeout``.
         """
+        self.configure()
         self.faults.clear()
         self.mode = MODE_IDLE
         for n in self.node_ids:
@@ -462,23 +642,21 @@ class CanDriveSet(Encoder, Amplifier):
                                      for n, s in zip(self.node_ids, self.state)))
             # one arming step per drive, torque 0
             for j in range(3):
-                msg = self._rpdo_msgs[j]
                 if self.state[j] is None:
                     cw = cia402.CONTROLWORD_DISABLE_VOLTAGE
                 else:
                     cw = self.masters[j].arm(self.statusword[j], reset_faults=True)
-                cp.encode_rpdo1(msg.data, 0, cw, self.tx_seq)
-                self._send(msg)
+                self._send_rpdo(j, cw, 0)
             self.stats.rpdo_tx += 3
-            self.tx_seq = (self.tx_seq + 1) & 0xFF
         self.seq += 1           # the SYNC that showed all drives enabled is this cycle's sample
         self.mode = MODE_ENABLED
         self.faults.clear()
 
     def probe(self, attempts: int = 10) -> list:
-        """Pre-flight: NMT start (PDOs on; the CiA 402 power stage stays off) and SYNCs until
-        every node has answered with its TPDO or ``attempts`` SYNCs passed. Returns, per joint,
-        whether its drive answered. Sends no torque set-point."""
+        """Pre-flight: the start-up (SDO), NMT start (PDOs on; the CiA 402 power stage stays
+        off) and SYNCs until every node has answered with its TPDOs or ``attempts`` SYNCs
+        passed. Returns, per joint, whether its drive answered. Sends no torque set-point."""
+        answered = self.configure(missing_ok=True)
         for n in self.node_ids:
             self._send_nmt(cp.NmtCommand.START, n)
         seen = [False, False, False]
@@ -488,7 +666,7 @@ class CanDriveSet(Encoder, Amplifier):
                 seen[j] = seen[j] or self.state[j] is not None
             if all(seen):
                 break
-        return seen
+        return [a and s for a, s in zip(answered, seen)]
 
     def brake(self) -> None:
         """Quick stop: zero torque, the drives stop and engage their brakes."""
@@ -528,6 +706,10 @@ class CanDriveSet(Encoder, Amplifier):
 
     def describe(self) -> dict:
         return {"node_ids": list(self.node_ids), "calibration": self.calibration.to_dict(),
+                "rated_torque": self.rated_torque.tolist(),
+                "max_torque": [None if math.isnan(v) else v for v in self.max_torque],
+                "identity": [None if i is None else {k: f"0x{v:08X}" for k, v in i.items()}
+                             for i in self.identity],
                 "mode": self.mode, "states": [s.value if s else None for s in self.state],
                 "faults": list(self.faults),
                 "emcy": [{"t": t, "node": n, "code": f"0x{c:04X}", "register": f"0x{r:02X}"}

@@ -6,26 +6,25 @@ Layout (standard CANopen pre-defined connection set, 11-bit identifiers)::
     SYNC       0x080            master -> drives   0 bytes
     EMCY       0x080 + node     drive  -> master   8 bytes
     TPDO1      0x180 + node     drive  -> master   8 bytes  (sent on every SYNC)
-    RxPDO1     0x200 + node     master -> drive    5 bytes
+    TPDO2      0x280 + node     drive  -> master   4 bytes  (sent on every SYNC)
+    RPDO1      0x200 + node     master -> drive    4 bytes
+    SDO        0x600 / 0x580 + node                8 bytes  (configuration, canopen library)
     Heartbeat  0x700 + node     drive  -> master   1 byte
 
-Node ids are 1..3 for joints 1..3 (any id 1..127 is accepted; others raise
-:class:`~firmware_py.errors.ConfigError`). All multi-byte fields are little-endian, as in
-CANopen. The exact byte tables are in ``docs/protocols.md`` and ``drivers/firmware_py.dbc``.
+The process data are the standard CiA 402 objects, mapped as the drive's EDS
+(``drivers/eds/firmware_py_drive.eds``) describes and as the master writes them over SDO at
+boot (:data:`STANDARD_MAPPING`)::
 
-TPDO1 (drive -> master, 8 bytes)::
+    TPDO1  0..3 int32  0x6064 position actual value   counts
+           4..7 int32  0x606C velocity actual value   counts/s
+    TPDO2  0..1 uint16 0x6041 statusword
+           2..3 int16  0x6077 torque actual value     per mille of rated torque 0x6076
+    RPDO1  0..1 uint16 0x6040 controlword
+           2..3 int16  0x6071 target torque           per mille of rated torque 0x6076
 
-    0..3  int32   position actual value 0x6064       counts
-    4..5  int16   velocity actual value 0x606C       1 LSB = 100 counts/s (0.1 count/ms)
-                                                      range +-3 276 700 counts/s
-    6..7  uint16  statusword 0x6041
-
-RxPDO1 (master -> drive, 5 bytes)::
-
-    0..1  int16   target torque 0x6071               per mille of rated torque, +-32767
-    2..3  uint16  controlword 0x6040
-    4     uint8   sequence                            increments per SYNC cycle, wraps at 256;
-                                                      lets the drive detect stale/repeated set-points
+Any other mapping the EDS allows compiles to a :class:`PdoCodec` (one precompiled
+``struct.Struct`` per PDO). Node ids are 1..3 for joints 1..3 (any id 1..127 is accepted;
+others raise :class:`~firmware_py.errors.ConfigError`). All multi-byte fields are little-endian.
 
 Encoders write into a caller-owned ``bytearray`` with ``struct.pack_into`` and return a bitmask
 of ``SAT_*`` flags; a value that does not fit its field is clamped to the field limit and its flag
@@ -57,8 +56,14 @@ NMT_COB_ID = 0x000
 SYNC_COB_ID = 0x080
 EMCY_BASE = 0x080
 TPDO1_BASE = 0x180
+TPDO2_BASE = 0x280
 RPDO1_BASE = 0x200
+SDO_TX_BASE = 0x580          # server -> client (drive -> master)
+SDO_RX_BASE = 0x600          # client -> server (master -> drive)
 HEARTBEAT_BASE = 0x700
+#: pre-defined connection set: TPDO n on 0x180 + 0x100 (n - 1) + node, RPDO n on 0x200 + ...
+TPDO_BASES = (0x180, 0x280, 0x380, 0x480)
+RPDO_BASES = (0x200, 0x300, 0x400, 0x500)
 
 NODE_ID_MIN = 1
 NODE_ID_MAX = 127
@@ -67,7 +72,8 @@ JOINT_NODE_IDS = (1, 2, 3)  # joint j (1-based) is node j
 SYNC_DLC = 0
 EMCY_DLC = 8
 TPDO1_DLC = 8
-RPDO1_DLC = 5
+TPDO2_DLC = 4
+RPDO1_DLC = 4
 NMT_DLC = 2
 HEARTBEAT_DLC = 1
 
@@ -92,8 +98,22 @@ def emcy_cob_id(node_id: int) -> int:
     return EMCY_BASE + check_node_id(node_id)
 
 
+def tpdo_cob_id(node_id: int, number: int = 1) -> int:
+    """Pre-defined COB-ID of TPDO ``number`` (1..4) of a node."""
+    return TPDO_BASES[number - 1] + check_node_id(node_id)
+
+
+def rpdo_cob_id(node_id: int, number: int = 1) -> int:
+    """Pre-defined COB-ID of RPDO ``number`` (1..4) of a node."""
+    return RPDO_BASES[number - 1] + check_node_id(node_id)
+
+
 def tpdo1_cob_id(node_id: int) -> int:
     return TPDO1_BASE + check_node_id(node_id)
+
+
+def tpdo2_cob_id(node_id: int) -> int:
+    return TPDO2_BASE + check_node_id(node_id)
 
 
 def rpdo1_cob_id(node_id: int) -> int:
@@ -109,13 +129,31 @@ class FrameType(enum.Enum):
     SYNC = "sync"
     EMCY = "emcy"
     TPDO1 = "tpdo1"
+    TPDO2 = "tpdo2"
+    TPDO3 = "tpdo3"
+    TPDO4 = "tpdo4"
     RPDO1 = "rpdo1"
+    RPDO2 = "rpdo2"
+    RPDO3 = "rpdo3"
+    RPDO4 = "rpdo4"
+    SDO_TX = "sdo_tx"
+    SDO_RX = "sdo_rx"
     HEARTBEAT = "heartbeat"
     UNKNOWN = "unknown"
 
 
+_FUNC = {EMCY_BASE: FrameType.EMCY, 0x180: FrameType.TPDO1, 0x280: FrameType.TPDO2,
+         0x380: FrameType.TPDO3, 0x480: FrameType.TPDO4, 0x200: FrameType.RPDO1,
+         0x300: FrameType.RPDO2, 0x400: FrameType.RPDO3, 0x500: FrameType.RPDO4,
+         SDO_TX_BASE: FrameType.SDO_TX, SDO_RX_BASE: FrameType.SDO_RX,
+         HEARTBEAT_BASE: FrameType.HEARTBEAT}
+
+
 def classify_cob_id(cob_id: int) -> tuple[FrameType, int]:
-    """Split an 11-bit identifier into (frame type, node id); node id is 0 for NMT/SYNC/UNKNOWN."""
+    """Split an 11-bit identifier into (frame type, node id); node id is 0 for NMT/SYNC/UNKNOWN.
+
+    Classified by the pre-defined connection set (a PDO moved to another COB-ID over SDO is
+    UNKNOWN here: the master knows it from the mapping it wrote)."""
     if cob_id == NMT_COB_ID:
         return FrameType.NMT, 0
     if cob_id == SYNC_COB_ID:
@@ -123,15 +161,10 @@ def classify_cob_id(cob_id: int) -> tuple[FrameType, int]:
     func, node = cob_id & 0x780, cob_id & 0x07F
     if node == 0 or cob_id > 0x7FF or cob_id < 0:
         return FrameType.UNKNOWN, 0
-    if func == EMCY_BASE:
-        return FrameType.EMCY, node
-    if func == TPDO1_BASE:
-        return FrameType.TPDO1, node
-    if func == RPDO1_BASE:
-        return FrameType.RPDO1, node
-    if func == HEARTBEAT_BASE:
-        return FrameType.HEARTBEAT, node
-    return FrameType.UNKNOWN, 0
+    ft = _FUNC.get(func)
+    if ft is None:
+        return FrameType.UNKNOWN, 0
+    return ft, node
 
 
 # --------------------------------------------------------------------------------------------
@@ -145,11 +178,6 @@ SAT_NOT_FINITE = 0x08  # a NaN was replaced by 0 (the matching SAT_* bit is set 
 INT16_MIN, INT16_MAX = -0x8000, 0x7FFF
 INT32_MIN, INT32_MAX = -0x8000_0000, 0x7FFF_FFFF
 
-#: velocity actual value resolution: counts/s per LSB of the int16 field
-VELOCITY_LSB_COUNTS_PER_S = 100
-VELOCITY_MAX_COUNTS_PER_S = INT16_MAX * VELOCITY_LSB_COUNTS_PER_S
-VELOCITY_MIN_COUNTS_PER_S = INT16_MIN * VELOCITY_LSB_COUNTS_PER_S
-#: target torque: per mille of rated torque per LSB; int16 range
 TORQUE_MAX_PERMILLE = INT16_MAX
 TORQUE_MIN_PERMILLE = INT16_MIN
 
@@ -195,65 +223,138 @@ def _check_buf(buf, offset: int, n: int) -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# TPDO1: position actual, velocity actual, statusword
+# The standard process data: TPDO1 (position, velocity), TPDO2 (statusword, torque), RPDO1
 
-_TPDO1 = struct.Struct("<ihH")
+_TPDO1 = struct.Struct("<ii")
+_TPDO2 = struct.Struct("<Hh")
+_RPDO1 = struct.Struct("<Hh")
 
 
 class Tpdo1(NamedTuple):
     position: int       # counts (0x6064)
-    velocity: int       # counts/s, multiple of VELOCITY_LSB_COUNTS_PER_S (0x606C)
+    velocity: int       # counts/s (0x606C)
+
+
+class Tpdo2(NamedTuple):
     statusword: int     # 0x6041
+    torque: int         # per mille of rated torque (0x6077)
 
 
-def encode_tpdo1(buf, position, velocity, statusword: int, offset: int = 0) -> int:
-    """Write TPDO1 (8 bytes) into ``buf[offset:]``. ``velocity`` in counts/s (rounded to 100 counts/s).
+class Rpdo1(NamedTuple):
+    controlword: int    # 0x6040
+    torque: int         # per mille of rated torque (0x6071)
 
-    Returns SAT_POSITION | SAT_VELOCITY | SAT_NOT_FINITE flags for clamped fields.
-    """
+
+def encode_tpdo1(buf, position, velocity, offset: int = 0) -> int:
+    """Write TPDO1 (8 bytes: 0x6064 int32 counts, 0x606C int32 counts/s) into ``buf[offset:]``.
+
+    Returns SAT_POSITION | SAT_VELOCITY | SAT_NOT_FINITE flags for clamped fields; the velocity
+    is rounded to 1 count/s (ties to even)."""
     _check_buf(buf, offset, TPDO1_DLC)
-    sw = _check_word("statusword", statusword, 16)
     p, fp = _clamp_int(position, INT32_MIN, INT32_MAX, SAT_POSITION)
-    v, fv = _clamp_int(velocity, INT16_MIN, INT16_MAX, SAT_VELOCITY, VELOCITY_LSB_COUNTS_PER_S)
-    _TPDO1.pack_into(buf, offset, p, v, sw)
+    v, fv = _clamp_int(velocity, INT32_MIN, INT32_MAX, SAT_VELOCITY)
+    _TPDO1.pack_into(buf, offset, p, v)
     return fp | fv
 
 
 def decode_tpdo1(data) -> Tpdo1:
     _check_len("TPDO1", data, TPDO1_DLC)
-    p, v, sw = _TPDO1.unpack_from(data, 0)
-    return Tpdo1(p, v * VELOCITY_LSB_COUNTS_PER_S, sw)
+    return Tpdo1(*_TPDO1.unpack_from(data, 0))
 
 
-# --------------------------------------------------------------------------------------------
-# RxPDO1: target torque, controlword, sequence
-
-_RPDO1 = struct.Struct("<hHB")
-
-
-class Rpdo1(NamedTuple):
-    torque: int         # per mille of rated torque (0x6071)
-    controlword: int    # 0x6040
-    sequence: int       # 0..255
+def encode_tpdo2(buf, statusword: int, torque_permille=0, offset: int = 0) -> int:
+    """Write TPDO2 (4 bytes: 0x6041 statusword, 0x6077 torque actual per mille). SAT_TORQUE."""
+    _check_buf(buf, offset, TPDO2_DLC)
+    sw = _check_word("statusword", statusword, 16)
+    t, ft = _clamp_int(torque_permille, INT16_MIN, INT16_MAX, SAT_TORQUE)
+    _TPDO2.pack_into(buf, offset, sw, t)
+    return ft
 
 
-def encode_rpdo1(buf, torque_permille, controlword: int, sequence: int = 0, offset: int = 0) -> int:
-    """Write RxPDO1 (5 bytes) into ``buf[offset:]``; torque is rounded and clamped to int16.
+def decode_tpdo2(data) -> Tpdo2:
+    _check_len("TPDO2", data, TPDO2_DLC)
+    return Tpdo2(*_TPDO2.unpack_from(data, 0))
 
-    ``sequence`` is taken modulo 256. Returns SAT_TORQUE | SAT_NOT_FINITE flags.
-    """
+
+def encode_rpdo1(buf, torque_permille, controlword: int, offset: int = 0) -> int:
+    """Write RPDO1 (4 bytes: 0x6040 controlword, 0x6071 target torque per mille) into
+    ``buf[offset:]``; the torque is rounded and clamped to int16. Returns SAT_TORQUE |
+    SAT_NOT_FINITE flags."""
     _check_buf(buf, offset, RPDO1_DLC)
     cw = _check_word("controlword", controlword, 16)
-    if isinstance(sequence, bool) or not isinstance(sequence, int):
-        raise ConfigError("sequence", sequence, "an integer (sent modulo 256)")
     t, ft = _clamp_int(torque_permille, INT16_MIN, INT16_MAX, SAT_TORQUE)
-    _RPDO1.pack_into(buf, offset, t, cw, sequence & 0xFF)
+    _RPDO1.pack_into(buf, offset, cw, t)
     return ft
 
 
 def decode_rpdo1(data) -> Rpdo1:
-    _check_len("RxPDO1", data, RPDO1_DLC)
+    _check_len("RPDO1", data, RPDO1_DLC)
     return Rpdo1(*_RPDO1.unpack_from(data, 0))
+
+
+# --------------------------------------------------------------------------------------------
+# Any mapping: a precompiled codec per PDO
+
+#: object index -> (struct code, bits) of the CiA 402 / 301 objects a PDO may carry here
+PDO_OBJECT_TYPES = {
+    0x1001: ("B", 8), 0x603F: ("H", 16), 0x6040: ("H", 16), 0x6041: ("H", 16),
+    0x6060: ("b", 8), 0x6061: ("b", 8), 0x6064: ("i", 32), 0x606C: ("i", 32),
+    0x6071: ("h", 16), 0x6072: ("H", 16), 0x6077: ("h", 16),
+}
+_CODES = {(8, False): "B", (16, False): "H", (32, False): "I",
+          (8, True): "b", (16, True): "h", (32, True): "i"}
+
+
+def struct_code(bits: int, signed: bool) -> str:
+    """struct format character of an integer object of ``bits`` (8, 16, 32)."""
+    try:
+        return _CODES[(int(bits), bool(signed))]
+    except KeyError:
+        raise ConfigError("bits", bits, "8, 16 or 32 (byte-aligned integer objects)") from None
+
+
+class PdoCodec:
+    """One PDO's layout: ``entries`` = ((index, subindex, bits, signed), ...), packed in order,
+    little-endian. ``struct`` is compiled once (at configuration / the NMT start transition);
+    ``size`` is the frame's DLC. Raises ConfigError if the entries exceed 8 bytes."""
+
+    __slots__ = ("entries", "struct", "size", "indices")
+
+    def __init__(self, entries, field: str = "pdo"):
+        entries = tuple((int(i), int(s), int(b), bool(sg)) for i, s, b, sg in entries)
+        bits = sum(e[2] for e in entries)
+        if bits > 64:
+            raise ConfigError(field, [f"0x{i:04X}:{s}" for i, s, _, _ in entries],
+                              f"at most 64 bits (8 bytes) per PDO; this mapping has {bits} bits")
+        self.entries = entries
+        self.struct = struct.Struct("<" + "".join(struct_code(b, sg) for _, _, b, sg in entries))
+        self.size = self.struct.size
+        self.indices = tuple((i, s) for i, s, _, _ in entries)
+
+    def slot(self, index: int, subindex: int = 0) -> int:
+        """Position of an object in the unpacked tuple, -1 if not mapped."""
+        try:
+            return self.indices.index((index, subindex))
+        except ValueError:
+            return -1
+
+    def __repr__(self) -> str:
+        return "PdoCodec(" + ", ".join(f"0x{i:04X}:{s}/{b}" for i, s, b, _ in self.entries) + ")"
+
+
+def mapping_entry(index: int, subindex: int = 0) -> tuple:
+    """(index, subindex, bits, signed) of a known PDO object (ConfigError for others)."""
+    try:
+        code, bits = PDO_OBJECT_TYPES[index]
+    except KeyError:
+        raise ConfigError("pdo object", f"0x{index:04X}", "one of " + ", ".join(
+            f"0x{i:04X}" for i in PDO_OBJECT_TYPES)) from None
+    return (index, subindex, bits, code.islower())
+
+
+#: the master's default bus mapping (docs/protocols.md): RPDO1, TPDO1, TPDO2, all synchronous
+STANDARD_RPDO = (((0x6040, 0), (0x6071, 0)),)
+STANDARD_TPDO = (((0x6064, 0), (0x606C, 0)), ((0x6041, 0), (0x6077, 0)))
 
 
 # --------------------------------------------------------------------------------------------

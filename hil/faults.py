@@ -63,14 +63,17 @@ KINDS: dict[str, Kind] = {
                      "next complete TPDO set: controller runs again (<= stale_hold cycles held); "
                      "longer: safe stop, " + _RESUMED, True,
                      {"rate": (1.0, 0.0, 1.0)}),
-    "can_delay": Kind("emulator", "TPDOs arrive after the read deadline (tpdo_late), sequence "
-                      "unchanged", "hold", "SENSOR_STALE", "as can_drop", True,
+    "can_delay": Kind("emulator", "TPDOs delivered late, in a later SYNC window: their bus "
+                      "timestamp precedes that window's SYNC, so they are discarded (tpdo_late) "
+                      "and the sequence stays unchanged", "hold", "SENSOR_STALE", "as can_drop",
+                      True,
                       {"delay_cycles": (1, 1, 100)}),
     "can_duplicate": Kind("emulator", "second copy arrives after the cycle's set is complete: "
                           "counted as tpdo_late, never applied", "ignore", "NONE",
                           "nothing to recover", True),
     "can_reorder": Kind("emulator", "this cycle's TPDOs held back and sent after the next "
-                        "cycle's: the late (older) set is discarded as tpdo_late",
+                        "cycle's: the older set's bus timestamp precedes the window's SYNC, so "
+                        "it is discarded as tpdo_late",
                         "hold", "SENSOR_STALE", "as can_drop", True),
     "can_bus_off": Kind("emulator", "no frame in either direction: TPDOs missing",
                         "safe stop", "SENSOR_STALE", "after bus-on: " + _RESUMED, True),
@@ -250,11 +253,10 @@ class EmulatorFaults:
         self.cycle = -1                 # index of the current sample (-1: not started)
         self.injected = {i: 0 for i in range(len(self.faults))}
         self.pos_offset = [0, 0, 0]     # encoder counts added (encoder_jump)
-        self._held: list = []           # (release cycle, arb_id, data) delayed frames
+        self._held: list = []           # (release cycle, arb_id, data, bus ts) delayed frames
         self._bypass = False
         self._last_ft = None
         self._amp_done = set()
-        self._tpdo_ids = None
         self._stuck = None              # counts held by ft_stuck
 
     def _active(self, kind):
@@ -290,11 +292,7 @@ class EmulatorFaults:
                 self.injected[i] += 1
 
     def _is_tpdo(self, emu, arb_id):
-        if self._tpdo_ids is None:
-            from drivers import can_protocol as cp
-
-            self._tpdo_ids = {cp.tpdo1_cob_id(n) for n in emu.node_ids}
-        return arb_id in self._tpdo_ids
+        return arb_id in emu.tpdo_ids      # every TPDO of the mapping in force
 
     # called by Emulator._emit; True: the frame is consumed here (dropped / held)
     def on_emit(self, emu, arb_id, data, now) -> bool:
@@ -312,12 +310,14 @@ class EmulatorFaults:
         i, f = self._active("can_delay")
         if i is not None:
             self.injected[i] += 1
-            self._held.append((self.cycle + int(f.params["delay_cycles"]), arb_id, bytes(data)))
+            # delivered late, stamped when it was on the bus (a transport delay, not a drive's)
+            self._held.append((self.cycle + int(f.params["delay_cycles"]), arb_id, bytes(data),
+                               emu.bus_time(now)))
             return True
         i, f = self._active("can_reorder")
         if i is not None:
             self.injected[i] += 1
-            self._held.append((self.cycle + 1, arb_id, bytes(data)))
+            self._held.append((self.cycle + 1, arb_id, bytes(data), emu.bus_time(now)))
             return True
         i, f = self._active("can_duplicate")
         if i is not None:
@@ -332,11 +332,11 @@ class EmulatorFaults:
         if not self._held:
             return
         keep = []
-        for rel, a, d in self._held:
+        for rel, a, d, ts in self._held:
             if rel <= self.cycle:
-                self._emit(emu, a, d, now)
+                emu._emit(a, d, now, ts=ts)
             else:
-                keep.append((rel, a, d))
+                keep.append((rel, a, d, ts))
         self._held = keep
 
     def _emit(self, emu, a, d, now):
