@@ -245,7 +245,7 @@ class Rpdo1(NamedTuple):
     torque: int         # per mille of rated torque (0x6071)
 
 
-def encode_tpdo1(buf, position, velocity, offset: int = 0) -> int:
+def encode_tpdo1(buf, position, velocity, *, offset: int = 0) -> int:
     """Write TPDO1 (8 bytes: 0x6064 int32 counts, 0x606C int32 counts/s) into ``buf[offset:]``.
 
     Returns SAT_POSITION | SAT_VELOCITY | SAT_NOT_FINITE flags for clamped fields; the velocity
@@ -262,7 +262,7 @@ def decode_tpdo1(data) -> Tpdo1:
     return Tpdo1(*_TPDO1.unpack_from(data, 0))
 
 
-def encode_tpdo2(buf, statusword: int, torque_permille=0, offset: int = 0) -> int:
+def encode_tpdo2(buf, statusword: int, torque_permille=0, *, offset: int = 0) -> int:
     """Write TPDO2 (4 bytes: 0x6041 statusword, 0x6077 torque actual per mille). SAT_TORQUE."""
     _check_buf(buf, offset, TPDO2_DLC)
     sw = _check_word("statusword", statusword, 16)
@@ -276,7 +276,7 @@ def decode_tpdo2(data) -> Tpdo2:
     return Tpdo2(*_TPDO2.unpack_from(data, 0))
 
 
-def encode_rpdo1(buf, torque_permille, controlword: int, offset: int = 0) -> int:
+def encode_rpdo1(buf, torque_permille, controlword: int, *, offset: int = 0) -> int:
     """Write RPDO1 (4 bytes: 0x6040 controlword, 0x6071 target torque per mille) into
     ``buf[offset:]``; the torque is rounded and clamped to int16. Returns SAT_TORQUE |
     SAT_NOT_FINITE flags."""

@@ -13,6 +13,7 @@ import can
 import numpy as np
 import pytest
 from hypothesis import given, strategies as st
+from types import SimpleNamespace
 
 from drivers import can_protocol as cp
 from drivers import cia402
@@ -76,20 +77,25 @@ def test_bus_model_serialises_and_load_at_1khz():
     t2 = bus.occupy(0.0, 100)           # ready at the same time: waits for the first
     assert t1 == pytest.approx(100e-6) and t2 == pytest.approx(200e-6)
     assert bus.max_queue_delay == pytest.approx(100e-6)
-    # one 1 kHz cycle: SYNC + 3 TPDO + 3 RxPDO with realistic contents
+    # one 1 kHz cycle of the standard mapping: SYNC + 3 x (TPDO1 + TPDO2 + RPDO1), realistic data
     rng = np.random.default_rng(1)
     bits = []
     for _ in range(200):
         b = ct.frame_bits(0x080)
         for n in (1, 2, 3):
-            tp, rp = bytearray(8), bytearray(5)
-            cp.encode_tpdo1(tp, int(rng.integers(-10**5, 10**5)), float(rng.integers(-10**5, 10**5)), 0x1637)
-            cp.encode_rpdo1(rp, int(rng.integers(-2000, 2000)), 0x0F, int(rng.integers(0, 256)))
-            b += ct.frame_bits(0x180 + n, tp) + ct.frame_bits(0x200 + n, rp)
+            t1, t2, rp = bytearray(8), bytearray(4), bytearray(4)
+            cp.encode_tpdo1(t1, int(rng.integers(-10**5, 10**5)), int(rng.integers(-10**5, 10**5)))
+            cp.encode_tpdo2(t2, 0x1637, int(rng.integers(-2000, 2000)))
+            cp.encode_rpdo1(rp, int(rng.integers(-2000, 2000)), 0x0F)
+            b += ct.frame_bits(0x180 + n, t1) + ct.frame_bits(0x280 + n, t2) + \
+                ct.frame_bits(0x200 + n, rp)
         bits.append(b)
     load = np.mean(bits) * 1000 / 1e6
-    assert 0.641 <= load <= 0.775            # between no stuffing and worst-case stuffing
-    assert 0.66 < load < 0.71                # what these frames actually cost: ~68 %
+    nominal = (ct.nominal_bits(0) + 3 * (ct.nominal_bits(8) + 2 * ct.nominal_bits(4))) / 1000
+    worst = (ct.worst_case_bits(0) + 3 * (ct.worst_case_bits(8) + 2 * ct.worst_case_bits(4))) / 1000
+    assert nominal == 0.854 and worst == 1.030
+    assert nominal <= load <= worst          # between no stuffing and worst-case stuffing
+    assert 0.87 < load < 0.93                # what these frames actually cost: ~90 %
 
 
 # ------------------------------------------------------------------------------ core
@@ -113,9 +119,9 @@ class Bus:
         cp.encode_nmt(b, cp.NmtCommand.START, 0)
         return self.send(0, b)
 
-    def rpdo(self, node, torque, cw, seq):
-        b = bytearray(5)
-        cp.encode_rpdo1(b, torque, cw, seq)
+    def rpdo(self, node, torque, cw):
+        b = bytearray(4)
+        cp.encode_rpdo1(b, torque, cw)
         return self.send(cp.rpdo1_cob_id(node), b)
 
     def sync(self):
@@ -123,19 +129,22 @@ class Bus:
 
 
 def tpdos(frames):
-    return {a - 0x180: cp.decode_tpdo1(d) for a, d in frames if 0x181 <= a <= 0x183}
+    """{node: TPDO1 + TPDO2 fields} of the nodes that sent both."""
+    one = {a - 0x180: cp.decode_tpdo1(d) for a, d in frames if 0x181 <= a <= 0x183}
+    two = {a - 0x280: cp.decode_tpdo2(d) for a, d in frames if 0x281 <= a <= 0x283}
+    return {n: SimpleNamespace(position=one[n].position, velocity=one[n].velocity,
+                               statusword=two[n].statusword, torque=two[n].torque)
+            for n in one if n in two}
 
 
 def arm(bus: Bus):
-    seq = 0
     for _ in range(6):
         st = tpdos(bus.sync())
         if all(cia402.decode_statusword(p.statusword) == cia402.State.OPERATION_ENABLED
                for p in st.values()) and len(st) == 3:
-            return seq
+            return
         for n, p in st.items():
-            bus.rpdo(n, 0, cia402.arming_controlword(cia402.decode_statusword(p.statusword)), seq)
-        seq += 1
+            bus.rpdo(n, 0, cia402.arming_controlword(cia402.decode_statusword(p.statusword)))
     raise AssertionError("drives did not arm")
 
 
@@ -158,12 +167,12 @@ def test_lockstep_first_enabled_sync_is_sample_zero_and_each_sync_one_period():
     emu = Emulator(q0=q0, period=0.005)
     bus = Bus(emu)
     bus.nmt_start()
-    seq = arm(bus)
+    arm(bus)
     assert emu.started and emu.plant.t == 0.0           # no advance at sample 0
     assert np.allclose(emu.plant.q, q0)
-    bus.rpdo(1, 0, 0x0F, seq)
-    bus.rpdo(2, 300, 0x0F, seq)
-    bus.rpdo(3, 100, 0x0F, seq)
+    bus.rpdo(1, 0, 0x0F)
+    bus.rpdo(2, 300, 0x0F)
+    bus.rpdo(3, 100, 0x0F)
     bus.sync()
     assert emu.plant.t == pytest.approx(0.005)
     assert np.allclose(emu.tau, [0.0, 60.0, 10.0])       # per mille of 200 / 100 N m
@@ -175,11 +184,11 @@ def test_lockstep_is_deterministic_with_imperfections():
         emu = Emulator(q0=(0.0, 0.6, -0.6), imperfections=Imperfections.seeded(7))
         bus = Bus(emu)
         bus.nmt_start()
-        seq = arm(bus)
+        arm(bus)
         out = []
         for k in range(50):
             for n in (1, 2, 3):
-                bus.rpdo(n, (37 * k * n) % 900 - 450, 0x0F, (seq + k) & 0xFF)
+                bus.rpdo(n, (37 * k * n) % 900 - 450, 0x0F)
             out += bus.sync()
         return out, emu.plant.x.copy()
 
@@ -188,13 +197,16 @@ def test_lockstep_is_deterministic_with_imperfections():
     assert a == b and np.array_equal(xa, xb)
 
 
-def test_rpdo_sequence_gaps_and_duplicates_counted():
+def test_rpdo_periods_without_set_point_and_extra_set_points_counted():
+    """No sequence byte: the drive counts SYNC periods without an RPDO (lost) and RPDOs beyond
+    one per period (dup) while running."""
     emu = Emulator()
     bus = Bus(emu)
     bus.nmt_start()
-    seq = arm(bus)
-    for s in (seq, seq + 1, seq + 1, seq + 4):       # one repeat, two missing
-        bus.rpdo(1, 0, 0x0F, s & 0xFF)
+    arm(bus)
+    bus.rpdo(1, 0, 0x0F)
+    bus.rpdo(1, 0, 0x0F)                             # node 1 twice, nodes 2 and 3 silent
+    bus.sync()
     st = emu.stats()
     assert st["rpdo_dup"] == 1 and st["rpdo_lost"] == 2
 
@@ -203,7 +215,7 @@ def test_rpdo_timeout_faults_with_emcy_and_fault_reset_clears():
     emu = Emulator(rpdo_timeout=3)
     bus = Bus(emu)
     bus.nmt_start()
-    seq = arm(bus)
+    arm(bus)
     frames = []
     for _ in range(4):
         frames += bus.sync()
@@ -214,7 +226,7 @@ def test_rpdo_timeout_faults_with_emcy_and_fault_reset_clears():
     assert all(cia402.decode_statusword(p.statusword) == cia402.State.FAULT for p in st.values())
     assert emu.braked.all()
     # fault reset (rising edge of bit 7) -> switch on disabled, EMCY 0x0000
-    out = bus.rpdo(2, 0, 0x00, seq) + bus.rpdo(2, 0, 0x80, seq + 1)
+    out = bus.rpdo(2, 0, 0x00) + bus.rpdo(2, 0, 0x80)
     assert any(a == 0x082 and cp.decode_emcy(d).is_reset for a, d in out)
     assert emu.nodes[1].drive.state == cia402.State.SWITCH_ON_DISABLED
 
@@ -223,14 +235,14 @@ def test_injected_fault_brakes_joint_and_others_continue():
     emu = Emulator(q0=(0.0, 0.6, -0.6))
     bus = Bus(emu)
     bus.nmt_start()
-    seq = arm(bus)
+    arm(bus)
     out = []
     emu.fault(0, now=bus.t)
     out += bus.take()
     q1 = emu.plant.q[0]
     for k in range(5):
         for n in (1, 2, 3):
-            bus.rpdo(n, 500, 0x0F, (seq + k) & 0xFF)
+            bus.rpdo(n, 500, 0x0F)
         out += bus.sync()
     assert any(a == 0x081 and cp.decode_emcy(d).error_code == cp.EMCY_OVERCURRENT for a, d in out)
     assert emu.plant.q[0] == q1 and emu.plant.qd[0] == 0.0      # held by its brake
@@ -246,8 +258,8 @@ def test_imperfections_applied_to_counts_and_torque():
     cpr = imp.counts_per_rad
     for j, n in enumerate((1, 2, 3)):
         assert st[n].position == round(emu.q0[j] * cpr[j]) + imp.zero_offset_counts[j]
-    seq = arm(bus)
-    bus.rpdo(2, 32767, 0x0F, seq)                    # far beyond the amplifier's limit
+    arm(bus)
+    bus.rpdo(2, 32767, 0x0F)                         # far beyond the amplifier's limit
     assert emu.tau[1] == pytest.approx(imp.torque_limit[1])
     assert emu.nodes[1].drive.internal_limit
     assert Imperfections.seeded(3) == imp and Imperfections.seeded(4) != imp
@@ -292,13 +304,16 @@ def test_socketcand_server_with_python_can_client():
             bus.send(can.Message(arbitration_id=0, data=[1, 0], is_extended_id=False))
             bus.send(can.Message(arbitration_id=0x80, data=[], is_extended_id=False))
             ids = set()
+            t_sync = time.time()
             t_end = time.monotonic() + 2
-            while len(ids) < 3 and time.monotonic() < t_end:
+            while len(ids) < 6 and time.monotonic() < t_end:
                 m = bus.recv(0.5)
-                if m is not None and 0x181 <= m.arbitration_id <= 0x183:
+                if m is not None and m.arbitration_id & 0x780 in (0x180, 0x280):
                     ids.add(m.arbitration_id)
-                    assert m.dlc == 8 and not m.is_extended_id
-            assert ids == {0x181, 0x182, 0x183}
+                    assert m.dlc == (8 if m.arbitration_id < 0x200 else 4)
+                    assert not m.is_extended_id
+                    assert t_sync <= m.timestamp <= time.time()   # the emulator's bus time
+            assert ids == {0x181, 0x182, 0x183, 0x281, 0x282, 0x283}
             # one client at a time
             import socket
 
