@@ -18,8 +18,6 @@ i16 = st.integers(cp.INT16_MIN, cp.INT16_MAX)
 u16 = st.integers(0, 0xFFFF)
 u8 = st.integers(0, 0xFF)
 nodes = st.sampled_from(cp.JOINT_NODE_IDS)
-# velocities that are exactly representable: multiples of the LSB, incl. both limits
-vel_exact = i16.map(lambda r: r * cp.VELOCITY_LSB_COUNTS_PER_S)
 
 
 @pytest.fixture(scope="module")
@@ -66,23 +64,33 @@ def test_classify_special():
     F = cp.FrameType
     assert cp.classify_cob_id(0x000) == (F.NMT, 0)
     assert cp.classify_cob_id(0x080) == (F.SYNC, 0)
-    for unknown in (0x100, 0x180, 0x281, 0x581, 0x601, 0x800, -1):
+    for unknown in (0x100, 0x180, 0x680, 0x800, -1):
         assert cp.classify_cob_id(unknown)[0] == F.UNKNOWN
+    assert cp.classify_cob_id(0x282) == (F.TPDO2, 2)
+    assert cp.classify_cob_id(0x581) == (F.SDO_TX, 1) and cp.classify_cob_id(0x601) == (F.SDO_RX, 1)
+    assert cp.tpdo_cob_id(3, 2) == 0x283 and cp.rpdo_cob_id(1, 4) == 0x501
 
 
-# ---------------------------------------------------------------------------- TPDO1
+# ---------------------------------------------------------------------------- TPDO1 / TPDO2
 
-@given(i32, vel_exact, u16, st.integers(0, 8))
-def test_tpdo1_roundtrip_exact(pos, vel, sw, offset):
+@given(i32, i32, st.integers(0, 8))
+def test_tpdo1_roundtrip_exact(pos, vel, offset):
     buf = bytearray(cp.TPDO1_DLC + offset)
-    assert cp.encode_tpdo1(buf, pos, vel, sw, offset=offset) == 0
-    assert cp.decode_tpdo1(buf[offset:]) == (pos, vel, sw)
+    assert cp.encode_tpdo1(buf, pos, vel, offset=offset) == 0
+    assert cp.decode_tpdo1(buf[offset:]) == (pos, vel)
 
 
-@given(st.integers(-(2**40), 2**40), st.floats(allow_nan=True, allow_infinity=True), u16)
-def test_tpdo1_saturation(pos, vel, sw):
+@given(u16, i16, st.integers(0, 4))
+def test_tpdo2_roundtrip_exact(sw, torque, offset):
+    buf = bytearray(cp.TPDO2_DLC + offset)
+    assert cp.encode_tpdo2(buf, sw, torque, offset=offset) == 0
+    assert cp.decode_tpdo2(buf[offset:]) == (sw, torque)
+
+
+@given(st.integers(-(2**40), 2**40), st.floats(allow_nan=True, allow_infinity=True))
+def test_tpdo1_saturation(pos, vel):
     buf = bytearray(8)
-    flags = cp.encode_tpdo1(buf, pos, vel, sw)
+    flags = cp.encode_tpdo1(buf, pos, vel)
     d = cp.decode_tpdo1(buf)
     assert d.position == min(max(pos, cp.INT32_MIN), cp.INT32_MAX)
     assert bool(flags & cp.SAT_POSITION) == (not cp.INT32_MIN <= pos <= cp.INT32_MAX)
@@ -90,68 +98,91 @@ def test_tpdo1_saturation(pos, vel, sw):
         assert d.velocity == 0 and flags & cp.SAT_VELOCITY and flags & cp.SAT_NOT_FINITE
         return
     assert not flags & cp.SAT_NOT_FINITE
-    lsb = cp.VELOCITY_LSB_COUNTS_PER_S
-    r = round(vel / lsb) if math.isfinite(vel) else math.copysign(math.inf, vel)
-    if cp.INT16_MIN <= r <= cp.INT16_MAX:  # round half to even, then no clamping
-        assert not flags & cp.SAT_VELOCITY and d.velocity == r * lsb
-        assert abs(d.velocity - vel) <= lsb / 2  # quantisation only
+    r = round(vel) if math.isfinite(vel) else math.copysign(math.inf, vel)
+    if cp.INT32_MIN <= r <= cp.INT32_MAX:  # round half to even, then no clamping
+        assert not flags & cp.SAT_VELOCITY and d.velocity == r
+        assert abs(d.velocity - vel) <= 0.5  # 1 count/s quantisation only
     else:
-        assert d.velocity == (cp.VELOCITY_MAX_COUNTS_PER_S if vel > 0 else cp.VELOCITY_MIN_COUNTS_PER_S)
+        assert d.velocity == (cp.INT32_MAX if vel > 0 else cp.INT32_MIN)
         assert flags & cp.SAT_VELOCITY
 
 
-def test_tpdo1_limits_and_rounding():
+def test_tpdo_limits_and_rounding():
     buf = bytearray(8)
-    r = bytearray(5)
+    r = bytearray(4)
     assert cp.encode_rpdo1(r, -32768.5, 0) == 0 and cp.decode_rpdo1(r).torque == -32768  # half-even
     assert cp.encode_rpdo1(r, 32767.5, 0) == cp.SAT_TORQUE and cp.decode_rpdo1(r).torque == 32767
-    assert cp.encode_tpdo1(buf, cp.INT32_MAX, cp.VELOCITY_MAX_COUNTS_PER_S, 0xFFFF) == 0
-    assert cp.decode_tpdo1(buf) == (cp.INT32_MAX, 3_276_700, 0xFFFF)
-    assert cp.encode_tpdo1(buf, cp.INT32_MIN, cp.VELOCITY_MIN_COUNTS_PER_S, 0) == 0
-    assert cp.decode_tpdo1(buf) == (cp.INT32_MIN, -3_276_800, 0)
-    assert cp.encode_tpdo1(buf, cp.INT32_MAX + 1, 3_276_750.1, 0) == cp.SAT_POSITION | cp.SAT_VELOCITY
-    assert cp.encode_tpdo1(buf, 12.4, 149, 0) == 0 and cp.decode_tpdo1(buf)[:2] == (12, 100)
-    assert cp.encode_tpdo1(buf, 0, -math.inf, 0) == cp.SAT_VELOCITY
-    assert cp.decode_tpdo1(buf).velocity == cp.VELOCITY_MIN_COUNTS_PER_S
+    assert cp.encode_tpdo1(buf, cp.INT32_MAX, cp.INT32_MAX) == 0
+    assert cp.decode_tpdo1(buf) == (cp.INT32_MAX, cp.INT32_MAX)
+    assert cp.encode_tpdo1(buf, cp.INT32_MIN, cp.INT32_MIN) == 0
+    assert cp.decode_tpdo1(buf) == (cp.INT32_MIN, cp.INT32_MIN)
+    assert cp.encode_tpdo1(buf, cp.INT32_MAX + 1, 2.0**31) == cp.SAT_POSITION | cp.SAT_VELOCITY
+    assert cp.encode_tpdo1(buf, 12.4, 149.5) == 0 and cp.decode_tpdo1(buf) == (12, 150)
+    assert cp.encode_tpdo1(buf, 0, -math.inf) == cp.SAT_VELOCITY
+    assert cp.decode_tpdo1(buf).velocity == cp.INT32_MIN
+    t = bytearray(4)
+    assert cp.encode_tpdo2(t, 0x0637, 40000) == cp.SAT_TORQUE and cp.decode_tpdo2(t) == (0x0637, 32767)
     # integers and floats of the same value encode alike
     for v in (150, 250, -150, 3_276_749, 10**30):
         b1, b2 = bytearray(8), bytearray(8)
-        assert cp.encode_tpdo1(b1, 0, v, 0) == cp.encode_tpdo1(b2, 0, float(v), 0)
+        assert cp.encode_tpdo1(b1, 0, v) == cp.encode_tpdo1(b2, 0, float(v))
         assert b1 == b2
 
 
 @pytest.mark.parametrize("sw", [-1, 0x10000, 1.0, None])
-def test_tpdo1_bad_statusword(sw):
+def test_tpdo2_bad_statusword(sw):
     with pytest.raises(ConfigError):
-        cp.encode_tpdo1(bytearray(8), 0, 0, sw)
+        cp.encode_tpdo2(bytearray(4), sw, 0)
 
 
 def test_decode_wrong_length():
     with pytest.raises(cp.ProtocolError):
         cp.decode_tpdo1(b"\x00" * 7)
     with pytest.raises(cp.ProtocolError):
-        cp.decode_rpdo1(b"\x00" * 8)
+        cp.decode_tpdo2(b"\x00" * 5)
+    with pytest.raises(cp.ProtocolError):
+        cp.decode_rpdo1(b"\x00" * 5)       # the old 5-byte private RxPDO1
     with pytest.raises(cp.ProtocolError):
         cp.decode_emcy(b"")
     with pytest.raises(ValueError):
-        cp.encode_tpdo1(bytearray(7), 0, 0, 0)
+        cp.encode_tpdo1(bytearray(7), 0, 0)
 
 
-# ---------------------------------------------------------------------------- RxPDO1
+def test_pdo_codec_matches_the_fixed_codecs_and_refuses_over_8_bytes():
+    c1 = cp.PdoCodec([cp.mapping_entry(0x6064), cp.mapping_entry(0x606C)])
+    c2 = cp.PdoCodec([cp.mapping_entry(i) for i, _ in cp.STANDARD_TPDO[1]])
+    r1 = cp.PdoCodec([cp.mapping_entry(i) for i, _ in cp.STANDARD_RPDO[0]])
+    assert (c1.size, c2.size, r1.size) == (cp.TPDO1_DLC, cp.TPDO2_DLC, cp.RPDO1_DLC)
+    b = bytearray(8)
+    cp.encode_tpdo1(b, -123456, 789)
+    assert c1.struct.unpack_from(b) == (-123456, 789)
+    b = bytearray(4)
+    cp.encode_rpdo1(b, -250, 0x000F)
+    assert r1.struct.unpack_from(b) == (0x000F, -250) and r1.slot(0x6071) == 1
+    assert c2.slot(0x6064) == -1
+    with pytest.raises(ConfigError) as e:
+        cp.PdoCodec([cp.mapping_entry(0x6064), cp.mapping_entry(0x606C), cp.mapping_entry(0x6041)])
+    assert "at most 64 bits" in e.value.allowed
+    with pytest.raises(ConfigError):
+        cp.mapping_entry(0x1234)
 
-@given(i16, u16, st.integers(-1000, 1000))
-def test_rpdo1_roundtrip(torque, cw, seq):
+
+# ---------------------------------------------------------------------------- RPDO1
+
+@given(i16, u16)
+def test_rpdo1_roundtrip(torque, cw):
     buf = bytearray(cp.RPDO1_DLC)
-    assert cp.encode_rpdo1(buf, torque, cw, seq) == 0
-    assert cp.decode_rpdo1(buf) == (torque, cw, seq & 0xFF)
+    assert cp.encode_rpdo1(buf, torque, cw) == 0
+    assert cp.decode_rpdo1(buf) == (cw, torque)
+    assert bytes(buf[:2]) == cw.to_bytes(2, "little")      # 0x6040 first, as mapped
 
 
 @given(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-(2**20), 2**20)))
 def test_rpdo1_torque_saturation(t):
     buf = bytearray(cp.RPDO1_DLC)
-    flags = cp.encode_rpdo1(buf, t, 0x000F, 7)
+    flags = cp.encode_rpdo1(buf, t, 0x000F)
     d = cp.decode_rpdo1(buf)
-    assert d.controlword == 0x000F and d.sequence == 7
+    assert d.controlword == 0x000F
     if isinstance(t, float) and math.isnan(t):
         assert d.torque == 0 and flags == cp.SAT_TORQUE | cp.SAT_NOT_FINITE
     elif math.isfinite(t) and -32768 <= round(t) <= 32767:  # round half to even, no clamp
@@ -257,30 +288,35 @@ def test_dbc_covers_every_frame(db):
     ids = {m.frame_id: m for m in db.messages}
     expected = {0x000: 2, 0x080: 0}
     for n in cp.JOINT_NODE_IDS:
-        expected |= {cp.emcy_cob_id(n): 8, cp.tpdo1_cob_id(n): 8, cp.rpdo1_cob_id(n): 5,
-                     cp.heartbeat_cob_id(n): 1}
+        expected |= {cp.emcy_cob_id(n): 8, cp.tpdo1_cob_id(n): 8, cp.tpdo2_cob_id(n): 4,
+                     cp.rpdo1_cob_id(n): 4, cp.heartbeat_cob_id(n): 1}
     assert {k: ids[k].length for k in ids} == expected
     assert all(not m.is_extended_frame for m in db.messages)
     assert db.get_message_by_frame_id(0x080).length == cp.SYNC_DLC
 
 
-@given(nodes, i32, vel_exact, u16)
-def test_dbc_tpdo1_agrees(db, node, pos, vel, sw):
+@given(nodes, i32, i32, u16, i16)
+def test_dbc_tpdos_agree(db, node, pos, vel, sw, tq):
     buf = bytearray(8)
-    cp.encode_tpdo1(buf, pos, vel, sw)
+    cp.encode_tpdo1(buf, pos, vel)
     msg = db.get_message_by_frame_id(cp.tpdo1_cob_id(node))
-    assert msg.encode({"PositionActual": pos, "VelocityActual": vel, "Statusword": sw}) == bytes(buf)
+    assert msg.encode({"PositionActual": pos, "VelocityActual": vel}) == bytes(buf)
     d = msg.decode(bytes(buf))
-    assert (d["PositionActual"], d["VelocityActual"], d["Statusword"]) == tuple(cp.decode_tpdo1(buf))
+    assert (d["PositionActual"], d["VelocityActual"]) == tuple(cp.decode_tpdo1(buf))
+    b2 = bytearray(4)
+    cp.encode_tpdo2(b2, sw, tq)
+    msg = db.get_message_by_frame_id(cp.tpdo2_cob_id(node))
+    assert msg.encode({"Statusword": sw, "TorqueActual": tq}) == bytes(b2)
+    assert msg.decode(bytes(b2)) == {"Statusword": sw, "TorqueActual": tq}
 
 
-@given(nodes, i16, u16, u8)
-def test_dbc_rpdo1_agrees(db, node, torque, cw, seq):
-    buf = bytearray(5)
-    cp.encode_rpdo1(buf, torque, cw, seq)
+@given(nodes, i16, u16)
+def test_dbc_rpdo1_agrees(db, node, torque, cw):
+    buf = bytearray(4)
+    cp.encode_rpdo1(buf, torque, cw)
     msg = db.get_message_by_frame_id(cp.rpdo1_cob_id(node))
-    assert msg.encode({"TargetTorque": torque, "Controlword": cw, "Sequence": seq}) == bytes(buf)
-    assert msg.decode(bytes(buf)) == {"TargetTorque": torque, "Controlword": cw, "Sequence": seq}
+    assert msg.encode({"TargetTorque": torque, "Controlword": cw}) == bytes(buf)
+    assert msg.decode(bytes(buf)) == {"TargetTorque": torque, "Controlword": cw}
 
 
 @given(nodes, u16, u8, st.binary(min_size=5, max_size=5))
@@ -334,14 +370,17 @@ def _recorded_frames():
         add(cp.heartbeat_cob_id(n), h, ("HB", cp.decode_heartbeat(h)))
     for k in range(4):
         for n in cp.JOINT_NODE_IDS:
-            r = bytearray(5)
-            cp.encode_rpdo1(r, (-1) ** n * 123 * k, 0x000F, k)
+            r = bytearray(4)
+            cp.encode_rpdo1(r, (-1) ** n * 123 * k, 0x000F)
             add(cp.rpdo1_cob_id(n), r, ("RPDO", cp.decode_rpdo1(r)))
         add(cp.SYNC_COB_ID, b"", ("SYNC", None))
         for n in cp.JOINT_NODE_IDS:
             p = bytearray(8)
-            cp.encode_tpdo1(p, 100_000 * n - 37 * k, -2_500 * k, 0x0627)
+            cp.encode_tpdo1(p, 100_000 * n - 37 * k, -2_517 * k)
             add(cp.tpdo1_cob_id(n), p, ("TPDO", cp.decode_tpdo1(p)))
+            p2 = bytearray(4)
+            cp.encode_tpdo2(p2, 0x0627, 17 * k)
+            add(cp.tpdo2_cob_id(n), p2, ("TPDO2", cp.decode_tpdo2(p2)))
     e = bytearray(8)
     cp.encode_emcy(e, cp.EMCY_OVERCURRENT, cp.ERR_REG_GENERIC | cp.ERR_REG_CURRENT, b"\x01\x02")
     add(cp.emcy_cob_id(2), e, ("EMCY", cp.decode_emcy(e)))
@@ -363,9 +402,12 @@ def test_dbc_decodes_recorded_log(db, tmp_path):
         d = db.decode_message(got.arbitration_id, bytes(got.data), decode_choices=False)
         if kind == "TPDO":
             assert ftype == cp.FrameType.TPDO1
-            assert (d["PositionActual"], d["VelocityActual"], d["Statusword"]) == tuple(expect)
+            assert (d["PositionActual"], d["VelocityActual"]) == tuple(expect)
+        elif kind == "TPDO2":
+            assert ftype == cp.FrameType.TPDO2
+            assert (d["Statusword"], d["TorqueActual"]) == tuple(expect)
         elif kind == "RPDO":
-            assert (d["TargetTorque"], d["Controlword"], d["Sequence"]) == tuple(expect)
+            assert (d["Controlword"], d["TargetTorque"]) == tuple(expect)
         elif kind == "EMCY":
             assert ftype == cp.FrameType.EMCY and node == 2
             assert (d["EMCY_ErrorCode"], d["EMCY_ErrorRegister"]) == expect[:2]
