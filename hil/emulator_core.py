@@ -257,17 +257,12 @@ class Emulator:
     def _update_torque(self, j: int) -> None:
         node = self.nodes[j]
         if node.torque_enabled:
-            pm = node.target_torque
-            mx = node.max_permille
-            sat = pm > mx or pm < -mx
+            t = self._gain[j] * node.target_torque * node.rated_nm / 1000.0 + self._offset[j]
+            # the motor's torque is limited by 0x6072 (max torque) and the amplifier's peak
+            lim = min(self._limit[j], node.max_permille * node.rated_nm / 1000.0)
+            sat = t > lim or t < -lim
             if sat:
-                pm = mx if pm > 0 else -mx
-            t = self._gain[j] * pm * node.rated_nm / 1000.0 + self._offset[j]
-            lim = self._limit[j]
-            if t > lim or t < -lim:
                 t = lim if t > 0 else -lim
-                sat = True
-            if sat:
                 node.saturated += 1
             node.drive.internal_limit = bool(sat)
             self.mech.set_torque(j, t)

@@ -128,13 +128,13 @@ def _run(extra_setup_syncs):
             t += 1e-3
             out = _send(emu, t, cp.SYNC_COB_ID)
             for a, d in out:
-                if 0x181 <= a <= 0x183:
-                    p = cp.decode_tpdo1(d)
+                if 0x281 <= a <= 0x283:
+                    p = cp.decode_tpdo2(d)
                     cw = cia402.arming_controlword(cia402.decode_statusword(p.statusword))
-                    r = bytearray(5)
-                    cp.encode_rpdo1(r, 0, cw, seq)
+                    r = bytearray(4)
+                    cp.encode_rpdo1(r, 0, cw)
                     t += 1e-4
-                    _send(emu, t, cp.rpdo1_cob_id(a - 0x180), r)
+                    _send(emu, t, cp.rpdo1_cob_id(a - 0x280), r)
             seq += 1
             assert seq < 20
         for _ in range(5):
