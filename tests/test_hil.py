@@ -51,8 +51,9 @@ def test_hil_matches_simulate_within_quantisation(hil_rct1, sim_rct1):
     # ... plus loop and bus statistics
     assert r["bus"]["frames_lost"] == 0 and r["loop"]["missed"] == 0
     assert set(r["loop"]["latency_us"]) >= {"p50", "p99", "max"}
-    # SYNC + 3 TPDO + 3 RxPDO (+ heartbeats) at 200 Hz, 1 Mbit/s: ~13.9 %
-    assert 12.8 < r["bus"]["load_pct"] < 15.5
+    # SYNC + 3 x (TPDO1 + TPDO2 + RPDO1) (+ heartbeats) at 200 Hz, 1 Mbit/s: ~18.4 %, between
+    # no stuffing (854 bits a cycle: 17.1 %) and worst-case stuffing (1030 bits: 20.6 %)
+    assert 17.0 < r["bus"]["load_pct"] < 20.7
     assert r["bus"]["rpdo_lost"] == 0 and r["bus"]["tpdo_missing"] == 0
     # the true states: the uncalibrated encoder zero offsets show up there only
     assert "cycles_true" in r and r["cycles_true"][1]["E_p"] > e_hil
@@ -200,7 +201,7 @@ def test_realtime_clock_reports_loop_and_bus_statistics():
     assert h["clock"] == "realtime" and "sched" in h and h["wall_s"] < 6.0
     assert set(loop) >= {"missed", "miss_rate", "overruns", "stale_reads", "wake_us", "latency_us"}
     assert loop["latency_us"]["n"] > 0 and loop["latency_us"]["p50"] < 5000
-    assert bus["enforce_timing"] is True and 12.5 < bus["load_pct"] < 15.5
+    assert bus["enforce_timing"] is True and 17.0 < bus["load_pct"] < 20.7   # standard mapping
     assert children() == []
     if "safe_stop" not in r:       # a loaded machine may end the run early (stale TPDOs): then
         assert 3.9 < h["wall_s"]   # only the statistics are checked
