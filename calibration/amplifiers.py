@@ -45,10 +45,10 @@ def identify(s, *, n: int = 300, amplitude: float = 0.3, seed: int = 12345) -> d
         sent = tau - s.offset
         permille = np.array([round(v) for v in 1000.0 * sent / rated])
         s.cycle(tau)
-        # the drive applied the set-point at the RxPDO: read back what the current loop produced
-        # (the SYNC of the next cycle has already sampled it, same set-point)
+        # the drive applied the set-point at the RPDO: what its current loop produced, 0x6077
+        # (TPDO2 of the SYNC that closed this cycle sampled it, same set-point)
         for j in range(3):
-            act[k, j] = s.sdo_upload(j, 0x6077) * nominal_rated[j] / 1000.0
+            act[k, j] = s.torque_actual_permille(j) * nominal_rated[j] / 1000.0
         cmd[k] = permille * rated / 1000.0
     s.move((0.0, 0.0, 0.0), 1.5, settle=0.2)
     gain, gain_u, off, off_u = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)

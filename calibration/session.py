@@ -14,7 +14,6 @@ known only because the emulator is ours, used to score the estimates, never by a
 from __future__ import annotations
 
 import os
-import time
 
 import numpy as np
 
@@ -178,29 +177,15 @@ class Session:
             self.servo(self._qr)
 
     # ------------------------------------------------------------------------------ SDO
-    def sdo_upload(self, joint: int, index: int, sub: int = 0, timeout: float = 0.5) -> int:
-        """Expedited SDO upload from the drive of ``joint`` (between cycles); signed value."""
-        import can
+    def sdo_upload(self, joint: int, index: int, sub: int = 0) -> int:
+        """SDO upload from the drive of ``joint`` (between cycles) with the canopen library's
+        client (expedited or segmented; the value decoded per the drive's EDS). An abort or no
+        answer: ConfigError('sdo 0xIIII:S', ...)."""
+        return self.ds.sdo_read(joint, index, sub)
 
-        node = self.ds.node_ids[joint]
-        req = can.Message(arbitration_id=0x600 + node, is_extended_id=False,
-                          data=bytes([0x40, index & 0xFF, index >> 8, sub, 0, 0, 0, 0]))
-        self.ds.bus.send(req)
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            msg = self.ds.bus.recv(max(0.0, t_end - time.monotonic()))
-            if msg is None:
-                break
-            if msg.arbitration_id == 0x580 + node and not msg.is_extended_id:
-                d = bytes(msg.data)
-                if d[0] == 0x80:
-                    raise ConfigError("sdo", f"0x{index:04X}:{sub}", "an object the drive has "
-                                      f"(abort 0x{int.from_bytes(d[4:8], 'little'):08X})")
-                n = 4 - ((d[0] >> 2) & 3) if d[0] & 1 else 4
-                return int.from_bytes(d[4:4 + n], "little", signed=True)
-            self.ds._dispatch(msg, False)
-        raise ConfigError("sdo", f"0x{index:04X}:{sub}", f"an answer from node {node} within "
-                          f"{timeout:g} s (a drive with an SDO server)")
+    def torque_actual_permille(self, joint: int) -> int:
+        """0x6077 torque actual value of the last sample (TPDO2), per mille of rated torque."""
+        return self.ds.torque_actual_permille[joint]
 
     # ------------------------------------------------------------------------------ close
     def close(self) -> None:

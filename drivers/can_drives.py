@@ -41,6 +41,7 @@ calibration's rated torque must agree with the drive's 0x6076 within 25 % (a nam
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -290,6 +291,7 @@ class CanDriveSet(Encoder, Amplifier):
         self.q = np.zeros(3)
         self.qd = np.zeros(3)
         self.torque_actual = np.zeros(3)          # N m, from 0x6077 when mapped
+        self.torque_actual_permille = [0, 0, 0]   # 0x6077 as sent
         self._fresh = np.zeros(3, dtype=bool)
         self._mask = [0, 0, 0]
         self._full = [0, 0, 0]
@@ -397,6 +399,7 @@ class CanDriveSet(Encoder, Amplifier):
         if slot.vel >= 0:
             self.qd[j] = vals[slot.vel] * self._inv_cpr[j]
         if slot.tq >= 0:
+            self.torque_actual_permille[j] = vals[slot.tq]
             self.torque_actual[j] = vals[slot.tq] / self._permille_per_nm[j]
         if slot.sw >= 0:
             self._set_status(j, vals[slot.sw])
@@ -552,10 +555,6 @@ class CanDriveSet(Encoder, Amplifier):
         Returns per joint whether its node answered. A node that does not answer raises
         ConfigError('node_id', ...) unless ``missing_ok``; identity, mapping or mode refused:
         :class:`drivers.canopen_config.IdentityMismatch` / ``NodeConfigError`` (ConfigError)."""
-        import can
-        import canopen
-        from canopen.network import MessageListener
-
         todo = [j for j in range(3) if not self._configured[j]]
         answered = [True, True, True]
         if not todo or not self.do_configure:
@@ -564,14 +563,7 @@ class CanDriveSet(Encoder, Amplifier):
         t0 = time.perf_counter()
         for j in todo:
             self._send_nmt(cp.NmtCommand.ENTER_PRE_OPERATIONAL, self.node_ids[j])
-        net = canopen.Network(self.bus)
-        sdo_ids = self._sdo_ids
-
-        def others(msg):      # heartbeats, EMCY, boot-ups meanwhile: the drive set's own logic
-            if msg.arbitration_id not in sdo_ids:
-                self._dispatch(msg, False)
-        notifier = can.Notifier(self.bus, [MessageListener(net), others], timeout=0.005)
-        try:
+        with self._sdo_network() as net:
             for j in todo:
                 spec = self.nodes[j]
                 try:
@@ -585,8 +577,6 @@ class CanDriveSet(Encoder, Amplifier):
                 self._limits(j, limits)
                 self._configured[j] = True
                 self.stats.configured += 1
-        finally:
-            notifier.stop(1.0)
         self.stats.config_ms = (time.perf_counter() - t0) * 1e3
         if not all(answered) and not missing_ok:
             missing = [n for j, n in enumerate(self.node_ids) if not answered[j]]
@@ -594,6 +584,41 @@ class CanDriveSet(Encoder, Amplifier):
             raise ConfigError("node_id", missing[0], f"a drive that answers on the bus (SDO; "
                               f"answering: {', '.join(map(str, answering)) or 'none'})")
         return answered
+
+    @contextlib.contextmanager
+    def _sdo_network(self):
+        """A canopen.Network on this bus with a notifier thread, for SDO outside real time;
+        the frames that are not SDO answers go through the drive set's own dispatch."""
+        import can
+        import canopen
+        from canopen.network import MessageListener
+
+        net = canopen.Network(self.bus)
+        sdo_ids = self._sdo_ids
+
+        def others(msg):      # heartbeats, EMCY, boot-ups meanwhile: the drive set's own logic
+            if msg.arbitration_id not in sdo_ids:
+                self._dispatch(msg, False)
+        notifier = can.Notifier(self.bus, [MessageListener(net), others], timeout=0.002)
+        try:
+            yield net
+        finally:
+            notifier.stop(1.0)
+
+    def sdo_read(self, joint: int, index: int, subindex: int = 0):
+        """One SDO upload from the drive of ``joint`` with the canopen library (between cycles,
+        never in the loop); the value decoded per the node's EDS. Named ConfigError on an abort
+        or no answer."""
+        import canopen
+
+        spec = self.nodes[joint]
+        with self._sdo_network() as net:
+            node = canopen.RemoteNode(spec.node_id, spec.od())
+            net.add_node(node)
+            node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout
+            var = node.sdo[index] if not hasattr(spec.od()[index], "subindices") else \
+                node.sdo[index][subindex]
+            return cc._sdo(f"sdo 0x{index:04X}:{subindex}", lambda: var.raw)
 
     def _limits(self, j: int, limits) -> None:
         cal = self.calibration.rated_torque[j]
