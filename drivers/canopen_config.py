@@ -129,7 +129,7 @@ def _object_ref(f, v):
     if isinstance(v, str) and ":" in v:
         a, _, b = v.partition(":")
         return (_int_or_hex(f, a), _int_or_hex(f, b))
-    if isinstance(v, list) and len(v) == 2:
+    if isinstance(v, (list, tuple)) and len(v) == 2:
         return (_int_or_hex(f, v[0]), _int_or_hex(f, v[1]))
     return (_int_or_hex(f, v), 0)
 

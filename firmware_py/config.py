@@ -30,7 +30,13 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
     [faults]      scenario (an existing fault scenario TOML), duration_s (soak, > 0), seed
     [drivers.can] interface (socketcand|slcan|virtual|socketcan), channel, host, port, bitrate,
                   node_ids (3 distinct 1..127), attach (bool: nnctl hil attaches to the bus
-                  instead of starting the emulator)
+                  instead of starting the emulator), nodes (the bus description, below)
+    [[drivers.can.nodes]]  one table per joint (3, in joint order): node_id*, eds | dcf (path,
+                  default our drive's EDS), rpdo / tpdo (lists of PDOs, each a list of objects
+                  "0x6040" or "0x6040:0"; default RPDO1 = 0x6040 + 0x6071, TPDO1 = 0x6064 +
+                  0x606C, TPDO2 = 0x6041 + 0x6077), mode ("cst" / 10), heartbeat_ms,
+                  rpdo_timeout_ms, identity {device_type, vendor_id, product_code, revision}
+                  (drivers/canopen_config.py; checked against the EDS on load)
     [drivers.ft]  enabled, port, baud, rate_hz
     [calibration] file (an existing JSON drive calibration, or the .toml of nnctl calibrate)
     [telemetry]   path (.csv|.mcap), decimation (>= 1), capacity (>= 16)
@@ -243,6 +249,7 @@ SCHEMA: dict = {
         "bitrate": (None, 1_000_000, False),   # set below
         "node_ids": (_vec((3,), _int(1, 127), "integers 1..127"), (1, 2, 3), False),
         "attach": (_bool, False, False),     # nnctl hil: attach to host:port / channel
+        "nodes": (None, None, False),        # the bus description: _nodes_check (needs the dir)
     },
     "drivers.ft": {
         "enabled": (_bool, False, False),
@@ -363,7 +370,9 @@ class DeploymentConfig:
         out = {"controller": c.name, "trajectory": c.trajectory, "cycles": c.cycles,
                "rate": c.rate_hz, "gains": self.gains(), "safety": self.safety_config(),
                "uncertainty": s["robot"].uncertainty, "bitrate": can.bitrate,
-               "node_ids": tuple(can.node_ids), "ft": bool(ft.enabled), "ft_baud": ft.baud,
+               "node_ids": tuple(can.node_ids) if can.nodes is None else
+               tuple(n.node_id for n in can.nodes), "nodes": can.nodes,
+               "ft": bool(ft.enabled), "ft_baud": ft.baud,
                "ft_port": ft.port, "telemetry_path": tel.path,
                "calibration": s["calibration"].file,
                "faults": fa.scenario, "duration": fa.duration_s, "seed": fa.seed}
@@ -470,7 +479,9 @@ def validate(doc: dict, source: str = "<dict>") -> DeploymentConfig:
         vals = {}
         for k, (check, default, required) in keys.items():
             f = f"{name}.{k}"
-            if k in body:
+            if name == "drivers.can" and k == "nodes":
+                vals[k] = _nodes_check(f, body[k], source) if k in body else None
+            elif k in body:
                 vals[k] = check(f, body[k])
             elif required:
                 raise ConfigError(f, None, "a value (required)")
@@ -479,6 +490,22 @@ def validate(doc: dict, source: str = "<dict>") -> DeploymentConfig:
         sections[name] = Section(name, vals, set(body))
     warnings = _cross_checks(sections)
     return DeploymentConfig(sections=sections, source=source, warnings=tuple(warnings))
+
+
+def _nodes_check(f, v, source: str):
+    """[[drivers.can.nodes]]: three node tables, validated against their EDS (relative paths:
+    from the working directory, else from the configuration file's directory)."""
+    from drivers.canopen_config import node_spec
+
+    if not isinstance(v, list) or len(v) != 3:
+        raise ConfigError(f, v if not isinstance(v, list) else f"{len(v)} tables",
+                          "three [[drivers.can.nodes]] tables (joints 1, 2, 3 in order)")
+    base = os.path.dirname(os.path.abspath(source)) if os.path.isfile(str(source)) else None
+    specs = tuple(node_spec(t, f"{f}[{i}]", base) for i, t in enumerate(v))
+    ids = [n.node_id for n in specs]
+    if len(set(ids)) != 3:
+        raise ConfigError(f, ids, "three different node ids")
+    return specs
 
 
 def _is_loopback(host: str) -> bool:
@@ -534,6 +561,11 @@ def _cross_checks(s: dict) -> list:
                           "a loopback address (127.0.0.0/8, ::1) unless security.allow_remote = true")
     if len(set(can.node_ids)) != 3:
         raise ConfigError("drivers.can.node_ids", list(can.node_ids), "three different node ids")
+    if can.nodes is not None and "node_ids" in can.given and \
+            tuple(can.node_ids) != tuple(n.node_id for n in can.nodes):
+        raise ConfigError("drivers.can.node_ids", list(can.node_ids),
+                          "the node ids of [[drivers.can.nodes]] "
+                          f"({[n.node_id for n in can.nodes]}), or leave node_ids out")
     ft = s["drivers.ft"]
     if ft.enabled:
         from drivers import ft_protocol as ftp

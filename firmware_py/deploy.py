@@ -54,8 +54,8 @@ def open_drives(cfg, T, time_fn, cal_file=None):
         calib = cal_file.drive_calibration()
     elif cal is not None and getattr(cal, "file", None):
         calib = drive_calibration_json(cal.file)
-    kw = dict(node_ids=tuple(can.node_ids), calibration=calib, read_timeout=0.8 * T,
-              enable_timeout=5.0, probe_timeout=0.2, time_fn=time_fn)
+    kw = dict(node_ids=tuple(can.node_ids), nodes=can.nodes, calibration=calib,
+              read_timeout=0.8 * T, enable_timeout=5.0, probe_timeout=0.2, time_fn=time_fn)
     if can.interface == "socketcand":
         return CanDriveSet(interface="socketcand", channel=can.channel,
                            bus_kwargs={"host": can.host, "port": can.port}, **kw)

@@ -347,8 +347,11 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             node_ids=(1, 2, 3), channel: str | None = None, ft_port: str | None = None,
             ft_baud: int = 921_600, faults=None, safety=None,
             telemetry_path: str | None = None, model=None, setup=None,
-            sync_offset: float = 0.0) -> dict:
+            sync_offset: float = 0.0, nodes=None) -> dict:
     """Run one scheme on one trajectory against the emulator; the JSON-ready result.
+
+    ``nodes``: the bus description (``[[drivers.can.nodes]]``, drivers.canopen_config.NodeSpec
+    per joint) the drive set configures over SDO at start-up; None: ``node_ids``, standard.
 
     ``model``: what the model-based controllers know (:class:`hil.simulation.RunSetup`; None:
     the nominal model), e.g. ``CalibrationFile.robot_params()``.
@@ -480,7 +483,7 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             listeners.append(logger)
         common = dict(calibration=calibration, read_timeout=read_timeout, time_fn=loop_clock.now,
                       listeners=listeners, enable_timeout=5.0, probe_timeout=0.2,
-                      busy_wait=busy_poll, node_ids=node_ids)
+                      busy_wait=busy_poll, node_ids=node_ids, nodes=nodes)
         if transport == "virtual":
             ds = CanDriveSet(interface="virtual", channel=endpoints["virtual"], **common)
         elif transport == "socketcand":

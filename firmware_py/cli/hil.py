@@ -97,7 +97,7 @@ def apply_config(args) -> dict:
     if opts["uncertainty"] is False:
         args.no_uncertainty = True
     extra = {"safety": opts["safety"], "telemetry_path": opts["telemetry_path"],
-             "options": opts.get("options")}
+             "options": opts.get("options"), "nodes": opts.get("nodes")}
     if args.gains is None and args.kp is None and args.kd is None and opts["gains"] is not None:
         extra["gains"] = opts["gains"]
     cal = opts["calibration"]
@@ -196,7 +196,7 @@ def run(args) -> int:
                     torque_offset=torque_offset, model=model, sync_offset=args.sync_offset,
                     safety=args._config.get("safety"),
                     telemetry_path=args._config.get("telemetry_path"),
-                    options=_nn_options(args))
+                    options=_nn_options(args), nodes=args._config.get("nodes"))
     except HilError as exc:
         print(f"nnctl hil: error: {exc}", file=sys.stderr)
         return 1
