@@ -245,6 +245,9 @@ def test_canopen_basenode402_arms_the_emulated_drives_and_runs_cyclic_torque(emu
         d = canopen.BaseNode402(n, EDS)
         net.add_node(d)
         d.sdo.RESPONSE_TIMEOUT = 1.0
+        # the library's own waits, longer: the machine is shared (2 CPUs, many test runs)
+        d.TIMEOUT_SWITCH_STATE_FINAL, d.TIMEOUT_SWITCH_STATE_SINGLE = 5.0, 2.0
+        d.TIMEOUT_CHECK_TPDO, d.TIMEOUT_SWITCH_OP_MODE = 1.0, 2.0
         drives.append(d)
     for d in drives:
         d.nmt.state = "PRE-OPERATIONAL"
