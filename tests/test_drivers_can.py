@@ -243,3 +243,58 @@ def test_listeners_see_every_frame(rig, tmp_path):
     msgs = list(can.LogReader(str(path)))
     assert len(msgs) == n
     assert sum(m.arbitration_id == cp.SYNC_COB_ID for m in msgs) == ds.stats.syncs
+
+
+class _ScriptedBus:
+    """A python-can-like bus that answers each SYNC with a scripted list of TPDO sets:
+    ``script[k]`` = [(stamp cycle, position counts), ...] delivered after SYNC k, each set
+    stamped with the bus time of the SYNC it answers (a late delivery keeps its stamp)."""
+
+    def __init__(self, script):
+        self.script, self.k, self.queue, self.sync_time = script, -1, [], {}
+
+    def send(self, msg, timeout=None):
+        if msg.arbitration_id != cp.SYNC_COB_ID:
+            return
+        self.k += 1
+        self.sync_time[self.k] = time.time()
+        for stamp, pos in self.script[self.k]:
+            for n in (1, 2, 3):
+                t1, t2 = bytearray(8), bytearray(4)
+                cp.encode_tpdo1(t1, pos + n, 0)
+                cp.encode_tpdo2(t2, 0x0627, 0)
+                for cob, data in ((0x180 + n, t1), (0x280 + n, t2)):
+                    self.queue.append(can.Message(arbitration_id=cob, data=data,
+                                                  is_extended_id=False,
+                                                  timestamp=self.sync_time[stamp] + 1e-4))
+
+    def recv(self, timeout=None):
+        return self.queue.pop(0) if self.queue else None
+
+    def shutdown(self):
+        pass
+
+
+@pytest.mark.parametrize("bus_timestamps", [True, False])
+def test_a_tpdo_set_stamped_before_this_sync_is_never_fresh(bus_timestamps):
+    """The real-time can_delay / can_reorder case, deterministic: cycle 1's window receives
+    only cycle 0's set (delivered late); cycle 2's receives cycle 1's late set before its own.
+    By bus timestamp both late sets are discarded (tpdo_late): cycle 1 is stale, cycle 2 uses
+    its own data. By arrival alone (bus_timestamps=False) cycle 1 would take cycle 0's set."""
+    script = [[(0, 1000)], [(0, 1000)], [(1, 2000), (2, 3000)]]
+    bus = _ScriptedBus(script)
+    ds = CanDriveSet(bus, configure=False, read_timeout=0.02, bus_timestamps=bus_timestamps)
+    q, qd = np.zeros(3), np.zeros(3)
+    cpr = ds.calibration.counts_per_rad[0]
+    assert ds.read(q, qd) == 0 and q[0] * cpr == pytest.approx(1001)
+    ds.write(np.zeros(3))
+    seq1 = ds.read(q, qd)
+    ds.write(np.zeros(3))
+    seq2 = ds.read(q, qd)
+    if bus_timestamps:
+        assert seq1 == 0 and ds.stats.stale_reads == 1           # cycle 1: stale, seen as such
+        assert seq2 == 1 and q[0] * cpr == pytest.approx(3001)   # cycle 2: its own set
+        assert ds.stats.tpdo_late == 12
+    else:
+        assert seq1 == 1                                          # the old set taken as fresh
+        assert seq2 == 2 and q[0] * cpr == pytest.approx(2001)   # and one period old again

@@ -82,3 +82,19 @@ def test_reaction_table_doc_is_generated_from_kinds():
 
     doc = open(os.path.join(HERE, "..", "docs", "reliability.md")).read()
     assert reaction_table_md() in doc
+
+
+@pytest.mark.parametrize("kind, params", [("can_delay", {"delay_cycles": 1}), ("can_reorder", {})])
+def test_delayed_tpdo_sets_are_never_fresh(kind, params, tmp_path):
+    """A TPDO set delivered a cycle late arrives inside the next cycle's SYNC window but
+    carries the bus timestamp of its own: it is discarded (tpdo_late), so 3 such cycles are 3
+    stale samples and a safe stop, as the table says (before the SYNC window: a hold, the
+    old set taken as the next cycle's data). The real-time case of the same rule, with the
+    arrival inside the window: tests/test_drivers_can.py (a scheduled bus, deterministic)."""
+    r = run_campaign(Scenario([Fault(kind, 60, 3, dict(params))], 1), controller="pd",
+                     trajectory="circle", cycles=1, transport="virtual",
+                     telemetry_dir=str(tmp_path))
+    line = r["faults"][0]
+    assert line["expected_reaction"] == "safe stop"
+    assert line["reaction"] == "safe stop" and line["reason"] == "SENSOR_STALE", line
+    assert line["recovered"], line
