@@ -175,3 +175,89 @@ class BusModel:
         if duration <= 0:
             return 0.0
         return self.bits * self.bit_time / duration
+
+
+# ----------------------------------------------------------------------------- bus budget
+#: the master's standard mapping per node: TPDO1 8 bytes (0x6064 + 0x606C), TPDO2 4 bytes
+#: (0x6041 + 0x6077), RPDO1 4 bytes (0x6040 + 0x6071); SYNC 0 bytes; heartbeat 1 byte
+STANDARD_TPDO_DLC = (8, 4)
+STANDARD_RPDO_DLC = (4,)
+
+
+def _typical_cycle_bits(n_nodes: int, tpdo_dlc, rpdo_dlc, samples: int, seed: int) -> float:
+    """Mean exact bits of one cycle with realistic contents (seeded: positions and velocities
+    of a moving arm, statusword 0x0637, torques of a few hundred per mille)."""
+    rng = np.random.default_rng(seed)
+    total = 0
+    for _ in range(samples):
+        b = frame_bits(0x080)
+        for n in range(1, n_nodes + 1):
+            for k, dlc in enumerate(tpdo_dlc):
+                words = [int(rng.integers(-10**5, 10**5)) & 0xFFFFFFFF,
+                         int(rng.integers(-10**5, 10**5)) & 0xFFFFFFFF] if dlc == 8 else \
+                    [0x0637, int(rng.integers(-2000, 2000)) & 0xFFFF]
+                size = 4 if dlc == 8 else 2
+                data = b"".join(w.to_bytes(size, "little") for w in words)[:dlc]
+                b += frame_bits((0x180, 0x280, 0x380, 0x480)[k] + n, data)
+            for k, dlc in enumerate(rpdo_dlc):
+                data = (0x000F).to_bytes(2, "little") + \
+                    (int(rng.integers(-2000, 2000)) & 0xFFFF).to_bytes(2, "little")
+                b += frame_bits((0x200, 0x300, 0x400, 0x500)[k] + n, data[:dlc])
+        total += b
+    return total / samples
+
+
+def bus_budget(rates=(200.0, 1000.0), *, bitrate: int = 1_000_000, n_nodes: int = 3,
+               tpdo_dlc=STANDARD_TPDO_DLC, rpdo_dlc=STANDARD_RPDO_DLC,
+               heartbeat_s: float = 0.1, samples: int = 2000, seed: int = 1) -> dict:
+    """Bits per control cycle (SYNC + every node's TPDOs and RPDOs) without stuffing, with the
+    stuffing of realistic data and with worst-case stuffing; the load at each rate (heartbeats
+    of every node included) and the highest rate at which one cycle's frames fit the period
+    (100 % load) and at which the SYNC and TPDO phase fits 50 % of it (the master's read
+    deadline is 0.8 T and needs the rest for the controller and the RPDOs)."""
+    check_bitrate(bitrate)
+    tx = [d for _ in range(n_nodes) for d in tpdo_dlc]
+    rx = [d for _ in range(n_nodes) for d in rpdo_dlc]
+    nominal = nominal_bits(0) + sum(nominal_bits(d) for d in tx + rx)
+    worst = worst_case_bits(0) + sum(worst_case_bits(d) for d in tx + rx)
+    typical = _typical_cycle_bits(n_nodes, tpdo_dlc, rpdo_dlc, samples, seed)
+    read_worst = worst_case_bits(0) + sum(worst_case_bits(d) for d in tx)
+    hb_bits_s = n_nodes * worst_case_bits(1) / heartbeat_s if heartbeat_s > 0 else 0.0
+    out = {"bitrate": bitrate, "nodes": n_nodes, "tpdo_dlc": list(tpdo_dlc),
+           "rpdo_dlc": list(rpdo_dlc), "frames_per_cycle": 1 + len(tx) + len(rx),
+           "bits_per_cycle": {"nominal": nominal, "typical": round(typical, 1), "worst": worst},
+           "heartbeat_bits_per_s": hb_bits_s,
+           "read_phase_us_worst": read_worst * 1e6 / bitrate, "rates": {}}
+    for r in rates:
+        out["rates"][f"{r:g}"] = {
+            k: 100.0 * (v * r + hb_bits_s) / bitrate
+            for k, v in (("nominal_pct", nominal), ("typical_pct", typical), ("worst_pct", worst))}
+    out["max_rate_hz"] = {
+        "100pct_worst": (bitrate - hb_bits_s) / worst,
+        "100pct_typical": (bitrate - hb_bits_s) / typical,
+        "read_phase_half_period_worst": bitrate / (2.0 * read_worst)}
+    return out
+
+
+def main(argv=None) -> int:
+    """``python -m hil.can_timing [--rates 200,1000] [--bitrate 1000000] [--nodes 3]``: the bus
+    budget of the standard mapping (JSON)."""
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(prog="python -m hil.can_timing", description=main.__doc__)
+    p.add_argument("--rates", default="200,1000")
+    p.add_argument("--bitrate", type=int, default=1_000_000)
+    p.add_argument("--nodes", type=int, default=3)
+    a = p.parse_args(argv)
+    try:
+        rates = tuple(float(x) for x in a.rates.split(","))
+        print(json.dumps(bus_budget(rates, bitrate=a.bitrate, n_nodes=a.nodes), indent=1))
+    except (ConfigError, ValueError) as exc:
+        print(f"can_timing: error: {exc}")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

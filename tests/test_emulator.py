@@ -98,6 +98,20 @@ def test_bus_model_serialises_and_load_at_1khz():
     assert 0.87 < load < 0.93                # what these frames actually cost: ~90 %
 
 
+def test_bus_budget_of_the_standard_mapping():
+    b = ct.bus_budget((200.0, 1000.0))
+    assert b["frames_per_cycle"] == 10
+    assert b["bits_per_cycle"]["nominal"] == 854 and b["bits_per_cycle"]["worst"] == 1030
+    assert 854 < b["bits_per_cycle"]["typical"] < 1030
+    r200, r1k = b["rates"]["200"], b["rates"]["1000"]
+    assert r200["nominal_pct"] < r200["typical_pct"] < r200["worst_pct"] < 21.0
+    assert r1k["worst_pct"] > 100.0 > r1k["typical_pct"] > 85.0     # 1 kHz: no worst-case margin
+    assert 960 < b["max_rate_hz"]["100pct_worst"] < 1000
+    # the SYNC and six TPDOs alone, worst case: 55 + 3 (135 + 95) bits = 745 us at 1 Mbit/s
+    assert b["read_phase_us_worst"] == pytest.approx(745.0)
+    assert ct.main(["--rates", "200"]) == 0 and ct.main(["--bitrate", "7"]) == 2
+
+
 # ------------------------------------------------------------------------------ core
 class Bus:
     """Drive an Emulator directly: frames in, frames out (no transport)."""
