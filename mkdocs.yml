@@ -58,6 +58,7 @@ validation:
 nav:
   - Home: index.md
   - Quick start: quickstart.md
+  - Architecture: architecture.md
   - Model and trajectories:
       - Robot model: model.md
       - Trajectories and metrics: trajectories.md

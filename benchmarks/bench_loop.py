@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import sys
 
-from firmware_py.cli.main import main
+from nnctl.main import main
 
 if __name__ == "__main__":
     sys.exit(main(["bench", *sys.argv[1:]]))

@@ -1,6 +1,6 @@
 """Second-cycle E_p (or the time of divergence) against the actuation latency d, offline.
 
-Runs :func:`hil.latency.simulate_latency` (the lockstep simulation with the new torque acting
+Runs :func:`lab.latency.simulate_latency` (the lockstep simulation with the new torque acting
 d s into the period) for each controller, trajectory, latency, learning-rate factor and
 sync-offset setting, and prints one line per run (and a JSON list with ``--json``). Not a
 speed benchmark: a map of where each scheme stops tracking (docs/schemes.md, "Actuation
@@ -21,7 +21,7 @@ import sys
 import time
 
 from firmware_py import controllers as ctl
-from hil.latency import simulate_latency
+from lab.latency import simulate_latency
 
 LATENCIES_MS = (0.0, 0.1, 0.25, 0.5, 0.75, 1.0)
 

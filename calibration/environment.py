@@ -68,23 +68,6 @@ class StiffnessEstimator:
         return float("nan") if self.samples == 0 else float(np.sqrt(abs(self.P[0, 0])))
 
 
-def identify_in_force_task(controller: str = "nlimp", ke: float = 5000.0, fd: float = 10.0,
-                           noise_pct: float = 0.01, seed: int = 0, duration: float = 3.0,
-                           known_xe: bool = True) -> dict:
-    """Run a force task (:func:`hil.force_simulation.simulate_force`, measured force with
-    +-``noise_pct`` relative noise) and identify k_e on-line from its log; the estimate over time."""
-    from hil.force_simulation import simulate_force
-
-    r = simulate_force(controller, ke=ke, fd=fd, noise_pct=noise_pct, seed=seed, keep_log=True,
-                       duration=duration)
-    L = r["_log"]
-    xe = float(np.median(L["xe_true"])) if known_xe else None
-    est = StiffnessEstimator(xe, noise=noise_pct * fd)
-    track = np.array([est.update(x, f) for x, f in zip(L["normal_pos"], L["fe_meas"])])
-    return {"ke": est.k_hat, "uncertainty": est.uncertainty, "samples": est.samples,
-            "track": track, "t": L["t"], "hidden": ke}
-
-
 # -- on-line identification during a force task (nnctl hil --scenario) ----------------------------
 @jit
 def rls_update(theta, P, phi, y, lam, Pphi):

@@ -1,112 +1,51 @@
-"""A calibration session: the real drivers against a freshly started emulator (or a bus).
+"""A calibration session: one control cycle at a time on hardware the caller hands in.
 
-:class:`Session` starts the emulator (lockstep; ``virtual``: a thread on python-can's virtual
-bus, ``socketcand``: the ``python -m hil.emulator`` process on 127.0.0.1, a tool passed as
-``--tool``), opens
-:class:`drivers.can_drives.CanDriveSet` (and with ``ft`` the :class:`SerialForceSensor`),
-enables the drives and offers one control cycle at a time (:meth:`Session.cycle`) plus a
-servo (:meth:`Session.servo`: computed torque on the nominal model + PID) that the procedures
-use to hold poses and follow set-points. ``contact`` = (surface kind, k_e N/m, relative F/T
-noise) puts a contact environment (:class:`hil.environment.Environment`, default geometry) into
-the emulator. ``hidden`` are the emulator's drawn imperfections:
-known only because the emulator is ours, used to score the estimates, never by a procedure.
+The procedures (encoders, amplifiers, force sensor, tool, payload, stiffness) are written against
+this class and the driver interfaces only: the drive set (and F/T sensor) may be the robot's or
+an emulator's (``hil.calibration_campaign`` starts one and hands it in). :meth:`Session.cycle`
+sends a torque and reads the next sample; :meth:`Session.servo` (computed torque on the nominal
+model + PID) holds poses and follows set-points.
 """
 from __future__ import annotations
 
-import os
 import time
 
 import numpy as np
 
-from drivers.can_drives import CanDriveSet, DriveCalibration
+from drivers.cia402 import STATUSWORD_INDEX_BIT
 from firmware_py.errors import ConfigError
 from firmware_py.model import RobotModel, nominal
 
-TRANSPORTS = ("virtual", "socketcand")
-
 
 class Session:
-    def __init__(self, *, seed: int = 0, transport: str = "virtual", imperfections: str = "default",
-                 q0=(0.0, 0.0, 0.0), period: float = 0.005, ft: bool = False, tool: bool = False,
-                 calibration: DriveCalibration | None = None, torque_offset=None,
-                 uncertainty: bool = True, contact=None):
-        from hil.imperfections import Imperfections, draw_tool
+    """One control cycle at a time on handed-in hardware, plus the servo the procedures use.
 
-        if transport not in TRANSPORTS:
-            raise ConfigError("transport", transport, "one of " + ", ".join(TRANSPORTS))
+    ``ds``: the drive set (:class:`drivers.can_drives.CanDriveSet`, enabled); ``sensor``: the F/T
+    sensor or None; ``period``: the cycle time; ``torque_offset``: the calibrated amplifier
+    offsets (N m) subtracted from every command; ``hidden``: the emulator's drawn imperfections
+    when the hardware is our emulator (used to score the estimates, never by a procedure);
+    ``on_close``: called after the drivers are closed (e.g. stop the emulator).
+    """
+
+    def __init__(self, ds, *, sensor=None, period: float = 0.005, torque_offset=None,
+                 hidden=None, on_close=None):
         self.T = period
         self.t = 0.0
-        self.seed = seed
-        overrides = draw_tool(seed) if tool else {}
-        self.hidden = Imperfections.seeded(seed, imperfections, **overrides)
+        self.ds = ds
+        self.sensor = sensor
+        self.hidden = hidden
+        self._on_close = on_close
         self.model = RobotModel(nominal())
         # the servo's gains follow the joint inertia (a 5 kg design payload: a guess is enough)
         self._gain_model = RobotModel(nominal().replace(payload=5.0))
         self._d_ref = np.diag(self._gain_model.inertia(np.zeros(3))).copy()
         self.offset = np.zeros(3) if torque_offset is None else np.array(torque_offset, float)
-        self.thread = self.proc = self.sensor = self.ds = None
-        self._tmp = None
-        try:
-            self._start(transport, imperfections, q0, ft, overrides, calibration, uncertainty,
-                        contact)
-        except BaseException:
-            self.close()
-            raise
         self.q = np.zeros(3)
         self.qd = np.zeros(3)
         self.wrench = np.zeros(6)
         self.integral = np.zeros(3)
         self.ds.read(self.q, self.qd)
         self._read_ft()
-
-    def _start(self, transport, imperfections, q0, ft, overrides, calibration, uncertainty,
-               contact):
-        common = dict(calibration=calibration, read_timeout=0.5, time_fn=lambda: self.t,
-                      enable_timeout=5.0, probe_timeout=0.2)
-        if transport == "virtual":
-            from hil.emulator import EmulatorThread, make_emulator
-
-            env = noise_pct = None
-            if contact is not None:
-                from hil.environment import Environment
-
-                env, noise_pct = Environment(contact[0], contact[1]), contact[2]
-            emu, ft_dev = make_emulator(period=self.T, q0=q0, seed=self.seed,
-                                        imperfections=imperfections, ft=ft,
-                                        uncertainty=uncertainty, contact=env,
-                                        ft_noise_pct=noise_pct or 0.0,
-                                        imperfection_overrides=overrides, truth_capacity=1 << 16)
-            channel = f"nnctl-calibrate-{os.getpid()}-{id(emu)}"
-            self.thread = EmulatorThread(emu, channel, ft=ft_dev).start()
-            self.ds = CanDriveSet(interface="virtual", channel=channel, **common)
-            ft_path = ft_dev.path if ft_dev is not None else None
-        else:
-            from hil.runner import EmulatorProcess
-
-            argv = ["--transport", "socketcand", "--port", "0", "--clock", "lockstep",
-                    "--period", repr(self.T), "--q0", ",".join(repr(float(v)) for v in q0),
-                    "--seed", str(self.seed), "--imperfections", imperfections,
-                    "--exit-on-disconnect", "--exit-on-stdin-eof"] + ([] if ft else ["--no-ft"])
-            if not uncertainty:
-                argv.append("--no-uncertainty")
-            if contact is not None:    # a surface in the process (hidden from the procedure)
-                argv += ["--contact", contact[0], "--contact-ke", repr(float(contact[1])),
-                         "--ft-noise-pct", repr(float(contact[2]))]
-            if overrides:          # the tool drawn for this seed, mounted on the process's sensor
-                argv += ["--tool", ",".join(repr(float(v)) for v in
-                                            (overrides["tool_mass"], *overrides["tool_cog"]))]
-            self.proc = EmulatorProcess(argv)
-            ep = self.proc.info["endpoints"]
-            sc = ep["socketcand"]
-            self.ds = CanDriveSet(interface="socketcand", channel=sc["channel"],
-                                  bus_kwargs={"host": sc["host"], "port": sc["port"]}, **common)
-            ft_path = ep.get("ft")
-        if ft:
-            from drivers.serial_ft import SerialForceSensor
-
-            self.sensor = SerialForceSensor(ft_path, read_timeout=0.2)
-            self.sensor.clear_tare()
-        self.ds.enable()
 
     # ------------------------------------------------------------------------------ cycle
     def _read_ft(self):
@@ -124,8 +63,6 @@ class Session:
             raise RuntimeError(f"drive fault during calibration: {self.ds.fault}")
 
     def index_bits(self) -> np.ndarray:
-        from hil.imperfections import STATUSWORD_INDEX_BIT
-
         return np.array([(sw & STATUSWORD_INDEX_BIT) != 0 for sw in self.ds.statusword])
 
     def counts(self) -> np.ndarray:
@@ -211,13 +148,9 @@ class Session:
                 except Exception:  # noqa: BLE001 - closing must not raise
                     pass
         self.sensor = self.ds = None
-        if self.thread is not None:
-            self.thread.stop()
-            self.thread = None
-        if self.proc is not None:
-            self.proc.stop(timeout=5.0)
-            self.proc.close()
-            self.proc = None
+        if self._on_close is not None:
+            on_close, self._on_close = self._on_close, None
+            on_close()
 
     def __enter__(self):
         return self

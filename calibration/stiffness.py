@@ -12,7 +12,7 @@ pushed along +x, tool path at z = 0.50 m), somewhere within ``travel`` of the st
    normal force exceeds ``f_max`` or the set-point has travelled ``travel``; then back off.
    Every cycle records the tip position along the normal, x = n . fk(q_measured), and the
    normal force f = n . R(q) (w - bias) (the sensor streams in its own frame:
-   :func:`hil.imperfections.sensor_rotation`).
+   :func:`firmware_py.model.kinematics.sensor_rotation`).
 3. In contact (f above max(5 sigma, ``f_min``)) least squares on (7.25) f = k_e x + c: x_e is
    not needed (x_e = -c / k_e comes out as well) because the penetration sweeps from 0 to
    f_max / k_e. Uncertainty: the slope's standard error from the residuals.
@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from calibration.force_sensor import robust_mean
-from hil.imperfections import sensor_rotation
+from firmware_py.model.kinematics import sensor_rotation
 
 NORMAL = (1.0, 0.0, 0.0)
 START = (0.52, 0.0, 0.50)       # m: 3 cm before the nominal wall at x = 0.55 m

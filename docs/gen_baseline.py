@@ -7,7 +7,7 @@ from __future__ import annotations
 import os
 import tempfile
 
-from hil.simulation import simulate
+from lab.simulate import simulate
 
 CONTROLLERS = ["pd", "ct", "tdc", "craig"]
 TRAJECTORIES = ["rectangular", "circle", "composite"]

@@ -64,6 +64,9 @@ SW_WARNING = 1 << 7
 SW_REMOTE = 1 << 9
 SW_TARGET_REACHED = 1 << 10
 SW_INTERNAL_LIMIT = 1 << 11
+#: bit 14 (manufacturer specific): the motor encoder's index signal, high on
+#: [2 pi k / N, 2 pi k / N + pi / N) of the joint angle (rising edge at q = 0): homing
+STATUSWORD_INDEX_BIT = 1 << 14
 
 #: (mask, value) per state; decoding is ``statusword & mask == value``
 STATE_PATTERNS: dict[State, tuple[int, int]] = {

@@ -19,7 +19,7 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
     [robot]       id* (str [A-Za-z0-9_.-]{1,64}), payload (kg, 0..50), friction ([visc, coul] >= 0),
                   uncertainty (bool)
     [controller]  name* (a scheme), trajectory, gains (preset) | kp + kd (1 or 3 numbers > 0),
-                  rate_hz (1..10000), cycles (>= 1)
+                  rate_hz (1..10000), cycles (>= 1), sync_offset (0..0.1 s)
     [nn]          eta (0, 10], alpha [0, 1), n_hidden 1..256, allow_unstable
     [force]       m, b, ke, lam (> 0), eta (> 0), realisation, allow_unstable
     [limits]      q_min, q_max (3 rad), qd_max, tau_max, tau_rate_max (3 > 0), stale_hold (>= 0),
@@ -134,7 +134,8 @@ def _path(suffixes=None, must_exist=False):
 
 def _controllers():
     from firmware_py.controllers import CONTROLLERS
-    return sorted(CONTROLLERS)
+    from firmware_py.force import FORCE_CONTROLLERS
+    return sorted(CONTROLLERS) + sorted(FORCE_CONTROLLERS)
 
 
 def _trajectories():
@@ -196,6 +197,9 @@ SCHEMA: dict = {
         "kd": (_vec((1, 3), _pos, "numbers > 0"), None, False),
         "rate_hz": (_num(1.0, 10_000.0, unit="Hz"), 200.0, False),
         "cycles": (_int(1, 10**7), 2, False),
+        # predict each sample this far ahead, to when its torque acts (docs/schemes.md,
+        # "Actuation latency"); 0: off
+        "sync_offset": (_num(0.0, 0.1, unit="s"), 0.0, False),
     },
     "nn": {
         "eta": (_num(0.0, 10.0, lo_open=True), None, False),
@@ -274,7 +278,7 @@ SCHEMA: dict = {
 
 
 def _bitrate_check(f, v):
-    from hil.can_timing import check_bitrate
+    from drivers.can_timing import check_bitrate
 
     if isinstance(v, bool) or not isinstance(v, int):
         raise ConfigError(f, v, "an integer bit rate in bit/s")
@@ -326,6 +330,15 @@ class DeploymentConfig:
     sections: dict
     source: str = "<string>"
     warnings: tuple = field(default=())
+    doc: dict = field(default_factory=dict, repr=False)   # the validated input, sections flat
+
+    def override(self, updates: dict, source: str | None = None) -> "DeploymentConfig":
+        """A new config: this one's input with ``updates`` ({section: {key: value}}) laid over
+        it, validated again (so an override is checked exactly like the file)."""
+        doc = {name: dict(body) for name, body in self.doc.items()}
+        for name, body in updates.items():
+            doc.setdefault(name, {}).update(body)
+        return validate(doc, source or self.source)
 
     def __getattr__(self, k):
         s = self.__dict__.get("sections", {})
@@ -478,7 +491,8 @@ def validate(doc: dict, source: str = "<dict>") -> DeploymentConfig:
                 vals[k] = default
         sections[name] = Section(name, vals, set(body))
     warnings = _cross_checks(sections)
-    return DeploymentConfig(sections=sections, source=source, warnings=tuple(warnings))
+    return DeploymentConfig(sections=sections, source=source, warnings=tuple(warnings),
+                            doc={name: dict(body) for name, body in flat.items()})
 
 
 def _is_loopback(host: str) -> bool:
@@ -553,7 +567,7 @@ def _check_calibration(path: str) -> None:
     import json
 
     if path.lower().endswith(".toml"):        # the file of nnctl calibrate (checksummed, versioned)
-        from calibration.file import load
+        from firmware_py.calibration_file import load
 
         try:
             load(path)

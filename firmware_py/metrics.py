@@ -55,3 +55,57 @@ def cycle_errors(q, qd, q_ref, qd_ref, n_per_cycle, model: RobotModel | None = N
             "E_c": float(np.sum((x_d[s] - x[s]) ** 2)),
         })
     return out
+
+
+def force_metrics(t, fe, fd, tan_err, *, band_frac=0.05, band_min=0.5, hold=0.5,
+                  transient=0.5, contact_level=0.0):
+    """Force-task figures of merit (docs/force.md).
+
+    contact_s: first time f_e > contact_level; overshoot_pct: max (f_e - f_d) / f_d within 1 s
+    after contact (>= 0); settling_s: time from contact until |f_e - f_d| stays within
+    max(band_frac f_d, band_min) for ``hold`` s (None if never); f_ss: mean f_e over the last
+    20 % of the run; ss_error: mean (f_d - f_e) over the same window; rms_force_error: RMS of
+    f_d - f_e after settling (after contact + ``transient`` if it never settles);
+    rms_force_error_contact: RMS after contact + ``transient`` regardless; max_abs_error_contact;
+    rms_position_error: RMS of the tangential path error after contact (m).
+    """
+    t = np.asarray(t)
+    fe = np.asarray(fe)
+    fd = np.asarray(fd)
+    err = fd - fe
+    n = len(t)
+    out = {"contact_s": None, "overshoot_pct": None, "settling_s": None,
+           "f_ss": float(np.mean(fe[int(0.8 * n):])), "fd_ss": float(np.mean(fd[int(0.8 * n):])),
+           "ss_error": float(np.mean(err[int(0.8 * n):])), "rms_force_error": None,
+           "rms_force_error_contact": None, "max_abs_error_contact": None,
+           "rms_position_error": None}
+    on = np.nonzero(fe > contact_level)[0]
+    if len(on) == 0:
+        return out
+    kc = int(on[0])
+    tc = float(t[kc])
+    out["contact_s"] = tc
+    dt = float(t[1] - t[0]) if n > 1 else 1.0
+    w1 = slice(kc, min(n, kc + int(round(1.0 / dt)) + 1))
+    out["overshoot_pct"] = float(max(0.0, np.max((fe[w1] - fd[w1]) / np.abs(fd[w1]))) * 100.0)
+    band = np.maximum(band_frac * np.abs(fd), band_min)
+    inside = np.abs(err) <= band
+    nh = max(1, int(round(hold / dt)))
+    ks = None
+    # first index after contact from which the error stays inside for `hold` seconds
+    for k in range(kc, n - nh + 1):
+        if inside[k:k + nh].all():
+            ks = k
+            break
+    kt = min(n - 1, kc + int(round(transient / dt)))
+    if ks is not None:
+        out["settling_s"] = float(t[ks] - tc)
+        out["rms_force_error"] = float(np.sqrt(np.mean(err[ks:] ** 2)))
+    else:
+        out["rms_force_error"] = float(np.sqrt(np.mean(err[kt:] ** 2)))
+    out["rms_force_error_contact"] = float(np.sqrt(np.mean(err[kt:] ** 2)))
+    out["max_abs_error_contact"] = float(np.max(np.abs(err[kt:])))
+    if tan_err is not None:
+        te = np.asarray(tan_err)
+        out["rms_position_error"] = float(np.sqrt(np.mean(np.sum(te[kc:] ** 2, axis=1))))
+    return out

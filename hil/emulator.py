@@ -25,13 +25,13 @@ Clocks:
 * ``realtime``: the physics follows the wall clock (integrated up to every event), an RxPDO
   takes effect when it arrives (ZOH from then on), a SYNC samples the state at its arrival.
 
-Classical CAN bit timing (:mod:`hil.can_timing`) is enforced with ``enforce_timing`` (default:
+Classical CAN bit timing (:mod:`drivers.can_timing`) is enforced with ``enforce_timing`` (default:
 on in real time): every frame occupies the bus for its exact stuffed bit time at ``bitrate``
 and the emulator's transmissions wait for the bus. The bus load is reported either way.
 
 Contact: ``contact`` (e.g. :class:`hil.environment.Environment`; ``nnctl emulate --contact``)
 is handed to the plant, which evaluates the contact force in every RK4 stage. The F/T sensor
-streams the true contact force in the *sensor frame* (:func:`hil.imperfections.sensor_rotation`
+streams the true contact force in the *sensor frame* (:func:`firmware_py.model.kinematics.sensor_rotation`
 of the true joint angles: x along link 3) with a relative noise (``ft_noise_pct``, uniform
 +-, per component and sample) and then the sensor's own bias and white noise (tared in free
 space by the master). In lockstep it is sampled at each SYNC; in real time the wrench follows
@@ -55,10 +55,11 @@ import numpy as np
 
 from drivers import can_protocol as cp
 from drivers import cia402
+from drivers.can_timing import BusModel, check_bitrate, frame_bits_array
+from drivers.cia402 import STATUSWORD_INDEX_BIT
 from firmware_py.errors import ConfigError, check_positive
 from firmware_py.model import nominal, true_robot
-from hil.can_timing import BusModel, check_bitrate, frame_bits_array
-from hil.imperfections import STATUSWORD_INDEX_BIT, Imperfections
+from hil.imperfections import Imperfections
 from hil.plant import Plant
 
 CLOCKS = ("lockstep", "realtime")
@@ -514,7 +515,7 @@ class Emulator:
         tool's weight; the sensor adds its bias and white noise when it samples."""
         w = self.wrench
         if self.contact is not None:
-            from hil.imperfections import sensor_rotation
+            from firmware_py.model.kinematics import sensor_rotation
 
             R = sensor_rotation(self.plant.q, self._R)
             np.dot(R.T, self.plant.f_contact, out=w[0:3])

@@ -31,6 +31,7 @@ import numpy as np
 
 from firmware_py._jit import jit
 from firmware_py.errors import ConfigError, check_positive
+from firmware_py.force.tasks import WALL_X, WALL_Z  # the task geometry the world is built to
 from firmware_py.model import RobotModel, nominal
 
 # packed layout
@@ -41,8 +42,6 @@ SURFACES = ("flat", "tilted", "crack", "sine")      # the Ch. 7 / 8.2.5 simulati
 ALL_SURFACES = SURFACES + ("curved",)
 
 # geometry defaults (docs/force.md; fixed once published)
-WALL_X = 0.55                       # m: the flat wall / crack wall / sine wall plane x = WALL_X
-WALL_Z = 0.50                       # m: height of the tool path along the wall
 TILT_CENTRE = (0.50, 0.0, 0.60)     # the circle centre of trajectories.Circle
 CRACK_DEPTH, CRACK_HALF_WIDTH = 0.02, 0.10
 SINE_AMPLITUDE, SINE_WAVELENGTH = 0.01, 0.20

@@ -1,9 +1,9 @@
 """The 8.2.6 force experiment in HIL: ``nnctl hil --scenario fig-8.15|fig-8.16``.
 
 One control path: :func:`hil.runner.run_hil` runs it with a :class:`ForceSetup` in place of the
-joint-space :class:`hil.simulation.RunSetup` (the same Executive, the real drivers: CanDriveSet
+joint-space :class:`lab.simulate.RunSetup` (the same Executive, the real drivers: CanDriveSet
 over socketcand / SLCAN and the SerialForceSensor over the emulator's pty, the same ``raic``
-controller class as :func:`hil.force_simulation.simulate_force`). What the setup adds:
+controller class as :func:`lab.force_simulation.simulate_force`). What the setup adds:
 
 * ``emulator_argv``: the hidden contact environment and the relative F/T noise
   (``nnctl emulate --contact ...``);
@@ -18,7 +18,7 @@ A tool on the sensor (``tool``: emulator side, ``--tool KG,X,Y,Z``) adds its wei
 sensed wrench; the runner's start-up tare takes out the weight at the start pose only, and as
 q2 + q3 turn by ~33 deg along the path the rest shows as a force (:func:`tare_only_error`). A
 calibration file with the tool's mass and CoG (``calibration``, from ``nnctl calibrate tool``)
-puts a :class:`drivers.tool_compensation.ToolCompensation` *inside* the WristForceSensor: it
+puts a :class:`firmware_py.tool_compensation.ToolCompensation` *inside* the WristForceSensor: it
 subtracts the change of the tool's weight in the sensor frame, before the rotation.
 
 :func:`simulate_scenario` runs the same scenario offline (plant + memory drivers), for quick
@@ -32,11 +32,12 @@ import numpy as np
 
 from calibration.environment import OnlineStiffness
 from drivers.base import ForceSensor
-from drivers.tool_compensation import ToolCompensation, tool_gravity_wrench
 from firmware_py._jit import jit
 from firmware_py.errors import ConfigError
+from firmware_py.metrics import force_metrics
 from firmware_py.model import RobotModel, nominal
 from firmware_py.model.kinematics import forward_kinematics, jacobian
+from firmware_py.tool_compensation import ToolCompensation, tool_gravity_wrench
 from hil import scenarios as scn
 
 SCENARIO_NAMES = tuple(scn.SCENARIOS)
@@ -47,7 +48,7 @@ BAND_FRAC = 0.05            # settling band: +-5 % of f_d (1 N at 20 N)
 @jit
 def wrist_to_base(q, w_sensor, w_out):
     """w_out <- the sensor-frame wrench rotated into the base frame (R(q) of
-    :func:`hil.imperfections.sensor_rotation`: x along link 3, y along the joint-2/3 axis)."""
+    :func:`firmware_py.model.kinematics.sensor_rotation`: x along link 3, y along the joint-2/3 axis)."""
     c1, s1 = math.cos(q[0]), math.sin(q[0])
     c23, s23 = math.cos(q[1] + q[2]), math.sin(q[1] + q[2])
     for o in (0, 3):
@@ -143,7 +144,7 @@ def warm_up_kernels() -> None:
     forward_kinematics(p, q, np.zeros(3))
     jacobian(p, q, np.zeros((3, 3)))
     rls_update(np.zeros(4), np.eye(4), np.ones(4), 1.0, 1.0, np.zeros(4))
-    from drivers.tool_compensation import subtract_tool_wrench
+    from firmware_py.tool_compensation import subtract_tool_wrench
 
     subtract_tool_wrench(np.array([1.0, 0.0, 0.0, 0.0, 9.81]), np.zeros(6), q, np.zeros(6))
 
@@ -209,7 +210,7 @@ class ForceSetup:
                  noise_pct: float | None = None, force_unstable: bool = False,
                  tool=None, calibration=None, calibration_path: str | None = None):
         """``tool``: None or (mass kg, CoG m) of a tool on the emulator's sensor (its hidden
-        truth); ``calibration``: a :class:`calibration.file.CalibrationFile` whose tool values
+        truth); ``calibration``: a :class:`firmware_py.calibration_file.CalibrationFile` whose tool values
         the controller side compensates (None: tare only)."""
         self.scenario = scn.get(scenario)
         sc = self.scenario
@@ -235,9 +236,9 @@ class ForceSetup:
 
     # run_hil hooks --------------------------------------------------------------------------------
     def final_reference(self):
-        from hil.simulation import _ref_at
+        from firmware_py.system.setup import reference_at
 
-        return _ref_at(self.table, self.n_steps)
+        return reference_at(self.table, self.n_steps)
 
     def emulator_argv(self) -> list:
         env = self.env
@@ -313,8 +314,6 @@ def _window(t, lo, hi):
 
 def force_block(t, f, sc, table_T):
     """Overshoot, settling, motion band and steady error of one force trace."""
-    from hil.force_simulation import force_metrics
-
     fd = np.full(len(t), float(sc.fd))
     m = force_metrics(t, f, fd, None, band_frac=BAND_FRAC, band_min=0.0, hold=0.5,
                       contact_level=1.0)
@@ -400,7 +399,7 @@ def score_run(setup: ForceSetup, t, f, x, estimator, *, hidden=None, t_true=None
 # -- entry points --------------------------------------------------------------------------------
 def run_scenario_hil(scenario: str, *, clock: str = "realtime", transport: str = "socketcand",
                      rate: float = 200.0, eta: float | None = None,
-                     noise_pct: float | None = None, seed: int = 0, plot: str | None = None,
+                     noise_pct: float | None = None, seed: int = 0,
                      tool=None, calibration: str | None = None, **kw) -> dict:
     """``nnctl hil --scenario``: the scenario through :func:`hil.runner.run_hil`.
 
@@ -417,18 +416,11 @@ def run_scenario_hil(scenario: str, *, clock: str = "realtime", transport: str =
                           "lives in the emulator process)")
     if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0):
         raise ConfigError("rate", rate, "a control rate in Hz")
-    if plot is not None:
-        from firmware_py.plots import _atomic_savefig  # noqa: F401 - fail before the run
-        import os
-
-        if os.path.splitext(plot)[1].lower() != ".png" or \
-                not os.path.isdir(os.path.dirname(os.path.abspath(plot))):
-            raise ConfigError("plot", plot, "FILE.png in an existing directory")
     tool = tool if tool is None or isinstance(tool, str) else (tool[0], tuple(tool[1]))
     tool = parse_tool(tool, seed)
     cal = None
     if calibration is not None:
-        from calibration import file as cf
+        from firmware_py import calibration_file as cf
 
         cal = cf.load(calibration)           # a bad file: ConfigError naming the field
         kw.setdefault("calibration", cal.drive_calibration())
@@ -437,161 +429,5 @@ def run_scenario_hil(scenario: str, *, clock: str = "realtime", transport: str =
                        calibration=cal, calibration_path=calibration)
     r = run_hil("raic", scenario, rate=rate, transport=transport, clock=clock, seed=seed,
                 ft=True, setup=setup, **kw)
-    if plot is not None:
-        figure(setup, r, plot)
+    r["_setup"] = setup             # for the caller's figure (lab.force_scenarios.figure)
     return r
-
-
-def simulate_scenario(scenario: str, *, T: float = 0.005, eta: float | None = None,
-                      noise_pct: float | None = None, seed: int = 0, noise_abs: float = 0.05,
-                      uncertainty: bool = True) -> dict:
-    """The scenario offline: plant (contact in every RK4 stage) + memory drivers + the same
-    executive and controller; the F/T model samples the true force with the relative noise."""
-    from drivers.base import Hardware
-    from drivers.memory import MemoryAmplifier, MemoryEncoder, MemoryForceSensor
-    from firmware_py.executive import Executive
-    from firmware_py.model import true_robot
-    from hil.force_sensor_model import ForceSensorModel
-    from hil.force_simulation import ContactClock
-    from hil.plant import Plant
-
-    setup = ForceSetup(scenario, T=T, eta=eta, noise_pct=noise_pct)
-    params = true_robot() if uncertainty else nominal()
-    plant = Plant(params, T, q0=setup.q0, qd0=setup.qd0, contact=setup.env)
-    enc = MemoryEncoder(plant)
-    fs = MemoryForceSensor()
-    model = ForceSensorModel(setup.noise_pct, 0.0, seed=seed)
-    rng = np.random.default_rng([seed, 7])
-
-    class _Clock(ContactClock):
-        def sample(self):
-            super().sample()
-            if noise_abs:
-                self.source[0:3] += rng.normal(0.0, noise_abs, 3)
-
-    clock = _Clock(plant, model, fs.source)
-    clock.sample()
-    qbuf, qdbuf = plant.q, plant.qd      # the encoder reads the plant's state exactly
-    sensor = WristForceSensor(fs, qbuf, qdbuf, setup.table.frame, clock.now, model=setup.model,
-                              estimator=setup.make_estimator(), capacity=setup.n_steps + 8,
-                              sensor_frame=False)
-    setup.sensor = sensor
-    ex = Executive(setup.controller, Hardware(enc, MemoryAmplifier(plant), sensor), setup.table,
-                   clock)
-    ex.run(setup.n_steps)
-    hidden = {"ke_n_per_m": setup.scenario.ke, **setup.env.describe()}
-    hidden = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in hidden.items()}
-    hidden["ft_noise_pct"] = setup.noise_pct
-    t, f, x = sensor.cycles()
-    return score_run(setup, t, f, x, sensor.estimator, hidden=hidden,
-                     stopped_reason=ex.stopped_reason)
-
-
-def figure(setup: ForceSetup, r: dict, path: str) -> None:
-    """Force (top) and x tracking (bottom) against time, like the thesis's Figs. 8.15/8.16."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from firmware_py.plots import _atomic_savefig
-
-    s, sc = setup.sensor, setup.scenario
-    t, f_log, x_log = s.cycles()
-    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    ax[0].plot(t, -f_log, lw=0.8, label="f_z measured")
-    ax[0].axhline(-sc.fd, color="k", ls="--", lw=0.8, label="f_d = -20 N")
-    for b in (0.8, 1.2):
-        ax[0].axhline(-sc.fd * b, color="grey", ls=":", lw=0.8)
-    ax[0].set_ylabel("force on the robot, z (N)")
-    ax[0].legend(fontsize=8)
-    f = r["force"]
-    ax[0].set_title(f"{sc.title}: eta = {setup.eta:g}, overshoot {f['overshoot_pct']:.0f} %, "
-                    f"settling {f['settling_s']} s, motion +-{f['motion_max_dev_pct']:.0f} %"
-                    if f["overshoot_pct"] is not None else sc.title, fontsize=9)
-    k = np.minimum(np.rint(t / setup.T).astype(np.int64), setup.table.n - 1)
-    ax[1].plot(t, x_log[:, 0] * 1e3, lw=1.0, label="x")
-    ax[1].plot(t, setup.table.x[k, 0] * 1e3, "k--", lw=0.8, label="x_d")
-    ax[1].set_ylabel("x (mm)")
-    ax[1].legend(fontsize=8)
-    ax[2].plot(t, x_log[:, 2] * 1e3, lw=1.0, label="z tip")
-    ax[2].axhline(setup.ze_hat * 1e3, color="r", ls=":", lw=0.8, label="z'_e told")
-    ax[2].set_ylabel("z (mm)")
-    ax[2].set_xlabel("t (s)")
-    ax[2].legend(fontsize=8)
-    fig.tight_layout()
-    _atomic_savefig(fig, path)
-    plt.close(fig)
-
-
-def run_cli(args) -> int:
-    """``nnctl hil --scenario NAME [--clock ...] [--json] [--plot FILE.png]``."""
-    import sys
-
-    from firmware_py.cli.common import emit_json
-    from hil.runner import HilError
-
-    if args.faults is not None or args.duration is not None:
-        raise ConfigError("scenario", args.scenario, "a run without --faults / --duration")
-    if args.controller not in (None, "raic"):
-        raise ConfigError("controller", args.controller, "raic (or none) with --scenario")
-    try:
-        r = run_scenario_hil(args.scenario, clock=args.clock or "realtime",
-                             transport=args.transport, rate=args.rate, seed=args.seed,
-                             plot=args.plot, imperfections=args.imperfections,
-                             bitrate=args.bitrate, can_log=args.can_log,
-                             uncertainty=not args.no_uncertainty,
-                             tool=getattr(args, "tool", None),
-                             calibration=getattr(args, "calibration", None))
-    except HilError as exc:
-        print(f"nnctl hil: error: {exc}", file=sys.stderr)
-        return 1
-    if args.json:
-        emit_json(r)
-        return 0
-    print(summary(r))
-    return 0
-
-
-def summary(r: dict) -> str:
-    """The telemetry-free text summary of a scenario run."""
-    f, p, k, h, loop = r["force"], r["position_x"], r["ke_online"], r["hil"], r["loop"]
-
-    def g(v, fmt="{:.1f}"):
-        return "-" if v is None else fmt.format(v)
-
-    lat = loop["latency_us"]
-    lines = [
-        f"{r['scenario']}: {r['title']}  raic eta = {r['eta']:g}  HIL {h['transport']} "
-        f"{h['clock']} {h['rate_hz']:g} Hz",
-        f"force: contact at {g(f['contact_s'], '{:.2f}')} s, overshoot {g(f['overshoot_pct'])} % "
-        f"(peak {g(f['peak_n'])} N), settling to +-{f['settling_band_pct']:g} % in "
-        f"{g(f['settling_s'], '{:.2f}')} s, motion max |f - f_d|/f_d {g(f['motion_max_dev_pct'])} %"
-        f", steady error {g(f['steady_error_n'], '{:.2f}')} N   (thesis: ~60 %, ~2 s, +-20 %)",
-        f"x tracking during the move: rms {g(p['rms_error_mm'], '{:.2f}')} mm, max "
-        f"{g(p['max_error_mm'], '{:.2f}')} mm, travel {g(p['travel_m'], '{:.4f}')} m",
-        f"k_e on-line: {g(k['ke'], '{:.0f}')} N/m (+-{g(k['ke_sigma'], '{:.0f}')}) vs hidden "
-        f"{g(k.get('hidden_ke'), '{:.0f}')} N/m: {g(k.get('ke_error_pct'), '{:+.2f}')} %; surface "
-        f"{g(k.get('surface_error_mm'), '{:+.3f}')} mm off",
-        f"loop: {h['cycles_run']} cycles in {h['wall_s']:.2f} s, missed {loop['missed']}, latency "
-        f"us p50 {lat.get('p50', 0):.0f} p99 {lat.get('p99', 0):.0f} max {lat.get('max', 0):.0f}",
-    ]
-    tl = r.get("tool") or {}
-    if tl.get("emulator") or tl.get("compensation"):
-        em, comp, err = tl.get("emulator"), tl.get("compensation"), tl.get("tare_only_error")
-        lines.append(
-            "tool: " + (f"{em['mass_kg']:.4g} kg on the sensor" if em else "none on the sensor")
-            + (f" (tare alone leaves up to {err['normal_max_abs_n']:.2f} N along n, "
-               f"{err['tangent_max_abs_n']:.2f} N along x on the path)" if err else "")
-            + "; " + (f"compensated: {comp['mass_kg']:.4g} kg from {comp['source']}"
-                      if comp else "not compensated (tare only)"))
-    ft = r.get("force_true")
-    if ft is not None:
-        lines.append(f"true contact force: overshoot {g(ft['overshoot_pct'])} %, settling "
-                     f"{g(ft['settling_s'], '{:.2f}')} s, motion max |f - f_d|/f_d "
-                     f"{g(ft['motion_max_dev_pct'])} %, steady error "
-                     f"{g(ft['steady_error_n'], '{:.2f}')} N, final error "
-                     f"{g(ft['final_error_n'], '{:.2f}')} N")
-    if "safe_stop" in r:
-        lines.append("SAFE STOP: " + r["safe_stop"])
-    return "\n".join(lines)

@@ -35,9 +35,6 @@ FT_NOISE_STD = (0.05, 0.002)          # N, N m
 #: gear ratios of the PUMA 560 joints 1..3: the motor encoder's index signal repeats every
 #: 2 pi / N of joint angle (the homing reference; see docs/calibration.md)
 GEAR_RATIO = (62.61, 107.36, 53.69)
-#: statusword bit 14 (manufacturer specific): the motor encoder's index signal, high on
-#: [2 pi k / N, 2 pi k / N + pi / N) of the true joint angle (rising edge at true q = 0)
-STATUSWORD_INDEX_BIT = 1 << 14
 TOOL_MASS_RANGE = (0.5, 2.0)          # kg, drawn by draw_tool(seed)
 
 
@@ -109,18 +106,6 @@ def draw_tool(seed: int) -> dict:
     return {"tool_mass": float(rng.uniform(*TOOL_MASS_RANGE)),
             "tool_cog": (float(rng.uniform(-0.02, 0.02)), float(rng.uniform(-0.02, 0.02)),
                          float(rng.uniform(0.03, 0.10)))}
-
-
-def sensor_rotation(q, out=None):
-    """R (3 x 3, columns = sensor axes in the base frame) of the F/T sensor on link 3: x along
-    link 3, y along the joint-2/3 axis, z = x cross y."""
-    c1, s1 = math.cos(q[0]), math.sin(q[0])
-    c23, s23 = math.cos(q[1] + q[2]), math.sin(q[1] + q[2])
-    R = np.empty((3, 3)) if out is None else out
-    R[:, 0] = (c1 * c23, s1 * c23, s23)
-    R[:, 1] = (-s1, c1, 0.0)
-    R[:, 2] = (-c1 * s23, -s1 * s23, c23)
-    return R
 
 
 def add_tool_wrench(q, mass: float, cog, g: float, out) -> None:

@@ -1,21 +1,17 @@
-"""The HIL job behind ``nnctl hil``: emulator process + real drivers + the executive.
+"""The HIL job behind ``nnctl hil``: :func:`run_hil` and the emulator process it starts.
 
-1. validate everything (bad input: ConfigError before anything is started);
-2. start the emulator: a child process (``python -m hil.emulator``, own process group, stdin
-   pipe it watches, PR_SET_PDEATHSIG) for socketcand / slcan, or a thread on python-can's
-   ``virtual`` bus; read its endpoints from the one JSON line it prints;
-3. open the python-can bus and :class:`drivers.can_drives.CanDriveSet` (and the serial F/T
-   sensor with ``ft=True``), ``enable()`` the drives;
-4. run :class:`firmware_py.executive.Executive` with a lockstep clock (no waiting: the SYNC
-   handshake paces the loop) or a real-time clock (sleep + short spin to each release time);
-5. close the drives (disable, NMT stop, bus shutdown): the emulator sees the disconnect, writes
-   its statistics and the true joint states and exits; it is waited for with a timeout, then
-   SIGTERM / SIGKILL to its process group. The same happens after Ctrl-C, SIGTERM, an error
-   on our side, or at interpreter exit (atexit), and a crash of the emulator aborts the run.
+:func:`run_hil` turns its settings into a deployment config (:func:`hil_config`: ``--config``
+with the flags laid over it) and hands it to :func:`hil.harness.run`, which starts the emulator,
+points the config's bus at it, builds the system with the same builder as ``nnctl run``
+(firmware_py.system.builder), runs it and scores it against the emulator's truth. Also here:
+:class:`EmulatorProcess` (``python -m hil.emulator`` in its own process group, watching its
+stdin, PR_SET_PDEATHSIG; stopped with a timeout, then SIGTERM / SIGKILL, also after Ctrl-C,
+SIGTERM, an error on our side or at interpreter exit), the HIL clocks (lockstep: the SYNC
+handshake paces the loop; real time: sleep + a short spin to each release) and :func:`densify`.
 
-The result is the ``nnctl simulate`` JSON (:func:`hil.simulation.tracking_result`, scored on
-the measured joint states the controller saw) plus ``cycles_true`` (the same metrics on the
-emulator's true states: encoder zero offsets show up here), ``loop`` and ``bus`` statistics.
+The result is the ``nnctl simulate`` JSON (:func:`firmware_py.system.setup.tracking_result`,
+scored on the measured joint states the controller saw) plus ``cycles_true`` (the same metrics
+on the emulator's true states: encoder zero offsets show up here), ``loop`` and ``bus``.
 """
 from __future__ import annotations
 
@@ -32,11 +28,9 @@ import time
 
 import numpy as np
 
-from drivers.base import Hardware
-from drivers.can_drives import CanDriveSet, DriveCalibration, DriveError
+from drivers.can_drives import DriveCalibration
 from firmware_py.errors import ConfigError
-from firmware_py.executive import Clock, Executive, Recorder
-from hil.simulation import RunSetup, tracking_result
+from firmware_py.executive import Clock, Recorder
 
 HIL_TRANSPORTS = ("socketcand", "slcan", "virtual")
 HIL_CLOCKS = ("lockstep", "realtime")
@@ -45,23 +39,6 @@ CAN_LOG_SUFFIXES = (".asc", ".blf", ".log", ".csv", ".trc")
 
 class HilError(RuntimeError):
     """The HIL run could not complete (emulator crashed, stopped answering, ...)."""
-
-
-class OffsetAmplifier:
-    """An amplifier whose measured offset (N m, calibration file) is subtracted from every
-    command before it goes to the drives; everything else is the wrapped driver's."""
-
-    def __init__(self, amp, offset):
-        self._amp = amp
-        self._offset = np.array(offset, float)
-        self._buf = np.zeros(3)
-
-    def write(self, tau) -> None:
-        np.subtract(tau, self._offset, out=self._buf)
-        self._amp.write(self._buf)
-
-    def __getattr__(self, name):
-        return getattr(self._amp, name)
 
 
 class StopRun(Exception):
@@ -337,6 +314,33 @@ def check_options(*, transport: str, clock: str, rate: float, can_log: str | Non
     return 1.0 / rate
 
 
+def hil_config(controller: str, trajectory: str | None, *, cycles: int = 2, rate: float = 200.0,
+               transport: str = "socketcand", bitrate: int = 1_000_000, node_ids=(1, 2, 3),
+               ft: bool = False, ft_baud: int = 921_600, telemetry_path: str | None = None,
+               uncertainty: bool = True, sync_offset: float = 0.0, base=None):
+    """The deployment config of a HIL run: ``base`` (``--config``; None: the defaults of
+    firmware_py.config, robot id ``emulator``) with these settings laid over it. The bus
+    endpoints are filled in once the emulator runs (:meth:`hil.harness.HilRun.point_bus`)."""
+    from drivers import ft_protocol as ftp
+    from firmware_py.config import validate
+
+    doc = {"robot": {"uncertainty": bool(uncertainty)},
+           "controller": {"name": controller, "cycles": cycles, "rate_hz": rate,
+                          "sync_offset": float(sync_offset)},
+           "drivers.can": {"interface": transport, "bitrate": bitrate,
+                           "node_ids": list(node_ids)},
+           "drivers.ft": {"enabled": bool(ft), "baud": ft_baud,
+                          "rate_hz": min(1000, ftp.max_rate_hz(ft_baud))}}
+    if trajectory is not None:
+        doc["controller"]["trajectory"] = trajectory
+    if telemetry_path is not None:
+        doc["telemetry"] = {"path": telemetry_path}
+    if base is None:
+        doc["robot"]["id"] = "emulator"
+        return validate(doc, "nnctl hil")
+    return base.override(doc, source=f"{base.source} (+ nnctl hil flags)")
+
+
 def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 200.0,
             transport: str = "socketcand", clock: str = "lockstep", can_log: str | None = None,
             gains=None, options: dict | None = None, seed: int = 0,
@@ -347,11 +351,15 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             node_ids=(1, 2, 3), channel: str | None = None, ft_port: str | None = None,
             ft_baud: int = 921_600, faults=None, safety=None,
             telemetry_path: str | None = None, model=None, setup=None,
-            sync_offset: float = 0.0) -> dict:
+            sync_offset: float = 0.0, config=None) -> dict:
     """Run one scheme on one trajectory against the emulator; the JSON-ready result.
 
-    ``model``: what the model-based controllers know (:class:`hil.simulation.RunSetup`; None:
-    the nominal model), e.g. ``CalibrationFile.robot_params()``.
+    The run's deployment config is ``config`` (a DeploymentConfig, e.g. ``--config``; None: the
+    defaults) with the keyword settings laid over it (:func:`hil_config`); it goes through the
+    same builder as ``nnctl run`` (:mod:`hil.harness`). ``safety`` (default: the config's
+    [limits] and [recovery], the watchdog off in lockstep), ``gains``, ``options``, ``model``,
+    ``calibration``/``torque_offset`` and a prepared ``setup`` (e.g. a force scenario's) override
+    the config's values.
 
     ``channel`` attaches to a bus that is already there instead of starting the emulator: the
     SLCAN adapter's tty, or ``HOST:PORT`` of a socketcand server (``nnctl emulate``, or the
@@ -359,421 +367,83 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
     lacks ``cycles_true`` and the drive-side counters (bus load: None).
 
     ``faults``: a :class:`hil.faults.Scenario` to inject (emulator side and controller side;
-    the result gets ``fault_run``), ``safety``: the executive's SafetyConfig,
-    ``telemetry_path``: write the executive's telemetry there (CSV / MCAP).
-
-    ``rt_priority`` (default: 20 with the real-time clock, 0 in lockstep): SCHED_FIFO priority
-    of this process (for the loop) and of the emulator; refused permission falls back to normal
-    scheduling, and the result says which was in effect. ``busy_poll``: master and emulator
-    poll without sleeping (only sensible on otherwise idle CPUs).
+    the result gets ``fault_run``). ``rt_priority`` (default: 20 with the real-time clock, 0 in
+    lockstep): SCHED_FIFO priority of this process and of the emulator; refused permission
+    falls back to normal scheduling, and the result says which was in effect. ``busy_poll``:
+    master and emulator poll without sleeping (only sensible on otherwise idle CPUs).
     """
-    T = check_options(transport=transport, clock=clock, rate=rate, can_log=can_log, cycles=cycles)
-    if imperfections not in ("default", "none"):
-        raise ConfigError("imperfections", imperfections, "default or none")
-    from hil.can_timing import check_bitrate
+    from firmware_py.safety import SafetyConfig
+    from hil import harness
 
-    check_bitrate(bitrate)
+    check_options(transport=transport, clock=clock, rate=rate, can_log=can_log, cycles=cycles)
+    opts = _hil_options(transport=transport, clock=clock, channel=channel, ft_port=ft_port,
+                        seed=seed, imperfections=imperfections, can_log=can_log, faults=faults,
+                        read_timeout=read_timeout, spin_s=spin_s, rt_priority=rt_priority,
+                        busy_poll=busy_poll)
+    ft = bool(ft or ft_port is not None or ft_baud != 921_600)
+    if setup is not None:
+        controller, trajectory = getattr(setup, "controller_name", controller), None
     try:
-        # ``setup``: a prepared run (e.g. hil.force_hil.ForceSetup: force scenario, own scoring)
-        setup = setup or RunSetup(controller, trajectory, gains=gains, cycles=cycles, T=T,
-                                  options=options, model=model)
+        cfg = hil_config(controller, trajectory, cycles=cycles, rate=rate, transport=transport,
+                         bitrate=bitrate, node_ids=node_ids, ft=ft, ft_baud=ft_baud,
+                         telemetry_path=telemetry_path, uncertainty=uncertainty,
+                         sync_offset=sync_offset, base=config)
+    except ConfigError as exc:      # name the flag, not the config key
+        raise ConfigError(_FLAG_OF.get(exc.field, exc.field), exc.value, exc.allowed) from None
+    if safety is None:
+        # only a --config brings its [limits] for now; without one the HIL keeps the offline
+        # defaults (the zero-weight NN start transient of rct1 trips the deployment limits)
+        safety = cfg.safety_config() if config is not None else SafetyConfig()
+    if clock == "lockstep":         # simulated time: no wall-clock watchdog
+        safety = safety.with_(watchdog_timeout=None)
+    overrides = {"safety": safety}
+    for k, v in (("gains", gains), ("options", options), ("model", model),
+                 ("calibration", calibration), ("torque_offset", torque_offset)):
+        if v is not None:
+            overrides[k] = v
+    try:
+        return harness.run(cfg, opts, setup=setup, **overrides)
     except ConfigError as exc:
         if exc.field == "T":
             raise ConfigError("rate", rate, f"a rate whose period divides the trajectory cycle "
                               f"({exc.allowed})") from None
         raise
-    table = setup.table
-    n_steps = setup.n_steps
-    attach = channel is not None
-    if attach and transport == "virtual":
+
+
+#: config keys -> the nnctl hil flag that sets them (for error messages)
+_FLAG_OF = {"drivers.can.node_ids": "node-ids", "drivers.can.bitrate": "bitrate",
+            "drivers.can.interface": "transport", "controller.rate_hz": "rate",
+            "controller.cycles": "cycles", "controller.name": "controller",
+            "controller.trajectory": "trajectory", "drivers.ft.baud": "ft-baud",
+            "telemetry.path": "telemetry", "controller.sync_offset": "sync-offset"}
+
+
+def _hil_options(*, transport, clock, channel, ft_port, seed, imperfections, can_log, faults,
+                 read_timeout, spin_s, rt_priority, busy_poll):
+    """Validate the HIL-only settings into :class:`hil.harness.HilOptions`."""
+    from hil.harness import HilOptions
+
+    if imperfections not in ("default", "none"):
+        raise ConfigError("imperfections", imperfections, "default or none")
+    attach = channel
+    if attach is not None and transport == "virtual":
         raise ConfigError("channel", channel, "only with --transport socketcand or slcan")
-    if attach and transport == "socketcand":
+    if attach is not None and transport == "socketcand":
         host, _, port = str(channel).rpartition(":")
         if not host or not port.isdigit():
             raise ConfigError("channel", channel, "HOST:PORT of a socketcand server, e.g. 127.0.0.1:29536")
-    if attach and transport == "slcan" and not os.path.exists(channel):
+    if attach is not None and transport == "slcan" and not os.path.exists(channel):
         raise ConfigError("channel", channel, "an existing tty of the SLCAN adapter")
     if ft_port is not None and not os.path.exists(ft_port):
         raise ConfigError("ft-port", ft_port, "an existing tty of the F/T sensor")
-    from drivers import ft_protocol as ftp
-    from drivers.can_protocol import check_node_id
-
-    if ft_baud not in ftp.BAUD_RATES:
-        raise ConfigError("ft-baud", ft_baud, "one of " + ", ".join(map(str, ftp.BAUD_RATES)))
-    ft_rate = min(1000, ftp.max_rate_hz(ft_baud))
-    node_ids = tuple(node_ids)
-    if len(node_ids) != 3 or len(set(node_ids)) != 3:
-        raise ConfigError("node-ids", ",".join(map(str, node_ids)), "three different node ids")
-    for n in node_ids:
-        check_node_id(n)
-    ft = bool(ft or ft_port is not None or ft_baud != 921_600)
     if rt_priority is None:
         rt_priority = 20 if clock == "realtime" else 0
     if isinstance(rt_priority, bool) or not isinstance(rt_priority, int) or not 0 <= rt_priority <= 99:
         raise ConfigError("rt-priority", rt_priority, "an integer 0..99 (0: normal scheduling)")
-    if read_timeout is None:
-        read_timeout = 0.5 if clock == "lockstep" else 0.8 * T
-    loop_clock = HilLockstepClock(T, n_steps + 2) if clock == "lockstep" else \
-        RealtimeClock(T, n_steps + 2, spin_s=spin_s)
-
-    tmpdir = tempfile.mkdtemp(prefix="nnctl-hil-")
-    report_path = os.path.join(tmpdir, "report.json")
-    truth_path = os.path.join(tmpdir, "truth.npz")
-    proc = thread = logger = ds = sensor = ft_serial = proc_info = sched_before = None
-    old_term = signal.getsignal(signal.SIGTERM)
-
-    def on_term(signum, frame):
-        raise SystemExit(128 + signum)
-
-    in_main = _is_main_thread()
-    if in_main:
-        signal.signal(signal.SIGTERM, on_term)
-    result: dict = {}
-    emu_report: dict = {}
-    truth = None
-    try:
-        # -- emulator ------------------------------------------------------------------------
-        if attach:
-            endpoints = {"ft": ft_port} if ft_port else {}
-            if transport == "socketcand":
-                host, _, port = channel.rpartition(":")
-                endpoints["socketcand"] = {"host": host, "port": int(port), "channel": "can0"}
-            else:
-                endpoints["slcan"] = channel
-        elif transport == "virtual":
-            from hil.emulator import EmulatorThread, make_emulator
-
-            emu, ft_dev = make_emulator(clock=clock, period=T, q0=table.q[0], qd0=table.qd[0],
-                                        seed=seed, imperfections=imperfections, bitrate=bitrate,
-                                        uncertainty=uncertainty, ft=ft, truth_capacity=n_steps + 64)
-            if faults is not None:
-                from hil.faults import attach_emulator_faults
-
-                attach_emulator_faults(emu, ft_dev, faults.to_json())
-            channel = f"nnctl-hil-{os.getpid()}-{id(emu)}"
-            thread = EmulatorThread(emu, channel, ft=ft_dev).start()
-            endpoints = {"virtual": channel, **({"ft": ft_dev.path} if ft_dev else {})}
-        else:
-            argv = ["--transport", transport, "--port", "0", "--clock", clock, "--period", repr(T),
-                    "--q0", ",".join(repr(float(v)) for v in getattr(setup, "q0", table.q[0])),
-                    "--qd0", ",".join(repr(float(v)) for v in getattr(setup, "qd0", table.qd[0])),
-                    "--seed", str(seed), "--imperfections", imperfections,
-                    "--bitrate", str(bitrate), "--report", report_path, "--truth", truth_path,
-                    "--truth-capacity", str(n_steps + 64),
-                    "--exit-on-disconnect", "--exit-on-stdin-eof"]
-            argv += [] if ft else ["--no-ft"]
-            argv += ["--rt-priority", str(rt_priority)] + (["--busy-poll"] if busy_poll else [])
-            if not uncertainty:
-                argv.append("--no-uncertainty")
-            if faults is not None:
-                argv += ["--faults-json", faults.to_json()]
-            argv += list(getattr(setup, "emulator_argv", list)())   # e.g. a contact environment
-            proc = EmulatorProcess(argv)
-            endpoints = proc.info["endpoints"]
-            proc_info = proc.info
-        # -- drivers ---------------------------------------------------------------------------
-        listeners = []
-        if can_log is not None:
-            import can
-
-            logger = can.Logger(can_log)
-            listeners.append(logger)
-        common = dict(calibration=calibration, read_timeout=read_timeout, time_fn=loop_clock.now,
-                      listeners=listeners, enable_timeout=5.0, probe_timeout=0.2,
-                      busy_wait=busy_poll, node_ids=node_ids)
-        if transport == "virtual":
-            ds = CanDriveSet(interface="virtual", channel=endpoints["virtual"], **common)
-        elif transport == "socketcand":
-            sc = endpoints["socketcand"]
-            ds = CanDriveSet(interface="socketcand", channel=sc["channel"],
-                             bus_kwargs={"host": sc["host"], "port": sc["port"]}, **common)
-        else:
-            ds = CanDriveSet(interface="slcan", channel=endpoints["slcan"], bitrate=bitrate, **common)
-        if ft:
-            from drivers.serial_ft import SerialForceSensor
-
-            if "ft" not in endpoints:
-                raise ConfigError("ft-port", None, "the F/T sensor's tty (--ft-port) when attaching")
-            # lockstep: the sensor sends one frame per SYNC, over a pty that may deliver it after
-            # the TPDOs: wait for it (bounded). Real time: it free-runs, never wait.
-            sensor = SerialForceSensor(endpoints["ft"], baud=ft_baud, rate_hz=ft_rate,
-                                       read_timeout=0.2 if clock == "lockstep" else 0.0)
-            sensor.tare(50)
-            ft_serial = sensor
-            if hasattr(setup, "wrap_force_sensor"):     # e.g. sensor frame -> base frame, k_e
-                sensor = setup.wrap_force_sensor(sensor, ds)
-        hw = Hardware(ds, ds if torque_offset is None else OffsetAmplifier(ds, torque_offset),
-                      sensor)
-        rec = Recorder(n_steps + 1)
-        master_faults = tel = None
-        if faults is not None:
-            from hil.faults import MasterFaults
-
-            def _kill_emulator():
-                if proc is not None:
-                    proc.kill()
-                elif thread is not None:
-                    thread.stop_event.set()
-
-            master_faults = MasterFaults(ds, faults.faults, period=T,
-                                         controller=setup.controller, kill=_kill_emulator)
-            # no filtering here: the safety layer detects every fault from the data itself
-            hw = Hardware(master_faults, hw.amplifier, sensor)
-        if sync_offset:     # measurement predicted to the actuation instant (docs/schemes.md)
-            from firmware_py.controllers.sync_offset import SyncOffsetEncoder
-
-            hw.encoder = SyncOffsetEncoder(hw.encoder, sync_offset, T)
-        if telemetry_path is not None:
-            from firmware_py.telemetry import Telemetry, sinks_for
-
-            tel = Telemetry.for_controller(setup.controller, capacity=1 << 16)
-            tel.sinks = sinks_for(telemetry_path, tel.columns)
-        ex = Executive(setup.controller, hw, table, loop_clock, rec, safety=safety, telemetry=tel)
-        if master_faults is not None:
-            master_faults.ex = ex
-        ex.warmup()      # every kernel now, before enable(): the drives time out without set-points
-        import gc
-
-        gc.collect()
-        gc.freeze()           # the loop's collections then only scan what it allocates itself
-        sched_before = _get_sched()
-        sched = _set_sched(rt_priority)
-        competitors = _rt_competitors(rt_priority) if rt_priority else []
-        cpu0 = _cpu_times()
-        if ft_serial is not None and clock == "lockstep":
-            # each cycle reads the F/T frame sampled at the SYNC of its encoder data
-            drive_stats = ds.stats
-            ft_serial.follow_sync(lambda: drive_stats.syncs)
-        ds.enable()               # from here on the arm moves (real time): start the loop at once
-        stats0 = ds.stats.as_dict()
-        health = {"stale": 0, "consecutive": 0}
-        max_consecutive = 4 if clock == "lockstep" else max(20, int(0.25 / T))
-
-        def lost(msg):      # fault runs: a safe stop with its reason code, not an exception
-            if faults is None:
-                raise HilError(msg)
-            from firmware_py.safety import Reason
-
-            ex.fault_stop(Reason.EMULATOR_LOST, msg)
-
-        def hook():
-            st = ds.stats.stale_reads
-            if st != health["stale"]:
-                health["stale"] = st
-                health["consecutive"] += 1
-                if thread is not None and thread.error is not None:
-                    return lost(f"emulator thread failed: {thread.error!r}")
-                if proc is not None and not proc.alive():
-                    return lost(f"emulator exited with code {proc.proc.returncode} during the "
-                                f"run{proc._tail()}")
-                # while the executive waits to re-arm it bounds the wait itself
-                if (health["consecutive"] >= max_consecutive or ds.last_bus_error) and \
-                        not getattr(ex, "recovering", False):
-                    if proc is not None:
-                        try:
-                            code = proc.proc.wait(timeout=1.0)
-                        except subprocess.TimeoutExpired:
-                            code = None
-                        if code is not None:
-                            return lost(f"emulator exited with code {code} during the "
-                                        f"run{proc._tail()}")
-                    if health["consecutive"] >= max_consecutive:
-                        return lost(f"drives stopped answering: {health['consecutive']} cycles "
-                                    f"without TPDOs" + (f" (bus error: {ds.last_bus_error})"
-                                                        if ds.last_bus_error else ""))
-            else:
-                health["consecutive"] = 0
-            if ds.fault is not None and getattr(ex, "drive_monitor", None) is None:
-                raise StopRun(ds.fault)     # (the executive's DriveMonitor stops it itself)
-
-        loop_clock.hook = hook
-        stopped = None
-        t_wall = time.perf_counter()
-        loop_clock.begin()
-        try:
-            ex.run(n_steps)
-            stopped = ex.stopped_reason
-        except StopRun as exc:
-            stopped = f"DRIVE_FAULT: {exc}"
-            ds.brake()
-        except HilError as exc:
-            if faults is None:
-                raise
-            stopped = f"EMULATOR_LOST: {exc}"
-            try:
-                ds.brake()
-            except Exception:  # noqa: BLE001 - the bus is gone
-                pass
-        finally:
-            gc.unfreeze()
-            _restore_sched(sched_before)
-            sched_before = None
-        wall = time.perf_counter() - t_wall
-        fault_run = None
-        if faults is not None:
-            from hil.faults import KINDS, try_rearm
-
-            rearmed, waited = (None, 0)
-            # the runner re-arms only where the executive did not try itself (resume off): an
-            # executive that tried and gave up has not recovered, whatever the drives do later
-            if stopped is not None and not stopped.startswith("EMULATOR_LOST") and \
-                    not getattr(ex, "recoveries", None) and \
-                    all(KINDS[f.kind].rearm for f in faults.faults):
-                rearmed, waited = try_rearm(ds)
-            if tel is not None and tel.writer is not None:
-                tel.stop_writer()
-            recs = [dict(r) for r in getattr(ex, "recoveries", [])]
-            if recs and rearmed is None:      # re-armed and resumed by the executive
-                rearmed = all(r["recovered"] for r in recs)
-            fault_run = {"master_injected": list(master_faults.injected),
-                         "recoveries": recs,
-                         "rearmed": rearmed, "rearm_cycles": waited,
-                         "cycles_run": int(ex.cycles), "k_end": int(ex.k),
-                         "t": rec.t[:rec.n].copy(), "q": rec.q[:rec.n].copy(),
-                         "q_d": rec.q_d[:rec.n].copy()}
-            if tel is not None:
-                fault_run["telemetry"] = {"pushed": int(tel.pushed), "dropped": int(tel.dropped),
-                                          "path": telemetry_path}
-        cpu1 = _cpu_times()
-        steal = None
-        if cpu0 and cpu1 and cpu1[1] > cpu0[1]:
-            steal = 100.0 * (cpu1[0] - cpu0[0]) / (cpu1[1] - cpu0[1])
-        if stopped is None and not (fault_run is not None and proc is not None
-                                    and not proc.alive()):
-            # the state after the last cycle closes the last cycle's sum (as in simulate)
-            from firmware_py.controllers import Measurement
-
-            m = Measurement()
-            ds.read(m.q, m.qd)
-            rec.push(n_steps * T, m, setup.final_reference(), np.zeros(3))
-        run_stats = ds.stats.as_dict()
-        drive_info = ds.describe()
-        ft_stats = sensor.stats() if sensor is not None else None
-        ds.close()
-        ds = None
-        # -- emulator report ----------------------------------------------------------------
-        if thread is not None:
-            thread.stop()
-            emu_report = thread.emu.stats()
-            if thread.emu.faults is not None:
-                emu_report["fault_injection"] = thread.emu.faults.report()
-            truth = thread.emu.truth()
-            thread = None
-        elif proc is not None:
-            code = proc.stop(timeout=5.0)
-            if os.path.exists(report_path):
-                with open(report_path) as f:
-                    emu_report = json.load(f)
-            if os.path.exists(truth_path):
-                with np.load(truth_path) as z:
-                    truth = {k: z[k] for k in z.files}
-            emu_report["exit_code"] = code
-            proc.close()
-            proc = None
-        # -- result ---------------------------------------------------------------------------
-        extra = None
-        if truth is not None and truth["q"].shape[0] >= rec.n:
-            extra = [truth["q"][:rec.n], truth["qd"][:rec.n]]
-        dense, dense_extra, filled = densify(rec, table, n_steps, T, extra) if stopped is None \
-            else (rec, extra, 0)
-        if hasattr(setup, "score"):          # a prepared setup scores itself (force scenarios)
-            result = setup.score(dense, truth=truth, emu_report=emu_report,
-                                 stopped_reason=stopped, uncertainty=uncertainty)
-        else:
-            result = tracking_result(setup, dense, uncertainty=uncertainty, stopped_reason=stopped)
-        if dense_extra is not None and dense.n > table.n and not hasattr(setup, "score"):
-            true = tracking_result(setup, dense, uncertainty=uncertainty, q=dense_extra[0],
-                                   qd=dense_extra[1])
-            result["cycles_true"] = true["cycles"]
-        d = {k: run_stats[k] - stats0[k] for k in stats0 if isinstance(stats0[k], int)}
-        bus_emu = emu_report.get("bus", {})
-        dropped = sum(t.get("frames_dropped", 0) for t in emu_report.get("transports", {}).values())
-        frames_lost = d["tpdo_missing"] + int(emu_report.get("rpdo_lost", 0)) + dropped
-        n_cycles = int(getattr(ex, "cycles", rec.n))
-        loop = loop_clock.summary()
-        ex_missed = getattr(ex, "missed", None)
-        overruns = int(getattr(ex, "_overruns", loop["overruns"])) if ex_missed is not None \
-            else loop["overruns"]
-        skipped = int(ex_missed) if ex_missed is not None else loop["overruns"]
-        missed = skipped + d["stale_reads"]
-        result["hil"] = {"transport": transport, "clock": clock, "rate_hz": rate,
-                         "bitrate": bitrate, "seed": seed, "imperfections": imperfections,
-                         "sync_offset_s": float(sync_offset),
-                         "endpoints": endpoints, "wall_s": wall, "sched": sched,
-                         "emulator_sched": (proc_info or {}).get("sched", sched),
-                         "load_average": _loadavg(), "cpu_steal_pct": steal,
-                         "rt_competitors": competitors,
-                         "cycles_run": n_cycles}
-        result["loop"] = {"missed": int(missed), "miss_rate": missed / max(1, n_cycles + skipped),
-                          "overruns": overruns, "cycles_skipped": skipped,
-                          "samples_filled": filled, "stale_reads": d["stale_reads"],
-                          "latency_us": loop["latency_us"], "wake_us": loop["wake_us"],
-                          "read_us_max": run_stats["read_us_max"]}
-        summary = getattr(ex, "summary", None)
-        if summary is not None:        # the executive's own report (phases, safety), if it has one
-            try:
-                exs = summary()
-                json.dumps(exs, allow_nan=False)
-                result["loop"]["executive"] = exs
-            except (TypeError, ValueError):
-                pass
-        result["bus"] = {"load_pct": bus_emu.get("load_pct"), "frames_lost": int(frames_lost),
-                         "tpdo_missing": d["tpdo_missing"], "tpdo_late": d["tpdo_late"],
-                         "rpdo_lost": emu_report.get("rpdo_lost"),
-                         "rpdo_dup": emu_report.get("rpdo_dup"), "transport_dropped": dropped,
-                         "frames_tx": d["frames_tx"], "frames_rx": d["frames_rx"],
-                         "bitrate": bitrate, "enforce_timing": bus_emu.get("enforce_timing"),
-                         "bits": bus_emu.get("bits_running"),
-                         "max_queue_delay_us": bus_emu.get("max_queue_delay_us")}
-        result["drives"] = {"faults": drive_info["faults"], "emcy": drive_info["emcy"],
-                            "emulator_faults": emu_report.get("faults"),
-                            "torque_saturated": emu_report.get("torque_saturated"),
-                            "calibration": drive_info["calibration"],
-                            "imperfections": emu_report.get("imperfections")}
-        if ft_stats is not None:
-            result["ft"] = ft_stats
-        if fault_run is not None:
-            fault_run["emulator"] = (emu_report.get("fault_injection") if "fault_injection" in
-                                     emu_report else None)
-            result["fault_run"] = fault_run
-        return result
-    except (DriveError, ConfigError) as exc:
-        # a drive that does not answer because the emulator died is the emulator's failure,
-        # not a configuration error: say so (exit 1), with the emulator's last output
-        if proc is not None and _exited(proc.proc, 0.5):
-            raise HilError(f"emulator exited with code {proc.proc.returncode} during start-up "
-                           f"({exc}){proc._tail()}") from None
-        if isinstance(exc, ConfigError):
-            raise
-        raise HilError(str(exc)) from None
-    finally:
-        import gc
-
-        gc.unfreeze()
-        if sched_before is not None:
-            _restore_sched(sched_before)
-        if in_main:
-            signal.signal(signal.SIGTERM, old_term)
-        if sensor is not None:
-            sensor.close()
-        if ds is not None:
-            ds.close()
-        if logger is not None:
-            logger.stop()
-        if thread is not None:
-            thread.stop()
-        if proc is not None:
-            proc.stop(timeout=2.0)
-            proc.close()
-        for p in (report_path, truth_path):
-            try:
-                os.remove(p)
-            except OSError:
-                pass
-        try:
-            os.rmdir(tmpdir)
-        except OSError:
-            pass
+    return HilOptions(clock=clock, transport=transport, attach=attach, ft_port=ft_port,
+                      seed=seed, imperfections=imperfections, can_log=can_log, faults=faults,
+                      read_timeout=read_timeout, spin_s=spin_s, rt_priority=rt_priority,
+                      busy_poll=busy_poll)
 
 
 def _exited(popen, wait_s: float) -> bool:
@@ -861,7 +531,3 @@ def _loadavg():
         return None
 
 
-def _is_main_thread() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()

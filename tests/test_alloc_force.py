@@ -1,7 +1,7 @@
 """Allocation-free force and Cartesian loops (the fused steps of force/fused.py, cartesian/fused.py).
 
 Each force controller runs through the Executive on the contact plant, its wrench read from a
-MemoryForceSensor that the ForceSensorModel fills after every period (hil/force_simulation.py's
+MemoryForceSensor that the ForceSensorModel fills after every period (lab/force_simulation.py's
 ContactClock); each Cartesian scheme runs on the free plant as simulate_cartesian does. Counted
 with firmware_py.rt.alloccount as in tests/test_alloc_loop.py (its helpers are imported).
 
@@ -36,9 +36,9 @@ from firmware_py.rt import alloccount
 from firmware_py.rt import cycle as C
 from hil.environment import Environment
 from hil.force_sensor_model import ForceSensorModel
-from hil.force_simulation import ContactClock
+from lab.force_simulation import ContactClock
 from hil.plant import Plant
-from hil.simulation import LockstepClock
+from lab.simulate import LockstepClock
 from test_alloc_loop import N, pytestmark  # noqa: F401  (pytestmark: skip without numba)
 
 T = 0.005

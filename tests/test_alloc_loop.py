@@ -27,11 +27,11 @@ from firmware_py.controllers.neural import NeuralScheme
 from firmware_py.executive import Clock, Executive, Recorder
 from firmware_py.model import RobotModel, nominal, true_robot
 from firmware_py.rt import alloccount, ptr
-from firmware_py.rt.loopback import loopback_hardware
+from drivers.memory import memory_hardware as loopback_hardware
 from firmware_py.safety import SafetyConfig
 from firmware_py.telemetry import Telemetry
 from hil.plant import Plant
-from hil.simulation import default_gains
+from firmware_py.system.setup import default_gains
 
 pytestmark = pytest.mark.skipif(not (alloccount.available() and ptr.AVAILABLE),
                                 reason="needs numba (allocator hooks, compiled cycle kernels)")

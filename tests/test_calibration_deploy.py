@@ -3,7 +3,7 @@ the pre-flight (dry run against the emulator process with a tool on its sensor).
 import subprocess
 import sys
 
-from calibration import file as cf
+from firmware_py import calibration_file as cf
 from test_deploy import ENV, config_text, emulator_process
 
 TOOL = (1.25, 0.004, -0.006, 0.07)
@@ -23,7 +23,7 @@ def test_dry_run_with_calibration_file_and_tool(tmp_path):
         text = text.replace("[drivers.ft]\nenabled = false", f'[drivers.ft]\nenabled = true\nport = "{ep["ft"]}"')
         text += f'\n[calibration]\nfile = "{tmp_path / "calib.toml"}"\n'
         (tmp_path / "robot.toml").write_text(text)
-        p = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "run", "--config",
+        p = subprocess.run([sys.executable, "-m", "nnctl", "run", "--config",
                             str(tmp_path / "robot.toml"), "--dry-run", "--waive-rt"], env=ENV,
                            capture_output=True, text=True, timeout=120)
         out = p.stdout + p.stderr
@@ -34,7 +34,7 @@ def test_dry_run_with_calibration_file_and_tool(tmp_path):
         # another robot's file is refused before anything moves (exit 2)
         cal.robot_id = "another-robot"
         cf.save(cal, tmp_path / "calib.toml")
-        p = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "run", "--config",
+        p = subprocess.run([sys.executable, "-m", "nnctl", "run", "--config",
                             str(tmp_path / "robot.toml"), "--dry-run", "--waive-rt"], env=ENV,
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 2, p.stdout + p.stderr

@@ -3,8 +3,8 @@ import os
 
 import pytest
 
-from calibration import file as cf
-from firmware_py.cli.main import main
+from firmware_py import calibration_file as cf
+from nnctl.main import main
 
 
 def _cal():

@@ -4,11 +4,12 @@ import json
 import numpy as np
 import pytest
 
-from calibration import file as cf
-from firmware_py.cli.main import main
+from firmware_py import calibration_file as cf
+from nnctl.main import main
 from firmware_py.model import nominal
 from firmware_py.model.params import P_KC, P_KV, P_MP
-from hil.simulation import RunSetup, simulate
+from firmware_py.system.setup import RunSetup
+from lab.simulate import simulate
 
 
 def _identified(robot_id="emulator-default-seed-0"):
@@ -98,7 +99,7 @@ def test_bad_calibration_file_is_exit_2(tmp_path, capsys):
 
 def test_deploy_config_takes_the_calibration_toml(tmp_path):
     from firmware_py.config import parse_config
-    from firmware_py.deploy import load_calibration
+    from firmware_py.system.builder import load_calibration
     from firmware_py.errors import ConfigError
 
     p = tmp_path / "c.toml"

@@ -4,8 +4,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from calibration import file as cf
-from calibration.procedures import run
+from firmware_py import calibration_file as cf
+from hil.calibration_campaign import run
 
 SEEDS = st.integers(min_value=0, max_value=10_000)
 FEW = settings(max_examples=2, deadline=None, derandomize=True,
@@ -85,7 +85,7 @@ def test_robust_mean_rejects_outliers():
 def test_calibrated_hil_tracks_like_simulate_uncalibrated_does_not():
     """encoders + amplifiers + payload on seed 1, file loaded by the HIL (virtual transport)."""
     from hil.runner import run_hil
-    from hil.simulation import simulate
+    from lab.simulate import simulate
 
     seed = 1
     cal = cf.CalibrationFile(robot_id="t")

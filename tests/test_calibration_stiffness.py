@@ -3,9 +3,9 @@ press-and-fit procedure of calibration/stiffness.py."""
 import numpy as np
 import pytest
 
-from calibration import file as cf
+from firmware_py import calibration_file as cf
 from calibration import stiffness
-from calibration.procedures import run
+from hil.calibration_campaign import run
 from firmware_py.errors import ConfigError
 
 

@@ -8,7 +8,7 @@ from firmware_py.cartesian.table import make_table
 from firmware_py.controllers.base import Gains, Measurement, Reference
 from firmware_py.errors import ConfigError
 from firmware_py.model import RobotModel, nominal
-from hil.force_simulation import simulate_cartesian
+from lab.force_simulation import simulate_cartesian
 
 
 def test_circle_table_is_consistent_with_the_kinematics():

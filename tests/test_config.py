@@ -226,7 +226,7 @@ def test_hil_options_from_the_example():
 
 
 def test_cli_config_bad_file_is_exit_2(tmp_path, capsys):
-    from firmware_py.cli.main import main
+    from nnctl.main import main
 
     p = tmp_path / "d.toml"
     p.write_text(MIN_PD + "[recovery]\nmax_resumes = -3\n")

@@ -53,7 +53,7 @@ def config(tmp_path, port):
 
 
 def nnctl(*args, **kw):
-    return subprocess.Popen([sys.executable, "-m", "firmware_py.cli.main", *args], env=ENV,
+    return subprocess.Popen([sys.executable, "-m", "nnctl", *args], env=ENV,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
 
 

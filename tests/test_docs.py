@@ -57,7 +57,7 @@ def quickstart_blocks(path: str) -> list[list[str]]:
 def _argv(cmd: str) -> list[str]:
     argv = shlex.split(cmd)
     exe = shutil.which("nnctl")
-    return ([exe] if exe else [sys.executable, "-m", "firmware_py.cli.main"]) + argv[1:]
+    return ([exe] if exe else [sys.executable, "-m", "nnctl"]) + argv[1:]
 
 
 def test_quickstart_marks_its_commands_as_tested():
@@ -70,7 +70,7 @@ def test_quickstart_marks_its_commands_as_tested():
 def test_quickstart_commands_run(tmp_path, monkeypatch, capsys):
     """Each tested command through ``nnctl``'s main() in this process (the imports are paid
     once), in order, in a temporary folder; one also through the installed script."""
-    from firmware_py.cli.main import main
+    from nnctl.main import main
 
     monkeypatch.chdir(tmp_path)
     cmds = [c for b in quickstart_blocks(QUICKSTART) for c in b]
@@ -133,6 +133,6 @@ def test_mkdocs_build_strict(tmp_path):
         assert (site / page).exists(), page
     api = (site / "api.html").read_text()
     for ident in ("firmware_py.executive.Executive", "firmware_py.controllers.base.Controller",
-                  "drivers.base.Encoder", "firmware_py.sweep.run_sweep"):
+                  "drivers.base.Encoder", "lab.sweep.run_sweep"):
         assert f'id="{ident}"' in api, ident
     assert not (tmp_path / "site" / "site").exists()

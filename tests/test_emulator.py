@@ -17,7 +17,7 @@ from hypothesis import given, strategies as st
 from drivers import can_protocol as cp
 from drivers import cia402
 from firmware_py.errors import ConfigError
-from hil import can_timing as ct
+from drivers import can_timing as ct
 from hil.emulator import Emulator
 from hil.imperfections import Imperfections
 from hil.procs import alive, children, wait_gone
@@ -372,7 +372,7 @@ def test_pty_writes_never_block_when_the_client_does_not_read():
 # ------------------------------------------------------------------------------ process
 def _start(*extra):
     env = dict(os.environ, PYTHONPATH=ROOT)
-    p = subprocess.Popen([sys.executable, "-m", "firmware_py.cli.main", "emulate", "--port", "0",
+    p = subprocess.Popen([sys.executable, "-m", "nnctl", "emulate", "--port", "0",
                           *extra], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, env=env, start_new_session=True)
     r, _, _ = select.select([p.stdout], [], [], 20)
@@ -434,7 +434,7 @@ def test_emulator_exits_when_its_parent_dies():
     (["--bitrate", "42"], "bitrate"), (["--ft-baud", "1234"], "baud"),
     (["--host", "0.0.0.0"], "host"), (["--q0", "1,2"], "q0"), (["--imperfections", "x"], "imperf")])
 def test_nnctl_emulate_bad_input_exit_2(args, field, capsys):
-    from firmware_py.cli.main import main
+    from nnctl.main import main
 
     assert main(["emulate", *args]) == 2
     err = capsys.readouterr().err
@@ -463,7 +463,7 @@ def test_contact_hook_feeds_the_force_sensor():
         bus.nmt_start()
         arm(bus)
         # 1000 N/m x 10 mm along +x (base), streamed in the sensor frame (x along link 3)
-        from hil.imperfections import sensor_rotation
+        from firmware_py.model.kinematics import sensor_rotation
 
         f_base = sensor_rotation(emu.plant.q) @ emu.wrench[0:3]
         assert f_base == pytest.approx([10.0, 0.0, 0.0], rel=1e-3, abs=1e-9)

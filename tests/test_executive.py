@@ -17,13 +17,13 @@ from firmware_py.errors import ConfigError
 from firmware_py.executive import Clock, Executive, Recorder
 from firmware_py.model import RobotModel, nominal, true_robot
 from firmware_py.rt import ptr
-from firmware_py.rt.loopback import loopback_hardware
+from drivers.memory import memory_hardware as loopback_hardware
 from firmware_py.rt.realtime import (RealtimeClock, RealtimeConfig, RealtimeError,
                                      RealtimeSession, parse_cpus)
 from firmware_py.safety import Reason, SafetyConfig
 from firmware_py.telemetry import Telemetry
 from hil.plant import Plant
-from hil.simulation import LockstepClock
+from lab.simulate import LockstepClock
 
 T = 0.005
 
@@ -207,7 +207,7 @@ def test_fast_and_reference_paths_agree(name):
 
 
 def test_simulation_uses_the_same_executive_with_the_lockstep_clock():
-    from hil.simulation import simulate
+    from lab.simulate import simulate
 
     r = simulate("tdc", "circle", cycles=1)
     assert "safe_stop" not in r and r["cycles"][0]["E_p"] < 0.1
@@ -311,7 +311,7 @@ def test_nnctl_bench_json_shape():
     import subprocess
     import sys
 
-    p = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "bench", "--json",
+    p = subprocess.run([sys.executable, "-m", "nnctl", "bench", "--json",
                         "--controllers", "pd,rct1", "--steps", "200", "--alloc-steps", "20",
                         "--rates", "1000,200", "--duration", "0.1", "--no-rt",
                         "--telemetry", "ring"], capture_output=True, text=True, timeout=300)
@@ -325,6 +325,6 @@ def test_nnctl_bench_json_shape():
         assert {"missed", "cycles", "latency_us", "cpu_pct"} <= set(loop)
         assert set(loop["latency_us"]) == {"median", "p99", "p999", "max"}
     assert out["plant"]["realtime_factor"] > 0 and "load" in out
-    bad = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "bench", "--rates", "0"],
+    bad = subprocess.run([sys.executable, "-m", "nnctl", "bench", "--rates", "0"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "error: rates:" in bad.stderr

@@ -240,7 +240,7 @@ def test_tdc_delay_line_matches_a_plain_reference(d):
 
 
 def test_tdc_longer_delay_still_tracks_and_bad_delay_is_named():
-    from hil.simulation import simulate
+    from lab.simulate import simulate
 
     r1 = simulate("tdc", "circle", cycles=2)
     r2 = simulate("tdc", "circle", cycles=2, options={"delay": 2})

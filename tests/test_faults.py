@@ -7,7 +7,8 @@ import pytest
 
 from firmware_py.errors import ConfigError
 from firmware_py.safety import REARMABLE, Reason
-from hil.faults import KINDS, STALE_KINDS, Fault, Scenario, load_scenario, parse_scenario, run_campaign
+from hil.fault_campaign import run_campaign
+from hil.faults import KINDS, STALE_KINDS, Fault, Scenario, load_scenario, parse_scenario
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ALL = os.path.join(HERE, "..", "examples", "faults", "all.toml")

@@ -12,7 +12,8 @@ from firmware_py.force.reference import (nonlinear_impedance_bound, noise_ratio,
                                          position_error_ratio, position_error_ratio_direct)
 from firmware_py.force.tasks import make_task
 from firmware_py.model import RobotModel, nominal
-from hil.force_simulation import force_metrics, simulate_force
+from firmware_py.metrics import force_metrics
+from lab.force_simulation import simulate_force
 
 # (controller, ke, T, dx_e, options): the Ch. 7 laws on a soft wall at 5 ms, the
 # stiff-environment laws (7.9, 7.10, 8.2) at 1 ms (docs/force.md, "sampling period").

@@ -18,7 +18,7 @@ from firmware_py.errors import ConfigError
 from hil import scenarios as scn
 from hil.environment import Environment
 from hil.force_hil import ForceSetup, run_scenario_hil, wrist_to_base
-from hil.imperfections import sensor_rotation
+from firmware_py.model.kinematics import sensor_rotation
 
 angles = st.floats(-3.0, 3.0, allow_nan=False)
 forces = st.floats(-100.0, 100.0, allow_nan=False)
@@ -185,7 +185,7 @@ def test_emulate_contact_options_build_the_hidden_environment():
 
 
 def test_cli_bad_scenario_is_exit_2():
-    r = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "hil", "--scenario",
+    r = subprocess.run([sys.executable, "-m", "nnctl", "hil", "--scenario",
                         "fig-9.99"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "scenario" in r.stderr and "Traceback" not in r.stderr
 
@@ -264,7 +264,7 @@ DEMO_TOOL = (1.5, (0.0, 0.0, 0.05))          # 1.5 kg, CoG 5 cm out along the se
 
 
 def _tool_file(path, mass, cog, bias=None):
-    from calibration import file as cf
+    from firmware_py import calibration_file as cf
 
     cal = cf.CalibrationFile(robot_id="t")
     cal.set("tool", "mass", mass, 1e-4, "kg", "tool")
@@ -317,7 +317,7 @@ class _TaredToolSensor:
     """A sensor-frame F/T sensor carrying a tool, tared at q0: R^T f_contact + W_g(q) - W_g(q0)."""
 
     def __init__(self, drives, mass, cog, q0):
-        from drivers.tool_compensation import tool_gravity_wrench
+        from firmware_py.tool_compensation import tool_gravity_wrench
 
         self.drives, self.tool = drives, np.array([mass, *cog, 9.81])
         self.w0 = np.zeros(6)
@@ -326,7 +326,7 @@ class _TaredToolSensor:
         self.seq = 0
 
     def read(self, w):
-        from drivers.tool_compensation import tool_gravity_wrench
+        from firmware_py.tool_compensation import tool_gravity_wrench
 
         q = self.drives.q
         tool_gravity_wrench(self.tool, q, w)
@@ -398,7 +398,7 @@ def test_cli_tool_option_errors_are_exit_2():
                          "tool"),
                         (["--scenario", "fig-8.16", "--calibration", "/nonexistent/c.toml"],
                          "calibration")):
-        r = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "hil", *argv],
+        r = subprocess.run([sys.executable, "-m", "nnctl", "hil", *argv],
                            capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and field in r.stderr and "Traceback" not in r.stderr, r.stderr
 

@@ -11,7 +11,7 @@ import time
 import can
 import pytest
 
-from firmware_py.cli.main import main
+from nnctl.main import main
 from hil.procs import alive, children, kill_tree, wait_gone
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -19,7 +19,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 @pytest.fixture(scope="module")
 def sim_rct1():
-    from hil.simulation import simulate
+    from lab.simulate import simulate
 
     return simulate("rct1", "circle", cycles=2)
 
@@ -134,7 +134,7 @@ def test_unknown_controller_exit_2(capsys):
 
 def _spawn_hil(*args):
     env = dict(os.environ, PYTHONPATH=ROOT)
-    return subprocess.Popen([sys.executable, "-m", "firmware_py.cli.main", "hil", *args],
+    return subprocess.Popen([sys.executable, "-m", "nnctl", "hil", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
 
 

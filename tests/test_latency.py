@@ -1,4 +1,4 @@
-"""Offline actuation latency (hil/latency.py) and sync-offset prediction
+"""Offline actuation latency (lab/latency.py) and sync-offset prediction
 (firmware_py/controllers/sync_offset.py)."""
 from __future__ import annotations
 
@@ -14,9 +14,9 @@ from firmware_py.controllers.sync_offset import SyncOffsetEncoder, sync_offset_p
 from firmware_py.errors import ConfigError
 from firmware_py.model import nominal, true_robot
 from firmware_py.rt import alloccount, ptr
-from hil.latency import LatencyAmplifier, LatencyClock, simulate_latency
+from lab.latency import LatencyAmplifier, LatencyClock, simulate_latency
 from hil.plant import Plant
-from hil.simulation import simulate
+from lab.simulate import simulate
 
 T = 0.005
 

@@ -11,7 +11,7 @@ from firmware_py.controllers import CONTROLLERS, Measurement, Reference, gains_p
 from firmware_py.controllers.neural import SCHEMES, NeuralScheme
 from firmware_py.errors import ConfigError
 from firmware_py.model import RobotModel, nominal
-from hil.simulation import simulate
+from lab.simulate import simulate
 
 # (scheme, eta, factor): second-cycle E_p on the circle must fall below base / factor.
 # The etas are points inside each scheme's stable range found by the search (docs/results).

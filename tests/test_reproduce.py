@@ -6,10 +6,10 @@ import sys
 
 import pytest
 
-from firmware_py.reproduce import providers
-from firmware_py.reproduce.joint import load_cache, save_cache
-from firmware_py.reproduce.search import log_grid, search
-from firmware_py.reproduce.tables import TABLES
+from lab.reproduce import providers
+from lab.reproduce.joint import load_cache, save_cache
+from lab.reproduce.search import log_grid, search
+from lab.reproduce.tables import TABLES
 
 REQUIRED = ["table-4.1", "table-4.2", "table-4.3", "table-4.4", "table-4.5", "table-4.6",
             "table-4.7", "table-5.1", "table-5.2", "table-5.3", "table-5.5", "table-5.6",
@@ -60,7 +60,7 @@ def test_cache_write_is_atomic_and_versioned(tmp_path):
 
 
 def test_reproduce_json_rows_have_the_issue_keys(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "reproduce", "table-4.6",
+    out = subprocess.run([sys.executable, "-m", "nnctl", "reproduce", "table-4.6",
                           "--json", "--no-write", "--plot-dir", str(tmp_path)],
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
@@ -73,6 +73,6 @@ def test_reproduce_json_rows_have_the_issue_keys(tmp_path):
 
 
 def test_unknown_id_is_a_named_error():
-    out = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "reproduce", "table-9.9"],
+    out = subprocess.run([sys.executable, "-m", "nnctl", "reproduce", "table-9.9"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "error: id:" in out.stderr

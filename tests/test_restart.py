@@ -11,7 +11,7 @@ from firmware_py import trajectories
 from firmware_py.controllers import Measurement, Reference
 from firmware_py.model import RobotModel, nominal, true_robot
 from hil.plant import Plant
-from hil.simulation import default_gains
+from firmware_py.system.setup import default_gains
 
 
 def _learn(name, cycles=200):

@@ -10,7 +10,7 @@ from firmware_py import trajectories
 from firmware_py.controllers import Measurement, Reference, gains_preset, make
 from firmware_py.model import RobotModel, nominal, true_robot
 from hil.plant import Plant
-from hil.simulation import simulate
+from lab.simulate import simulate
 
 
 def e_p(result, cycle):
@@ -128,7 +128,7 @@ def test_controller_update_makes_no_allocation():
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "firmware_py.cli.main", *args],
+    return subprocess.run([sys.executable, "-m", "nnctl", *args],
                           capture_output=True, text=True, timeout=300)
 
 

@@ -7,7 +7,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from firmware_py.cli.main import main
+from nnctl.main import main
 from firmware_py.stability.impedance import simulate, simulated_state
 
 pytestmark = pytest.mark.stability

@@ -2,7 +2,7 @@
 import pytest
 
 from firmware_py.errors import ConfigError
-from hil.force_simulation import simulate_force
+from lab.force_simulation import simulate_force
 
 
 def test_raic_refuses_eta_outside_the_exact_interval_unless_forced():

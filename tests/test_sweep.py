@@ -10,9 +10,9 @@ import time
 
 import pytest
 
-from firmware_py.cli.main import main
+from nnctl.main import main
 from firmware_py.errors import ConfigError
-from firmware_py.sweep import (COLUMNS, HEADER, Journal, Point, Progress, SweepSpec,
+from lab.sweep import (COLUMNS, HEADER, Journal, Point, Progress, SweepSpec,
                                encode_row, evaluate_point, preset, read_results, run_sweep,
                                uncertainty)
 
@@ -86,7 +86,7 @@ def test_seed_changes_the_plant_and_the_numbers():
 
 def test_one_point_matches_nnctl_simulate():
     from firmware_py.controllers import Gains
-    from hil.simulation import simulate
+    from lab.simulate import simulate
 
     row = evaluate_point(Point("rct1", "circle", 1e-4, 100.0, 20.0))
     r = simulate("rct1", "circle", gains=Gains.of(100.0, 20.0), cycles=2,
@@ -157,7 +157,7 @@ def test_rerun_computes_only_missing_points_and_ignores_a_torn_line(tmp_path):
 
 def test_killed_sweep_resumes_where_it_stopped(tmp_path):
     out = tmp_path / "k.csv"
-    cmd = [sys.executable, "-m", "firmware_py.cli.main", "sweep", "--schemes", "pd",
+    cmd = [sys.executable, "-m", "nnctl", "sweep", "--schemes", "pd",
            "--seeds", "0..11", "--gains", "low", "--workers", "1", "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 30

@@ -16,7 +16,7 @@ from firmware_py import controllers as ctl
 from firmware_py import trajectories
 from firmware_py.executive import Clock, Executive
 from firmware_py.model import RobotModel, nominal, true_robot
-from firmware_py.rt.loopback import loopback_hardware
+from drivers.memory import memory_hardware as loopback_hardware
 from firmware_py.rt.ring import RingBuffer
 from firmware_py.rt.ringpush import spsc_push, spsc_push4, storage
 from firmware_py.safety import SafetyConfig
@@ -199,7 +199,7 @@ def test_nnctl_plot_makes_the_standard_figures(tmp_path):
     ex, tel = executive(tau_max=(100.0, 100.0, 100.0))
     tel.sinks = sinks_for(path, tel.columns)
     ex.run(300)
-    p = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "plot", str(path),
+    p = subprocess.run([sys.executable, "-m", "nnctl", "plot", str(path),
                         "-o", str(tmp_path / "fig"), "--json"], capture_output=True, text=True,
                        timeout=120)
     assert p.returncode == 0, p.stderr
@@ -209,6 +209,6 @@ def test_nnctl_plot_makes_the_standard_figures(tmp_path):
     for f in out["figures"]:
         with open(f, "rb") as fh:
             assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
-    bad = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "plot",
+    bad = subprocess.run([sys.executable, "-m", "nnctl", "plot",
                           str(tmp_path / "nope.csv")], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "error: log:" in bad.stderr

@@ -1,4 +1,4 @@
-"""Tool-gravity compensation of the F/T sensor (drivers/tool_compensation.py) and the tool
+"""Tool-gravity compensation of the F/T sensor (firmware_py/tool_compensation.py) and the tool
 procedure over the emulator process (issue: Calibration)."""
 import functools
 import math
@@ -9,14 +9,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from calibration import file as cf
-from calibration.procedures import TOL, run
+from firmware_py import calibration_file as cf
+from hil.calibration_campaign import TOL, run
 from drivers.base import Hardware
 from drivers.memory import MemoryAmplifier, MemoryEncoder, MemoryForceSensor
-from drivers.tool_compensation import (ToolCompensation, compensate_hardware,
+from firmware_py.tool_compensation import (ToolCompensation, compensate_hardware,
                                        subtract_tool_wrench, tool_gravity_wrench)
 from firmware_py.errors import ConfigError
-from hil.imperfections import add_tool_wrench, sensor_rotation
+from firmware_py.model.kinematics import sensor_rotation
+from hil.imperfections import add_tool_wrench
 
 SEED = 5
 ANGLE = st.floats(-math.pi, math.pi, allow_nan=False)
@@ -177,10 +178,10 @@ def test_compensated_read_allocates_nothing():
 def test_compensation_with_the_real_drivers_over_the_emulator():
     """CAN drives and the serial F/T sensor (virtual bus, sensor pty) with the tool on: the
     compensated wrench is the sensor noise only, the raw one carries the weight."""
-    from calibration.session import Session
+    from hil.calibration_campaign import open_session
 
     _, cal, hid = _tool_calibration()
-    with Session(seed=SEED, ft=True, tool=True, calibration=cal.drive_calibration()) as s:
+    with open_session(seed=SEED, ft=True, tool=True, calibration=cal.drive_calibration()) as s:
         raw_sensor = s.sensor
         comp = ToolCompensation.from_calibration(cal, s.ds, s.sensor)
         s.ds, s.sensor = comp.encoder, comp.force_sensor   # the session reads ds, then sensor

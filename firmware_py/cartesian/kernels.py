@@ -226,7 +226,7 @@ def finish(qd, tau, sc, Xd, Xd_prev, qd_prev, tbuf, tidx, qbuf, qidx):
 @jit
 def nn_step(xr, v, started, eta, alpha, primed, hbuf, hidx, with_force, Ff, fscale, nx, nv,
             nphi, phi, pmin, pmax, mem, n_in, n_h, n_out, n_r):
-    """force.controllers._NNMixin._nn_step: inputs X_r(t..t-taps+1) [and the scaled force],
+    """cartesian.nn.NNMixin._nn_step: inputs X_r(t..t-taps+1) [and the scaled force],
     train on v (eta = 0 on the first step) at the previous activations, forward, Phi range."""
     taps = hbuf.shape[0]
     if not started:                       # RingBuffer.fill(xr)

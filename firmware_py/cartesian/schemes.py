@@ -30,14 +30,14 @@ import numpy as np
 
 from firmware_py.cartesian.base import CartesianController, _scalar
 from firmware_py.cartesian.kernels import C_SIZE
+from firmware_py.cartesian.nn import NNMixin
 from firmware_py.errors import ConfigError
-from firmware_py.force.controllers import _NNMixin
 from firmware_py.model import dyn
 
 SCHEMES = ("none", "s1", "s2", "s3", "s4", "fel", "rct")
 
 
-class CartesianScheme(CartesianController, _NNMixin):
+class CartesianScheme(CartesianController, NNMixin):
     """``update`` runs the fused compiled step of :mod:`firmware_py.cartesian.fused` when numba
     is there (no allocation per cycle), else the numpy code below (the reference)."""
 

@@ -36,19 +36,15 @@ import math
 import numpy as np
 
 from firmware_py.cartesian.base import CartesianController, _scalar
-from firmware_py.cartesian.kernels import C_SIZE
+from firmware_py.cartesian.nn import NNMixin
 from firmware_py.errors import ConfigError, check_positive, check_range
 from firmware_py.force.reference import offset_known, offset_sensed
-from firmware_py.nn.network import Network
+from firmware_py.force.slots import (F_BLEND, F_CAP, F_CT, F_DXR, F_FD, F_FE, F_HOLD, F_INC,  # noqa: F401
+                                     F_NNS, F_OMEGA, F_SIZE)
 from firmware_py.rt.ring import RingBuffer
 
 REFERENCES = ("sensed", "known", "fixed")
 
-# scalar-state slots of a force controller (after the Cartesian base's): contact latch, first
-# contact time (NaN = none yet), sensed / desired normal force, Delta x_r, RAIC's Omega, NN
-# started, position hold, capture the hold point at the next cycle, blend cycles left
-(F_INC, F_CT, F_FE, F_FD, F_DXR, F_OMEGA, F_NNS, F_HOLD, F_CAP, F_BLEND) = range(C_SIZE, C_SIZE + 10)
-F_SIZE = C_SIZE + 10
 
 
 def _vec3(name, v, allow_zero=True):
@@ -299,65 +295,7 @@ class HybridForce(ForceController):
 
 
 # -- 7.3 / 7.6.1 torque-based impedance (and TBNNIC) ----------------------------------------------
-class _NNMixin:
-    """A network whose inputs are the time-delayed reference X_r(t), X_r(t-1), X_r(t-2) (frame
-    coordinates) and optionally the sensed force; output Phi added where the law says."""
-
-    def _init_nn(self, n_out, eta, alpha, hidden, init, seed, taps=3, with_force=False,
-                 force_scale=0.01):
-        self.eta = check_range("eta", eta, 0.0, 10.0)
-        self.alpha = check_range("alpha", alpha, 0.0, 1.0, hi_open=True)
-        if int(hidden) != hidden or not 1 <= hidden <= 256:
-            raise ConfigError("hidden", hidden, "an integer in [1, 256]")
-        if init not in ("zero", "uniform"):
-            raise ConfigError("init", init, "zero or uniform")
-        self.taps = int(taps)
-        self.with_force = bool(with_force)
-        self.force_scale = float(force_scale)
-        n_in = 3 * self.taps + (3 if with_force else 0)
-        self.net = Network(n_in, int(hidden), n_out, init=init, seed=seed)
-        self.init, self.seed = init, seed
-        self._nx = np.zeros(n_in, np.float32)
-        self._nphi = np.zeros(n_out, np.float32)
-        self._nv = np.zeros(n_out, np.float32)
-        self.phi = np.zeros(n_out)
-        self._hist = RingBuffer(self.taps, 3)
-        self.phi_min = np.full(n_out, np.inf)
-        self.phi_max = np.full(n_out, -np.inf)
-        self._nn_started = False
-
-    def _reset_nn(self):
-        self.net.reset()
-        self._nn_started = False
-        self.phi[:] = 0.0
-        self.phi_min[:] = np.inf
-        self.phi_max[:] = -np.inf
-
-    def _nn_step(self, xr, v):
-        """Train on ``v`` (the error for the previous output) then forward on the new inputs."""
-        if not self._nn_started:
-            self._hist.fill(xr)
-        self._hist.push(xr)
-        self._hist.history(self._nx[:3 * self.taps])
-        if self.with_force:
-            self._nx[3 * self.taps:] = self.Ff * self.force_scale
-        self._nv[:] = v
-        eta = self.eta if self._nn_started else 0.0
-        self.net.update_forward(self._nv, eta, self.alpha, self._nx, self._nphi)
-        self._nn_started = True
-        self.phi[:] = self._nphi
-        np.minimum(self.phi_min, self.phi, out=self.phi_min)
-        np.maximum(self.phi_max, self.phi, out=self.phi_max)
-
-    def _nn_diag(self, d):
-        d.update(eta=self.eta, alpha=self.alpha, hidden=self.net.n_hidden, init=self.init,
-                 weight_norm=float(self.net.weight_norm()),
-                 phi_min=float(self.phi_min.min()) if self._nn_started else None,
-                 phi_max=float(self.phi_max.max()) if self._nn_started else None)
-        return d
-
-
-class TorqueImpedance(ForceController, _NNMixin):
+class TorqueImpedance(ForceController, NNMixin):
     """(7.8)-(7.11): F = D*^ U + h*^ + F_e, U = Xdd_r + M^-1 [B (Xdot_r - Xdot) + K (X_r - X) - F_e].
 
     The normal component of X_r is x_e + Delta x_r with ``reference``: "sensed" (7.29, k_e
@@ -417,7 +355,7 @@ class TorqueImpedance(ForceController, _NNMixin):
 
 
 # -- 7.4 / 7.6.2 position-based impedance (and PBNNIC) ---------------------------------------------
-class PositionImpedance(ForceController, _NNMixin):
+class PositionImpedance(ForceController, NNMixin):
     """(7.12)-(7.16): the impedance filter M Xa'' + B Xa' + K Xa = F_e (integrated per sample,
     semi-implicit Euler) outside a Cartesian computed-torque position loop:
     X_c = X_r - X_a, U = Xc'' + K_D (Xc' - X') + K_P (X_c - X), F = D*^ U + h*^ + F_e.
@@ -504,7 +442,7 @@ class PositionImpedance(ForceController, _NNMixin):
 
 
 # -- 7.9 nonlinear impedance with NN -----------------------------------------------------------------
-class NonlinearImpedance(ForceController, _NNMixin):
+class NonlinearImpedance(ForceController, NNMixin):
     """(7.60)-(7.67). Reference along n: the estimated environment x'_e (not x_r); with
     eps = x'_e - x the target is m eps'' + b eps' + k eps (1 - f_d / f_e) + f_d - f_e = 0 (7.65)
     in contact and m eps'' + b eps' + k eps + f_d = 0 (7.67) in free space.
@@ -568,7 +506,7 @@ class NonlinearImpedance(ForceController, _NNMixin):
 
 
 # -- 7.10 simple robust NN force control --------------------------------------------------------------
-class SimpleRobustNN(ForceController, _NNMixin):
+class SimpleRobustNN(ForceController, NNMixin):
     """(7.87)-(7.92): the nonlinear impedance with k = 0 on contact along n.
 
     Free space (before contact): U_n = (-b_f x' + k_f eps' + f_d) / m + psi, v_f = (7.90)

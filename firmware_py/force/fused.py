@@ -24,7 +24,7 @@ from firmware_py.cartesian.fused import (  # noqa: F401 - the slots the kernel r
     S_MW, S_NH, S_NIN, S_NOUT, S_NPHI, S_NR, S_NV, S_NX, S_P, S_PHI, S_PMAX, S_PMIN, S_QBUF,
     S_QDP, S_QIDX, S_RF, S_RX, S_RXD, S_RXDD, S_SC, S_TABN, S_TAPS, S_TAU, S_TBUF, S_TF,
     S_TH, S_TIDX, S_TX, S_TXD, S_TXDD, S_W, S_X, S_XD, S_XDDM, S_XDP)
-from firmware_py.force import controllers as _fc
+from firmware_py.force import slots as _fc
 from firmware_py.model import dynamics as _dyn
 from firmware_py.model import kinematics as _kin
 from firmware_py.nn import kernels as _nk

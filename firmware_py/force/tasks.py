@@ -21,8 +21,9 @@ import numpy as np
 from firmware_py.cartesian.table import make_table
 from firmware_py.errors import ConfigError, check_positive
 from firmware_py.trajectories import Circle
-from hil.environment import WALL_X, WALL_Z
 
+WALL_X = 0.55                       # m: the flat wall / crack wall / sine wall plane x = WALL_X
+WALL_Z = 0.50                       # m: height of the tool path along the wall
 TASKS = ("polish", "circle", "slide")
 
 

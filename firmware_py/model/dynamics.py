@@ -151,24 +151,6 @@ def friction(p, qd, v_eps, out):
 
 
 @jit
-def solve_inertia(D, rhs, d11_floor, out):
-    """out = D^-1 rhs using the block structure of D (D12 = D13 = 0).
-
-    ``d11_floor`` keeps joint 1 invertible where D11 -> 0 (arm straight up or down with the
-    thesis's zero link-1 inertia); 0 disables it.
-    """
-    d11 = D[0, 0]
-    if d11 < d11_floor:
-        d11 = d11_floor
-    out[0] = rhs[0] / d11
-    a, b, d = D[1, 1], D[1, 2], D[2, 2]
-    det = a * d - b * b
-    r1, r2 = rhs[1], rhs[2]
-    out[1] = (d * r1 - b * r2) / det
-    out[2] = (a * r2 - b * r1) / det
-
-
-@jit
 def computed_torque_lumped(th, q, qd, u, out):
     """tau = D(q) u + h(q, qd) (4.3): also the inverse dynamics when u = qdd."""
     d11, d22, d23, d33, h1, h2, h3 = _terms(th, q, qd)

@@ -112,3 +112,15 @@ def inverse_kinematics(p, x, out, elbow: int = ELBOW_UP, margin: float = 0.0):
     if _ik_kernel(p, np.asarray(x, dtype=np.float64), int(elbow), out) != 0:
         raise ConfigError("target", tuple(x), "a reachable point")
     return out
+
+
+def sensor_rotation(q, out=None):
+    """R (3 x 3, columns = sensor axes in the base frame) of the F/T sensor on link 3: x along
+    link 3, y along the joint-2/3 axis, z = x cross y."""
+    c1, s1 = math.cos(q[0]), math.sin(q[0])
+    c23, s23 = math.cos(q[1] + q[2]), math.sin(q[1] + q[2])
+    R = np.empty((3, 3)) if out is None else out
+    R[:, 0] = (c1 * c23, s1 * c23, s23)
+    R[:, 1] = (-s1, c1, 0.0)
+    R[:, 2] = (-c1 * s23, -s1 * s23, c23)
+    return R

@@ -75,7 +75,7 @@ class RobotParams:
         """These parameters with an identified tip payload (kg) and friction per joint
         (Coulomb N m, viscous N m s/rad; three values, or one for all joints) put in; ``None``
         keeps the present value. The way a calibration enters the nominal model
-        (:meth:`calibration.file.CalibrationFile.robot_params`); invalid values are the same
+        (:meth:`firmware_py.calibration_file.CalibrationFile.robot_params`); invalid values are the same
         named errors as in the constructor."""
         changes = {}
         if payload is not None:

@@ -41,9 +41,9 @@ import math
 from dataclasses import dataclass, field, asdict
 
 import numpy as np
-from scipy.optimize import brentq
 
 from firmware_py.errors import ConfigError, check_positive, check_choice
+from firmware_py.stability.roots import bisect
 from firmware_py.stability.routh import (Quad, charpoly3, is_hurwitz,
                                          jury_cubic_conditions_shifted, positive_set_of_polys,
                                          routh_array)
@@ -264,14 +264,14 @@ class ImpedanceLoop:
     # --- boundary -------------------------------------------------------------------------
     def eta_star(self, eta_max: float = 1e3) -> float:
         """sup{eta' : rho(eta) < 1 for all 0 < eta < eta'} from the spectral radius: geometric
-        scan for the first unstable eta, then Brent's method on log rho(eta). Returns 0.0 when
+        scan for the first unstable eta, then bisection on log rho(eta). Returns 0.0 when
         the loop is unstable for every eta >= ETA_RESOLUTION (inner loop unstable, or positive
         feedback) and ``math.inf`` if no instability is found up to ``eta_max``."""
         if not self.inner_stable():
             return 0.0
 
         def root(lo, hi):
-            return float(brentq(self.growth, lo, hi, xtol=1e-300, rtol=1e-15, maxiter=300))
+            return bisect(self.growth, lo, hi)
 
         # The stable set is one interval (0, eta*) when the inner loop is stable (checked by
         # the Jury-interval test over the whole parameter range), so the first unstable point of

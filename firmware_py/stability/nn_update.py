@@ -18,7 +18,6 @@ What can be said, with its status:
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg as sla
 
 from firmware_py.errors import ConfigError, check_positive
 
@@ -43,7 +42,7 @@ def heavy_ball_matrix(eta, alpha, p, mu) -> np.ndarray:
 
 
 def heavy_ball_rho(eta, alpha, p, mu) -> float:
-    return float(np.max(np.abs(sla.eigvals(heavy_ball_matrix(eta, alpha, p, mu)))))
+    return float(np.max(np.abs(np.linalg.eigvals(heavy_ball_matrix(eta, alpha, p, mu)))))
 
 
 def simulate_output_layer(eta, alpha, phi, G, target, n_steps, W0=None, blowup=1e12,

@@ -31,7 +31,6 @@ import math
 from dataclasses import dataclass, asdict
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from firmware_py.errors import ConfigError, check_positive
 
@@ -181,6 +180,8 @@ def simulate_contact(m, b, k, ke, fd, dxe, f0, v0=0.0, t_end=5.0, xe=0.0):
         return s[0] - xe - 1e-12 * max(1.0, abs(xe))
     lost.terminal = True
     lost.direction = -1
+    from scipy.integrate import solve_ivp   # the lab's ODE check ([lab] extra)
+
     sol = solve_ivp(rhs, (0.0, t_end), [xe + f0 / ke, v0], method="LSODA", rtol=1e-9,
                     atol=1e-13, events=lost)
     return sol.t, ke * (sol.y[0] - xe), sol.status != 1
@@ -195,6 +196,8 @@ def simulate_free_space(m, b, k, ke, fd, dxe, x0, t_end=5.0, xe=0.0):
         return s[0] - xe
     touch.terminal = True
     touch.direction = 1
+    from scipy.integrate import solve_ivp   # the lab's ODE check ([lab] extra)
+
     sol = solve_ivp(rhs, (0.0, t_end), [x0, 0.0], method="LSODA", rtol=1e-10, atol=1e-13,
                     events=touch)
     return sol.status == 1, float(sol.y[0, -1])

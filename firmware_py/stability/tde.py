@@ -33,8 +33,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.linalg as sla
-from scipy.optimize import brentq
 
 from firmware_py.errors import check_positive
 
@@ -65,13 +63,13 @@ def tde_ratio_interval(kp, kd, lam, r_max: float = 4.0):
     r_hi, prev = math.inf, 1.0
     for g in hi_grid:
         if f(g) >= 0.0:
-            r_hi = brentq(f, prev, g, xtol=1e-14)
+            r_hi = _brentq(f, prev, g, xtol=1e-14)
             break
         prev = g
     r_lo, prev = 0.0, 1.0
     for g in np.geomspace(1.0, 1e-9, 91)[1:]:
         if f(g) >= 0.0:
-            r_lo = brentq(f, g, prev, xtol=1e-16)
+            r_lo = _brentq(f, g, prev, xtol=1e-16)
             break
         prev = g
     return (float(r_lo), float(r_hi))
@@ -93,7 +91,7 @@ def tde_ratio_interval_closed_form(kp, kd, lam):
 def tde_frozen_condition(D, D_hat):
     """Eigenvalues of D^{-1} D^ and whether they all lie in (0, 2) (analytic, frozen D)."""
     D, D_hat = np.asarray(D, float), np.asarray(D_hat, float)
-    eig = np.sort(np.real(sla.eigvals(np.linalg.solve(D, D_hat))))
+    eig = np.sort(np.real(np.linalg.eigvals(np.linalg.solve(D, D_hat))))
     return eig, bool(np.all(eig > 0.0) and np.all(eig < 2.0))
 
 
@@ -126,3 +124,9 @@ def simulate_tde(r, kp, kd, lam, n_samples, q0=1.0, h=0.0, d=1.0):
         v += lam * a
         tau_prev, a_prev = tau, a
     return qs
+
+
+def _brentq(f, a, b, xtol):
+    from scipy.optimize import brentq   # the lab's analysis ([lab] extra)
+
+    return brentq(f, a, b, xtol=xtol)

@@ -1,0 +1,342 @@
+"""The calibration file: one versioned TOML document, written atomically, validated on load.
+
+Layout (schema version 1)::
+
+    checksum = "sha256:<hex of every byte after this first line>"
+    schema = "firmware_py-calibration"
+    schema_version = 1
+    robot_id = "emulator-seed-3"
+    created = "2025-01-01T12:00:00Z"        # last write
+    [encoders.zero_offset_counts]
+    estimate = [12.0, -40.0, 7.0]
+    uncertainty = [0.5, 0.5, 0.5]
+    unit = "counts"
+    procedure = "encoders"
+    date = "2025-01-01T12:00:00Z"
+    ...
+
+Every value is a table ``[SECTION.NAME]`` with ``estimate`` (a number or a list of numbers),
+``uncertainty`` (same shape, >= 0), ``unit``, ``procedure`` and ``date``. Sections and names are
+free-form but the consumers (:meth:`CalibrationFile.drive_calibration`, ...) look up the ones the
+procedures write (docs/calibration.md).
+
+Writing (:func:`save`): the whole text is built in memory, written to ``PATH.tmp.<pid>`` in the
+same directory, flushed and fsync'ed, then ``os.replace``'d over ``PATH`` (atomic on POSIX) and
+the directory fsync'ed: a run interrupted at any point leaves either the previous file or the new
+one, never a mixture. Reading (:func:`load`) refuses, with a named error (all are
+:class:`~firmware_py.errors.ConfigError`, so the CLI exits 2):
+
+* :class:`CalibrationCorrupt` - not UTF-8 / not TOML / a value of the wrong type or shape;
+* :class:`CalibrationTruncated` - the checksum line is missing or does not match the content
+  (a file cut short or edited by hand: the checksum covers every byte);
+* :class:`CalibrationVersionError` - another schema or schema version.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+
+from firmware_py.errors import ConfigError
+
+SCHEMA = "firmware_py-calibration"
+SCHEMA_VERSION = 1
+_NAME_OK = set("abcdefghijklmnopqrstuvwxyz0123456789_-")
+
+
+class CalibrationError(ConfigError):
+    """A calibration file that cannot be used (base of the named errors below)."""
+
+    def __init__(self, path, allowed: str):
+        super().__init__("calibration", str(path), allowed)
+
+
+class CalibrationCorrupt(CalibrationError):
+    pass
+
+
+class CalibrationTruncated(CalibrationError):
+    pass
+
+
+class CalibrationVersionError(CalibrationError):
+    pass
+
+
+def now_utc() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
+
+
+@dataclass
+class Value:
+    estimate: object                     # float or list of floats
+    uncertainty: object                  # same shape, >= 0
+    unit: str = ""
+    procedure: str = ""
+    date: str = ""
+
+    def as_list(self) -> list:
+        return list(self.estimate) if isinstance(self.estimate, list) else [self.estimate]
+
+
+@dataclass
+class CalibrationFile:
+    robot_id: str
+    created: str = field(default_factory=now_utc)
+    sections: dict = field(default_factory=dict)      # section -> {name -> Value}
+
+    # ------------------------------------------------------------------------- values
+    def set(self, section: str, name: str, estimate, uncertainty, unit: str = "",
+            procedure: str = "", date: str | None = None) -> None:
+        for part in (section, name):
+            if not part or not set(part) <= _NAME_OK:
+                raise ConfigError("calibration name", part, "lower-case letters, digits, _ and -")
+        est, unc = _number_or_list(estimate), _number_or_list(uncertainty)
+        if isinstance(est, list) != isinstance(unc, list) or (
+                isinstance(est, list) and len(est) != len(unc)):
+            raise ConfigError(f"{section}.{name}.uncertainty", uncertainty, "the estimate's shape")
+        self.sections.setdefault(section, {})[name] = Value(est, unc, unit, procedure,
+                                                            date or now_utc())
+
+    def get(self, section: str, name: str) -> Value | None:
+        return self.sections.get(section, {}).get(name)
+
+    # ---------------------------------------------------------------------- consumers
+    def drive_calibration(self, base=None):
+        """The :class:`drivers.can_drives.DriveCalibration` these values give: zero offsets from
+        ``encoders`` (``counts_per_rad_check`` is a check of the data-sheet resolution, not
+        consumed: its +-1 count edge uncertainty is coarser than the gear ratio), the amplifier gain folded into the rated torque
+        (the driver sends 1000 tau / rated; the drive produces gain x that)."""
+        from drivers.can_drives import DriveCalibration
+
+        base = base or DriveCalibration()
+        d = base.to_dict()
+        v = self.get("encoders", "zero_offset_counts")
+        if v is not None:
+            d["zero_offset_counts"] = v.as_list()
+        v = self.get("amplifiers", "gain")
+        if v is not None:
+            d["rated_torque"] = [r * g for r, g in zip(d["rated_torque"], v.as_list())]
+        return DriveCalibration.from_dict(d)
+
+    def torque_offset(self):
+        """Amplifier offsets (N m) to subtract from the commanded torque, or None."""
+        v = self.get("amplifiers", "offset")
+        return None if v is None else v.as_list()
+
+    def payload(self):
+        v = self.get("payload", "mass")
+        return None if v is None else float(v.estimate)
+
+    def robot_params(self, base=None):
+        """The nominal model with the identified tip payload (``payload.mass``) and friction
+        (``friction.coulomb`` / ``friction.viscous``) put in: what every model-based controller
+        should know once ``nnctl calibrate payload`` has run. Values the file lacks stay as in
+        ``base`` (default :func:`firmware_py.model.nominal`): a file without them gives
+        ``base`` itself. The identified link masses (``payload.link_masses``) are not used:
+        they absorb the amplifier gain errors of an uncalibrated drive (docs/calibration.md)."""
+        from firmware_py.model import nominal
+
+        base = base if base is not None else nominal()
+        v = self.get("payload", "mass")
+        c = self.get("friction", "coulomb")
+        w = self.get("friction", "viscous")
+        return base.with_payload_friction(
+            payload=None if v is None else float(v.estimate),
+            coulomb=None if c is None else c.as_list(),
+            viscous=None if w is None else w.as_list(),
+            name=f"{base.name}+{self.robot_id}")
+
+    def tool(self):
+        """(mass kg, cog m in the sensor frame) of the tool on the F/T sensor, or None."""
+        m, c = self.get("tool", "mass"), self.get("tool", "cog")
+        if m is None or c is None:
+            return None
+        return float(m.estimate), tuple(c.as_list())
+
+    def force_bias(self):
+        """The F/T sensor's bias (6, N and N m, tare cleared), or None."""
+        v = self.get("force_sensor", "bias")
+        return None if v is None else v.as_list()
+
+    # -------------------------------------------------------------------------- text
+    def to_toml(self) -> str:
+        body = [f'schema = "{SCHEMA}"', f"schema_version = {SCHEMA_VERSION}",
+                f"robot_id = {_str(self.robot_id)}", f"created = {_str(self.created)}"]
+        for sec in sorted(self.sections):
+            for name in sorted(self.sections[sec]):
+                v = self.sections[sec][name]
+                body += ["", f"[{sec}.{name}]", f"estimate = {_num(v.estimate)}",
+                         f"uncertainty = {_num(v.uncertainty)}", f"unit = {_str(v.unit)}",
+                         f"procedure = {_str(v.procedure)}", f"date = {_str(v.date)}"]
+        text = "\n".join(body) + "\n"
+        digest = hashlib.sha256(text.encode()).hexdigest()
+        return f'checksum = "sha256:{digest}"\n' + text
+
+
+def _number_or_list(v):
+    if isinstance(v, (list, tuple)) or hasattr(v, "tolist") and not isinstance(v, (int, float)):
+        vals = [float(x) for x in (v.tolist() if hasattr(v, "tolist") else v)]
+        if isinstance(vals, float):
+            vals = [vals]
+    else:
+        vals = float(v)
+    for x in (vals if isinstance(vals, list) else [vals]):
+        if not math.isfinite(x):
+            raise ConfigError("calibration value", v, "finite numbers")
+    return vals
+
+
+def _num(v) -> str:
+    if isinstance(v, list):
+        return "[" + ", ".join(repr(float(x)) for x in v) + "]"
+    return repr(float(v))
+
+
+def _str(s) -> str:
+    s = str(s)
+    if any(c in s for c in '"\\\n\r\t') or any(ord(c) < 32 for c in s):
+        raise ConfigError("calibration text", s, "no quotes, backslashes or control characters")
+    return f'"{s}"'
+
+
+# ============================================================================ save / load
+def save(cal: CalibrationFile, path, *, _before_replace=None) -> None:
+    """Write ``cal`` to ``path`` atomically (temporary file + fsync + os.replace + dir fsync)."""
+    path = os.fspath(path)
+    cal.created = now_utc()
+    text = cal.to_toml()
+    d = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(d):
+        raise ConfigError("out", path, "a file in an existing directory")
+    tmp = os.path.join(d, f".{os.path.basename(path)}.tmp.{os.getpid()}")
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        if _before_replace is not None:       # tests: interrupt between write and replace
+            _before_replace(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.remove(tmp)
+        except OSError:
+            pass
+        raise
+    try:
+        fd = os.open(d, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
+
+
+def loads(data: bytes, path="<bytes>") -> CalibrationFile:
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise CalibrationCorrupt(path, "a UTF-8 TOML calibration file (bytes are not UTF-8)") from None
+    first, sep, rest = text.partition("\n")
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        if not text.endswith("\n"):
+            raise CalibrationTruncated(path, f"a complete calibration file (cut short: {exc})") from None
+        raise CalibrationCorrupt(path, f"valid TOML ({exc})") from None
+    if "schema_version" not in doc and "schema" not in doc:
+        raise CalibrationTruncated(path, "a complete calibration file (no schema / "
+                                   "schema_version: cut short or not a calibration file)")
+    if doc.get("schema_version") != SCHEMA_VERSION or doc.get("schema") != SCHEMA:
+        raise CalibrationVersionError(path, f'schema "{SCHEMA}" version {SCHEMA_VERSION} '
+                                      f'(file: {doc.get("schema")!r} version '
+                                      f'{doc.get("schema_version")!r})')
+    ck = doc.get("checksum")
+    if not isinstance(ck, str) or not first.startswith("checksum") or not sep:
+        raise CalibrationTruncated(path, "a calibration file with its checksum first line")
+    if ck != "sha256:" + hashlib.sha256(rest.encode()).hexdigest():
+        raise CalibrationTruncated(path, "a calibration file whose content matches its checksum "
+                                   "(cut short or edited after it was written)")
+    robot_id, created = doc.get("robot_id"), doc.get("created")
+    if not isinstance(robot_id, str) or not isinstance(created, str):
+        raise CalibrationCorrupt(path, "robot_id and created as strings")
+    cal = CalibrationFile(robot_id=robot_id, created=created)
+    for sec, names in doc.items():
+        if sec in ("checksum", "schema", "schema_version", "robot_id", "created"):
+            continue
+        if not isinstance(names, dict):
+            raise CalibrationCorrupt(path, f"[{sec}.NAME] tables (got {sec} = {names!r})")
+        for name, t in names.items():
+            where = f"{sec}.{name}"
+            if not isinstance(t, dict) or "estimate" not in t or "uncertainty" not in t:
+                raise CalibrationCorrupt(path, f"{where}: a table with estimate and uncertainty")
+            est, unc = t["estimate"], t["uncertainty"]
+            ok = _valid_number(est) and _valid_number(unc) and (
+                isinstance(est, list) == isinstance(unc, list)) and (
+                not isinstance(est, list) or len(est) == len(unc))
+            if ok:
+                ok = all(u >= 0 for u in (unc if isinstance(unc, list) else [unc]))
+            if not ok:
+                raise CalibrationCorrupt(path, f"{where}: finite estimate and uncertainty >= 0 of "
+                                         "the same shape")
+            cal.sections.setdefault(sec, {})[name] = Value(
+                [float(x) for x in est] if isinstance(est, list) else float(est),
+                [float(x) for x in unc] if isinstance(unc, list) else float(unc),
+                str(t.get("unit", "")), str(t.get("procedure", "")), str(t.get("date", "")))
+    _check_consumers(cal, path)
+    return cal
+
+
+def _valid_number(v) -> bool:
+    vals = v if isinstance(v, list) else [v]
+    return len(vals) > 0 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                 and math.isfinite(x) for x in vals)
+
+
+def _check_consumers(cal: CalibrationFile, path) -> None:
+    """The values the drivers and controllers consume must have their shape and range."""
+    rules = {("encoders", "zero_offset_counts"): (3, None), ("encoders", "counts_per_rad_check"): (3, 0),
+             ("encoders", "direction"): (3, None), ("amplifiers", "gain"): (3, 0),
+             ("amplifiers", "offset"): (3, None), ("payload", "mass"): (1, -1e-12),
+             ("friction", "coulomb"): (3, -1e-12), ("friction", "viscous"): (3, -1e-12),
+             ("tool", "mass"): (1, 0), ("tool", "cog"): (3, None),
+             ("force_sensor", "bias"): (6, None)}
+    for (sec, name), (n, lo) in rules.items():
+        v = cal.get(sec, name)
+        if v is None:
+            continue
+        vals = v.as_list()
+        if len(vals) != n or (lo is not None and not all(x > lo for x in vals)):
+            bound = "" if lo is None else (" > 0" if lo >= 0 else " >= 0")
+            raise CalibrationCorrupt(path, f"{sec}.{name}: {n} value(s){bound}")
+    d = cal.get("encoders", "direction")
+    if d is not None and not all(x in (-1.0, 1.0) for x in d.as_list()):
+        raise CalibrationCorrupt(path, "encoders.direction: +1 or -1 per joint")
+
+
+def load(path) -> CalibrationFile:
+    path = os.fspath(path)
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except FileNotFoundError:
+        raise ConfigError("calibration", path, "an existing calibration file") from None
+    except OSError as exc:
+        raise ConfigError("calibration", path, f"a readable calibration file ({exc})") from None
+    return loads(data, path)
+
+
+def load_or_new(path, robot_id: str) -> CalibrationFile:
+    """The file at ``path`` to update (it must be this robot's), or a new one if there is none."""
+    if not os.path.exists(path):
+        return CalibrationFile(robot_id=robot_id)
+    cal = load(path)
+    if cal.robot_id != robot_id:
+        raise ConfigError("robot_id", cal.robot_id, f"the robot being calibrated ({robot_id}); "
+                          "use another --out file")
+    return cal

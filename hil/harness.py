@@ -1,0 +1,514 @@
+"""The HIL harness: the deployed wiring (firmware_py.system.builder) against the emulator.
+
+A HIL run adds exactly three things to what ``nnctl run`` does on the robot:
+
+1. **start the emulator** (:meth:`HilRun.start_emulator`): a child process speaking socketcand
+   or SLCAN (``python -m hil.emulator``), or a thread on python-can's ``virtual`` bus; or attach
+   to a bus that is already there (``nnctl emulate``, the robot);
+2. **point the bus settings at it** (:meth:`HilRun.point_bus`): ``[drivers.can]`` and
+   ``[drivers.ft]`` of the deployment config get the emulator's endpoints; then the same
+   :func:`firmware_py.system.builder.build` the robot runs builds the system;
+3. **score against the emulator's truth** (:meth:`HilRun.score`): the tracking metrics on the
+   states the controller measured, and again on the emulator's true joint states, plus loop and
+   bus statistics.
+
+Fault injection (``faults``) wraps the encoder driver and installs the emulator-side injector;
+a force scenario brings its own prepared setup, force-sensor wrapper and scoring.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.can_drives import DriveError
+from firmware_py.errors import ConfigError
+
+
+@dataclass
+class HilOptions:
+    """What only a HIL run has (the rest is the deployment config)."""
+
+    clock: str = "lockstep"          # lockstep (the SYNC handshake paces the loop) or realtime
+    transport: str = "socketcand"    # socketcand, slcan or virtual
+    attach: str | None = None        # HOST:PORT / tty of a running bus instead of an emulator
+    ft_port: str | None = None       # the F/T sensor's tty when attaching
+    seed: int = 0
+    imperfections: str = "default"
+    can_log: str | None = None
+    faults: object = None            # hil.faults.Scenario
+    read_timeout: float | None = None
+    spin_s: float = 0.0002
+    rt_priority: int = 0
+    busy_poll: bool = False
+
+
+class HilRun:
+    """One HIL run: :meth:`start_emulator`, :meth:`point_bus`, :meth:`build`, :meth:`loop`,
+    :meth:`score`, then :meth:`close` (also on every error path)."""
+
+    def __init__(self, cfg, opts: HilOptions, setup=None):
+        from hil.runner import HilLockstepClock, RealtimeClock
+
+        self.cfg, self.opts, self.setup = cfg, opts, setup
+        self.T = 1.0 / cfg.controller.rate_hz
+        self.n_steps = setup.n_steps
+        self.clock = None
+        self._clock_types = (HilLockstepClock, RealtimeClock)
+        self.tmpdir = tempfile.mkdtemp(prefix="nnctl-hil-")
+        self.report_path = os.path.join(self.tmpdir, "report.json")
+        self.truth_path = os.path.join(self.tmpdir, "truth.npz")
+        self.proc = self.thread = self.logger = self.system = None
+        self.proc_info = None
+        self.endpoints: dict = {}
+        self.master_faults = None
+        self.stopped = None
+        self.wall = 0.0
+        self.sched = "SCHED_OTHER"
+        self.competitors: list = []
+        self.steal = None
+        self.fault_run = None
+        self.emu_report: dict = {}
+        self.truth = None
+
+    # -- 1. the emulator -----------------------------------------------------------------------
+    def start_emulator(self, q0, qd0, emulator_argv=()):
+        """Start the emulator at (q0, qd0) (or take the endpoints of the bus we attach to)."""
+        o, cfg = self.opts, self.cfg
+        can, ft = cfg.sections["drivers.can"], cfg.sections["drivers.ft"]
+        truth_capacity = self.n_steps + 64
+        if o.attach is not None:
+            self.endpoints = {"ft": o.ft_port} if o.ft_port else {}
+            if o.transport == "socketcand":
+                host, _, port = o.attach.rpartition(":")
+                self.endpoints["socketcand"] = {"host": host, "port": int(port), "channel": "can0"}
+            else:
+                self.endpoints["slcan"] = o.attach
+        elif o.transport == "virtual":
+            from hil.emulator import EmulatorThread, make_emulator
+
+            emu, ft_dev = make_emulator(clock=o.clock, period=self.T, q0=q0, qd0=qd0,
+                                        seed=o.seed, imperfections=o.imperfections,
+                                        bitrate=can.bitrate,
+                                        uncertainty=cfg.robot.uncertainty, ft=ft.enabled,
+                                        truth_capacity=truth_capacity)
+            if o.faults is not None:
+                from hil.faults import attach_emulator_faults
+
+                attach_emulator_faults(emu, ft_dev, o.faults.to_json())
+            channel = f"nnctl-hil-{os.getpid()}-{id(emu)}"
+            self.thread = EmulatorThread(emu, channel, ft=ft_dev).start()
+            self.endpoints = {"virtual": channel, **({"ft": ft_dev.path} if ft_dev else {})}
+        else:
+            from hil.runner import EmulatorProcess
+
+            argv = ["--transport", o.transport, "--port", "0", "--clock", o.clock,
+                    "--period", repr(self.T),
+                    "--q0", ",".join(repr(float(v)) for v in q0),
+                    "--qd0", ",".join(repr(float(v)) for v in qd0),
+                    "--seed", str(o.seed), "--imperfections", o.imperfections,
+                    "--bitrate", str(can.bitrate), "--report", self.report_path,
+                    "--truth", self.truth_path, "--truth-capacity", str(truth_capacity),
+                    "--exit-on-disconnect", "--exit-on-stdin-eof"]
+            argv += [] if ft.enabled else ["--no-ft"]
+            argv += ["--rt-priority", str(o.rt_priority)] + (["--busy-poll"] if o.busy_poll else [])
+            if not cfg.robot.uncertainty:
+                argv.append("--no-uncertainty")
+            if o.faults is not None:
+                argv += ["--faults-json", o.faults.to_json()]
+            argv += list(emulator_argv)       # e.g. a contact environment
+            self.proc = EmulatorProcess(argv)
+            self.endpoints = self.proc.info["endpoints"]
+            self.proc_info = self.proc.info
+
+    # -- 2. the bus settings, then the deployed wiring ------------------------------------------
+    def point_bus(self):
+        """The deployment config with ``[drivers.can]`` / ``[drivers.ft]`` on the emulator."""
+        ep, can = self.endpoints, {}
+        if "virtual" in ep:
+            can = {"interface": "virtual", "channel": ep["virtual"]}
+        elif "socketcand" in ep:
+            sc = ep["socketcand"]
+            can = {"interface": "socketcand", "channel": sc["channel"], "host": sc["host"],
+                   "port": int(sc["port"])}
+        else:
+            can = {"interface": "slcan", "channel": ep["slcan"]}
+        over = {"drivers.can": can}
+        if self.cfg.sections["drivers.ft"].enabled:
+            if "ft" not in ep:
+                raise ConfigError("ft-port", None, "the F/T sensor's tty (--ft-port) when attaching")
+            over["drivers.ft"] = {"port": ep["ft"]}
+        self.cfg = self.cfg.override(over)
+        return self.cfg
+
+    def build(self, **overrides):
+        """:func:`firmware_py.system.builder.build` on the emulator's bus, plus the HIL's own
+        wrappers: a CAN log, fault injection on the encoder driver."""
+        from firmware_py.system import builder
+
+        o = self.opts
+        lockstep, realtime = self._clock_types
+        n_steps = self.n_steps
+        self.clock = lockstep(self.T, n_steps + 2) if o.clock == "lockstep" else \
+            realtime(self.T, n_steps + 2, spin_s=o.spin_s)
+        listeners = []
+        if o.can_log is not None:
+            import can
+
+            self.logger = can.Logger(o.can_log)
+            listeners.append(self.logger)
+        read_timeout = o.read_timeout
+        if read_timeout is None:
+            read_timeout = 0.5 if o.clock == "lockstep" else 0.8 * self.T
+        wrap_encoder = None
+        if o.faults is not None:
+            wrap_encoder = self._wrap_faults
+        setup = self.setup
+        self.system = builder.build(
+            self.cfg, clock=self.clock, setup=setup, listeners=listeners,
+            read_timeout=read_timeout, busy_wait=o.busy_poll, wrap_encoder=wrap_encoder,
+            wrap_force_sensor=getattr(setup, "wrap_force_sensor", None),
+            # lockstep: the sensor sends one frame per SYNC over a pty that may deliver it after
+            # the TPDOs: wait for it (bounded). Real time: it free-runs, never wait.
+            ft_read_timeout=0.2 if o.clock == "lockstep" else 0.0, **overrides)
+        if self.master_faults is not None:
+            self.master_faults.ex = self.system.executive
+        return self.system
+
+    def _wrap_faults(self, hw):
+        from drivers.base import Hardware
+        from hil.faults import MasterFaults
+
+        def kill_emulator():
+            if self.proc is not None:
+                self.proc.kill()
+            elif self.thread is not None:
+                self.thread.stop_event.set()
+
+        self.master_faults = MasterFaults(hw.encoder, self.opts.faults.faults, period=self.T,
+                                          controller=self.setup.controller, kill=kill_emulator)
+        # no filtering here: the safety layer detects every fault from the data itself
+        return Hardware(self.master_faults, hw.amplifier, hw.force_sensor)
+
+    # -- run --------------------------------------------------------------------------------------
+    def loop(self):
+        """Warm up, enable the drives, run the executive for the configured cycles."""
+        import gc
+
+        from hil.runner import (HilError, StopRun, _cpu_times, _restore_sched, _rt_competitors,
+                                _set_sched, _get_sched)
+
+        s, o = self.system, self.opts
+        ds, ex = s.drives, s.executive
+        ex.warmup()      # every kernel now, before enable(): the drives time out without set-points
+        gc.collect()
+        gc.freeze()           # the loop's collections then only scan what it allocates itself
+        before = _get_sched()
+        self.sched = _set_sched(o.rt_priority)
+        self.competitors = _rt_competitors(o.rt_priority) if o.rt_priority else []
+        cpu0 = _cpu_times()
+        if s.force_sensor is not None and o.clock == "lockstep":
+            # each cycle reads the F/T frame sampled at the SYNC of its encoder data
+            stats = ds.stats
+            s.force_sensor.follow_sync(lambda: stats.syncs)
+        ds.enable()               # from here on the arm moves (real time): start the loop at once
+        self.stats0 = ds.stats.as_dict()
+        self.clock.hook = self._health_hook(ds, ex)
+        t_wall = time.perf_counter()
+        self.clock.begin()
+        try:
+            ex.run(s.n_steps)
+            self.stopped = ex.stopped_reason
+        except StopRun as exc:
+            self.stopped = f"DRIVE_FAULT: {exc}"
+            ds.brake()
+        except HilError as exc:
+            if o.faults is None:
+                raise
+            self.stopped = f"EMULATOR_LOST: {exc}"
+            try:
+                ds.brake()
+            except Exception:  # noqa: BLE001 - the bus is gone
+                pass
+        finally:
+            gc.unfreeze()
+            _restore_sched(before)
+        self.wall = time.perf_counter() - t_wall
+        if o.faults is not None:
+            self._fault_run()
+        cpu1 = _cpu_times()
+        if cpu0 and cpu1 and cpu1[1] > cpu0[1]:
+            self.steal = 100.0 * (cpu1[0] - cpu0[0]) / (cpu1[1] - cpu0[1])
+        if self.stopped is None and not (self.fault_run is not None and self.proc is not None
+                                         and not self.proc.alive()):
+            # the state after the last cycle closes the last cycle's sum (as in simulate)
+            from firmware_py.controllers import Measurement
+
+            m = Measurement()
+            ds.read(m.q, m.qd)
+            s.recorder.push(s.n_steps * self.T, m, s.setup.final_reference(), np.zeros(3))
+        self.run_stats = ds.stats.as_dict()
+        self.drive_info = ds.describe()
+        self.ft_stats = s.hardware.force_sensor.stats() if s.hardware.force_sensor is not None \
+            else None
+        s.close()
+        self._stop_emulator()
+
+    def _health_hook(self, ds, ex):
+        """Per-cycle check between the executive's cycles: a dead emulator ends the run."""
+        from hil.runner import HilError, StopRun
+
+        health = {"stale": 0, "consecutive": 0}
+        max_consecutive = 4 if self.opts.clock == "lockstep" else max(20, int(0.25 / self.T))
+        faults = self.opts.faults
+
+        def lost(msg):      # fault runs: a safe stop with its reason code, not an exception
+            if faults is None:
+                raise HilError(msg)
+            from firmware_py.safety import Reason
+
+            ex.fault_stop(Reason.EMULATOR_LOST, msg)
+
+        def hook():
+            proc, thread = self.proc, self.thread
+            st = ds.stats.stale_reads
+            if st != health["stale"]:
+                health["stale"] = st
+                health["consecutive"] += 1
+                if thread is not None and thread.error is not None:
+                    return lost(f"emulator thread failed: {thread.error!r}")
+                if proc is not None and not proc.alive():
+                    return lost(f"emulator exited with code {proc.proc.returncode} during the "
+                                f"run{proc._tail()}")
+                # while the executive waits to re-arm it bounds the wait itself
+                if (health["consecutive"] >= max_consecutive or ds.last_bus_error) and \
+                        not getattr(ex, "recovering", False):
+                    if proc is not None:
+                        try:
+                            code = proc.proc.wait(timeout=1.0)
+                        except subprocess.TimeoutExpired:
+                            code = None
+                        if code is not None:
+                            return lost(f"emulator exited with code {code} during the "
+                                        f"run{proc._tail()}")
+                    if health["consecutive"] >= max_consecutive:
+                        return lost(f"drives stopped answering: {health['consecutive']} cycles "
+                                    f"without TPDOs" + (f" (bus error: {ds.last_bus_error})"
+                                                        if ds.last_bus_error else ""))
+            else:
+                health["consecutive"] = 0
+            if ds.fault is not None and getattr(ex, "drive_monitor", None) is None:
+                raise StopRun(ds.fault)     # (the executive's DriveMonitor stops it itself)
+
+        return hook
+
+    def _fault_run(self):
+        from hil.faults import KINDS, try_rearm
+
+        s, faults = self.system, self.opts.faults
+        ds, ex, rec, tel = s.drives, s.executive, s.recorder, s.telemetry
+        rearmed, waited = (None, 0)
+        # the runner re-arms only where the executive did not try itself (resume off): an
+        # executive that tried and gave up has not recovered, whatever the drives do later
+        if self.stopped is not None and not self.stopped.startswith("EMULATOR_LOST") and \
+                not getattr(ex, "recoveries", None) and \
+                all(KINDS[f.kind].rearm for f in faults.faults):
+            rearmed, waited = try_rearm(ds)
+        if tel is not None and tel.writer is not None:
+            tel.stop_writer()
+        recs = [dict(r) for r in getattr(ex, "recoveries", [])]
+        if recs and rearmed is None:      # re-armed and resumed by the executive
+            rearmed = all(r["recovered"] for r in recs)
+        self.fault_run = {"master_injected": list(self.master_faults.injected),
+                          "recoveries": recs, "rearmed": rearmed, "rearm_cycles": waited,
+                          "cycles_run": int(ex.cycles), "k_end": int(ex.k),
+                          "t": rec.t[:rec.n].copy(), "q": rec.q[:rec.n].copy(),
+                          "q_d": rec.q_d[:rec.n].copy()}
+        if tel is not None:
+            self.fault_run["telemetry"] = {"pushed": int(tel.pushed), "dropped": int(tel.dropped),
+                                           "path": self.cfg.sections["telemetry"].path}
+
+    def _stop_emulator(self):
+        """Stop the emulator; its report and the true joint states (thread or process)."""
+        if self.thread is not None:
+            self.thread.stop()
+            self.emu_report = self.thread.emu.stats()
+            if self.thread.emu.faults is not None:
+                self.emu_report["fault_injection"] = self.thread.emu.faults.report()
+            self.truth = self.thread.emu.truth()
+            self.thread = None
+        elif self.proc is not None:
+            code = self.proc.stop(timeout=5.0)
+            if os.path.exists(self.report_path):
+                with open(self.report_path) as f:
+                    self.emu_report = json.load(f)
+            if os.path.exists(self.truth_path):
+                with np.load(self.truth_path) as z:
+                    self.truth = {k: z[k] for k in z.files}
+            self.emu_report["exit_code"] = code
+            self.proc.close()
+            self.proc = None
+
+    # -- 3. score -----------------------------------------------------------------------------
+    def score(self) -> dict:
+        """The ``nnctl simulate`` JSON on the measured states, ``cycles_true`` on the emulator's
+        true states, and the ``hil``, ``loop``, ``bus``, ``drives`` blocks."""
+        from firmware_py.system.setup import tracking_result
+        from hil.runner import _loadavg, densify
+
+        s, o = self.system, self.opts
+        setup, rec, table, ex = s.setup, s.recorder, s.setup.table, s.executive
+        uncertainty = self.cfg.robot.uncertainty
+        extra = None
+        if self.truth is not None and self.truth["q"].shape[0] >= rec.n:
+            extra = [self.truth["q"][:rec.n], self.truth["qd"][:rec.n]]
+        dense, dense_extra, filled = densify(rec, table, s.n_steps, self.T, extra) \
+            if self.stopped is None else (rec, extra, 0)
+        if hasattr(setup, "score"):          # a prepared setup scores itself (force scenarios)
+            result = setup.score(dense, truth=self.truth, emu_report=self.emu_report,
+                                 stopped_reason=self.stopped, uncertainty=uncertainty)
+        else:
+            result = tracking_result(setup, dense, uncertainty=uncertainty,
+                                     stopped_reason=self.stopped)
+        if dense_extra is not None and dense.n > table.n and not hasattr(setup, "score"):
+            true = tracking_result(setup, dense, uncertainty=uncertainty, q=dense_extra[0],
+                                   qd=dense_extra[1])
+            result["cycles_true"] = true["cycles"]
+        rs, st0, emu = self.run_stats, self.stats0, self.emu_report
+        d = {k: rs[k] - st0[k] for k in st0 if isinstance(st0[k], int)}
+        bus_emu = emu.get("bus", {})
+        dropped = sum(t.get("frames_dropped", 0) for t in emu.get("transports", {}).values())
+        frames_lost = d["tpdo_missing"] + int(emu.get("rpdo_lost", 0)) + dropped
+        n_cycles = int(getattr(ex, "cycles", rec.n))
+        loop = self.clock.summary()
+        ex_missed = getattr(ex, "missed", None)
+        overruns = int(getattr(ex, "_overruns", loop["overruns"])) if ex_missed is not None \
+            else loop["overruns"]
+        skipped = int(ex_missed) if ex_missed is not None else loop["overruns"]
+        missed = skipped + d["stale_reads"]
+        can = self.cfg.sections["drivers.can"]
+        result["hil"] = {"transport": o.transport, "clock": o.clock,
+                         "rate_hz": self.cfg.controller.rate_hz, "bitrate": can.bitrate,
+                         "seed": o.seed, "imperfections": o.imperfections,
+                         "sync_offset_s": float(self.cfg.controller.sync_offset),
+                         "endpoints": self.endpoints, "wall_s": self.wall, "sched": self.sched,
+                         "emulator_sched": (self.proc_info or {}).get("sched", self.sched),
+                         "load_average": _loadavg(), "cpu_steal_pct": self.steal,
+                         "rt_competitors": self.competitors, "cycles_run": n_cycles,
+                         "wiring": "firmware_py.system.builder.build",
+                         "config": self.cfg.source}
+        result["loop"] = {"missed": int(missed), "miss_rate": missed / max(1, n_cycles + skipped),
+                          "overruns": overruns, "cycles_skipped": skipped,
+                          "samples_filled": filled, "stale_reads": d["stale_reads"],
+                          "latency_us": loop["latency_us"], "wake_us": loop["wake_us"],
+                          "read_us_max": rs["read_us_max"]}
+        summary = getattr(ex, "summary", None)
+        if summary is not None:        # the executive's own report (phases, safety), if it has one
+            try:
+                exs = summary()
+                json.dumps(exs, allow_nan=False)
+                result["loop"]["executive"] = exs
+            except (TypeError, ValueError):
+                pass
+        result["bus"] = {"load_pct": bus_emu.get("load_pct"), "frames_lost": int(frames_lost),
+                         "tpdo_missing": d["tpdo_missing"], "tpdo_late": d["tpdo_late"],
+                         "rpdo_lost": emu.get("rpdo_lost"),
+                         "rpdo_dup": emu.get("rpdo_dup"), "transport_dropped": dropped,
+                         "frames_tx": d["frames_tx"], "frames_rx": d["frames_rx"],
+                         "bitrate": can.bitrate, "enforce_timing": bus_emu.get("enforce_timing"),
+                         "bits": bus_emu.get("bits_running"),
+                         "max_queue_delay_us": bus_emu.get("max_queue_delay_us")}
+        di = self.drive_info
+        result["drives"] = {"faults": di["faults"], "emcy": di["emcy"],
+                            "emulator_faults": emu.get("faults"),
+                            "torque_saturated": emu.get("torque_saturated"),
+                            "calibration": di["calibration"],
+                            "imperfections": emu.get("imperfections")}
+        if self.ft_stats is not None:
+            result["ft"] = self.ft_stats
+        if self.fault_run is not None:
+            self.fault_run["emulator"] = emu.get("fault_injection")
+            result["fault_run"] = self.fault_run
+        return result
+
+    # -- teardown -------------------------------------------------------------------------------
+    def close(self):
+        if self.system is not None:
+            self.system.close()
+            self.system = None
+        if self.logger is not None:
+            self.logger.stop()
+            self.logger = None
+        if self.thread is not None:
+            self.thread.stop()
+            self.thread = None
+        if self.proc is not None:
+            self.proc.stop(timeout=2.0)
+            self.proc.close()
+            self.proc = None
+        for p in (self.report_path, self.truth_path):
+            try:
+                os.remove(p)
+            except OSError:
+                pass
+        try:
+            os.rmdir(self.tmpdir)
+        except OSError:
+            pass
+
+
+def run(cfg, opts: HilOptions, *, setup=None, **overrides) -> dict:
+    """The HIL job: start the emulator, point the bus at it, build the deployed system, run it,
+    score it against the emulator's truth. Always tears everything down."""
+    from firmware_py.system import builder
+    from hil.runner import HilError, _exited
+
+    if setup is None:         # the controller, its reference and the start pose of the emulator
+        setup = builder.plan(cfg, cal_file=builder.load_calibration(cfg),
+                             **{k: overrides.pop(k) for k in ("model", "gains", "options")
+                                if k in overrides})
+    q0 = getattr(setup, "q0", setup.table.q[0])
+    qd0 = getattr(setup, "qd0", setup.table.qd[0])
+    h = HilRun(cfg, opts, setup=setup)
+    old_term = signal.getsignal(signal.SIGTERM)
+    in_main = _in_main_thread()
+
+    def on_term(signum, frame):
+        raise SystemExit(128 + signum)
+
+    if in_main:
+        signal.signal(signal.SIGTERM, on_term)
+    try:
+        h.start_emulator(q0, qd0, getattr(setup, "emulator_argv", list)())
+        h.point_bus()
+        h.build(**overrides)
+        h.loop()
+        return h.score()
+    except (DriveError, ConfigError) as exc:
+        # a drive that does not answer because the emulator died is the emulator's failure,
+        # not a configuration error: say so (exit 1), with the emulator's last output
+        if h.proc is not None and _exited(h.proc.proc, 0.5) and h.proc.proc.returncode != 0:
+            raise HilError(f"emulator exited with code {h.proc.proc.returncode} during start-up "
+                           f"({exc}){h.proc._tail()}") from None
+        if isinstance(exc, ConfigError):
+            raise
+        raise HilError(str(exc)) from None
+    finally:
+        import gc
+
+        gc.unfreeze()
+        if in_main:
+            signal.signal(signal.SIGTERM, old_term)
+        h.close()
+
+
+def _in_main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()

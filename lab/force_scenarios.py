@@ -1,0 +1,94 @@
+"""The thesis 8.2.6 force scenarios (``nnctl hil --scenario``) offline, and their figure.
+
+:func:`simulate_scenario` runs the scenario's controller, through the same executive, on the
+plant with the contact in every RK4 stage and memory drivers; :func:`figure` draws a run (HIL or
+offline) like the thesis's Figs. 8.15/8.16.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from firmware_py.model import nominal
+from hil.force_hil import ForceSetup, WristForceSensor, score_run
+
+
+def simulate_scenario(scenario: str, *, T: float = 0.005, eta: float | None = None,
+                      noise_pct: float | None = None, seed: int = 0, noise_abs: float = 0.05,
+                      uncertainty: bool = True) -> dict:
+    """The scenario offline: plant (contact in every RK4 stage) + memory drivers + the same
+    executive and controller; the F/T model samples the true force with the relative noise."""
+    from drivers.base import Hardware
+    from drivers.memory import MemoryAmplifier, MemoryEncoder, MemoryForceSensor
+    from firmware_py.executive import Executive
+    from firmware_py.model import true_robot
+    from hil.force_sensor_model import ForceSensorModel
+    from hil.plant import Plant
+    from lab.force_simulation import ContactClock
+
+    setup = ForceSetup(scenario, T=T, eta=eta, noise_pct=noise_pct)
+    params = true_robot() if uncertainty else nominal()
+    plant = Plant(params, T, q0=setup.q0, qd0=setup.qd0, contact=setup.env)
+    enc = MemoryEncoder(plant)
+    fs = MemoryForceSensor()
+    model = ForceSensorModel(setup.noise_pct, 0.0, seed=seed)
+    rng = np.random.default_rng([seed, 7])
+
+    class _Clock(ContactClock):
+        def sample(self):
+            super().sample()
+            if noise_abs:
+                self.source[0:3] += rng.normal(0.0, noise_abs, 3)
+
+    clock = _Clock(plant, model, fs.source)
+    clock.sample()
+    qbuf, qdbuf = plant.q, plant.qd      # the encoder reads the plant's state exactly
+    sensor = WristForceSensor(fs, qbuf, qdbuf, setup.table.frame, clock.now, model=setup.model,
+                              estimator=setup.make_estimator(), capacity=setup.n_steps + 8,
+                              sensor_frame=False)
+    setup.sensor = sensor
+    ex = Executive(setup.controller, Hardware(enc, MemoryAmplifier(plant), sensor), setup.table,
+                   clock)
+    ex.run(setup.n_steps)
+    hidden = {"ke_n_per_m": setup.scenario.ke, **setup.env.describe()}
+    hidden = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in hidden.items()}
+    hidden["ft_noise_pct"] = setup.noise_pct
+    t, f, x = sensor.cycles()
+    return score_run(setup, t, f, x, sensor.estimator, hidden=hidden,
+                     stopped_reason=ex.stopped_reason)
+
+
+def figure(setup: ForceSetup, r: dict, path: str) -> None:
+    """Force (top) and x tracking (bottom) against time, like the thesis's Figs. 8.15/8.16."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from lab.plots import _atomic_savefig
+
+    s, sc = setup.sensor, setup.scenario
+    t, f_log, x_log = s.cycles()
+    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    ax[0].plot(t, -f_log, lw=0.8, label="f_z measured")
+    ax[0].axhline(-sc.fd, color="k", ls="--", lw=0.8, label="f_d = -20 N")
+    for b in (0.8, 1.2):
+        ax[0].axhline(-sc.fd * b, color="grey", ls=":", lw=0.8)
+    ax[0].set_ylabel("force on the robot, z (N)")
+    ax[0].legend(fontsize=8)
+    f = r["force"]
+    ax[0].set_title(f"{sc.title}: eta = {setup.eta:g}, overshoot {f['overshoot_pct']:.0f} %, "
+                    f"settling {f['settling_s']} s, motion +-{f['motion_max_dev_pct']:.0f} %"
+                    if f["overshoot_pct"] is not None else sc.title, fontsize=9)
+    k = np.minimum(np.rint(t / setup.T).astype(np.int64), setup.table.n - 1)
+    ax[1].plot(t, x_log[:, 0] * 1e3, lw=1.0, label="x")
+    ax[1].plot(t, setup.table.x[k, 0] * 1e3, "k--", lw=0.8, label="x_d")
+    ax[1].set_ylabel("x (mm)")
+    ax[1].legend(fontsize=8)
+    ax[2].plot(t, x_log[:, 2] * 1e3, lw=1.0, label="z tip")
+    ax[2].axhline(setup.ze_hat * 1e3, color="r", ls=":", lw=0.8, label="z'_e told")
+    ax[2].set_ylabel("z (mm)")
+    ax[2].set_xlabel("t (s)")
+    ax[2].legend(fontsize=8)
+    fig.tight_layout()
+    _atomic_savefig(fig, path)
+    plt.close(fig)

@@ -1,0 +1,71 @@
+"""Argument helpers shared by the subcommands (same flags, same validation everywhere)."""
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+from firmware_py.controllers import GAIN_PRESETS, Gains, gains_preset
+from firmware_py.errors import ConfigError
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a float that must also be finite (the range is checked by the caller)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise ConfigError("number", text, "a finite number") from None
+    return v
+
+
+def add_gain_args(p):
+    p.add_argument("--gains", choices=sorted(GAIN_PRESETS), default=None,
+                   help="gain preset (ch4: KP=100 KD=20; high: 625/50; low: 25/10; "
+                        "ch5: 500/200; ch5-low: 50/20). Default: the scheme's chapter.")
+    p.add_argument("--kp", type=str, default=None, help="K_P (one value or three, comma-separated)")
+    p.add_argument("--kd", type=str, default=None, help="K_D (one value or three, comma-separated)")
+
+
+def _vector(field: str, text: str):
+    parts = [s for s in text.split(",") if s.strip()]
+    if len(parts) not in (1, 3):
+        raise ConfigError(field, text, "one value or three comma-separated values")
+    vals = []
+    for s in parts:
+        try:
+            v = float(s)
+        except ValueError:
+            raise ConfigError(field, text, "finite numbers > 0") from None
+        if not math.isfinite(v) or v <= 0:
+            raise ConfigError(field, text, "finite numbers > 0")
+        vals.append(v)
+    return vals * 3 if len(vals) == 1 else vals
+
+
+def gains_from_args(args, default_preset: str) -> Gains:
+    if args.kp is not None or args.kd is not None:
+        if args.gains is not None:
+            raise ConfigError("gains", args.gains, "either --gains or --kp/--kd, not both")
+        if args.kp is None or args.kd is None:
+            missing = "kd" if args.kd is None else "kp"
+            raise ConfigError(missing, None, "--kp and --kd are given together")
+        return Gains.of(_vector("kp", args.kp), _vector("kd", args.kd))
+    return gains_preset(args.gains or default_preset)
+
+
+def json_safe(v):
+    """JSON has no NaN/Inf: a non-finite number (a diverged run) is written as null."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [json_safe(x) for x in v]
+    if hasattr(v, "tolist") and not isinstance(v, (str, bytes)):
+        return json_safe(v.tolist())
+    return v
+
+
+def emit_json(obj) -> None:
+    json.dump(json_safe(obj), sys.stdout, indent=2, allow_nan=False)
+    sys.stdout.write("\n")

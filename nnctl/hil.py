@@ -1,0 +1,231 @@
+"""``nnctl hil``: the executive with the real CAN (and serial) drivers against the emulator."""
+from __future__ import annotations
+
+import sys
+
+from nnctl.common import add_gain_args, emit_json, finite_float, gains_from_args
+from firmware_py.controllers import CONTROLLERS
+from firmware_py.errors import ConfigError
+from firmware_py.trajectories import TRAJECTORIES
+
+
+def register(sub):
+    p = sub.add_parser("hil", help="hardware-in-the-loop run against the emulator",
+                       description="Start the emulator process, run the controller through the "
+                       "CAN drives (CiA 402 PDOs) against it, print tracking metrics plus loop "
+                       "and bus statistics, shut everything down.")
+    p.add_argument("--controller", help="scheme: " + ", ".join(sorted(CONTROLLERS)) +
+                   " (required unless --scenario)")
+    p.add_argument("--trajectory", help="one of " + ", ".join(TRAJECTORIES) +
+                   " (required unless --scenario)")
+    add_gain_args(p)
+    p.add_argument("--cycles", type=int, default=2, help="trajectory cycles to run (default 2)")
+    p.add_argument("--rate", type=finite_float, default=200.0, help="control rate, Hz (default 200)")
+    p.add_argument("--transport", default="socketcand", help="socketcand (default), slcan or virtual")
+    p.add_argument("--clock", default=None,
+                   help="lockstep (default) or realtime (the default with --scenario)")
+    p.add_argument("--can-log", default=None, metavar="FILE.blf|.asc",
+                   help="log every CAN frame with python-can's can.Logger (format by suffix)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the emulator's imperfections")
+    p.add_argument("--imperfections", default="default", help="default or none")
+    p.add_argument("--bitrate", type=int, default=1_000_000, help="CAN bit rate (default 1 Mbit/s)")
+    p.add_argument("--ft", action="store_true", help="also open and tare the serial F/T sensor")
+    p.add_argument("--ft-baud", type=int, default=921_600,
+                   help="F/T sensor baud rate on the host side (default 921600; implies --ft)")
+    p.add_argument("--node-ids", default="1,2,3", help="CAN node ids of joints 1,2,3 (default 1,2,3)")
+    p.add_argument("--channel", default=None,
+                   help="attach to a running bus instead of starting the emulator: the SLCAN "
+                        "tty, or HOST:PORT of a socketcand server")
+    p.add_argument("--ft-port", default=None, help="the F/T sensor's tty when attaching")
+    p.add_argument("--no-uncertainty", action="store_true", help="plant = nominal model")
+    p.add_argument("--calibration", default=None, metavar="CALIB.toml",
+                   help="calibration file (nnctl calibrate): encoder zero offsets, amplifier "
+                        "gains and offsets for the drivers; identified payload and friction for "
+                        "the model-based controllers; with --scenario also the tool's mass and "
+                        "CoG (F/T tool-gravity compensation)")
+    p.add_argument("--sync-offset", type=finite_float, default=0.0, metavar="S",
+                   help="predict each sample S seconds ahead, to when its torque acts "
+                        "(real-time clock: ~0.0008; docs/schemes.md, 'Actuation latency')")
+    p.add_argument("--eta", type=finite_float, default=None,
+                   help="NN schemes: update rate (scheme default; overrides --config's nn.eta)")
+    p.add_argument("--alpha", type=finite_float, default=None,
+                   help="NN schemes: momentum (overrides --config's nn.alpha)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--faults", default=None, metavar="SCENARIO.toml",
+                   help="fault campaign: one episode per [[fault]] of the scenario "
+                        "(docs/reliability.md); 'random' with --duration: soak")
+    p.add_argument("--duration", type=finite_float, default=None, metavar="S",
+                   help="soak: random faults for S seconds of wall time")
+    p.add_argument("--scenario", default=None, metavar="fig-8.15|fig-8.16",
+                   help="the 8.2.6 PUMA force experiment (raic on a hidden surface; "
+                        "docs/hil.md): replaces --controller/--trajectory")
+    p.add_argument("--plot", default=None, metavar="FILE.png", help="--scenario: force/position plot")
+    p.add_argument("--tool", default=None, metavar="KG,X,Y,Z|seed",
+                   help="--scenario: a tool on the emulator's F/T sensor (mass kg, CoG m in the "
+                        "sensor frame; 'seed': the one nnctl calibrate tool --emulator-seed SEED "
+                        "identifies); default none. --calibration's tool values compensate it")
+    p.add_argument("--config", default=None, metavar="DEPLOY.toml",
+                   help="deployment file (firmware_py.config, examples/deploy.toml): controller, "
+                        "gains, eta, limits and recovery, drivers, calibration, telemetry, "
+                        "[faults]; a flag left at its default takes the file's value")
+    p.set_defaults(func=run)
+
+
+# flag -> key of DeploymentConfig.hil_options() (a flag at its parser default takes the file's)
+_CONFIG_FLAGS = {"controller": "controller", "trajectory": "trajectory", "cycles": "cycles",
+                 "rate": "rate", "transport": "transport", "bitrate": "bitrate", "ft": "ft",
+                 "ft_baud": "ft_baud", "ft_port": "ft_port", "channel": "channel",
+                 "faults": "faults", "duration": "duration", "seed": "seed"}
+_FLAG_DEFAULTS = {"controller": None, "trajectory": None, "cycles": 2, "rate": 200.0,
+                  "transport": "socketcand", "bitrate": 1_000_000, "ft": False,
+                  "ft_baud": 921_600, "ft_port": None, "channel": None, "faults": None,
+                  "duration": None, "seed": 0}
+
+
+def apply_config(args) -> dict:
+    """Fill ``args`` from ``--config`` (flags given on the command line win); returns the
+    run_hil keywords with no flag: safety, telemetry_path, options, gains, calibration."""
+    from firmware_py.config import load_config
+
+    cfg = load_config(args.config)             # a bad file: ConfigError naming the field
+    opts = cfg.hil_options()
+    for flag, key in _CONFIG_FLAGS.items():
+        if getattr(args, flag, None) == _FLAG_DEFAULTS[flag] and opts.get(key) is not None:
+            setattr(args, flag, opts[key])
+    if args.node_ids == "1,2,3":
+        args.node_ids = ",".join(map(str, opts["node_ids"]))
+    if opts["uncertainty"] is False:
+        args.no_uncertainty = True
+    extra = {"safety": opts["safety"], "telemetry_path": opts["telemetry_path"],
+             "options": opts.get("options"), "config": cfg}
+    if args.gains is None and args.kp is None and args.kd is None and opts["gains"] is not None:
+        extra["gains"] = opts["gains"]
+    cal = opts["calibration"]
+    if cal is not None and args.calibration is None:
+        if cal.lower().endswith(".toml"):
+            args.calibration = cal
+        else:                                  # a JSON drive calibration
+            from firmware_py.system.builder import drive_calibration_json
+
+            extra["calibration"] = drive_calibration_json(cal)
+    return extra
+
+
+def _nn_options(args) -> dict | None:
+    """Controller options: the config file's, then --eta/--alpha (for the schemes that learn)."""
+    opts = dict(args._config.get("options") or {})
+    for k in ("eta", "alpha"):
+        v = getattr(args, k, None)
+        if v is not None:
+            opts[k] = v
+    return opts or None
+
+
+def run_faults(args, gains) -> int:
+    import math
+
+    from hil import fault_campaign as campaign
+    from hil import faults as hf
+
+    rate = args.rate
+    if not math.isfinite(rate) or not 1 <= rate <= 10_000:
+        raise ConfigError("rate", rate, "a control rate in 1..10000 Hz")
+    kw = dict(controller=args.controller, trajectory=args.trajectory, cycles=args.cycles,
+              rate=rate, transport=args.transport, clock=args.clock, gains=gains,
+              safety=getattr(args, "_config", {}).get("safety"))
+    progress = None if args.json else (lambda ln: print(
+        f"{ln['kind']:<18} injected {ln.get('injected')!s:>5}  detected {ln['detected']!s:<5} "
+        f"{ln['reaction']:<10} {ln['reason']:<17} recovered {ln['recovered']}", flush=True))
+    if args.duration is not None:
+        if not (args.duration > 0):
+            raise ConfigError("duration", args.duration, "a number of seconds > 0")
+        r = campaign.run_soak(args.duration, seed=args.seed, progress=progress, **kw)
+    else:
+        if args.faults is None or args.faults == "random":
+            raise ConfigError("faults", args.faults, "a scenario file (or --duration for a soak)")
+        sc = hf.load_scenario(args.faults, 1.0 / rate)
+        r = campaign.run_campaign(sc, seed=args.seed, progress=progress, **kw)
+    if args.json:
+        emit_json(r)
+    else:
+        print(f"crashes {r['crashes']}, hangs {r['hangs']}, telemetry cycles lost "
+              f"{r['telemetry_cycles_lost']}, all detected {r['all_detected']}, "
+              f"all as documented {r['all_as_documented']}")
+    return 0 if r["crashes"] == 0 and r["hangs"] == 0 else 1
+
+
+def run(args) -> int:
+    if args.scenario is not None:
+        from nnctl.scenario import run_cli
+
+        return run_cli(args)
+    if getattr(args, "tool", None) is not None:
+        raise ConfigError("tool", args.tool, "a tool only with --scenario (the force runs)")
+    args.clock = args.clock or "lockstep"
+    args._config = apply_config(args) if getattr(args, "config", None) else {}
+    if args._config and args.clock == "lockstep":     # simulated time: no wall-clock watchdog
+        args._config["safety"] = args._config["safety"].with_(watchdog_timeout=None)
+    from hil.runner import HilError, run_hil
+    from firmware_py.system.setup import default_gains
+
+    if args.controller not in CONTROLLERS:
+        raise ConfigError("controller", args.controller, "one of " + ", ".join(sorted(CONTROLLERS)))
+    if args.trajectory not in TRAJECTORIES:
+        raise ConfigError("trajectory", args.trajectory, "one of " + ", ".join(TRAJECTORIES))
+    gains = args._config.get("gains") or \
+        gains_from_args(args, default_gains(CONTROLLERS[args.controller][1]))
+    try:
+        node_ids = tuple(int(x) for x in args.node_ids.split(","))
+    except ValueError:
+        raise ConfigError("node-ids", args.node_ids, "three comma-separated node ids 1..127") from None
+    if args.faults is not None or args.duration is not None:
+        return run_faults(args, gains)
+    calibration, torque_offset, model = args._config.get("calibration"), None, None
+    if args.calibration is not None:
+        from firmware_py import calibration_file as cf
+
+        cal = cf.load(args.calibration)       # a bad file: named error, exit 2
+        calibration, torque_offset = cal.drive_calibration(), cal.torque_offset()
+        model = cal.robot_params()            # identified payload/friction (nominal if none)
+    try:
+        r = run_hil(args.controller, args.trajectory, cycles=args.cycles, rate=args.rate,
+                    transport=args.transport, clock=args.clock, can_log=args.can_log,
+                    gains=gains, seed=args.seed, imperfections=args.imperfections,
+                    uncertainty=not args.no_uncertainty, bitrate=args.bitrate, ft=args.ft,
+                    node_ids=node_ids, channel=args.channel, ft_port=args.ft_port,
+                    ft_baud=args.ft_baud, calibration=calibration,
+                    torque_offset=torque_offset, model=model, sync_offset=args.sync_offset,
+                    safety=args._config.get("safety"),
+                    telemetry_path=args._config.get("telemetry_path"),
+                    options=_nn_options(args), config=args._config.get("config"))
+    except HilError as exc:
+        print(f"nnctl hil: error: {exc}", file=sys.stderr)
+        return 1
+    except TypeError as exc:  # an option the scheme does not take (as nnctl simulate)
+        if "unexpected keyword argument" not in str(exc):
+            raise
+        name = str(exc).split("got an unexpected keyword argument ")[-1].strip("'\"")
+        raise ConfigError("option", "--" + name.replace("_", "-"),
+                          f"an option that '{args.controller}' takes") from None
+    if args.json:
+        emit_json(r)
+        return 0
+    h, loop, bus = r["hil"], r["loop"], r["bus"]
+    print(f"{r['controller']} on {r['trajectory']}  HIL {h['transport']} {h['clock']}  "
+          f"{h['rate_hz']:g} Hz  CAN {h['bitrate'] / 1e6:g} Mbit/s  reference: {r['reference']}")
+    print(f"{'cycle':>5}  {'E_p (rad^2)':>14}  {'E_v (rad/s)^2':>14}  {'E_c (m^2)':>14}  "
+          f"{'E_p true':>14}")
+    true = r.get("cycles_true", [{}] * len(r["cycles"]))
+    for i, (c, t) in enumerate(zip(r["cycles"], true), 1):
+        print(f"{i:>5}  {c['E_p']:>14.6g}  {c['E_v']:>14.6g}  {c['E_c']:>14.6g}  "
+              f"{t.get('E_p', float('nan')):>14.6g}")
+    lat = loop["latency_us"]
+    print(f"loop: {h['cycles_run']} cycles in {h['wall_s']:.2f} s, missed {loop['missed']} "
+          f"(overruns {loop['overruns']}, stale reads {loop['stale_reads']}), latency us "
+          f"p50 {lat.get('p50', 0):.0f} p99 {lat.get('p99', 0):.0f} max {lat.get('max', 0):.0f}")
+    load = bus["load_pct"]
+    print(f"bus: load {load if load is None else round(load, 1)} %, frames lost {bus['frames_lost']}, "
+          f"{bus['frames_tx']} sent, {bus['frames_rx']} received")
+    if "safe_stop" in r:
+        print("SAFE STOP:", r["safe_stop"])
+    return 0
