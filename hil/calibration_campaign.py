@@ -205,7 +205,7 @@ def open_session(*, seed: int = 0, transport: str = "virtual", imperfections: st
                              **common)
             ft_path = ft_dev.path if ft_dev is not None else None
         else:
-            from hil.runner import EmulatorProcess
+            from hil.emulator_process import EmulatorProcess
 
             argv = ["--transport", "socketcand", "--port", "0", "--clock", "lockstep",
                     "--period", repr(period), "--q0", ",".join(repr(float(v)) for v in q0),

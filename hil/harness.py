@@ -29,6 +29,10 @@ import numpy as np
 
 from drivers.can_drives import DriveError
 from firmware_py.errors import ConfigError
+from firmware_py.executive import Recorder
+from hil.clocks import HilLockstepClock, RealtimeClock
+from hil.emulator_process import EmulatorProcess, HilError, _exited
+from hil.host import _cpu_times, _get_sched, _loadavg, _restore_sched, _rt_competitors, _set_sched
 
 
 @dataclass
@@ -49,13 +53,51 @@ class HilOptions:
     busy_poll: bool = False
 
 
+class StopRun(Exception):
+    """Raised inside the loop to end it early with a reason (drive fault)."""
+
+
+def densify(rec: Recorder, table, n_steps: int, T: float, extra=None):
+    """A contiguous log k = 0..n_steps from one with skipped cycles (overrun skip-ahead).
+
+    A skipped sample keeps the last measurement (what the controller held) and takes the
+    reference of its own index. ``extra``: arrays (q, qd) parallel to the log, densified the
+    same way. Returns (dense recorder, [dense extras], number of samples filled in).
+    """
+    n = rec.n
+    idx = np.rint(rec.t[:n] / T).astype(np.int64)
+    if n == n_steps + 1 and np.array_equal(idx, np.arange(n)):
+        return rec, extra, 0
+    out = Recorder(n_steps + 1)
+    m = n_steps + 1
+    src = np.full(m, -1, np.int64)
+    ok = (idx >= 0) & (idx < m)
+    src[idx[ok]] = np.nonzero(ok)[0]
+    last = 0
+    for k in range(m):
+        if src[k] < 0:
+            src[k] = last
+        else:
+            last = src[k]
+    filled = int(m - ok.sum())
+    ii = np.arange(m) % table.n
+    out.t[:] = np.arange(m) * T
+    out.q[:] = rec.q[src]
+    out.qd[:] = rec.qd[src]
+    out.tau[:] = rec.tau[src]
+    out.q_d[:], out.qd_d[:], out.qdd_d[:] = table.q[ii], table.qd[ii], table.qdd[ii]
+    out.n = m
+    dense_extra = None
+    if extra is not None:
+        dense_extra = [a[np.minimum(src, a.shape[0] - 1)] for a in extra]
+    return out, dense_extra, filled
+
+
 class HilRun:
     """One HIL run: :meth:`start_emulator`, :meth:`point_bus`, :meth:`build`, :meth:`loop`,
     :meth:`score`, then :meth:`close` (also on every error path)."""
 
     def __init__(self, cfg, opts: HilOptions, setup=None):
-        from hil.runner import HilLockstepClock, RealtimeClock
-
         self.cfg, self.opts, self.setup = cfg, opts, setup
         self.T = 1.0 / cfg.controller.rate_hz
         self.n_steps = setup.n_steps
@@ -106,8 +148,6 @@ class HilRun:
             self.thread = EmulatorThread(emu, channel, ft=ft_dev).start()
             self.endpoints = {"virtual": channel, **({"ft": ft_dev.path} if ft_dev else {})}
         else:
-            from hil.runner import EmulatorProcess
-
             argv = ["--transport", o.transport, "--port", "0", "--clock", o.clock,
                     "--period", repr(self.T),
                     "--q0", ",".join(repr(float(v)) for v in q0),
@@ -201,9 +241,6 @@ class HilRun:
         """Warm up, enable the drives, run the executive for the configured cycles."""
         import gc
 
-        from hil.runner import (HilError, StopRun, _cpu_times, _restore_sched, _rt_competitors,
-                                _set_sched, _get_sched)
-
         s, o = self.system, self.opts
         ds, ex = s.drives, s.executive
         ex.warmup()      # every kernel now, before enable(): the drives time out without set-points
@@ -262,8 +299,6 @@ class HilRun:
 
     def _health_hook(self, ds, ex):
         """Per-cycle check between the executive's cycles: a dead emulator ends the run."""
-        from hil.runner import HilError, StopRun
-
         health = {"stale": 0, "consecutive": 0}
         max_consecutive = 4 if self.opts.clock == "lockstep" else max(20, int(0.25 / self.T))
         faults = self.opts.faults
@@ -360,7 +395,6 @@ class HilRun:
         """The ``nnctl simulate`` JSON on the measured states, ``cycles_true`` on the emulator's
         true states, and the ``hil``, ``loop``, ``bus``, ``drives`` blocks."""
         from firmware_py.system.setup import tracking_result
-        from hil.runner import _loadavg, densify
 
         s, o = self.system, self.opts
         setup, rec, table, ex = s.setup, s.recorder, s.setup.table, s.executive
@@ -467,7 +501,6 @@ def run(cfg, opts: HilOptions, *, setup=None, **overrides) -> dict:
     """The HIL job: start the emulator, point the bus at it, build the deployed system, run it,
     score it against the emulator's truth. Always tears everything down."""
     from firmware_py.system import builder
-    from hil.runner import HilError, _exited
 
     if setup is None:         # the controller, its reference and the start pose of the emulator
         setup = builder.plan(cfg, cal_file=builder.load_calibration(cfg),

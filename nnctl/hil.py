@@ -165,7 +165,8 @@ def run(args) -> int:
     args._config = apply_config(args) if getattr(args, "config", None) else {}
     if args._config and args.clock == "lockstep":     # simulated time: no wall-clock watchdog
         args._config["safety"] = args._config["safety"].with_(watchdog_timeout=None)
-    from hil.runner import HilError, run_hil
+    from hil.emulator_process import HilError
+    from hil.runner import run_hil
     from firmware_py.system.setup import default_gains
 
     if args.controller not in CONTROLLERS:

@@ -9,7 +9,7 @@ def run_cli(args) -> int:
     import sys
 
     from hil.force_hil import run_scenario_hil
-    from hil.runner import HilError
+    from hil.emulator_process import HilError
     from nnctl.common import emit_json
 
     if args.faults is not None or args.duration is not None:
