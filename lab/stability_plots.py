@@ -163,7 +163,7 @@ def fig_nonlinear(out, k=500.0, ke=5e4, fd=10.0):
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m lab.stability_plots")
     here = os.path.dirname(os.path.abspath(__file__))
-    default = os.path.normpath(os.path.join(here, "..", "..", "docs", "img"))
+    default = os.path.normpath(os.path.join(here, "..", "docs", "img"))
     ap.add_argument("--out", default=default, help="output directory (default docs/img)")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)

@@ -9,7 +9,7 @@ from nnctl.common import emit_json
 from firmware_py.errors import ConfigError
 from lab.reproduce import providers
 
-DOCS_RESULTS = os.path.normpath(os.path.join(os.path.dirname(__file__), "..", "..", "docs",
+DOCS_RESULTS = os.path.normpath(os.path.join(os.path.dirname(__file__), "..", "docs",
                                              "results"))
 
 
