@@ -24,9 +24,7 @@ small dataclass with defaults, so a calibration procedure can load measured valu
 """
 from __future__ import annotations
 
-import logging
 import math
-import os
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -43,12 +41,6 @@ ENCODER_COUNTS_PER_REV = 1 << 18
 DEFAULT_COUNTS_PER_RAD = ENCODER_COUNTS_PER_REV / (2.0 * math.pi)
 #: rated torque (0x6076) of the default calibration, N m per joint (1 per mille = rated / 1000)
 DEFAULT_RATED_TORQUE = (100.0, 200.0, 100.0)
-
-#: python-can interfaces a CanDriveSet may be given by name (udp_multicast deliberately absent)
-INTERFACES = ("socketcand", "slcan", "socketcan", "virtual", "pcan", "kvaser", "vector",
-              "ixxat", "gs_usb", "serial", "cantact", "seeedstudio", "robotell", "nican",
-              "neovi", "systec", "usb2can", "canalystii", "etas", "nixnet", "neousys", "iscan")
-
 
 def _triple(field_name: str, value, *, positive: bool) -> tuple[float, float, float]:
     try:
@@ -126,42 +118,11 @@ class DriveError(RuntimeError):
 MODE_IDLE, MODE_ENABLED, MODE_BRAKED, MODE_DISABLED = "idle", "enabled", "braked", "disabled"
 
 
-def _probe_tcp(host, port, timeout: float = 2.0) -> None:
-    import socket
-
-    try:
-        socket.create_connection((host, int(port)), timeout=timeout).close()
-    except (OSError, ValueError) as exc:
-        raise ConfigError("channel", f"{host}:{port}",
-                          f"a reachable socketcand server ({exc})") from None
-
-
 def _open_bus(interface, channel, bitrate, bus_kwargs):
-    import can
+    """drivers.can_bus.open_bus (socketcand: its strict client; named errors)."""
+    from drivers.can_bus import open_bus
 
-    if interface not in INTERFACES:
-        raise ConfigError("interface", interface, "a python-can interface: " + ", ".join(INTERFACES))
-    kwargs = dict(bus_kwargs or {})
-    if interface == "slcan":
-        if not channel or not os.path.exists(str(channel).split("@")[0]):
-            raise ConfigError("channel", channel, "an existing serial device of the slcan adapter "
-                              "(e.g. /dev/ttyACM0 or the emulator's /dev/pts/N)")
-        kwargs.setdefault("sleep_after_open", 0)  # the stock driver sleeps 2 s otherwise
-    if interface == "socketcand":
-        # its parser warns on every TCP segment that ends inside a message (normal on a stream)
-        # (and logs every receive error it then raises: CanDriveSet records those itself)
-        logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.CRITICAL)
-        kwargs.setdefault("tcp_tune", True)       # TCP_NODELAY: no Nagle delay on 5-byte frames
-        kwargs.setdefault("host", "127.0.0.1")
-        kwargs.setdefault("port", 29536)
-        _probe_tcp(kwargs["host"], kwargs["port"])  # python-can retries a refused connect for 10 s
-    if bitrate is not None:
-        kwargs["bitrate"] = bitrate
-    try:
-        return can.Bus(interface=interface, channel=channel, **kwargs)
-    except (can.CanError, OSError, ValueError, TimeoutError) as exc:
-        where = f"{kwargs.get('host')}:{kwargs.get('port')}" if interface == "socketcand" else channel
-        raise ConfigError("channel", where, f"a reachable {interface} bus ({exc})") from None
+    return open_bus(interface, channel, bitrate=bitrate, **dict(bus_kwargs or {}))
 
 
 class CanDriveSet(Encoder, Amplifier):
@@ -186,7 +147,9 @@ class CanDriveSet(Encoder, Amplifier):
         self.probe_timeout = check_positive("probe_timeout", probe_timeout)
         self.time_fn = time_fn
         self.busy_wait = bool(busy_wait)
-        self.listeners = list(listeners)
+        from drivers.can_bus import guard_listener
+
+        self.listeners = [guard_listener(lst) for lst in listeners]   # never raise into the loop
         if bus is None:
             if interface is None:
                 raise ConfigError("interface", None, "a python-can bus object or an interface name")
@@ -195,6 +158,9 @@ class CanDriveSet(Encoder, Amplifier):
         else:
             self._owns_bus = False
         self.bus = bus
+        if hasattr(bus, "on_error"):       # drivers.can_bus.SocketcandBus: parse errors count here
+            bus.on_error = self._bus_error
+        self._channel = getattr(bus, "channel", None) or channel
         self.stats = DriveStats()
         self.masters = [cia402.Cia402Master() for _ in range(3)]
         self.heartbeats = [cp.HeartbeatConsumer(n, self.heartbeat_timeout) for n in self.node_ids]
@@ -247,6 +213,8 @@ class CanDriveSet(Encoder, Amplifier):
 
     def _send(self, msg) -> None:
         msg.timestamp = time.time()
+        msg.is_rx = False                  # logged as sent, on this bus's channel
+        msg.channel = self._channel
         try:
             self.bus.send(msg)
         except Exception as exc:  # noqa: BLE001 - the loop must not die on a bus error

@@ -858,6 +858,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=29536,
                    help="socketcand TCP port (default 29536, socketcand's; 0: any free port)")
     p.add_argument("--channel", default="can0", help="socketcand bus name (default can0)")
+    p.add_argument("--token-file", default=None,
+                   help="socketcand clients must present this file's token (< open can0 TOKEN >;"
+                        " default: $NNCTL_SOCKETCAND_TOKEN if set, else no token)")
     p.add_argument("--clock", default="lockstep", help="lockstep or realtime")
     p.add_argument("--period", type=float, default=0.005, help="control period T in s")
     p.add_argument("--bitrate", type=int, default=1_000_000, help="CAN bit rate (default 1 Mbit/s)")
@@ -1035,7 +1038,10 @@ def build(args):
         if "socketcand" in kinds:
             from hil.socketcand_server import SocketcandServer
 
-            server = SocketcandServer(args.host, args.port, args.channel)
+            from drivers.can_bus import socketcand_token
+
+            server = SocketcandServer(args.host, args.port, args.channel,
+                                      token=socketcand_token(getattr(args, "token_file", None)))
         if "slcan" in kinds:
             from hil.slcan_pty import SlcanPty
 

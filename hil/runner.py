@@ -33,6 +33,7 @@ import time
 import numpy as np
 
 from drivers.base import Hardware
+from drivers.can_bus import CAN_LOG_SUFFIXES
 from drivers.can_drives import CanDriveSet, DriveCalibration, DriveError
 from firmware_py.errors import ConfigError
 from firmware_py.executive import Clock, Executive, Recorder
@@ -40,7 +41,6 @@ from hil.simulation import RunSetup, tracking_result
 
 HIL_TRANSPORTS = ("socketcand", "slcan", "virtual")
 HIL_CLOCKS = ("lockstep", "realtime")
-CAN_LOG_SUFFIXES = (".asc", ".blf", ".log", ".csv", ".trc")
 
 
 class HilError(RuntimeError):
@@ -474,9 +474,9 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
         # -- drivers ---------------------------------------------------------------------------
         listeners = []
         if can_log is not None:
-            import can
+            from drivers.can_bus import CanLogWriter
 
-            logger = can.Logger(can_log)
+            logger = CanLogWriter(can_log)    # timestamp order, off the loop, never raises
             listeners.append(logger)
         common = dict(calibration=calibration, read_timeout=read_timeout, time_fn=loop_clock.now,
                       listeners=listeners, enable_timeout=5.0, probe_timeout=0.2,
@@ -651,6 +651,10 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
         ft_stats = sensor.stats() if sensor is not None else None
         ds.close()
         ds = None
+        can_log_status = None
+        if logger is not None:
+            logger.stop()
+            can_log_status = logger.status()
         # -- emulator report ----------------------------------------------------------------
         if thread is not None:
             thread.stop()
@@ -732,6 +736,8 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
                             "imperfections": emu_report.get("imperfections")}
         if ft_stats is not None:
             result["ft"] = ft_stats
+        if can_log_status is not None:     # can_log_complete: false + can_log_error if a frame is missing
+            result.update(can_log_status)
         if fault_run is not None:
             fault_run["emulator"] = (emu_report.get("fault_injection") if "fault_injection" in
                                      emu_report else None)
