@@ -375,6 +375,16 @@ def open_bus(interface: str, channel=None, *, bitrate: int | None = None,
         raise ConfigError("channel", channel, f"a reachable {interface} bus ({exc})") from None
 
 
+def channel_name(bus, default=None):
+    """The channel a bus is on, as a plain value for Message.channel and logs (python-can's
+    virtual bus keeps a list of queues in ``.channel`` and the name in ``.channel_id``)."""
+    for attr in ("channel_id", "channel"):
+        v = getattr(bus, attr, None)
+        if isinstance(v, (str, int)):
+            return v
+    return default if isinstance(default, (str, int)) else None
+
+
 def open_bus_from_config(section) -> can.BusABC:
     """:func:`open_bus` from a ``[drivers.can]`` table (a dict or an object with attributes
     ``interface``, ``channel``, ``bitrate``, ``host``, ``port``, optionally ``token_file``)."""

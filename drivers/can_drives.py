@@ -147,7 +147,7 @@ class CanDriveSet(Encoder, Amplifier):
         self.probe_timeout = check_positive("probe_timeout", probe_timeout)
         self.time_fn = time_fn
         self.busy_wait = bool(busy_wait)
-        from drivers.can_bus import guard_listener
+        from drivers.can_bus import channel_name, guard_listener
 
         self.listeners = [guard_listener(lst) for lst in listeners]   # never raise into the loop
         if bus is None:
@@ -160,7 +160,7 @@ class CanDriveSet(Encoder, Amplifier):
         self.bus = bus
         if hasattr(bus, "on_error"):       # drivers.can_bus.SocketcandBus: parse errors count here
             bus.on_error = self._bus_error
-        self._channel = getattr(bus, "channel", None) or channel
+        self._channel = channel_name(bus, channel)
         self.stats = DriveStats()
         self.masters = [cia402.Cia402Master() for _ in range(3)]
         self.heartbeats = [cp.HeartbeatConsumer(n, self.heartbeat_timeout) for n in self.node_ids]

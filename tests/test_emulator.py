@@ -299,12 +299,7 @@ def test_socketcand_server_with_python_can_client():
                     ids.add(m.arbitration_id)
                     assert m.dlc == 8 and not m.is_extended_id
             assert ids == {0x181, 0x182, 0x183}
-            # one client at a time
-            import socket
-
-            s2 = socket.create_connection(("127.0.0.1", srv.port), timeout=2)
-            assert b"busy" in s2.recv(100)
-            s2.close()
+            # several clients at once (a bus monitor): tests/test_socketcand.py
         finally:
             bus.shutdown()
         with pytest.raises(can.CanError):

@@ -1,0 +1,153 @@
+"""CAN logs (drivers.can_bus.CanLogWriter): timestamp order, direction and channel of the
+master's frames, every format read back and replayed by python-can's own tools, and a log that
+fails never stops the control loop."""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+
+import can
+import numpy as np
+import pytest
+
+from drivers.can_bus import CAN_LOG_SUFFIXES, CanLogWriter, GuardedListener
+from drivers.can_drives import CanDriveSet
+from firmware_py.errors import ConfigError
+from hil.emulator import Emulator, EmulatorThread
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CHANNEL = "test-can-logs"
+MASTER_IDS = {0x000, 0x080, 0x201, 0x202, 0x203}
+DRIVE_IDS = {0x181, 0x182, 0x183, 0x701, 0x702, 0x703, 0x081, 0x082, 0x083}
+
+
+def _session(listeners, cycles=60, channel=CHANNEL):
+    """The master against the emulator on a virtual bus: enable + ``cycles`` cycles."""
+    emu = Emulator()
+    th = EmulatorThread(emu, channel)
+    ds = CanDriveSet(interface="virtual", channel=channel, read_timeout=1.0, listeners=listeners)
+    th.start()
+    try:
+        ds.enable()
+        q, qd = np.zeros(3), np.zeros(3)
+        for _ in range(cycles):
+            ds.read(q, qd)
+            ds.write(np.zeros(3))
+        stats = ds.stats.as_dict()
+    finally:
+        ds.close()
+        th.stop()
+    return stats
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("canlogs")
+    writers = {s: CanLogWriter(str(d / f"session{s}")) for s in CAN_LOG_SUFFIXES}
+    stats = _session(list(writers.values()))
+    for w in writers.values():
+        w.stop()
+    return writers, stats
+
+
+@pytest.mark.parametrize("suffix", CAN_LOG_SUFFIXES)
+def test_log_reads_back_in_timestamp_order_with_direction(logs, suffix):
+    writers, stats = logs
+    w = writers[suffix]
+    assert w.complete and w.error is None and w.frames_dropped == 0
+    msgs = list(can.LogReader(w.path))
+    # everything the master sent and received (close() sends after the counters were read)
+    assert len(msgs) == w.frames_written >= stats["frames_tx"] + stats["frames_rx"]
+    ts = [m.timestamp for m in msgs]
+    assert all(b >= a for a, b in zip(ts, ts[1:])), "timestamps go backwards"
+    if suffix == ".csv":            # python-can's CSV has no direction or channel column
+        return
+    sent = [m for m in msgs if not m.is_rx]
+    assert {m.arbitration_id for m in sent} <= MASTER_IDS
+    assert {m.arbitration_id for m in msgs if m.is_rx} <= DRIVE_IDS
+    assert len(sent) >= stats["frames_tx"]
+    if suffix == ".log":            # the only format that keeps the channel's name
+        assert {m.channel for m in msgs} == {CHANNEL}
+
+
+@pytest.mark.parametrize("suffix", CAN_LOG_SUFFIXES)
+def test_can_player_replays_every_log_to_the_end(logs, suffix):
+    """`python -m can.player` (python-can's own tool) against the virtual interface, to the end
+    of the file, in recorded time (a hang would hit the timeout)."""
+    w = logs[0][suffix]
+    r = subprocess.run([sys.executable, "-m", "can.player", "-v", "-i", "virtual", "-c",
+                        f"replay{suffix}", w.path], capture_output=True, text=True, timeout=120,
+                       cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-1000:]
+    played = [line for line in r.stdout.splitlines() if "ID:" in line]
+    assert len(played) == w.frames_written
+
+
+def test_a_full_disk_never_stops_the_loop(tmp_path):
+    """The log file is /dev/full: every write fails with ENOSPC. The master runs all its
+    cycles; the log says it is incomplete and why."""
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full")
+    path = tmp_path / "full.asc"
+    path.symlink_to("/dev/full")
+    w = CanLogWriter(str(path), flush_s=0.01, window_s=0.0)
+    stats = _session([w], cycles=80, channel=CHANNEL + "-full")
+    w.stop()
+    assert stats["syncs"] >= 83 and stats["tpdo_missing"] == 0
+    st = w.status()
+    assert st["can_log_complete"] is False and "No space left" in st["can_log_error"]
+    assert st["can_log_frames_dropped"] > 0
+
+
+def test_nan_timestamp_and_late_frames_are_named_not_raised(tmp_path):
+    w = CanLogWriter(str(tmp_path / "x.blf"), window_s=0.05, flush_s=0.01)
+    w.on_message_received(can.Message(timestamp=100.0, arbitration_id=0x181, data=b"\x01"))
+    w.on_message_received(can.Message(timestamp=math.nan, arbitration_id=0x182, data=b"\x02"))
+    w.on_message_received(can.Message(timestamp=100.02, arbitration_id=0x183, data=b"\x03"))
+    w.on_message_received(can.Message(timestamp=99.98, arbitration_id=0x201, data=b"\x04"))
+    w.stop()
+    assert not w.complete and "nan" in w.error
+    msgs = list(can.LogReader(w.path))
+    assert [m.arbitration_id for m in msgs] == [0x201, 0x181, 0x183]   # reordered by time
+    assert w.frames_dropped == 1
+
+    odd = CanLogWriter(str(tmp_path / "odd.trc"))
+    odd.on_message_received(object())        # not even a message
+    odd.stop()
+    assert not odd.complete and "frame not logged" in odd.error
+
+    late = CanLogWriter(str(tmp_path / "late.log"), window_s=0.05, flush_s=0.01)
+    late.on_message_received(can.Message(timestamp=10.0, arbitration_id=0x181, data=b""))
+    late.on_message_received(can.Message(timestamp=11.0, arbitration_id=0x182, data=b""))
+    import time
+
+    time.sleep(0.3)                          # 10.0 is written (older than 11.0 - window)
+    late.on_message_received(can.Message(timestamp=9.0, arbitration_id=0x183, data=b""))
+    late.stop()
+    assert not late.complete and "came more than" in late.error
+    ts = [m.timestamp for m in can.LogReader(late.path)]
+    assert ts == sorted(ts) and len(ts) == 2
+
+
+def test_any_listener_is_guarded_in_the_drive_set(tmp_path):
+    class Broken(can.Listener):
+        def on_message_received(self, msg):
+            raise OSError(28, "No space left on device")
+
+    broken = Broken()
+    stats = _session([broken], cycles=20, channel=CHANNEL + "-guard")
+    assert stats["syncs"] >= 23 and stats["tpdo_missing"] == 0
+    g = GuardedListener(broken)
+    g.on_message_received(can.Message())
+    assert not g.complete and "No space left" in g.error
+
+
+def test_bad_log_names_are_config_errors(tmp_path):
+    with pytest.raises(ConfigError) as e:
+        CanLogWriter(str(tmp_path / "x.pcap"))
+    assert e.value.field == "can-log"
+    with pytest.raises(ConfigError) as e:
+        CanLogWriter(str(tmp_path / "no" / "such" / "x.asc"))
+    assert e.value.field == "can-log"
