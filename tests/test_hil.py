@@ -83,6 +83,12 @@ def test_can_log_decodes_with_the_dbc(tmp_path):
     for m in msgs:
         db.decode_message(m.arbitration_id, m.data)
     assert r["bus"]["frames_lost"] == 0
+    # timestamp order, the master's frames as sent (is_rx False), the run's JSON says complete
+    ts = [m.timestamp for m in msgs]
+    assert all(b >= a for a, b in zip(ts, ts[1:]))
+    assert {m.arbitration_id for m in msgs if not m.is_rx} == {0x000, 0x080, 0x201, 0x202, 0x203}
+    assert r["can_log_complete"] is True and r["can_log_error"] is None
+    assert r["can_log_frames"] == len(msgs)
     e = r["cycles"][0]["E_p"]
     assert e == pytest.approx(r["cycles_true"][0]["E_p"], rel=0.05)   # no offsets: same
 
