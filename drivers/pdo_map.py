@@ -78,6 +78,21 @@ TARGET_TORQUE = Entry("TargetTorque", 16, True, 0x6071, 0, "permille",
                       "Target torque 0x6071 in per mille of rated torque (0x6076).")
 TORQUE_ACTUAL = Entry("TorqueActual", 16, True, 0x6077, 0, "permille",
                       "Torque actual value 0x6077 in per mille of rated torque (0x6076).")
+ERROR_REGISTER = Entry("ErrorRegister", 8, False, 0x1001, 0, "", "Error register 0x1001.")
+ERROR_CODE = Entry("ErrorCode", 16, False, 0x603F, 0, "", "Error code 0x603F (last fault).")
+MODES_OF_OPERATION = Entry("ModesOfOperation", 8, True, 0x6060, 0, "",
+                           "Modes of operation 0x6060 (10 = cyclic synchronous torque).")
+MODES_DISPLAY = Entry("ModesOfOperationDisplay", 8, True, 0x6061, 0, "",
+                      "Modes of operation display 0x6061.")
+MAX_TORQUE = Entry("MaxTorque", 16, False, 0x6072, 0, "permille",
+                   "Max torque 0x6072 in per mille of rated torque (0x6076).")
+
+#: every object a PDO may carry here, by index (the drive's EDS marks them PDO-mappable)
+OBJECTS = {e.index: e for e in (ERROR_REGISTER, ERROR_CODE, CONTROLWORD, STATUSWORD,
+                                MODES_OF_OPERATION, MODES_DISPLAY, POSITION_ACTUAL,
+                                VELOCITY_ACTUAL, TARGET_TORQUE, MAX_TORQUE, TORQUE_ACTUAL)}
+#: index -> (struct code, bits), e.g. {0x6064: ("i", 32), ...}
+PDO_OBJECT_TYPES = {i: (e.struct_char, e.bits) for i, e in OBJECTS.items()}
 
 
 @dataclass(frozen=True)
@@ -137,6 +152,9 @@ PDOS = (RPDO1, TPDO1, TPDO2)
 #: the TPDOs a drive sends on each SYNC (the master waits for all of them)
 TPDOS = tuple(p for p in PDOS if p.direction == "tx")
 RPDOS = tuple(p for p in PDOS if p.direction == "rx")
+#: the standard mapping as ((index, subindex), ...) per PDO, RPDOs and TPDOs in number order
+STANDARD_RPDO = tuple(tuple((e.index, e.subindex) for e in p.entries) for p in RPDOS)
+STANDARD_TPDO = tuple(tuple((e.index, e.subindex) for e in p.entries) for p in TPDOS)
 
 
 # -------------------------------------------------------------------- CiA 301 service frames

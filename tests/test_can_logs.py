@@ -7,6 +7,7 @@ import math
 import os
 import subprocess
 import sys
+from itertools import pairwise
 
 import can
 import numpy as np
@@ -61,7 +62,7 @@ def test_log_reads_back_in_timestamp_order_with_direction(logs, suffix):
     # everything the master sent and received (close() sends after the counters were read)
     assert len(msgs) == w.frames_written >= stats["frames_tx"] + stats["frames_rx"]
     ts = [m.timestamp for m in msgs]
-    assert all(b >= a for a, b in zip(ts, ts[1:])), "timestamps go backwards"
+    assert all(b >= a for a, b in pairwise(ts)), "timestamps go backwards"
     if suffix == ".csv":            # python-can's CSV has no direction or channel column
         return
     sent = [m for m in msgs if not m.is_rx]
@@ -79,7 +80,7 @@ def test_can_player_replays_every_log_to_the_end(logs, suffix):
     w = logs[0][suffix]
     r = subprocess.run([sys.executable, "-m", "can.player", "-v", "-i", "virtual", "-c",
                         f"replay{suffix}", w.path], capture_output=True, text=True, timeout=120,
-                       cwd=ROOT)
+                       cwd=ROOT, check=False)
     assert r.returncode == 0, r.stderr[-1000:]
     played = [line for line in r.stdout.splitlines() if "ID:" in line]
     assert len(played) == w.frames_written

@@ -30,12 +30,12 @@ def test_committed_dbc_is_the_generated_text():
 def test_generator_cli_prints_it_and_checks_it():
     env = dict(os.environ, PYTHONPATH=ROOT)
     r = subprocess.run([sys.executable, "-m", "drivers.dbc"], capture_output=True, env=env,
-                       timeout=60, cwd=ROOT)
+                       timeout=60, cwd=ROOT, check=False)
     assert r.returncode == 0
     with open(DBC, "rb") as f:
         assert r.stdout == f.read()
     r = subprocess.run([sys.executable, "-m", "drivers.dbc", "--check", DBC], capture_output=True,
-                       env=env, timeout=60, cwd=ROOT)
+                       env=env, timeout=60, cwd=ROOT, check=False)
     assert r.returncode == 0 and b"up to date" in r.stderr
 
 
@@ -67,6 +67,10 @@ def test_standard_mapping_objects():
     assert pm.TPDO1.entries[1].mapping_word == 0x606C0020
     assert (pm.RPDO1.mapping_index, pm.TPDO2.mapping_index, pm.TPDO2.communication_index) == \
         (0x1600, 0x1A01, 0x1801)
+    assert pm.STANDARD_RPDO == (((0x6040, 0), (0x6071, 0)),)
+    assert pm.STANDARD_TPDO == (((0x6064, 0), (0x606C, 0)), ((0x6041, 0), (0x6077, 0)))
+    assert pm.PDO_OBJECT_TYPES[0x606C] == ("i", 32) and pm.PDO_OBJECT_TYPES[0x6060] == ("b", 8)
+    assert all(pm.OBJECTS[e.index] is e for p in pm.PDOS for e in p.entries)
 
 
 def _values(pdo):

@@ -33,7 +33,7 @@ def served():
         srv = SocketcandServer(port=0, **srv_kwargs)
         emu = Emulator()
         stop = threading.Event()
-        th = threading.Thread(target=serve, args=(emu,), kwargs=dict(stop=stop, socketcand=srv),
+        th = threading.Thread(target=serve, args=(emu,), kwargs={"stop": stop, "socketcand": srv},
                               daemon=True)
         th.start()
         made.append((srv, stop, th))
@@ -98,7 +98,7 @@ def test_can_logger_monitor_attaches_during_traffic(served):
 
 
 def test_clients_see_each_others_frames_not_their_own(served):
-    srv, emu = served()
+    srv, _ = served()
     a = open_bus("socketcand", "can0", port=srv.port)
     b = can.Bus(interface="socketcand", host="127.0.0.1", port=srv.port, channel="can0")
     try:
