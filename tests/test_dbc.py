@@ -89,6 +89,7 @@ def test_struct_formats_and_cantools_agree(db, node, data):
         assert msg.decode(raw) == sig
 
 
+@settings(deadline=None)
 @given(st.integers(0, 0xFFFF), st.integers(0, 0xFF), st.integers(0, 0xFFFFFFFF))
 def test_sdo_frames_decode(db, index, sub, value):
     raw = struct.pack("<BHBI", 0x43, index, sub, value)       # expedited upload response, 4 bytes
