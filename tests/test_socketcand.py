@@ -329,3 +329,40 @@ def test_connection_refused_is_a_named_error_quickly():
     with pytest.raises(ConfigError) as e:
         open_bus("socketcand", "can0", host="127.0.0.1", port=1)
     assert e.value.field == "channel" and time.monotonic() - t0 < 3
+
+
+def test_nnctl_emulate_token_file(tmp_path):
+    """The emulator process with --token-file: python-can's stock client is refused without the
+    token and served with it (`-c "can0 TOKEN"`)."""
+    import json
+    import select
+
+    tok = tmp_path / "token"
+    tok.write_text("emulate-token-42\n")
+    tok.chmod(0o600)
+    p = subprocess.Popen([sys.executable, "-m", "hil.emulator", "--port", "0", "--no-ft",
+                          "--token-file", str(tok), "--exit-on-stdin-eof"],
+                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         env=dict(os.environ, PYTHONPATH=ROOT), start_new_session=True)
+    try:
+        r, _, _ = select.select([p.stdout], [], [], 120)
+        assert r, p.stderr.read()
+        port = json.loads(p.stdout.readline())["endpoints"]["socketcand"]["port"]
+        with pytest.raises(can.CanError):
+            can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="can0")
+        bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port,
+                      channel="can0 emulate-token-42")
+        try:
+            m = bus.recv(5.0)
+            assert m is not None and m.arbitration_id in (0x701, 0x702, 0x703)
+        finally:
+            bus.shutdown()
+    finally:
+        p.stdin.close()
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        p.stdout.close()
+        p.stderr.close()
