@@ -51,8 +51,9 @@ class TransportError(can.CanOperationError):
 
 
 # ================================================================== strict socketcand client
-_FRAME_RE = re.compile(rb"^frame ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8}) ([0-9]{1,12}(?:\.[0-9]{1,9})?)"
-                       rb"(?: ([0-9A-Fa-f]*))? *$")
+_FRAME_RE = re.compile(rb" *frame ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8}) ([0-9]{1,12}(?:\.[0-9]{1,9})?)"
+                       rb"(?: ([0-9A-Fa-f]*))? *")
+_WORD_RE = re.compile(rb" *(ok|echo) *")
 _MAX_MESSAGE = 256          # bytes between '<' and '>' (a 64-byte frame is ~170)
 
 
@@ -225,34 +226,36 @@ class SocketcandBus(can.BusABC):
             if inner >= 0:             # a message cut short by the next one: drop the stub only
                 self._error(f"truncated message: {_show(bytes(buf[start:inner]))}")
                 start = inner
-            self._message(bytes(buf[start + 1:end]).strip())
+            self._message(buf, start + 1, end)
             pos = end + 1
         del buf[:pos]
 
-    def _message(self, body: bytes) -> None:
-        if body.startswith(b"frame"):
-            m = _FRAME_RE.match(body)
-            if m is None:
-                self._error(f"malformed frame: {_show(b'< ' + body + b' >')}")
-                return
-            cid_s, ts_s, data_s = m.group(1), m.group(2), m.group(3) or b""
+    def _message(self, buf, i: int, j: int) -> None:
+        """The message between ``<`` at i - 1 and ``>`` at j (parsed in place, no copy)."""
+        m = _FRAME_RE.fullmatch(buf, i, j)
+        if m is not None:
+            cid_s, data_s = m.group(1), m.group(3) or b""
             if len(data_s) % 2 or len(data_s) > 16:
                 self._error(f"malformed frame data (hex digits: {len(data_s)}): "
-                            f"{_show(b'< ' + body + b' >')}")
+                            f"{_show(b'<' + bytes(buf[i:j]) + b'>')}")
                 return
             cid = int(cid_s, 16)
             ext = len(cid_s) == 8
             if cid > (0x1FFFFFFF if ext else 0x7FF):
-                self._error(f"identifier out of range: {_show(b'< ' + body + b' >')}")
+                self._error(f"identifier out of range: {_show(b'<' + bytes(buf[i:j]) + b'>')}")
                 return
             data = bytes.fromhex(data_s.decode("ascii"))
-            self._queue.append(can.Message(timestamp=float(ts_s), arbitration_id=cid,
+            self._queue.append(can.Message(timestamp=float(m.group(2)), arbitration_id=cid,
                                            is_extended_id=ext, dlc=len(data), data=data,
                                            is_rx=True, channel=self.channel))
             self.frames_rx += 1
             self.consecutive_errors = 0
-        elif body in (b"ok", b"echo"):
             return
+        if _WORD_RE.fullmatch(buf, i, j) is not None:
+            return
+        body = bytes(buf[i:j]).strip()
+        if body.startswith(b"frame"):
+            self._error(f"malformed frame: {_show(b'< ' + body + b' >')}")
         elif body.startswith(b"error"):
             self._error(f"server error: {_show(b'< ' + body + b' >')}")
         else:

@@ -86,7 +86,7 @@ def test_socketcan_by_name_from_the_deployment_toml(monkeypatch):
     try:
         assert [c for c in calls if c["interface"] == "socketcan"] == [
             {"interface": "socketcan", "channel": "canT1"}]
-        ds.read_timeout = 1.0
+        ds.read_timeout, ds.enable_timeout, ds.probe_timeout = 1.0, 30.0, 0.5
         ds.enable()
         q, qd = np.zeros(3), np.zeros(3)
         assert ds.read(q, qd) >= 0 and ds.operation_enabled

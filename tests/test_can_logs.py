@@ -28,7 +28,8 @@ def _session(listeners, cycles=60, channel=CHANNEL):
     """The master against the emulator on a virtual bus: enable + ``cycles`` cycles."""
     emu = Emulator()
     th = EmulatorThread(emu, channel)
-    ds = CanDriveSet(interface="virtual", channel=channel, read_timeout=1.0, listeners=listeners)
+    ds = CanDriveSet(interface="virtual", channel=channel, read_timeout=1.0, listeners=listeners,
+                     enable_timeout=30.0, probe_timeout=0.5)     # bounded, generous under load
     th.start()
     try:
         ds.enable()

@@ -63,7 +63,7 @@ def test_can_logger_monitor_attaches_during_traffic(served):
     the emulator's session is not reset by it."""
     srv, emu = served()
     ds = CanDriveSet(interface="socketcand", channel="can0", read_timeout=1.0,
-                     heartbeat_timeout=30.0, bus_kwargs={"host": "127.0.0.1", "port": srv.port})
+                     heartbeat_timeout=30.0, enable_timeout=30.0, probe_timeout=0.5, bus_kwargs={"host": "127.0.0.1", "port": srv.port})
     mon = None
     try:
         ds.enable()
