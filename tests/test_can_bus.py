@@ -62,11 +62,13 @@ def test_socketcan_missing_interface_says_how_to_bring_it_up():
 
 
 def test_socketcan_by_name_from_the_deployment_toml(monkeypatch):
-    """interface = "socketcan", channel = "canT1": nnctl run's open_drives -> CanDriveSet ->
+    """interface = "socketcan", channel = "canT1": the builder's open_drives (nnctl run and
+    nnctl hil) -> CanDriveSet ->
     open_bus -> can.Bus(interface="socketcan", channel="canT1") (no bitrate: the kernel's); the
     test maps that call to python-can's virtual back-end, where the emulator's drives answer,
     and arms them."""
-    from firmware_py.deploy import open_drives
+    from drivers.can_drives import DriveCalibration
+    from firmware_py.system.builder import open_drives
 
     calls = []
     real_bus = can.Bus
@@ -81,7 +83,7 @@ def test_socketcan_by_name_from_the_deployment_toml(monkeypatch):
     monkeypatch.setattr(cb, "_check_netdev", lambda channel: None)    # no /sys/class/net here
     cfg = _deploy_config("socketcan", "canT1")
     th = EmulatorThread(Emulator(), "canT1")
-    ds = open_drives(cfg, 0.005, __import__("time").monotonic)
+    ds = open_drives(cfg, __import__("time").monotonic, DriveCalibration())
     th.start()
     try:
         assert [c for c in calls if c["interface"] == "socketcan"] == [

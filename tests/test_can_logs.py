@@ -146,6 +146,12 @@ def test_any_listener_is_guarded_in_the_drive_set(tmp_path):
     assert not g.complete and "No space left" in g.error
 
 
+def test_the_hil_accepts_exactly_the_formats_the_writer_writes():
+    from hil.runner import CAN_LOG_SUFFIXES as HIL_SUFFIXES
+
+    assert HIL_SUFFIXES == CAN_LOG_SUFFIXES
+
+
 def test_bad_log_names_are_config_errors(tmp_path):
     with pytest.raises(ConfigError) as e:
         CanLogWriter(str(tmp_path / "x.pcap"))
