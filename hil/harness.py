@@ -107,6 +107,7 @@ class HilRun:
         self.report_path = os.path.join(self.tmpdir, "report.json")
         self.truth_path = os.path.join(self.tmpdir, "truth.npz")
         self.proc = self.thread = self.logger = self.system = None
+        self.can_log_status = None
         self.proc_info = None
         self.endpoints: dict = {}
         self.master_faults = None
@@ -199,9 +200,9 @@ class HilRun:
             realtime(self.T, n_steps + 2, spin_s=o.spin_s)
         listeners = []
         if o.can_log is not None:
-            import can
+            from drivers.can_bus import CanLogWriter
 
-            self.logger = can.Logger(o.can_log)
+            self.logger = CanLogWriter(o.can_log)   # timestamp order, off the loop, never raises
             listeners.append(self.logger)
         read_timeout = o.read_timeout
         if read_timeout is None:
@@ -295,6 +296,9 @@ class HilRun:
         self.ft_stats = s.hardware.force_sensor.stats() if s.hardware.force_sensor is not None \
             else None
         s.close()
+        if self.logger is not None:      # the whole log written: its status goes in the JSON
+            self.logger.stop()
+            self.can_log_status = self.logger.status()
         self._stop_emulator()
 
     def _health_hook(self, ds, ex):
@@ -466,6 +470,8 @@ class HilRun:
                             "imperfections": emu.get("imperfections")}
         if self.ft_stats is not None:
             result["ft"] = self.ft_stats
+        if self.can_log_status is not None:   # can_log_complete: false + can_log_error if not
+            result.update(self.can_log_status)
         if self.fault_run is not None:
             self.fault_run["emulator"] = emu.get("fault_injection")
             result["fault_run"] = self.fault_run
