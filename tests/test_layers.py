@@ -47,8 +47,8 @@ def layer(module: str) -> int | None:
     return {"drivers": 2, "firmware_py": 3, "calibration": 4, "hil": 5, "lab": 6, "nnctl": 7}[top]
 
 
-def module_name(path: pathlib.Path) -> str:
-    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+def module_name(path: pathlib.Path, root: pathlib.Path = ROOT) -> str:
+    parts = list(path.relative_to(root).with_suffix("").parts)
     if parts[-1] == "__init__":
         parts.pop()
     return ".".join(parts)
@@ -79,7 +79,7 @@ def scan(root: pathlib.Path = ROOT):
     files = {}
     for top in TOP:
         for p in sorted((root / top).rglob("*.py")):
-            files[module_name(p)] = p
+            files[module_name(p, root)] = p
     known = set(files)
     graph = {}
     for mod, p in files.items():
