@@ -42,9 +42,7 @@ calibration's rated torque must agree with the drive's 0x6076 within 25 % (a nam
 from __future__ import annotations
 
 import contextlib
-import logging
 import math
-import os
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -62,12 +60,6 @@ ENCODER_COUNTS_PER_REV = 1 << 18
 DEFAULT_COUNTS_PER_RAD = ENCODER_COUNTS_PER_REV / (2.0 * math.pi)
 #: rated torque (0x6076) of the default calibration, N m per joint (1 per mille = rated / 1000)
 DEFAULT_RATED_TORQUE = (100.0, 200.0, 100.0)
-
-#: python-can interfaces a CanDriveSet may be given by name (udp_multicast deliberately absent)
-INTERFACES = ("socketcand", "slcan", "socketcan", "virtual", "pcan", "kvaser", "vector",
-              "ixxat", "gs_usb", "serial", "cantact", "seeedstudio", "robotell", "nican",
-              "neovi", "systec", "usb2can", "canalystii", "etas", "nixnet", "neousys", "iscan")
-
 
 def _triple(field_name: str, value, *, positive: bool) -> tuple[float, float, float]:
     try:
@@ -173,42 +165,11 @@ class _RpdoSlot:
 MODE_IDLE, MODE_ENABLED, MODE_BRAKED, MODE_DISABLED = "idle", "enabled", "braked", "disabled"
 
 
-def _probe_tcp(host, port, timeout: float = 2.0) -> None:
-    import socket
-
-    try:
-        socket.create_connection((host, int(port)), timeout=timeout).close()
-    except (OSError, ValueError) as exc:
-        raise ConfigError("channel", f"{host}:{port}",
-                          f"a reachable socketcand server ({exc})") from None
-
-
 def _open_bus(interface, channel, bitrate, bus_kwargs):
-    import can
+    """drivers.can_bus.open_bus (socketcand: its strict client; named errors)."""
+    from drivers.can_bus import open_bus
 
-    if interface not in INTERFACES:
-        raise ConfigError("interface", interface, "a python-can interface: " + ", ".join(INTERFACES))
-    kwargs = dict(bus_kwargs or {})
-    if interface == "slcan":
-        if not channel or not os.path.exists(str(channel).split("@")[0]):
-            raise ConfigError("channel", channel, "an existing serial device of the slcan adapter "
-                              "(e.g. /dev/ttyACM0 or the emulator's /dev/pts/N)")
-        kwargs.setdefault("sleep_after_open", 0)  # the stock driver sleeps 2 s otherwise
-    if interface == "socketcand":
-        # its parser warns on every TCP segment that ends inside a message (normal on a stream)
-        # (and logs every receive error it then raises: CanDriveSet records those itself)
-        logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.CRITICAL)
-        kwargs.setdefault("tcp_tune", True)       # TCP_NODELAY: no Nagle delay on 5-byte frames
-        kwargs.setdefault("host", "127.0.0.1")
-        kwargs.setdefault("port", 29536)
-        _probe_tcp(kwargs["host"], kwargs["port"])  # python-can retries a refused connect for 10 s
-    if bitrate is not None:
-        kwargs["bitrate"] = bitrate
-    try:
-        return can.Bus(interface=interface, channel=channel, **kwargs)
-    except (can.CanError, OSError, ValueError, TimeoutError) as exc:
-        where = f"{kwargs.get('host')}:{kwargs.get('port')}" if interface == "socketcand" else channel
-        raise ConfigError("channel", where, f"a reachable {interface} bus ({exc})") from None
+    return open_bus(interface, channel, bitrate=bitrate, **dict(bus_kwargs or {}))
 
 
 class CanDriveSet(Encoder, Amplifier):
@@ -249,7 +210,9 @@ class CanDriveSet(Encoder, Amplifier):
         self.time_fn = time_fn
         self.busy_wait = bool(busy_wait)
         self.bus_timestamps = bool(bus_timestamps)
-        self.listeners = list(listeners)
+        from drivers.can_bus import channel_name, guard_listener
+
+        self.listeners = [guard_listener(lst) for lst in listeners]   # never raise into the loop
         # codecs of the mapping the start-up writes (checked here: 8 bytes, known objects)
         tx_codecs = [spec.tpdo_codecs() for spec in nodes]
         rx_codecs = [spec.rpdo_codecs() for spec in nodes]
@@ -261,6 +224,9 @@ class CanDriveSet(Encoder, Amplifier):
         else:
             self._owns_bus = False
         self.bus = bus
+        if hasattr(bus, "on_error"):       # drivers.can_bus.SocketcandBus: parse errors count here
+            bus.on_error = self._bus_error
+        self._channel = channel_name(bus, channel)
         self.stats = DriveStats()
         self.masters = [cia402.Cia402Master() for _ in range(3)]
         hb = [self.heartbeat_timeout if s.heartbeat_ms is None else
@@ -333,6 +299,8 @@ class CanDriveSet(Encoder, Amplifier):
 
     def _send(self, msg) -> None:
         msg.timestamp = time.time()
+        msg.is_rx = False                  # logged as sent, on this bus's channel
+        msg.channel = self._channel
         try:
             self.bus.send(msg)
         except Exception as exc:  # noqa: BLE001 - the loop must not die on a bus error

@@ -39,6 +39,7 @@ import math
 import struct
 from typing import NamedTuple
 
+from drivers import pdo_map as _pm
 from firmware_py.errors import ConfigError, check_positive
 
 # --------------------------------------------------------------------------------------------
@@ -225,9 +226,9 @@ def _check_buf(buf, offset: int, n: int) -> None:
 # --------------------------------------------------------------------------------------------
 # The standard process data: TPDO1 (position, velocity), TPDO2 (statusword, torque), RPDO1
 
-_TPDO1 = struct.Struct("<ii")
-_TPDO2 = struct.Struct("<Hh")
-_RPDO1 = struct.Struct("<Hh")
+_TPDO1 = struct.Struct(_pm.TPDO1.struct_format)     # "<ii"
+_TPDO2 = struct.Struct(_pm.TPDO2.struct_format)     # "<Hh"
+_RPDO1 = struct.Struct(_pm.RPDO1.struct_format)     # "<Hh"
 
 
 class Tpdo1(NamedTuple):
@@ -295,12 +296,10 @@ def decode_rpdo1(data) -> Rpdo1:
 # --------------------------------------------------------------------------------------------
 # Any mapping: a precompiled codec per PDO
 
-#: object index -> (struct code, bits) of the CiA 402 / 301 objects a PDO may carry here
-PDO_OBJECT_TYPES = {
-    0x1001: ("B", 8), 0x603F: ("H", 16), 0x6040: ("H", 16), 0x6041: ("H", 16),
-    0x6060: ("b", 8), 0x6061: ("b", 8), 0x6064: ("i", 32), 0x606C: ("i", 32),
-    0x6071: ("h", 16), 0x6072: ("H", 16), 0x6077: ("h", 16),
-}
+#: object index -> (struct code, bits) of the CiA 402 / 301 objects a PDO may carry here, and
+#: the master's default bus mapping (docs/protocols.md): one table, drivers/pdo_map.py (the DBC
+#: is generated from it too)
+PDO_OBJECT_TYPES = _pm.PDO_OBJECT_TYPES
 _CODES = {(8, False): "B", (16, False): "H", (32, False): "I",
           (8, True): "b", (16, True): "h", (32, True): "i"}
 
@@ -352,9 +351,9 @@ def mapping_entry(index: int, subindex: int = 0) -> tuple:
     return (index, subindex, bits, code.islower())
 
 
-#: the master's default bus mapping (docs/protocols.md): RPDO1, TPDO1, TPDO2, all synchronous
-STANDARD_RPDO = (((0x6040, 0), (0x6071, 0)),)
-STANDARD_TPDO = (((0x6064, 0), (0x606C, 0)), ((0x6041, 0), (0x6077, 0)))
+#: RPDO1; TPDO1, TPDO2 (both on every SYNC): ((index, subindex), ...) per PDO
+STANDARD_RPDO = _pm.STANDARD_RPDO
+STANDARD_TPDO = _pm.STANDARD_TPDO
 
 
 # --------------------------------------------------------------------------------------------

@@ -10,7 +10,7 @@ SLCAN, virtual, F/T pty). This module builds them from the command line and runs
 
 Contact: ``contact`` (e.g. :class:`hil.environment.Environment`; ``nnctl emulate --contact``)
 is handed to the plant, which evaluates the contact force in every RK4 stage. The F/T sensor
-streams the true contact force in the *sensor frame* (:func:`hil.imperfections.sensor_rotation`
+streams the true contact force in the *sensor frame* (:func:`firmware_py.model.kinematics.sensor_rotation`
 of the true joint angles: x along link 3) with a relative noise (``ft_noise_pct``, uniform
 +-, per component and sample) and then the sensor's own bias and white noise (tared in free
 space by the master). In lockstep it is sampled at each SYNC; in real time the wrench follows
@@ -30,7 +30,7 @@ import threading
 import numpy as np
 
 from firmware_py.errors import ConfigError, check_positive
-from hil.can_timing import check_bitrate
+from drivers.can_timing import check_bitrate
 from hil.emulator_core import CLOCKS, TRANSPORTS, Emulator, drive_factory  # noqa: F401
 from hil.emulator_transports import EmulatorThread, VirtualPort, serve  # noqa: F401
 from hil.imperfections import Imperfections
@@ -55,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=29536,
                    help="socketcand TCP port (default 29536, socketcand's; 0: any free port)")
     p.add_argument("--channel", default="can0", help="socketcand bus name (default can0)")
+    p.add_argument("--token-file", default=None,
+                   help="socketcand clients must present this file's token (< open can0 TOKEN >;"
+                        " default: $NNCTL_SOCKETCAND_TOKEN if set, else no token)")
     p.add_argument("--clock", default="lockstep", help="lockstep or realtime")
     p.add_argument("--period", type=float, default=0.005, help="control period T in s")
     p.add_argument("--bitrate", type=int, default=1_000_000, help="CAN bit rate (default 1 Mbit/s)")
@@ -232,7 +235,10 @@ def build(args):
         if "socketcand" in kinds:
             from hil.socketcand_server import SocketcandServer
 
-            server = SocketcandServer(args.host, args.port, args.channel)
+            from drivers.can_bus import socketcand_token
+
+            server = SocketcandServer(args.host, args.port, args.channel,
+                                      token=socketcand_token(getattr(args, "token_file", None)))
         if "slcan" in kinds:
             from hil.slcan_pty import SlcanPty
 

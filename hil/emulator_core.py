@@ -22,7 +22,7 @@ An RPDO with a synchronous transmission type (0..240) is applied at the next SYN
 carries its bus timestamp (wall clock, ``time.time()``, when its last bit is on the bus): the
 master's freshness window is measured with it (docs/protocols.md, "Freshness").
 
-Classical CAN bit timing (:mod:`hil.can_timing`) is enforced with ``enforce_timing`` (default:
+Classical CAN bit timing (:mod:`drivers.can_timing`) is enforced with ``enforce_timing`` (default:
 on in real time): every frame occupies the bus for its exact stuffed bit time at ``bitrate``
 and the emulator's transmissions wait for the bus. The bus load is reported either way.
 """
@@ -38,9 +38,10 @@ from drivers import can_protocol as cp
 from drivers import cia402
 from firmware_py.errors import ConfigError, check_positive
 from firmware_py.model import nominal, true_robot
-from hil.can_timing import BusModel, check_bitrate, frame_bits_array
+from drivers.can_timing import BusModel, check_bitrate, frame_bits_array
+from drivers.cia402 import STATUSWORD_INDEX_BIT
 from hil.drive_node import EMCY_SOFTWARE_LIMIT, DriveNode, clamp16, clamp32
-from hil.imperfections import STATUSWORD_INDEX_BIT, Imperfections
+from hil.imperfections import Imperfections
 from hil.mechanics import Mechanics
 
 CLOCKS = ("lockstep", "realtime")

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hil.imperfections import add_tool_wrench, sensor_rotation
+from firmware_py.model.kinematics import sensor_rotation
+from hil.imperfections import add_tool_wrench
 from hil.plant import Plant
 
 

@@ -18,7 +18,7 @@ from types import SimpleNamespace
 from drivers import can_protocol as cp
 from drivers import cia402
 from firmware_py.errors import ConfigError
-from hil import can_timing as ct
+from drivers import can_timing as ct
 from hil.emulator import Emulator
 from hil.imperfections import Imperfections
 from hil.procs import alive, children, wait_gone
@@ -328,12 +328,7 @@ def test_socketcand_server_with_python_can_client():
                     assert not m.is_extended_id
                     assert t_sync <= m.timestamp <= time.time()   # the emulator's bus time
             assert ids == {0x181, 0x182, 0x183, 0x281, 0x282, 0x283}
-            # one client at a time
-            import socket
-
-            s2 = socket.create_connection(("127.0.0.1", srv.port), timeout=2)
-            assert b"busy" in s2.recv(100)
-            s2.close()
+            # several clients at once (a bus monitor): tests/test_socketcand.py
         finally:
             bus.shutdown()
         with pytest.raises(can.CanError):
@@ -401,7 +396,7 @@ def test_pty_writes_never_block_when_the_client_does_not_read():
 # ------------------------------------------------------------------------------ process
 def _start(*extra):
     env = dict(os.environ, PYTHONPATH=ROOT)
-    p = subprocess.Popen([sys.executable, "-m", "firmware_py.cli.main", "emulate", "--port", "0",
+    p = subprocess.Popen([sys.executable, "-m", "nnctl", "emulate", "--port", "0",
                           *extra], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, env=env, start_new_session=True)
     r, _, _ = select.select([p.stdout], [], [], 20)
@@ -463,7 +458,7 @@ def test_emulator_exits_when_its_parent_dies():
     (["--bitrate", "42"], "bitrate"), (["--ft-baud", "1234"], "baud"),
     (["--host", "0.0.0.0"], "host"), (["--q0", "1,2"], "q0"), (["--imperfections", "x"], "imperf")])
 def test_nnctl_emulate_bad_input_exit_2(args, field, capsys):
-    from firmware_py.cli.main import main
+    from nnctl.main import main
 
     assert main(["emulate", *args]) == 2
     err = capsys.readouterr().err
@@ -492,7 +487,7 @@ def test_contact_hook_feeds_the_force_sensor():
         bus.nmt_start()
         arm(bus)
         # 1000 N/m x 10 mm along +x (base), streamed in the sensor frame (x along link 3)
-        from hil.imperfections import sensor_rotation
+        from firmware_py.model.kinematics import sensor_rotation
 
         f_base = sensor_rotation(emu.plant.q) @ emu.wrench[0:3]
         assert f_base == pytest.approx([10.0, 0.0, 0.0], rel=1e-3, abs=1e-9)

@@ -11,7 +11,7 @@ import time
 import can
 import pytest
 
-from firmware_py.cli.main import main
+from nnctl.main import main
 from hil.procs import alive, children, kill_tree, wait_gone
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -19,7 +19,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 @pytest.fixture(scope="module")
 def sim_rct1():
-    from hil.simulation import simulate
+    from lab.simulate import simulate
 
     return simulate("rct1", "circle", cycles=2)
 
@@ -84,6 +84,12 @@ def test_can_log_decodes_with_the_dbc(tmp_path):
     for m in msgs:
         db.decode_message(m.arbitration_id, m.data)
     assert r["bus"]["frames_lost"] == 0
+    # timestamp order, the master's frames as sent (is_rx False), the run's JSON says complete
+    ts = [m.timestamp for m in msgs]
+    assert all(b >= a for a, b in zip(ts, ts[1:]))
+    assert {m.arbitration_id for m in msgs if not m.is_rx} == {0x000, 0x080, 0x201, 0x202, 0x203}
+    assert r["can_log_complete"] is True and r["can_log_error"] is None
+    assert r["can_log_frames"] == len(msgs)
     e = r["cycles"][0]["E_p"]
     assert e == pytest.approx(r["cycles_true"][0]["E_p"], rel=0.05)   # no offsets: same
 
@@ -135,7 +141,7 @@ def test_unknown_controller_exit_2(capsys):
 
 def _spawn_hil(*args):
     env = dict(os.environ, PYTHONPATH=ROOT)
-    return subprocess.Popen([sys.executable, "-m", "firmware_py.cli.main", "hil", *args],
+    return subprocess.Popen([sys.executable, "-m", "nnctl", "hil", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
 
 
