@@ -289,7 +289,8 @@ def test_dbc_covers_every_frame(db):
     expected = {0x000: 2, 0x080: 0}
     for n in cp.JOINT_NODE_IDS:
         expected |= {cp.emcy_cob_id(n): 8, cp.tpdo1_cob_id(n): 8, cp.tpdo2_cob_id(n): 4,
-                     cp.rpdo1_cob_id(n): 4, cp.heartbeat_cob_id(n): 1}
+                     cp.rpdo1_cob_id(n): 4, cp.heartbeat_cob_id(n): 1,
+                     cp.SDO_TX_BASE + n: 8, cp.SDO_RX_BASE + n: 8}
     assert {k: ids[k].length for k in ids} == expected
     assert all(not m.is_extended_frame for m in db.messages)
     assert db.get_message_by_frame_id(0x080).length == cp.SYNC_DLC

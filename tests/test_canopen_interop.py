@@ -251,6 +251,9 @@ def test_canopen_basenode402_arms_the_emulated_drives_and_runs_cyclic_torque(emu
         drives.append(d)
     for d in drives:
         d.nmt.state = "PRE-OPERATIONAL"
+        # RPDO deadline off (0x1400:05 = 0): this test thread may stall longer than 100 ms
+        # between set-points on the shared machine while the SYNC thread goes on
+        d.sdo[0x1400][5].raw = 0
         d.setup_402_state_machine()                 # reads the PDO configuration over SDO
         d.op_mode = "CYCLIC SYNCHRONOUS TORQUE"     # SDO 0x6060, checked against 0x6502
     for d in drives:
@@ -451,7 +454,7 @@ def test_config_bus_description_and_old_keys(tmp_path):
 
 
 def test_nnctl_hil_config_with_a_wrong_identity_exits_2(tmp_path, capsys):
-    from firmware_py.cli.main import main
+    from nnctl.main import main
 
     cfg = tmp_path / "bus.toml"
     cfg.write_text('[robot]\nid = "r"\n[controller]\nname = "pd"\ntrajectory = "circle"\n'

@@ -256,6 +256,7 @@ class _ScriptedBus:
     def send(self, msg, timeout=None):
         if msg.arbitration_id != cp.SYNC_COB_ID:
             return
+        time.sleep(0.001)              # windows at least 1 ms apart
         self.k += 1
         self.sync_time[self.k] = time.time()
         for stamp, pos in self.script[self.k]:
@@ -266,7 +267,7 @@ class _ScriptedBus:
                 for cob, data in ((0x180 + n, t1), (0x280 + n, t2)):
                     self.queue.append(can.Message(arbitration_id=cob, data=data,
                                                   is_extended_id=False,
-                                                  timestamp=self.sync_time[stamp] + 1e-4))
+                                                  timestamp=self.sync_time[stamp]))
 
     def recv(self, timeout=None):
         return self.queue.pop(0) if self.queue else None
