@@ -183,13 +183,13 @@ class TelemetryWriter(threading.Thread):
         self.error: BaseException | None = None
 
     def run(self):
-        from firmware_py.rt.realtime import set_helper_priority
+        from firmware_py.rt.realtime import set_affinity, set_helper_priority
 
         set_helper_priority(self.priority)
         if self.cpus:
             try:
-                os.sched_setaffinity(0, self.cpus)
-            except OSError:
+                set_affinity(self.cpus)
+            except (OSError, ValueError):
                 pass
         buf = np.zeros((self.chunk, self.tel.width))
         try:

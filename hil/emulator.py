@@ -1062,13 +1062,9 @@ def set_rt_priority(priority: int) -> str:
     """SCHED_FIFO at ``priority`` for this process if allowed; returns what is in effect."""
     if isinstance(priority, bool) or not isinstance(priority, int) or not 0 <= priority <= 99:
         raise ConfigError("rt-priority", priority, "an integer 0..99 (0: normal scheduling)")
-    if priority == 0:
-        return "SCHED_OTHER"
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return f"SCHED_FIFO {priority}"
-    except (OSError, AttributeError) as exc:
-        return f"SCHED_OTHER (SCHED_FIFO refused: {exc})"
+    from firmware_py.rt.realtime import fifo_or_other
+
+    return fifo_or_other(priority)
 
 
 def _die_with_parent() -> None:

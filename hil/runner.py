@@ -36,6 +36,8 @@ from drivers.base import Hardware
 from drivers.can_drives import CanDriveSet, DriveCalibration, DriveError
 from firmware_py.errors import ConfigError
 from firmware_py.executive import Clock, Executive, Recorder
+from firmware_py.rt.realtime import (LoopStats, RealtimeClock, fifo_or_other, get_scheduler,
+                                     restore_scheduler)
 from hil.simulation import RunSetup, tracking_result
 
 HIL_TRANSPORTS = ("socketcand", "slcan", "virtual")
@@ -69,34 +71,11 @@ class StopRun(Exception):
 
 
 # ====================================================================================== clocks
-def _percentiles(a: np.ndarray) -> dict:
-    if a.size == 0:
-        return {"n": 0}
-    us = a * 1e6
-    return {"n": int(a.size), "mean": float(us.mean()), "p50": float(np.percentile(us, 50)),
-            "p90": float(np.percentile(us, 90)), "p99": float(np.percentile(us, 99)),
-            "p999": float(np.percentile(us, 99.9)), "max": float(us.max())}
-
-
-class _LoopStats:
-    def __init__(self, capacity: int):
-        self.resp = np.zeros(capacity)   # release -> end of the cycle's work (write done)
-        self.wake = np.zeros(capacity)   # scheduled release -> actual wake-up
-        self.n = 0
-        self.nw = 0
-        self.overruns = 0
-        self.hook = None
-
-    def summary(self) -> dict:
-        return {"overruns": self.overruns, "latency_us": _percentiles(self.resp[:self.n]),
-                "wake_us": _percentiles(self.wake[:self.nw])}
-
-
-class HilLockstepClock(Clock, _LoopStats):
+class HilLockstepClock(Clock, LoopStats):
     """Simulated time for the executive: never waits (the emulator advances per SYNC)."""
 
     def __init__(self, period: float, capacity: int):
-        _LoopStats.__init__(self, capacity)
+        LoopStats.__init__(self, capacity)
         self.period = period
         self.t = 0.0
         self._cycle_start = None
@@ -106,9 +85,10 @@ class HilLockstepClock(Clock, _LoopStats):
 
     def sleep_until(self, t: float) -> None:
         w = time.perf_counter()
-        if self._cycle_start is not None and self.n < self.resp.shape[0]:
-            self.resp[self.n] = w - self._cycle_start
-            self.n += 1
+        if self._cycle_start is not None:
+            i = next(self._resp_it, -1)
+            if i >= 0:
+                self.resp[i] = w - self._cycle_start
         self.t = t
         if self.hook is not None:
             self.hook()
@@ -116,50 +96,6 @@ class HilLockstepClock(Clock, _LoopStats):
 
     def begin(self) -> None:
         self._cycle_start = time.perf_counter()
-
-
-class RealtimeClock(Clock, _LoopStats):
-    """Wall-clock pacing: sleep to ``spin_s`` before each release, then spin to it.
-
-    Records per cycle the response time (scheduled release -> the end of the cycle's work, i.e.
-    the call of ``sleep_until``) and the wake-up lateness. A call with ``t`` already past is an
-    overrun; the executive normally skips ahead to a future deadline itself (and counts it).
-    """
-
-    def __init__(self, period: float, capacity: int, spin_s: float = 0.0002):
-        _LoopStats.__init__(self, capacity)
-        self.period = period
-        self.spin_s = spin_s
-        self.origin = time.perf_counter()
-        self._release = None
-
-    def now(self) -> float:
-        return time.perf_counter() - self.origin
-
-    def begin(self) -> None:
-        self._release = self.now()
-
-    def sleep_until(self, t: float) -> None:
-        now = self.now()
-        if self._release is not None and self.n < self.resp.shape[0]:
-            self.resp[self.n] = now - self._release
-            self.n += 1
-        self._release = t
-        if self.hook is not None:
-            self.hook()
-            now = self.now()
-        if now > t:
-            self.overruns += 1
-            self._release = now
-            return
-        left = t - now - self.spin_s
-        if left > 0:
-            time.sleep(left)
-        while self.now() < t:
-            pass
-        if self.nw < self.wake.shape[0]:
-            self.wake[self.nw] = self.now() - t
-            self.nw += 1
 
 
 def densify(rec: Recorder, table, n_steps: int, T: float, extra=None):
@@ -414,7 +350,7 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
     if read_timeout is None:
         read_timeout = 0.5 if clock == "lockstep" else 0.8 * T
     loop_clock = HilLockstepClock(T, n_steps + 2) if clock == "lockstep" else \
-        RealtimeClock(T, n_steps + 2, spin_s=spin_s)
+        RealtimeClock("spin", spin_s, stats=n_steps + 2)
 
     tmpdir = tempfile.mkdtemp(prefix="nnctl-hil-")
     report_path = os.path.join(tmpdir, "report.json")
@@ -536,8 +472,8 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
 
         gc.collect()
         gc.freeze()           # the loop's collections then only scan what it allocates itself
-        sched_before = _get_sched()
-        sched = _set_sched(rt_priority)
+        sched_before = get_scheduler()
+        sched = fifo_or_other(rt_priority)
         competitors = _rt_competitors(rt_priority) if rt_priority else []
         cpu0 = _cpu_times()
         if ft_serial is not None and clock == "lockstep":
@@ -606,7 +542,7 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
                 pass
         finally:
             gc.unfreeze()
-            _restore_sched(sched_before)
+            restore_scheduler(sched_before)
             sched_before = None
         wall = time.perf_counter() - t_wall
         fault_run = None
@@ -751,7 +687,7 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
 
         gc.unfreeze()
         if sched_before is not None:
-            _restore_sched(sched_before)
+            restore_scheduler(sched_before)
         if in_main:
             signal.signal(signal.SIGTERM, old_term)
         if sensor is not None:
@@ -783,32 +719,6 @@ def _exited(popen, wait_s: float) -> bool:
         return True
     except subprocess.TimeoutExpired:
         return False
-
-
-def _get_sched():
-    try:
-        return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
-    except (OSError, AttributeError):
-        return None
-
-
-def _set_sched(priority: int) -> str:
-    if priority == 0:
-        return "SCHED_OTHER"
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return f"SCHED_FIFO {priority}"
-    except (OSError, AttributeError) as exc:
-        return f"SCHED_OTHER (SCHED_FIFO refused: {exc})"
-
-
-def _restore_sched(before) -> None:
-    if before is None:
-        return
-    try:
-        os.sched_setscheduler(0, before[0], os.sched_param(before[1]))
-    except (OSError, AttributeError):
-        pass
 
 
 def _cpu_times():

@@ -33,7 +33,7 @@ from firmware_py.force import fused as ffused
 from firmware_py.force.tasks import make_task
 from firmware_py.model import RobotModel, nominal, true_robot
 from firmware_py.rt import alloccount
-from firmware_py.rt import cycle as C
+import firmware_py.executive.cycle as C
 from hil.environment import Environment
 from hil.force_sensor_model import ForceSensorModel
 from hil.force_simulation import ContactClock

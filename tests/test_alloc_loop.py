@@ -27,7 +27,7 @@ from firmware_py.controllers.neural import NeuralScheme
 from firmware_py.executive import Clock, Executive, Recorder
 from firmware_py.model import RobotModel, nominal, true_robot
 from firmware_py.rt import alloccount, ptr
-from firmware_py.rt.loopback import loopback_hardware
+from drivers.memory import memory_hardware as loopback_hardware
 from firmware_py.safety import SafetyConfig
 from firmware_py.telemetry import Telemetry
 from hil.plant import Plant

@@ -17,7 +17,7 @@ from firmware_py.errors import ConfigError
 from firmware_py.executive import Clock, Executive, Recorder
 from firmware_py.model import RobotModel, nominal, true_robot
 from firmware_py.rt import ptr
-from firmware_py.rt.loopback import loopback_hardware
+from drivers.memory import memory_hardware as loopback_hardware
 from firmware_py.rt.realtime import (RealtimeClock, RealtimeConfig, RealtimeError,
                                      RealtimeSession, parse_cpus)
 from firmware_py.safety import Reason, SafetyConfig

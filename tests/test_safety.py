@@ -278,7 +278,7 @@ def test_stale_force_sensor_is_held_then_stopped(fast):
 def nn_loop(name="rct2-pos", fast=True, **cfg):
     tb = trajectories.make("circle", chapter=5).table(T)
     plant = Plant(true_robot(), T, q0=tb.q[0], qd0=tb.qd[0])
-    from firmware_py.rt.loopback import loopback_hardware
+    from drivers.memory import memory_hardware as loopback_hardware
 
     c = ctl.make(name, RobotModel(nominal()), ctl.gains_preset("high"), T)
     ex = Executive(c, loopback_hardware(plant, step_plant=True), tb, StepClock(),
@@ -424,7 +424,7 @@ def test_bad_config_is_a_named_error(kw, field):
 
 def test_deployment_preset_lets_the_thesis_circle_run():
     """The deployment limits do not trip on the thesis's circle with TDC (the fast path)."""
-    from firmware_py.rt.loopback import loopback_hardware
+    from drivers.memory import memory_hardware as loopback_hardware
 
     tb = trajectories.make("circle").table(T)
     plant = Plant(true_robot(), T, q0=tb.q[0], qd0=tb.qd[0])

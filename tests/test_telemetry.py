@@ -16,7 +16,7 @@ from firmware_py import controllers as ctl
 from firmware_py import trajectories
 from firmware_py.executive import Clock, Executive
 from firmware_py.model import RobotModel, nominal, true_robot
-from firmware_py.rt.loopback import loopback_hardware
+from drivers.memory import memory_hardware as loopback_hardware
 from firmware_py.rt.ring import RingBuffer
 from firmware_py.rt.ringpush import spsc_push, spsc_push4, storage
 from firmware_py.safety import SafetyConfig

@@ -239,7 +239,7 @@ def bench_loop(rate: float, duration: float, controller: str = "rct1", pacing: s
     from firmware_py import trajectories
     from firmware_py.executive import Executive
     from firmware_py.model import RobotModel, nominal, true_robot
-    from firmware_py.rt.loopback import loopback_hardware
+    from drivers.memory import memory_hardware as loopback_hardware
     from firmware_py.rt.realtime import RealtimeClock, cpu_times, machine_load
     from firmware_py.safety import SafetyConfig
     from firmware_py.telemetry import Telemetry, sinks_for

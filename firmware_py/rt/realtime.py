@@ -24,13 +24,16 @@ import ctypes.util
 import gc
 import logging
 import math
+import operator
 import os
 import sys
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
 from firmware_py.errors import ConfigError
-from firmware_py.executive import Clock
+from firmware_py.rt.clock import Clock
 
 log = logging.getLogger("firmware_py.rt")
 
@@ -148,50 +151,27 @@ class RealtimeSession:
         return self.report
 
     def _apply_fifo(self, prio):
-        if not hasattr(os, "sched_setscheduler"):
-            self._result("sched_fifo", prio, False, "os.sched_setscheduler unavailable")
-            return
-        try:
-            old_pol = os.sched_getscheduler(0)
-            old_par = os.sched_getparam(0)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(prio)))
-        except OSError as e:
-            self._result("sched_fifo", prio, False,
-                         f"{e.strerror or e} (needs root, CAP_SYS_NICE or an rtprio limit)")
-            return
-
-        def undo():
-            try:
-                os.sched_setscheduler(0, old_pol, old_par)
-            except OSError:
-                pass
-        self._undo.append(undo)
-        self._result("sched_fifo", prio, True, "SCHED_FIFO")
+        saved = get_scheduler()
+        ok, detail = set_fifo(prio)
+        if ok:
+            self._undo.append(lambda: restore_scheduler(saved))
+        self._result("sched_fifo", prio, ok,
+                     "SCHED_FIFO" if ok else f"{detail} (needs root, CAP_SYS_NICE or an rtprio limit)")
 
     def _apply_affinity(self, cpus):
         try:
-            old = os.sched_getaffinity(0)
-            os.sched_setaffinity(0, cpus)
+            old = set_affinity(cpus)
         except (OSError, ValueError, AttributeError) as e:
             self._result("cpu_affinity", list(cpus), False, str(getattr(e, "strerror", e) or e))
             return
-        self._undo.append(lambda: os.sched_setaffinity(0, old))
+        self._undo.append(lambda: set_affinity(old))
         self._result("cpu_affinity", list(cpus), True, f"was {sorted(old)}")
 
     def _apply_mlock(self):
-        try:
-            libc = _libc()
-            r = libc.mlockall(MCL_CURRENT | MCL_FUTURE)
-            err = ctypes.get_errno()
-        except (OSError, AttributeError) as e:
-            self._result("mlockall", "MCL_CURRENT|MCL_FUTURE", False, str(e))
-            return
-        if r != 0:
-            self._result("mlockall", "MCL_CURRENT|MCL_FUTURE", False,
-                         f"{os.strerror(err)} (needs CAP_IPC_LOCK or a memlock limit)")
-            return
-        self._undo.append(lambda: libc.munlockall())
-        self._result("mlockall", "MCL_CURRENT|MCL_FUTURE", True, "")
+        ok, detail, undo = lock_memory()
+        if ok:
+            self._undo.append(undo)
+        self._result("mlockall", "MCL_CURRENT|MCL_FUTURE", ok, detail)
 
     def _apply_slack(self, ns):
         try:
@@ -224,6 +204,45 @@ class RealtimeSession:
         return False
 
 
+# -- the one place that sets scheduling, affinity and memory locking ------------------------------
+def get_scheduler():
+    """(policy, priority) of the calling thread, or None where the OS does not say."""
+    try:
+        return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    except (OSError, AttributeError):
+        return None
+
+
+def set_fifo(priority: int) -> tuple:
+    """SCHED_FIFO at ``priority`` (1..99) for the calling thread: (applied, detail)."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False, "os.sched_setscheduler unavailable"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(99, int(priority))))
+        return True, f"SCHED_FIFO {int(priority)}"
+    except OSError as e:
+        return False, str(e.strerror or e)
+
+
+def restore_scheduler(saved) -> None:
+    """Back to a policy saved by :func:`get_scheduler` (None: nothing to do)."""
+    if saved is None:
+        return
+    try:
+        os.sched_setscheduler(0, saved[0], os.sched_param(saved[1]))
+    except (OSError, AttributeError):
+        pass
+
+
+def fifo_or_other(priority: int) -> str:
+    """SCHED_FIFO at ``priority`` if allowed (0: leave SCHED_OTHER); what is in effect, as the
+    HIL and emulator reports print it."""
+    if priority == 0:
+        return "SCHED_OTHER"
+    ok, detail = set_fifo(priority)
+    return detail if ok else f"SCHED_OTHER (SCHED_FIFO refused: {detail})"
+
+
 def demote_current_thread() -> None:
     """Put the calling thread back to SCHED_OTHER (threads inherit the creator's policy)."""
     try:
@@ -234,52 +253,159 @@ def demote_current_thread() -> None:
 
 
 def set_helper_priority(priority: int | None) -> bool:
-    """A helper thread (telemetry writer) of a real-time loop: SCHED_FIFO at a low priority,
-    else SCHED_OTHER. Why not SCHED_OTHER always: the helper takes the GIL in short bursts, and
-    if other processes' threads preempt it while it holds the GIL, the loop (which needs the
-    GIL on every wake-up) waits for a whole time slice - a priority inversion through the GIL.
-    At SCHED_FIFO 1 it is never preempted by ordinary load and drops the GIL within one switch
-    interval. Returns True if the real-time policy was applied."""
+    """A helper thread (telemetry writer, watchdog) of a real-time loop: SCHED_FIFO at
+    ``priority``, else SCHED_OTHER. Why not SCHED_OTHER always: the helper takes the GIL in
+    short bursts, and if other processes' threads preempt it while it holds the GIL, the loop
+    (which needs the GIL on every wake-up) waits for a whole time slice - a priority inversion
+    through the GIL. At SCHED_FIFO 1 it is never preempted by ordinary load and drops the GIL
+    within one switch interval. Returns True if the real-time policy was applied."""
     if priority is None:
         demote_current_thread()
         return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
-        return True
-    except (OSError, AttributeError):
+    ok, _ = set_fifo(priority)
+    if not ok:
         demote_current_thread()
-        return False
+    return ok
 
 
-class RealtimeClock(Clock):
+def set_affinity(cpus):
+    """Pin the calling thread to ``cpus``; returns the previous set (raises OSError/ValueError)."""
+    old = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, cpus)
+    return old
+
+
+def lock_memory() -> tuple:
+    """mlockall(MCL_CURRENT | MCL_FUTURE): (applied, detail, undo)."""
+    try:
+        libc = _libc()
+        r = libc.mlockall(MCL_CURRENT | MCL_FUTURE)
+        err = ctypes.get_errno()
+    except (OSError, AttributeError) as e:
+        return False, str(e), None
+    if r != 0:
+        return False, f"{os.strerror(err)} (needs CAP_IPC_LOCK or a memlock limit)", None
+    return True, "", lambda: libc.munlockall()
+
+
+# -- the wall clock --------------------------------------------------------------------------------
+def percentiles_us(a: np.ndarray) -> dict:
+    """n, mean, p50, p90, p99, p99.9, max of seconds ``a``, in us."""
+    if a.size == 0:
+        return {"n": 0}
+    us = a * 1e6
+    return {"n": int(a.size), "mean": float(us.mean()), "p50": float(np.percentile(us, 50)),
+            "p90": float(np.percentile(us, 90)), "p99": float(np.percentile(us, 99)),
+            "p999": float(np.percentile(us, 99.9)), "max": float(us.max())}
+
+
+class LoopStats:
+    """Per-cycle loop statistics a clock keeps for the first ``capacity`` cycles: ``resp``
+    (release -> end of the cycle's work, i.e. the call of ``sleep_until``), ``wake`` (scheduled
+    release -> actual wake-up), ``overruns`` (``sleep_until`` called with its time already
+    past), and ``hook`` (called once per cycle before sleeping, e.g. a health check).
+    Allocation-free per cycle: the slot indices are a preallocated list's iterator."""
+
+    def __init__(self, capacity: int = 0):
+        capacity = max(0, int(capacity))
+        self.resp = np.zeros(capacity)
+        self.wake = np.zeros(capacity)
+        self._cap = capacity
+        self._slots = list(range(capacity))
+        self._resp_it = iter(self._slots)
+        self._wake_it = iter(self._slots)
+        self._over = 0.0
+        self.hook = None
+
+    @property
+    def n(self) -> int:
+        """Response times recorded."""
+        return self._cap - operator.length_hint(self._resp_it)
+
+    @property
+    def nw(self) -> int:
+        """Wake-ups recorded."""
+        return self._cap - operator.length_hint(self._wake_it)
+
+    @property
+    def overruns(self) -> int:
+        return int(self._over)
+
+    def summary(self) -> dict:
+        return {"overruns": self.overruns, "latency_us": percentiles_us(self.resp[:self.n]),
+                "wake_us": percentiles_us(self.wake[:self.nw])}
+
+
+class RealtimeClock(Clock, LoopStats):
     """Wall-clock pacing for HIL and the robot (see the module docstring).
 
     ``pacing``: "sleep" or "spin"; ``spin``: seconds before each deadline at which sleeping
-    stops and busy-waiting starts (pacing "spin" only).
+    stops and busy-waiting up to the deadline starts (pacing "spin" only). ``stats``: cycles of
+    loop statistics to keep (:class:`LoopStats`; 0: none, and no per-cycle bookkeeping);
+    ``hook``: called once per cycle after the work, before the sleep.
     """
 
     PACINGS = ("sleep", "spin")
 
-    def __init__(self, pacing: str = "sleep", spin: float = 100e-6):
+    def __init__(self, pacing: str = "sleep", spin: float = 100e-6, *, stats: int = 0,
+                 hook=None):
         if pacing not in self.PACINGS:
             raise ConfigError("pacing", pacing, "one of " + ", ".join(self.PACINGS))
         if not (math.isfinite(spin) and 0 <= spin < 0.1):
             raise ConfigError("spin", spin, "a number of seconds in [0, 0.1)")
+        LoopStats.__init__(self, stats)
+        self.hook = hook
         self.pacing = pacing
         self.spin = float(spin) if pacing == "spin" else 0.0
+        self._spins = pacing == "spin"
+        self._track = self._cap > 0
+        self._release = None
         self.now = time.perf_counter        # bound once: no per-call attribute lookups
 
     def now(self) -> float:  # replaced per instance in __init__ (kept for the ABC)
         return time.perf_counter()
 
+    def begin(self) -> None:
+        """Mark the first release (the response time of cycle 0 counts from here)."""
+        self._release = time.perf_counter()
+
     def sleep_until(self, t: float) -> None:
         now = time.perf_counter
-        dt = t - now() - self.spin
-        if dt > 0.0:
-            time.sleep(dt)
-        if self.spin > 0.0:
+        if self._track or self.hook is not None:
+            if self._tracked_wait(t):
+                return
+        else:
+            dt = t - now() - self.spin
+            if dt > 0.0:
+                time.sleep(dt)
+        if self._spins:
             while now() < t:
                 pass
+        if self._track:
+            i = next(self._wake_it, -1)
+            if i >= 0:
+                self.wake[i] = now() - t
+
+    def _tracked_wait(self, t) -> bool:
+        """Record the response time, run the hook, sleep; True on an overrun (t already past:
+        no sleep, the next response time counts from now)."""
+        now = time.perf_counter()
+        if self._track and self._release is not None:
+            i = next(self._resp_it, -1)
+            if i >= 0:
+                self.resp[i] = now - self._release
+        self._release = t
+        if self.hook is not None:
+            self.hook()
+            now = time.perf_counter()
+        if now > t:
+            self._over += 1.0
+            self._release = now
+            return True
+        dt = t - now - self.spin
+        if dt > 0.0:
+            time.sleep(dt)
+        return False
 
 
 def machine_load() -> dict:

@@ -1,6 +1,7 @@
 """The executive's per-cycle bookkeeping as three compiled kernels over one address table.
 
-:class:`firmware_py.executive.Executive` calls, per cycle:
+:class:`firmware_py.executive.Executive` calls, per cycle (through
+:class:`firmware_py.executive.paths.FastPath`):
 
     action = pre(table, seq, fseq, age, now)    # reference row k, latency, safety input checks
     ... controller.update(...) ...
