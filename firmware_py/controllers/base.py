@@ -85,6 +85,24 @@ class Controller(abc.ABC):
         self.gains = gains
         self.period = check_positive("period", period)
 
+    # The fused compiled step (firmware_py.rt.ptr.FusedStep) or None (the reference update).
+    # A step with its own ``update(t, period, meas, ref, tau_out)`` is bound as the instance's
+    # ``update``: the caller reaches the compiled call through one Python frame, not two.
+    # Setting ``_fast`` (None, or another step) re-binds, so toggling paths stays one line.
+    @property
+    def _fast(self):
+        return self.__dict__.get("_fast_step")
+
+    @_fast.setter
+    def _fast(self, step) -> None:
+        d = self.__dict__
+        d["_fast_step"] = step
+        bound = getattr(step, "update", None)
+        if bound is None:
+            d.pop("update", None)
+        else:
+            d["update"] = bound
+
     def reset(self, meas: Measurement, ref: Reference) -> None:
         """Clear the state before the first cycle (called with the first sample)."""
 

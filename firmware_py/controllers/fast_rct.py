@@ -44,7 +44,7 @@ INPUT_CODES = {"qd_hist": 0, "q_hist": 1, "qd_derivs": 2, "q_derivs": 3, "qd_vel
  S_TAUP, S_PHIP, S_EPS, S_V, S_C, S_QR, S_QDR, S_QDDR, S_QRP, S_W3, S_PMIN, S_PMAX, S_KP, S_KD,
  S_GRAD, S_SIG, S_PUSHQ, S_FDV, S_FDR, S_MQ, S_MQD, S_RQ, S_RQD, S_RQDD, S_TAU,
  S_TH, S_JP, S_TNP, S_TM, S_QM, S_VM, S_U, S_BASE, S_PLACE, S_INP, S_NG, S_ADD, S_HASD,
- S_HASA, S_FDA, S_SIZE) = range(55)
+ S_HASA, S_FDA, S_HOT, S_PRIMED, S_CONST, S_SIZE) = range(58)
 
 
 def unsupported(spec, controller=None) -> str | None:
@@ -90,10 +90,23 @@ if ptr.AVAILABLE:
     from numba import carray
 
     @ptr.gil_jit(deps=(_nk, _ring, _ck))
-    def nn_step(addr, have, primed, eta, alpha, T, half_t, bound):
+    def nn_step(addr):
         """One NeuralScheme.update, fused (see the module docstring); every branch below mirrors
-        the generic code's, operation by operation, so the results are bit-identical."""
+        the generic code's, operation by operation, so the results are bit-identical. The
+        per-cycle scalars are read from memory, not passed (each argument a call passes from
+        Python costs its unboxing): the controller's [have_prev, eta, alpha], the network's
+        primed flag, and the fixed [T, T/2 or 0, bound]; have_prev and primed are set here."""
         P = carray(ptr.i64p(addr), S_SIZE)
+        hot = carray(ptr.f64p(P[S_HOT]), 3)
+        pflag = carray(ptr.f64p(P[S_PRIMED]), 1)
+        const = carray(ptr.f64p(P[S_CONST]), 3)
+        have = hot[0] != 0.0
+        primed = pflag[0] != 0.0
+        eta = hot[1] if have else 0.0
+        alpha = hot[2]
+        T = const[0]
+        half_t = const[1]
+        bound = const[2]
         n_in, n_h, n_out, n_r = P[S_NIN], P[S_NH], P[S_NOUT], P[S_NR]
         m = carray(ptr.f32p(P[S_MEM]), _nk.layout(n_in, n_h, n_out, n_r)[15])
         q = carray(ptr.f64p(P[S_MQ]), 3)
@@ -283,6 +296,8 @@ if ptr.AVAILABLE:
             tau_prev[i] = tau[i]
             q_prev[i] = q[i]
             qd_prev[i] = qd[i]
+        pflag[0] = 1.0          # net._primed = True
+        hot[0] = 1.0            # controller._have_prev = True
         return 0
 else:
     nn_step = None
@@ -343,18 +358,31 @@ class FusedScheme(ptr.FusedStep):
         t.put_int(S_ADD, 1 if spec.ref_mode == "add" else 0)
         t.put_int(S_HASD, 1 if "d" in spec.groups else 0)
         t.put_int(S_HASA, 1 if "a" in spec.groups else 0)
-        self._bound_val = float(spec.bound)
-        return ptr.entry(nn_step, t.address, True, True, 0.1, 0.1, 0.1, 0.1, 0.1)
+        t.put(S_HOT, c._hot, np.float64, (3,))
+        t.put(S_PRIMED, net._pflag, np.float64, (1,))
+        self._const = np.array([c.period, c.half_t, float(spec.bound)], float)
+        t.put(S_CONST, self._const, np.float64, (3,))
+        return ptr.entry(nn_step, t.address)
+
+    def _stale(self) -> bool:
+        c = self.c
+        return not (self._t.same(S_HOT, c._hot) and self._t.same(S_PRIMED, c.net._pflag)
+                    and self._t.same(S_MEM, c.net._packed[0]))
 
     def __call__(self, meas, ref, tau_out):
-        self.ready(meas, ref, tau_out)
-        c = self.c
-        have = c._have_prev
-        net = c.net
-        self._k(self._addr, have, net._primed, c.eta if have else 0.0, c.alpha, c.period,
-                c.half_t, self._bound_val)
-        net._primed = True
-        c._have_prev = True
+        io = self._io       # the I/O check inline (no call): rebinding is off the hot path
+        if not (self._bound and meas.q is io[0] and meas.qd is io[1] and ref.q is io[2]
+                and ref.qd is io[3] and ref.qdd is io[4] and tau_out is io[5]):
+            self.prepare(meas, ref, tau_out)
+        self._k(self._addr)
+
+    def update(self, t, period, meas, ref, tau_out):
+        """The controller's ``update`` while this step is attached (Controller._fast)."""
+        io = self._io
+        if not (self._bound and meas.q is io[0] and meas.qd is io[1] and ref.q is io[2]
+                and ref.qd is io[3] and ref.qdd is io[4] and tau_out is io[5]):
+            self.prepare(meas, ref, tau_out)
+        self._k(self._addr)
 
 
 FastRCT = FusedScheme   # the name the first version had

@@ -270,6 +270,14 @@ class FusedPD(_JointStep):
         self.ready(meas, ref, tau_out)
         self._k(self._addr)
 
+    def update(self, t, period, meas, ref, tau_out):
+        """PD's ``update`` while this step is attached (Controller._fast): one frame."""
+        io = self._io
+        if not (self._bound and meas.q is io[0] and meas.qd is io[1] and ref.q is io[2]
+                and ref.qd is io[3] and ref.qdd is io[4] and tau_out is io[5]):
+            self.prepare(meas, ref, tau_out)
+        self._k(self._addr)
+
 
 class FusedCT(_JointStep):
     SIZE = S_COMMON

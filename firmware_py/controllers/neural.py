@@ -107,6 +107,7 @@ class NeuralScheme(ModelBased):
                  inputs=None, taps=3, init="zero", seed=0, recurrent=False, signal=None,
                  bound=None, ct_eval="midpoint"):
         super().__init__(model, gains, period, ct_eval)
+        self._hot = np.zeros(3)          # [have_prev, eta, alpha]: read by the fused step
         if signal is not None:
             if signal not in SIGNALS:
                 raise ConfigError("signal", signal, "one of " + ", ".join(SIGNALS))
@@ -166,6 +167,32 @@ class NeuralScheme(ModelBased):
         self._grad_pd = (kp + kd / T) if spec.grad_gain == "pd" else np.ones(3)
         # fused compiled cycle for the specs fast_rct implements (None: the generic path below)
         self._fast = fast_rct.attach(self)
+
+    # per-cycle scalars kept in memory, so the fused step (fast_rct) reads them in compiled code
+    # and its call passes only the table address
+    @property
+    def eta(self) -> float:
+        return self._hot.item(1)
+
+    @eta.setter
+    def eta(self, value) -> None:
+        self._hot[1] = value
+
+    @property
+    def alpha(self) -> float:
+        return self._hot.item(2)
+
+    @alpha.setter
+    def alpha(self, value) -> None:
+        self._hot[2] = value
+
+    @property
+    def _have_prev(self) -> bool:
+        return self._hot.item(0) != 0.0
+
+    @_have_prev.setter
+    def _have_prev(self, value) -> None:
+        self._hot[0] = 1.0 if value else 0.0
 
     # -- helpers ---------------------------------------------------------------------------------
     def reset(self, meas, ref):
@@ -230,8 +257,9 @@ class NeuralScheme(ModelBased):
 
     # -- the cycle -------------------------------------------------------------------------------
     def update(self, t, period, meas, ref, tau_out):
-        if self._fast is not None:
-            self._fast(meas, ref, tau_out)
+        fast = self._fast
+        if fast is not None:
+            fast(meas, ref, tau_out)
             return
         spec, kp, kd, T = self.spec, self.gains.kp, self.gains.kd, self.period
         th = self.model.theta

@@ -40,6 +40,11 @@ import numpy as np
 
 from firmware_py._jit import jit
 
+# Indices into ``m`` go through an unsigned cast: numba then skips the negative-index wraparound
+# (three instructions per access, doubling the inner loops of forward/update); the offsets are
+# never negative. Plain Python (the .py_func reference) indexes with numpy.uint64 just as well.
+_u = np.uint64
+
 
 @jit
 def layout(n_in, n_h, n_out, n_r):
@@ -87,42 +92,51 @@ def forward(x, out, m, n_in, n_h, n_out, n_r):
         raise ValueError("network forward: len(out) != n_out")
     one = np.float32(1.0)
     for i in range(n_in):
-        m[o_x + i] = x[i]
+        m[_u(o_x + i)] = x[i]
     # all pre-activations first, then all sigmoids: with the exp call interleaved between the
-    # sums, numba's code ran ~10x slower on an AVX-512 host (same arithmetic)
+    # sums, numba's code ran ~10x slower on an AVX-512 host (same arithmetic). The n_h sums run
+    # side by side (input i outer, unit j inner): each s_j still adds b_j [+ w_j^D h_j], then
+    # x_0 w_0j, x_1 w_1j, ... in that order (the same float32 roundings), but the n_h chains of
+    # dependent additions overlap instead of running one after the other.
     for j in range(n_h):
-        s = m[o_b1 + j]
+        s = m[_u(o_b1 + j)]
         if n_r > 0:
-            s += m[o_Wd + j] * m[o_h + j]
-        for i in range(n_in):
-            s += m[o_x + i] * m[o_W1 + i * n_h + j]
-        m[o_y + j] = s
+            s += m[_u(o_Wd + j)] * m[_u(o_h + j)]
+        m[_u(o_y + j)] = s
+    for i in range(n_in):
+        xi = m[_u(o_x + i)]
+        row = o_W1 + i * n_h
+        for j in range(n_h):
+            m[_u(o_y + j)] += xi * m[_u(row + j)]
     for j in range(n_h):
         # 4.19 in float64 (np.float64, not float(): numba's float() keeps float32, and math.exp
         # would then run in float32); split by sign so exp never overflows (CPython raises)
-        sd = np.float64(m[o_y + j])
+        sd = np.float64(m[_u(o_y + j)])
         if sd >= 0.0:
-            m[o_y + j] = np.float32(1.0 / (1.0 + math.exp(-sd)))
+            m[_u(o_y + j)] = np.float32(1.0 / (1.0 + math.exp(-sd)))
         else:
             e = math.exp(sd)
-            m[o_y + j] = np.float32(e / (1.0 + e))
+            m[_u(o_y + j)] = np.float32(e / (1.0 + e))
     if n_r > 0:
         for j in range(n_h):
-            yj = m[o_y + j]
-            wd = m[o_Wd + j]
+            yj = m[_u(o_y + j)]
+            wd = m[_u(o_Wd + j)]
             fp = yj * (one - yj)
-            m[o_P + j] = fp * (m[o_h + j] + wd * m[o_P + j])  # h is still y(t-1) here
-            m[o_R + j] = fp * (one + wd * m[o_R + j])
+            m[_u(o_P + j)] = fp * (m[_u(o_h + j)] + wd * m[_u(o_P + j)])  # h is still y(t-1) here
+            m[_u(o_R + j)] = fp * (one + wd * m[_u(o_R + j)])
             for i in range(n_in):
                 q = o_Q + i * n_h + j
-                m[q] = fp * (m[o_x + i] + wd * m[q])
-            m[o_h + j] = yj
+                m[_u(q)] = fp * (m[_u(o_x + i)] + wd * m[_u(q)])
+            m[_u(o_h + j)] = yj
+    for k in range(n_out):                      # phi_k = b_k + y_0 w_0k + y_1 w_1k + ...
+        m[_u(o_phi + k)] = m[_u(o_b2 + k)]
+    for j in range(n_h):
+        yj = m[_u(o_y + j)]
+        row = o_W2 + j * n_out
+        for k in range(n_out):
+            m[_u(o_phi + k)] += yj * m[_u(row + k)]
     for k in range(n_out):
-        a = m[o_b2 + k]
-        for j in range(n_h):
-            a += m[o_y + j] * m[o_W2 + j * n_out + k]
-        m[o_phi + k] = a
-        out[k] = a
+        out[k] = m[_u(o_phi + k)]
 
 
 @jit
@@ -146,57 +160,58 @@ def update(v, eta, alpha, m, n_in, n_h, n_out, n_r):
     e = np.float32(eta)
     a = np.float32(alpha)
     for k in range(n_out):
-        m[o_v + k] = v[k]
+        m[_u(o_v + k)] = v[k]
     # error at the hidden units with the W2 the forward pass used (4.24, 4.26)
     for j in range(n_h):
         g = np.float32(0.0)
         for k in range(n_out):
-            g += m[o_v + k] * m[o_W2 + j * n_out + k]
+            g += m[_u(o_v + k)] * m[_u(o_W2 + j * n_out + k)]
         if n_r > 0:
-            m[o_dl + j] = g
+            m[_u(o_dl + j)] = g
         else:
-            yj = m[o_y + j]
-            m[o_dl + j] = yj * (one - yj) * g
+            yj = m[_u(o_y + j)]
+            m[_u(o_dl + j)] = yj * (one - yj) * g
     for j in range(n_h):  # 4.25
         for k in range(n_out):
             p = o_W2 + j * n_out + k
-            d = e * m[o_v + k] * m[o_y + j] + a * m[n_w + p]
-            m[n_w + p] = d
-            m[p] += d
+            d = e * m[_u(o_v + k)] * m[_u(o_y + j)] + a * m[_u(n_w + p)]
+            m[_u(n_w + p)] = d
+            m[_u(p)] += d
     for k in range(n_out):  # 4.27
         p = o_b2 + k
-        d = e * m[o_v + k] + a * m[n_w + p]
-        m[n_w + p] = d
-        m[p] += d
+        d = e * m[_u(o_v + k)] + a * m[_u(n_w + p)]
+        m[_u(n_w + p)] = d
+        m[_u(p)] += d
     if n_r == 0:
-        for i in range(n_in):  # 4.24
-            for j in range(n_h):
+        for j in range(n_h):  # 4.24 (e delta_j once per unit: the same product as inline)
+            ed = e * m[_u(o_dl + j)]
+            for i in range(n_in):
                 p = o_W1 + i * n_h + j
-                d = e * m[o_dl + j] * m[o_x + i] + a * m[n_w + p]
-                m[n_w + p] = d
-                m[p] += d
+                d = ed * m[_u(o_x + i)] + a * m[_u(n_w + p)]
+                m[_u(n_w + p)] = d
+                m[_u(p)] += d
         for j in range(n_h):  # 4.26
             p = o_b1 + j
-            d = e * m[o_dl + j] + a * m[n_w + p]
-            m[n_w + p] = d
-            m[p] += d
+            d = e * m[_u(o_dl + j)] + a * m[_u(n_w + p)]
+            m[_u(n_w + p)] = d
+            m[_u(p)] += d
     else:
         for j in range(n_h):  # 2.37
             p = o_Wd + j
-            d = e * m[o_dl + j] * m[o_P + j] + a * m[n_w + p]
-            m[n_w + p] = d
-            m[p] += d
+            d = e * m[_u(o_dl + j)] * m[_u(o_P + j)] + a * m[_u(n_w + p)]
+            m[_u(n_w + p)] = d
+            m[_u(p)] += d
         for i in range(n_in):  # 2.42
             for j in range(n_h):
                 p = o_W1 + i * n_h + j
-                d = e * m[o_dl + j] * m[o_Q + i * n_h + j] + a * m[n_w + p]
-                m[n_w + p] = d
-                m[p] += d
+                d = e * m[_u(o_dl + j)] * m[_u(o_Q + i * n_h + j)] + a * m[_u(n_w + p)]
+                m[_u(n_w + p)] = d
+                m[_u(p)] += d
         for j in range(n_h):  # bias: 2.42 with x_i = 1
             p = o_b1 + j
-            d = e * m[o_dl + j] * m[o_R + j] + a * m[n_w + p]
-            m[n_w + p] = d
-            m[p] += d
+            d = e * m[_u(o_dl + j)] * m[_u(o_R + j)] + a * m[_u(n_w + p)]
+            m[_u(n_w + p)] = d
+            m[_u(p)] += d
 
 
 @jit

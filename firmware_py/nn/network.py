@@ -135,6 +135,8 @@ class Network:
         m = self.model
         dims = (m.n_in, m.n_hidden, m.n_out, m.n_hidden if m.recurrent else 0)
         self._mem = mem
+        # "primed" lives in memory (a fused controller step reads and sets it in compiled code)
+        self._pflag = np.zeros(1)
         self._packed = (self._mem,) + dims  # trailing arguments of every kernel call
         # the same, as attributes: a call spelled out allocates nothing, "*self._packed" builds
         # an argument tuple per call
@@ -156,6 +158,15 @@ class Network:
         self.use_jit = bool(st["use_jit"])
         self._attach(np.array(st["mem"], _F32, order="C"))    # always the copy's own buffer
         self._primed = bool(st["primed"])
+
+    @property
+    def _primed(self) -> bool:
+        """A forward pass has run since reset/set_state (``update`` has activations)."""
+        return self._pflag.item() != 0.0
+
+    @_primed.setter
+    def _primed(self, value) -> None:
+        self._pflag[0] = 1.0 if value else 0.0
 
     def _bind(self):
         """Choose the step functions once (no per-call branching on the mode)."""
