@@ -236,6 +236,43 @@ def test_summary_has_the_run_report():
             assert clk.now() >= t
 
 
+
+def test_realtime_clock_keeps_the_loop_statistics():
+    """The one RealtimeClock (the HIL harness's too): response time from each release to the
+    next sleep_until, wake-up lateness, overruns (a deadline already past: no sleep), the hook
+    once per cycle before sleeping; at most ``stats`` cycles kept, none without it."""
+    calls = []
+    clk = RealtimeClock("spin", 2e-4, stats=4, hook=lambda: calls.append(1))
+    clk.begin()
+    for _ in range(3):
+        clk.sleep_until(clk.now() + 1e-3)
+    clk.sleep_until(clk.now() - 1.0)                 # already past: an overrun
+    for _ in range(3):
+        clk.sleep_until(clk.now() + 5e-4)            # beyond capacity: not recorded
+    assert len(calls) == 7 and clk.overruns == 1
+    assert clk.n == 4 and clk.nw == 4
+    assert np.all(clk.wake[:4] >= 0.0) and np.all(clk.resp[:4] >= 0.0)
+    s = clk.summary()
+    assert s["overruns"] == 1 and s["latency_us"]["n"] == 4 and s["wake_us"]["n"] == 4
+    assert s["wake_us"]["max"] < 1e6
+    plain = RealtimeClock("sleep")
+    plain.sleep_until(plain.now() + 1e-4)
+    assert plain.n == 0 and plain.summary()["latency_us"] == {"n": 0}
+
+
+def test_one_place_sets_scheduling_affinity_and_memory_locking():
+    """Only firmware_py/rt/realtime.py calls the OS for SCHED_FIFO, affinity and mlockall."""
+    import pathlib
+    import re
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    pat = re.compile(r"os\.sched_setscheduler|os\.sched_setaffinity|\.mlockall\(")
+    found = sorted(str(p.relative_to(root)) for d in ("firmware_py", "drivers", "hil", "calibration",
+                                                      "lab", "nnctl")
+                   for p in (root / d).rglob("*.py") if pat.search(p.read_text()))
+    assert found == ["firmware_py/rt/realtime.py"]
+
+
 # -- real-time setup -------------------------------------------------------------------------------
 
 def _policy():

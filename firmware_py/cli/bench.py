@@ -10,6 +10,11 @@
   allocator domains, i.e. Python objects and numba's per-array-argument MemInfo).
 * plant: one ``Plant.advance`` of a 5 ms period, closed loop (PD on the circle) and at rest
   (the friction band: the stiffest case); real-time factor = period / median step.
+* cycle: one whole executive cycle (``Executive.step``: read, reference, safety input checks,
+  controller, NN guard, safety filter, write, accounting, timing ring, telemetry ring) on
+  in-memory drivers that do not step the plant (the robot's place) and a clock that jumps to
+  each deadline (no waiting): median / p99 / p99.9 in us and allocator calls per cycle, for
+  ``--cycle-controllers`` (default rct1, pd).
 * loop: the executive at each rate with :class:`~firmware_py.rt.realtime.RealtimeClock`,
   in-memory (loopback) drivers that step the plant one period per write, telemetry to a
   CSV by the writer thread, SCHED_FIFO / affinity / mlockall / gc freeze when permitted:
@@ -37,8 +42,10 @@ def register(sub):
     p = sub.add_parser("bench", help="benchmark controllers, plant and the real-time loop",
                        description=__doc__.split("\n\n")[0])
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--only", default="controllers,plant,loop",
-                   help="comma-separated parts: controllers, plant, loop (default: all)")
+    p.add_argument("--only", default="controllers,plant,cycle,loop",
+                   help="comma-separated parts: controllers, plant, cycle, loop (default: all)")
+    p.add_argument("--cycle-controllers", default="rct1,pd",
+                   help="controllers of the whole-cycle benchmark (default rct1,pd)")
     p.add_argument("--controllers", default=None,
                    help="comma-separated controller names (default: all of nnctl simulate)")
     p.add_argument("--steps", type=int, default=20000, help="timed steps per controller")
@@ -230,6 +237,67 @@ def bench_plant(steps: int = 3000, T: float = 0.005) -> dict:
             "realtime_factor_at_rest": T * 1e6 / sr["median_us"]}
 
 
+# -- one executive cycle ---------------------------------------------------------------------------
+
+def bench_cycle(controller: str, steps: int, alloc_steps: int, T: float = 0.005) -> dict:
+    """``Executive.step`` timed alone (see the module docstring): memory drivers, telemetry
+    ring (no writer), the deployment safety limits, a deadline-jumping clock."""
+    from drivers.memory import memory_hardware
+    from firmware_py import controllers as ctl
+    from firmware_py import trajectories
+    from firmware_py.executive import Executive
+    from firmware_py.model import RobotModel, nominal, true_robot
+    from firmware_py.rt.alloccount import available, measure
+    from firmware_py.rt.clock import Clock
+    from firmware_py.safety import SafetyConfig
+    from firmware_py.telemetry import Telemetry
+    from hil.plant import Plant
+    from hil.simulation import default_gains
+
+    class JumpClock(Clock):          # simulated time: each sleep jumps to the deadline
+        def __init__(self):
+            self.t = 0.0
+
+        def now(self):
+            return self.t
+
+        def sleep_until(self, t):
+            self.t = t
+
+    chapter = ctl.CONTROLLERS[controller][1]
+    tb = trajectories.make("circle", chapter=chapter).table(T)
+    plant = Plant(true_robot(), T, q0=tb.q[0], qd0=tb.qd[0])
+    hw = memory_hardware(plant, step_plant=False)
+    c = ctl.make(controller, RobotModel(nominal()), ctl.gains_preset(default_gains(chapter)), T)
+    if hasattr(c, "eta"):
+        c.eta = min(c.eta, 1e-6)     # the measurement stands still: keep the learning finite
+    tel = Telemetry.for_controller(c, capacity=4096)        # ring only: the full-ring drop path
+    ex = Executive(c, hw, tb, JumpClock(), safety=SafetyConfig.deployment(watchdog_timeout=None),
+                   telemetry=tel)
+    ex.warmup()
+    ex.start()
+    step = ex.step
+    clock = time.perf_counter_ns
+    ns = np.empty(steps, np.int64)
+    gc.collect()
+    gc.disable()
+    try:
+        for _ in range(200):
+            step()
+        for k in range(steps):
+            t0 = clock()
+            ok = step()
+            ns[k] = clock() - t0
+            if not ok:
+                raise RuntimeError(f"bench cycle: the loop stopped: {ex.stopped_reason}")
+    finally:
+        gc.enable()
+    out = _stats_us(ns)
+    out["allocs_per_cycle"] = measure(step, alloc_steps)["per_call"] if available() else None
+    out["path"] = ex.summary()["path"]
+    return out
+
+
 # -- loop ------------------------------------------------------------------------------------------
 
 def bench_loop(rate: float, duration: float, controller: str = "rct1", pacing: str = "sleep",
@@ -318,8 +386,9 @@ def run(args) -> int:
 
     parts = [p.strip() for p in args.only.split(",") if p.strip()]
     for p in parts:
-        if p not in ("controllers", "plant", "loop"):
-            raise ConfigError("only", args.only, "a comma-separated subset of controllers, plant, loop")
+        if p not in ("controllers", "plant", "cycle", "loop"):
+            raise ConfigError("only", args.only,
+                              "a comma-separated subset of controllers, plant, cycle, loop")
     if args.steps < 100:
         raise ConfigError("steps", args.steps, "an integer >= 100")
     if args.alloc_steps < 10:
@@ -333,6 +402,10 @@ def run(args) -> int:
         for n in names:
             if n not in ctl.CONTROLLERS:
                 raise ConfigError("controllers", n, "names from " + ", ".join(sorted(ctl.CONTROLLERS)))
+    cycle_names = [n.strip() for n in args.cycle_controllers.split(",") if n.strip()]
+    for n in cycle_names:
+        if n not in ctl.CONTROLLERS:
+            raise ConfigError("cycle_controllers", n, "names from " + ", ".join(sorted(ctl.CONTROLLERS)))
     if args.loop_controller not in ctl.CONTROLLERS:
         raise ConfigError("loop_controller", args.loop_controller,
                           "one of " + ", ".join(sorted(ctl.CONTROLLERS)))
@@ -347,7 +420,7 @@ def run(args) -> int:
     result = {"load": {"start": machine_load()}}
     say = (lambda *a, **k: None) if args.json else print
     session = None
-    if "controllers" in parts and rt is not None:
+    if ("controllers" in parts or "cycle" in parts) and rt is not None:
         # time the steps as the loop thread runs them: SCHED_FIFO, pinned (no mlockall here)
         from dataclasses import replace
 
@@ -377,6 +450,20 @@ def run(args) -> int:
             say(f"{name:<18}{r['median_us']:>10.2f}{r['p99_us']:>9.2f}{r['p999_us']:>10.2f}"
                 f"{r['allocs_per_step'] if r['allocs_per_step'] is not None else float('nan'):>13.1f}"
                 f"{'  fused' if r['fast_path'] else ''}")
+    if "controllers" in parts and "rct1" in result["controllers"] and "pd" in result["controllers"]:
+        r1, pd = result["controllers"]["rct1"], result["controllers"]["pd"]
+        result["rct1_to_pd"] = r1["median_us"] / pd["median_us"]
+        say(f"rct1 / pd median (same run): {result['rct1_to_pd']:.2f}   "
+            f"(target rct1 median <= 1.0 us, p99 <= 2 us, 0 allocations)")
+    if "cycle" in parts:
+        result["cycle"] = {}
+        for name in cycle_names:
+            r = bench_cycle(name, args.steps, args.alloc_steps)
+            result["cycle"][name] = r
+            a = r["allocs_per_cycle"]
+            say(f"executive cycle {name:<10}{r['median_us']:>8.2f} us median{r['p99_us']:>9.2f} p99"
+                f"{r['p999_us']:>9.2f} p99.9   allocs/cycle {a if a is not None else float('nan'):.1f}"
+                f"   ({r['path']} path; target median <= 10 us)")
     if session is not None:
         session.restore()
     if "plant" in parts:
