@@ -31,7 +31,7 @@ from drivers.memory import memory_hardware as loopback_hardware
 from firmware_py.safety import SafetyConfig
 from firmware_py.telemetry import Telemetry
 from hil.plant import Plant
-from hil.simulation import default_gains
+from firmware_py.system.setup import default_gains
 
 pytestmark = pytest.mark.skipif(not (alloccount.available() and ptr.AVAILABLE),
                                 reason="needs numba (allocator hooks, compiled cycle kernels)")

@@ -236,7 +236,7 @@ def test_resume_gives_up_when_data_stays_bad():
 # -- force control: degrade to position hold -------------------------------------------------------
 
 def _force_run(monkeypatch, freeze, **kw):
-    import hil.force_simulation as fsim
+    import lab.force_simulation as fsim
 
     made = {}
 
