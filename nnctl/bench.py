@@ -252,7 +252,7 @@ def bench_cycle(controller: str, steps: int, alloc_steps: int, T: float = 0.005)
     from firmware_py.safety import SafetyConfig
     from firmware_py.telemetry import Telemetry
     from hil.plant import Plant
-    from hil.simulation import default_gains
+    from firmware_py.system.setup import default_gains
 
     class JumpClock(Clock):          # simulated time: each sleep jumps to the deadline
         def __init__(self):

@@ -90,71 +90,18 @@ if ptr.AVAILABLE:
     from numba import carray
 
     @ptr.gil_jit(deps=(_nk, _ring, _ck))
-    def nn_step(addr):
-        """One NeuralScheme.update, fused (see the module docstring); every branch below mirrors
-        the generic code's, operation by operation, so the results are bit-identical. The
-        per-cycle scalars are read from memory, not passed (each argument a call passes from
-        Python costs its unboxing): the controller's [have_prev, eta, alpha], the network's
-        primed flag, and the fixed [T, T/2 or 0, bound]; have_prev and primed are set here."""
-        P = carray(ptr.i64p(addr), S_SIZE)
-        hot = carray(ptr.f64p(P[S_HOT]), 3)
-        pflag = carray(ptr.f64p(P[S_PRIMED]), 1)
-        const = carray(ptr.f64p(P[S_CONST]), 3)
-        have = hot[0] != 0.0
-        primed = pflag[0] != 0.0
-        eta = hot[1] if have else 0.0
-        alpha = hot[2]
-        T = const[0]
-        half_t = const[1]
-        bound = const[2]
-        n_in, n_h, n_out, n_r = P[S_NIN], P[S_NH], P[S_NOUT], P[S_NR]
-        m = carray(ptr.f32p(P[S_MEM]), _nk.layout(n_in, n_h, n_out, n_r)[15])
-        q = carray(ptr.f64p(P[S_MQ]), 3)
-        qd = carray(ptr.f64p(P[S_MQD]), 3)
-        rq = carray(ptr.f64p(P[S_RQ]), 3)
-        rqd = carray(ptr.f64p(P[S_RQD]), 3)
-        rqdd = carray(ptr.f64p(P[S_RQDD]), 3)
-        tau = carray(ptr.f64p(P[S_TAU]), 3)
-        a = carray(ptr.f64p(P[S_A]), 3)
-        qd_prev = carray(ptr.f64p(P[S_QDP]), 3)
-        q_prev = carray(ptr.f64p(P[S_QP]), 3)
-        tau_prev = carray(ptr.f64p(P[S_TAUP]), 3)
-        phi_prev = carray(ptr.f64p(P[S_PHIP]), n_out)
+    def _signal(P, sig, q, qd, rq, rqd, rqdd, a, e, n_out):
+        """The training signal e (NeuralScheme._signal) from the errors [e; e'; e'']."""
         eps = carray(ptr.f64p(P[S_EPS]), (3, 3))
         v = carray(ptr.f64p(P[S_V]), 3)
-        c = carray(ptr.f64p(P[S_C]), 3)
-        qr = carray(ptr.f64p(P[S_QR]), 3)
-        qdr = carray(ptr.f64p(P[S_QDR]), 3)
-        qddr = carray(ptr.f64p(P[S_QDDR]), 3)
-        qr_prev = carray(ptr.f64p(P[S_QRP]), 3)
         w3 = carray(ptr.f64p(P[S_W3]), 3)
-        pmin = carray(ptr.f64p(P[S_PMIN]), n_out)
-        pmax = carray(ptr.f64p(P[S_PMAX]), n_out)
+        tau_prev = carray(ptr.f64p(P[S_TAUP]), 3)
+        tm = carray(ptr.f64p(P[S_TM]), 3)
+        tn_prev = carray(ptr.f64p(P[S_TNP]), 3)
+        jp = carray(ptr.f64p(P[S_JP]), (3, 3, 3))
         kp = carray(ptr.f64p(P[S_KP]), 3)
         kd = carray(ptr.f64p(P[S_KD]), 3)
         grad = carray(ptr.f64p(P[S_GRAD]), 3)
-        th = carray(ptr.f64p(P[S_TH]), 6)
-        jp = carray(ptr.f64p(P[S_JP]), (3, 3, 3))
-        tn_prev = carray(ptr.f64p(P[S_TNP]), 3)
-        tm = carray(ptr.f64p(P[S_TM]), 3)
-        qm = carray(ptr.f64p(P[S_QM]), 3)
-        vm = carray(ptr.f64p(P[S_VM]), 3)
-        u = carray(ptr.f64p(P[S_U]), 3)
-        x = carray(ptr.f32p(P[S_X]), n_in)
-        e = carray(ptr.f32p(P[S_E]), n_out)
-        phi = carray(ptr.f32p(P[S_PHI]), n_out)
-        sig, base, place, inp = P[S_SIG], P[S_BASE], P[S_PLACE], P[S_INP]
-        # -- measured mean acceleration; Ishiguro's delayed model torque
-        if have:
-            for i in range(3):
-                a[i] = qd[i] - qd_prev[i]
-                a[i] = a[i] / T
-            if sig == 4:
-                _ck.delayed_model_torque(th, q, qd, q_prev, qd_prev, T, half_t, qm, vm, w3, tm)
-        else:
-            for i in range(3):
-                a[i] = rqdd[i]
-        # -- training signal (NeuralScheme._signal)
         for i in range(3):
             eps[0, i] = rq[i] - q[i]
             eps[1, i] = rqd[i] - qd[i]
@@ -187,36 +134,25 @@ if ptr.AVAILABLE:
                 v[i] = v[i] * grad[i]
             for k in range(3 * (n_out // 3)):
                 e[k] = v[k % 3]
-        # -- network inputs (NeuralScheme._inputs)
-        if inp <= 1:
-            hbuf = carray(ptr.f64p(P[S_HBUF]), (P[S_TAPS], 3))
-            hidx = carray(ptr.i64p(P[S_HIDX]), 3)
-            if inp == 1:
-                ring_push(hbuf, hidx, q)
-            else:
-                ring_push(hbuf, hidx, rq)
-            ring_history(hbuf, hidx, x)
-        else:
-            for i in range(3):
-                if inp == 2:
-                    x[i], x[3 + i], x[6 + i] = rq[i], rqd[i], rqdd[i]
-                elif inp == 3:
-                    x[i], x[3 + i], x[6 + i] = q[i], qd[i], a[i]
-                elif inp == 4:
-                    x[i], x[3 + i] = rq[i], rqd[i]
-                else:
-                    x[i], x[3 + i] = q[i], qd[i]
-        # -- weights at the previous activations, then the forward pass
-        if primed:
-            _nk.update(e, eta, alpha, m, n_in, n_h, n_out, n_r)
-        _nk.forward(x, phi, m, n_in, n_h, n_out, n_r)
-        for k in range(n_out):
-            p = np.float64(phi[k])
-            if p < pmin[k] or p != p:
-                pmin[k] = p
-            if p > pmax[k] or p != p:
-                pmax[k] = p
-        # -- where the output enters
+        return 0
+
+    @ptr.gil_jit(deps=(_nk, _ring, _ck))
+    def _output(P, place, base, have, T, half_t, bound, q, qd, rq, rqd, rqdd, tau, phi):
+        """Where the network output enters (reference, servo input, torque) and the base law."""
+        phi_prev = carray(ptr.f64p(P[S_PHIP]), P[S_NOUT])
+        c = carray(ptr.f64p(P[S_C]), 3)
+        qr = carray(ptr.f64p(P[S_QR]), 3)
+        qdr = carray(ptr.f64p(P[S_QDR]), 3)
+        qddr = carray(ptr.f64p(P[S_QDDR]), 3)
+        qr_prev = carray(ptr.f64p(P[S_QRP]), 3)
+        w3 = carray(ptr.f64p(P[S_W3]), 3)
+        kp = carray(ptr.f64p(P[S_KP]), 3)
+        kd = carray(ptr.f64p(P[S_KD]), 3)
+        th = carray(ptr.f64p(P[S_TH]), 6)
+        tn_prev = carray(ptr.f64p(P[S_TNP]), 3)
+        qm = carray(ptr.f64p(P[S_QM]), 3)
+        vm = carray(ptr.f64p(P[S_VM]), 3)
+        u = carray(ptr.f64p(P[S_U]), 3)
         if place == 0:                                # reference (NeuralScheme._reference)
             add = P[S_ADD]
             hasd, hasa = P[S_HASD], P[S_HASA]
@@ -290,6 +226,93 @@ if ptr.AVAILABLE:
                     c[i] = c[i] + w3[i]
             for i in range(3):
                 tau[i] = tau[i] + c[i]
+        return 0
+
+    @ptr.gil_jit(deps=(_nk, _ring, _ck))
+    def nn_step(addr):
+        """One NeuralScheme.update, fused (see the module docstring); every branch below mirrors
+        the generic code's, operation by operation, so the results are bit-identical. The
+        per-cycle scalars are read from memory, not passed (each argument a call passes from
+        Python costs its unboxing): the controller's [have_prev, eta, alpha], the network's
+        primed flag, and the fixed [T, T/2 or 0, bound]; have_prev and primed are set here."""
+        P = carray(ptr.i64p(addr), S_SIZE)
+        hot = carray(ptr.f64p(P[S_HOT]), 3)
+        pflag = carray(ptr.f64p(P[S_PRIMED]), 1)
+        const = carray(ptr.f64p(P[S_CONST]), 3)
+        have = hot[0] != 0.0
+        primed = pflag[0] != 0.0
+        eta = hot[1] if have else 0.0
+        alpha = hot[2]
+        T = const[0]
+        half_t = const[1]
+        bound = const[2]
+        n_in, n_h, n_out, n_r = P[S_NIN], P[S_NH], P[S_NOUT], P[S_NR]
+        m = carray(ptr.f32p(P[S_MEM]), _nk.layout(n_in, n_h, n_out, n_r)[15])
+        q = carray(ptr.f64p(P[S_MQ]), 3)
+        qd = carray(ptr.f64p(P[S_MQD]), 3)
+        rq = carray(ptr.f64p(P[S_RQ]), 3)
+        rqd = carray(ptr.f64p(P[S_RQD]), 3)
+        rqdd = carray(ptr.f64p(P[S_RQDD]), 3)
+        tau = carray(ptr.f64p(P[S_TAU]), 3)
+        a = carray(ptr.f64p(P[S_A]), 3)
+        qd_prev = carray(ptr.f64p(P[S_QDP]), 3)
+        q_prev = carray(ptr.f64p(P[S_QP]), 3)
+        tau_prev = carray(ptr.f64p(P[S_TAUP]), 3)
+        phi_prev = carray(ptr.f64p(P[S_PHIP]), n_out)
+        w3 = carray(ptr.f64p(P[S_W3]), 3)
+        pmin = carray(ptr.f64p(P[S_PMIN]), n_out)
+        pmax = carray(ptr.f64p(P[S_PMAX]), n_out)
+        th = carray(ptr.f64p(P[S_TH]), 6)
+        tm = carray(ptr.f64p(P[S_TM]), 3)
+        qm = carray(ptr.f64p(P[S_QM]), 3)
+        vm = carray(ptr.f64p(P[S_VM]), 3)
+        x = carray(ptr.f32p(P[S_X]), n_in)
+        e = carray(ptr.f32p(P[S_E]), n_out)
+        phi = carray(ptr.f32p(P[S_PHI]), n_out)
+        sig, base, place, inp = P[S_SIG], P[S_BASE], P[S_PLACE], P[S_INP]
+        # -- measured mean acceleration; Ishiguro's delayed model torque
+        if have:
+            for i in range(3):
+                a[i] = qd[i] - qd_prev[i]
+                a[i] = a[i] / T
+            if sig == 4:
+                _ck.delayed_model_torque(th, q, qd, q_prev, qd_prev, T, half_t, qm, vm, w3, tm)
+        else:
+            for i in range(3):
+                a[i] = rqdd[i]
+        # -- training signal (NeuralScheme._signal)
+        _signal(P, sig, q, qd, rq, rqd, rqdd, a, e, n_out)
+        # -- network inputs (NeuralScheme._inputs)
+        if inp <= 1:
+            hbuf = carray(ptr.f64p(P[S_HBUF]), (P[S_TAPS], 3))
+            hidx = carray(ptr.i64p(P[S_HIDX]), 3)
+            if inp == 1:
+                ring_push(hbuf, hidx, q)
+            else:
+                ring_push(hbuf, hidx, rq)
+            ring_history(hbuf, hidx, x)
+        else:
+            for i in range(3):
+                if inp == 2:
+                    x[i], x[3 + i], x[6 + i] = rq[i], rqd[i], rqdd[i]
+                elif inp == 3:
+                    x[i], x[3 + i], x[6 + i] = q[i], qd[i], a[i]
+                elif inp == 4:
+                    x[i], x[3 + i] = rq[i], rqd[i]
+                else:
+                    x[i], x[3 + i] = q[i], qd[i]
+        # -- weights at the previous activations, then the forward pass
+        if primed:
+            _nk.update(e, eta, alpha, m, n_in, n_h, n_out, n_r)
+        _nk.forward(x, phi, m, n_in, n_h, n_out, n_r)
+        for k in range(n_out):
+            p = np.float64(phi[k])
+            if p < pmin[k] or p != p:
+                pmin[k] = p
+            if p > pmax[k] or p != p:
+                pmax[k] = p
+        # -- where the output enters, and the base law
+        _output(P, place, base, have, T, half_t, bound, q, qd, rq, rqd, rqdd, tau, phi)
         for k in range(n_out):
             phi_prev[k] = phi[k]
         for i in range(3):
