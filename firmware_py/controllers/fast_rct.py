@@ -89,7 +89,13 @@ def detach(controller) -> None:
 if ptr.AVAILABLE:
     from numba import carray
 
-    @ptr.gil_jit(deps=(_nk, _ring, _ck))
+    import numba
+
+    # the stages are inlined into nn_step at numba's IR level: one compiled function, as fast as
+    # a single body (a plain call cost ~0.1 us per cycle), split only for the reader
+    _stage = numba.njit(inline="always")
+
+    @_stage
     def _signal(P, sig, q, qd, rq, rqd, rqdd, a, e, n_out):
         """The training signal e (NeuralScheme._signal) from the errors [e; e'; e'']."""
         eps = carray(ptr.f64p(P[S_EPS]), (3, 3))
@@ -136,7 +142,7 @@ if ptr.AVAILABLE:
                 e[k] = v[k % 3]
         return 0
 
-    @ptr.gil_jit(deps=(_nk, _ring, _ck))
+    @_stage
     def _output(P, place, base, have, T, half_t, bound, q, qd, rq, rqd, rqdd, tau, phi):
         """Where the network output enters (reference, servo input, torque) and the base law."""
         phi_prev = carray(ptr.f64p(P[S_PHIP]), P[S_NOUT])
