@@ -87,8 +87,9 @@ class Controller(abc.ABC):
 
     # The fused compiled step (firmware_py.rt.ptr.FusedStep) or None (the reference update).
     # A step with its own ``update(t, period, meas, ref, tau_out)`` is bound as the instance's
-    # ``update``: the caller reaches the compiled call through one Python frame, not two.
-    # Setting ``_fast`` (None, or another step) re-binds, so toggling paths stays one line.
+    # ``update`` when the class's update is marked ``binds_fast`` (a subclass that overrides
+    # update is never bypassed): the caller reaches the compiled call through one Python frame,
+    # not two. Setting ``_fast`` (None, or another step) re-binds, so toggling stays one line.
     @property
     def _fast(self):
         return self.__dict__.get("_fast_step")
@@ -98,7 +99,7 @@ class Controller(abc.ABC):
         d = self.__dict__
         d["_fast_step"] = step
         bound = getattr(step, "update", None)
-        if bound is None:
+        if bound is None or not getattr(type(self).update, "binds_fast", False):
             d.pop("update", None)
         else:
             d["update"] = bound

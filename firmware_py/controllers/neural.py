@@ -318,6 +318,8 @@ class NeuralScheme(ModelBased):
         self._qd_prev[:] = meas.qd
         self._have_prev = True
 
+    update.binds_fast = True     # Controller._fast binds the fused step's update
+
     def _reference(self, ref):
         """q_r, qd_r, qdd_r from the network outputs (Schemes A/B/C, RCT, prefilter)."""
         spec, phi, T = self.spec, self._phi, self.period

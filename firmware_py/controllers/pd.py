@@ -20,3 +20,5 @@ class PD(Controller):
             self._fast(meas, ref, tau_out)
             return
         pd_torque(self.gains.kp, self.gains.kd, meas.q, meas.qd, ref.q, ref.qd, tau_out)
+
+    update.binds_fast = True     # Controller._fast binds the fused step's update
