@@ -3,18 +3,17 @@ from __future__ import annotations
 
 
 from nnctl.common import emit_json
+from nnctl.names import CALIBRATION_PROCEDURES
 from firmware_py.errors import ConfigError
 
 
 def register(sub):
-    from hil.calibration_campaign import PROCEDURES
-
     p = sub.add_parser("calibrate", help="calibrate encoders, amplifiers, F/T sensor, tool, payload",
                        description="Run one calibration procedure against a freshly started "
                        "emulator (hidden imperfections drawn from --emulator-seed) through the "
                        "real drivers, and write its values with their uncertainties into the "
                        "calibration file (atomically; other sections are kept).")
-    p.add_argument("procedure", help="one of " + ", ".join(PROCEDURES))
+    p.add_argument("procedure", help="one of " + ", ".join(CALIBRATION_PROCEDURES))
     p.add_argument("--transport", default="virtual", help="virtual (default) or socketcand")
     p.add_argument("--out", required=True, help="calibration file to create or update (TOML)")
     p.add_argument("--emulator-seed", type=int, default=0,

@@ -5,8 +5,8 @@ import json
 import math
 import sys
 
-from firmware_py.controllers import GAIN_PRESETS, Gains, gains_preset
 from firmware_py.errors import ConfigError
+from nnctl.names import GAIN_PRESETS
 
 
 def finite_float(text: str) -> float:
@@ -19,7 +19,7 @@ def finite_float(text: str) -> float:
 
 
 def add_gain_args(p):
-    p.add_argument("--gains", choices=sorted(GAIN_PRESETS), default=None,
+    p.add_argument("--gains", choices=GAIN_PRESETS, default=None,
                    help="gain preset (ch4: KP=100 KD=20; high: 625/50; low: 25/10; "
                         "ch5: 500/200; ch5-low: 50/20). Default: the scheme's chapter.")
     p.add_argument("--kp", type=str, default=None, help="K_P (one value or three, comma-separated)")
@@ -42,7 +42,9 @@ def _vector(field: str, text: str):
     return vals * 3 if len(vals) == 1 else vals
 
 
-def gains_from_args(args, default_preset: str) -> Gains:
+def gains_from_args(args, default_preset: str):
+    from firmware_py.controllers import Gains, gains_preset
+
     if args.kp is not None or args.kd is not None:
         if args.gains is not None:
             raise ConfigError("gains", args.gains, "either --gains or --kp/--kd, not both")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 
 def register(sub):
-    from hil.emulator import add_arguments
+    from hil.emulator_args import add_arguments
 
     p = sub.add_parser("emulate", help="run the HIL emulator (CAN drives + F/T sensor)",
                        description="Emulate the robot: the true plant with sensor and actuator "

@@ -3,10 +3,9 @@ from __future__ import annotations
 
 import sys
 
+from nnctl import names
 from nnctl.common import add_gain_args, emit_json, finite_float, gains_from_args
-from firmware_py.controllers import CONTROLLERS
 from firmware_py.errors import ConfigError
-from firmware_py.trajectories import TRAJECTORIES
 
 
 def register(sub):
@@ -14,9 +13,9 @@ def register(sub):
                        description="Start the emulator process, run the controller through the "
                        "CAN drives (CiA 402 PDOs) against it, print tracking metrics plus loop "
                        "and bus statistics, shut everything down.")
-    p.add_argument("--controller", help="scheme: " + ", ".join(sorted(CONTROLLERS)) +
+    p.add_argument("--controller", help="scheme: " + ", ".join(names.JOINT_CONTROLLERS) +
                    " (required unless --scenario)")
-    p.add_argument("--trajectory", help="one of " + ", ".join(TRAJECTORIES) +
+    p.add_argument("--trajectory", help="one of " + ", ".join(names.TRAJECTORIES) +
                    " (required unless --scenario)")
     add_gain_args(p)
     p.add_argument("--cycles", type=int, default=2, help="trajectory cycles to run (default 2)")
@@ -165,9 +164,11 @@ def run(args) -> int:
     args._config = apply_config(args) if getattr(args, "config", None) else {}
     if args._config and args.clock == "lockstep":     # simulated time: no wall-clock watchdog
         args._config["safety"] = args._config["safety"].with_(watchdog_timeout=None)
+    from firmware_py.controllers import CONTROLLERS
+    from firmware_py.system.setup import default_gains
+    from firmware_py.trajectories import TRAJECTORIES
     from hil.emulator_process import HilError
     from hil.runner import run_hil
-    from firmware_py.system.setup import default_gains
 
     if args.controller not in CONTROLLERS:
         raise ConfigError("controller", args.controller, "one of " + ", ".join(sorted(CONTROLLERS)))

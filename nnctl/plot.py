@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
-
 from firmware_py.errors import ConfigError
 
 
@@ -27,11 +25,14 @@ def register(sub):
 
 
 def _cols(d, names):
+    import numpy as np
+
     return np.column_stack([d[n] for n in names])
 
 
 def figures(log: dict, prefix: str) -> list:
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -1,25 +1,22 @@
 """``nnctl simulate``: one scheme on one trajectory, offline (in-memory drivers, lockstep plant)."""
 from __future__ import annotations
 
+from nnctl import names
 from nnctl.common import add_gain_args, emit_json, finite_float, gains_from_args
-from firmware_py.controllers import CONTROLLERS
 from firmware_py.errors import ConfigError, check_positive
-from firmware_py.trajectories import TRAJECTORIES
 
 
 def register(sub):
     p = sub.add_parser("simulate", help="simulate one controller on one trajectory",
                        description="Simulate a controller on the true robot (10 kg payload, "
                        "friction 5 sgn + 8 qdot) and print E_p, E_v, E_c per cycle.")
-    from lab.force_simulation import ENVIRONMENTS, FORCE_CONTROLLERS
-
     p.add_argument("--controller", required=True,
-                   help="joint scheme: " + ", ".join(sorted(CONTROLLERS))
-                   + "; force scheme: " + ", ".join(sorted(FORCE_CONTROLLERS)))
+                   help="joint scheme: " + ", ".join(names.JOINT_CONTROLLERS)
+                   + "; force scheme: " + ", ".join(names.FORCE_CONTROLLERS))
     p.add_argument("--trajectory", default=None,
-                   help="joint schemes: one of " + ", ".join(TRAJECTORIES))
+                   help="joint schemes: one of " + ", ".join(names.TRAJECTORIES))
     fc = p.add_argument_group("force schemes")
-    fc.add_argument("--environment", choices=list(ENVIRONMENTS), default="flat",
+    fc.add_argument("--environment", choices=names.ENVIRONMENTS, default="flat",
                     help="contact surface (default flat)")
     fc.add_argument("--ke", default="1000",
                     help="environment stiffness N/m, or a profile: 7.43, 7.85, 7.93, 8.45")
@@ -110,8 +107,10 @@ def run_force(args) -> int:
 
 
 def run(args) -> int:
-    from lab.force_simulation import FORCE_CONTROLLERS
+    from firmware_py.controllers import CONTROLLERS
     from firmware_py.system.setup import default_gains
+    from firmware_py.trajectories import TRAJECTORIES
+    from lab.force_simulation import FORCE_CONTROLLERS
     from lab.simulate import simulate
 
     if args.controller in FORCE_CONTROLLERS:

@@ -37,7 +37,8 @@ def _fmt(v, digits=6):
 
 
 def register(subparsers) -> None:
-    from firmware_py.stability.impedance import IMPLEMENTED, REALISATIONS
+    from nnctl.names import IMPEDANCE_IMPLEMENTED as IMPLEMENTED
+    from nnctl.names import IMPEDANCE_REALISATIONS as REALISATIONS
 
     p = subparsers.add_parser(
         "stability", help="stability bounds of the force controllers (thesis 7.9, 8.2)",

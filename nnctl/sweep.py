@@ -7,21 +7,20 @@ import os
 import sys
 
 from nnctl.common import emit_json, finite_float
+from nnctl.names import SWEEP_ENGINES, SWEEP_PRESETS
 from firmware_py.errors import ConfigError
 
 
 def register(sub):
-    from lab.sweep import ENGINES, PRESETS
-
     p = sub.add_parser(
         "sweep", help="parameter sweep (local pool or Ray), resumable, to CSV/Parquet",
         description="Run every combination of schemes x trajectories x gains x options x eta x "
         "uncertainty seeds; append one row per point to --out (a re-run computes only the "
         "points missing there). Seed 0 is the thesis's plant (10 kg, friction 5 sgn + 8 qdot); "
         "seed s > 0 scales payload, Coulomb and viscous friction by U[0.8, 1.2] each.")
-    p.add_argument("--grid", choices=list(PRESETS), default=None,
+    p.add_argument("--grid", choices=list(SWEEP_PRESETS), default=None,
                    help="preset grid; other flags override its axes: "
-                   + "; ".join(f"{k}: {v['about']}" for k, v in PRESETS.items()))
+                   + "; ".join(f"{k}: {v}" for k, v in SWEEP_PRESETS.items()))
     p.add_argument("--schemes", default=None, help="comma-separated joint schemes, e.g. rct1,fel1")
     p.add_argument("--trajectory", "--trajectories", dest="trajectory", default=None,
                    help="comma-separated: rectangular, circle, composite (default circle)")
@@ -49,7 +48,7 @@ def register(sub):
                    help="sampling period in s (default 0.005)")
     p.add_argument("--out", required=True, metavar="FILE.csv|FILE.parquet",
                    help="results; rows already there are not recomputed")
-    p.add_argument("--engine", choices=list(ENGINES), default="local",
+    p.add_argument("--engine", choices=SWEEP_ENGINES, default="local",
                    help="local: process pool (default); ray: Ray tasks")
     p.add_argument("--workers", type=int, default=None,
                    help="local: processes (default: CPU count; 1 = in-process); "
