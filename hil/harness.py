@@ -18,6 +18,7 @@ a force scenario brings its own prepared setup, force-sensor wrapper and scoring
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -463,6 +464,9 @@ class HilRun:
                          "bitrate": can.bitrate, "enforce_timing": bus_emu.get("enforce_timing"),
                          "bits": bus_emu.get("bits_running"),
                          "max_queue_delay_us": bus_emu.get("max_queue_delay_us")}
+        over = self.clock.resp[:self.clock.n] > self.T
+        result["loop"]["over_period"] = int(np.count_nonzero(over))
+        result["torque"] = self._torque(rec)
         di = self.drive_info
         result["drives"] = {"faults": di["faults"], "emcy": di["emcy"],
                             "emulator_faults": emu.get("faults"),
@@ -477,6 +481,20 @@ class HilRun:
             self.fault_run["emulator"] = emu.get("fault_injection")
             result["fault_run"] = self.fault_run
         return result
+
+    def _torque(self, rec) -> dict:
+        """Peak |tau| commanded against the lower of the drives' max torque (0x6072) and the
+        safety layer's tau_max."""
+        from firmware_py.system.verdict import torque_summary
+
+        drive = [math.inf if v is None else float(v) for v in self.drive_info["max_torque"]]
+        safety = getattr(getattr(self.system, "executive", None), "safety", None)
+        tmax = safety.config.tau_max if safety is not None else (math.inf,) * 3
+        lim = [min(a, b) for a, b in zip(drive, tmax)]
+        src = "drive 0x6072" if all(a <= b for a, b in zip(drive, tmax)) else \
+            "min of drive 0x6072 and [limits] tau_max"
+        return torque_summary(rec.tau[:rec.n], lim, src,
+                              saturated=self.emu_report.get("torque_saturated"))
 
     # -- teardown -------------------------------------------------------------------------------
     def close(self):

@@ -13,6 +13,7 @@ from firmware_py import controllers as ctl
 from firmware_py.executive import Clock, Executive, Recorder
 from firmware_py.model import nominal, true_robot
 from firmware_py.system.setup import RunSetup, reference_at, tracking_result
+from firmware_py.system.verdict import torque_summary
 from hil.plant import Plant
 
 
@@ -47,8 +48,11 @@ def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T
     ex.run(n_steps)
     # The state after the last cycle closes the last cycle's sum (sample k = cycles * N).
     rec.push(n_steps * T, _final_meas(plant), reference_at(table, n_steps), np.zeros(3))
-    return tracking_result(setup, rec, uncertainty=uncertainty, stopped_reason=ex.stopped_reason,
-                           keep_log=keep_log)
+    result = tracking_result(setup, rec, uncertainty=uncertainty,
+                             stopped_reason=ex.stopped_reason, keep_log=keep_log)
+    result["torque"] = torque_summary(rec.tau[:rec.n], ex.safety.config.tau_max,
+                                      "offline: no actuator limit modelled")
+    return result
 
 
 def _final_meas(plant):

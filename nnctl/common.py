@@ -71,3 +71,24 @@ def json_safe(v):
 def emit_json(obj) -> None:
     json.dump(json_safe(obj), sys.stdout, indent=2, allow_nan=False)
     sys.stdout.write("\n")
+
+
+def thesis_for(result: dict):
+    """The thesis's figure for this run's scheme, trajectory and gains (None: none published,
+    or the run's conditions differ from the thesis's: another period, no uncertainty)."""
+    try:
+        from lab.reproduce.tables import thesis_figure
+    except ImportError:
+        return None
+    g = result.get("gains") or {}
+    if not g or abs(float(result.get("T", 0.005)) - 0.005) > 1e-12 or \
+            result.get("uncertainty") is False:
+        return None
+    return thesis_figure(result.get("controller"), result.get("trajectory"), g["kp"], g["kd"])
+
+
+def print_verdict(result: dict, where: str) -> None:
+    """The run's verdict lines (firmware_py.system.verdict), the same for every command."""
+    from firmware_py.system.verdict import joint_verdict
+
+    print("\n".join(joint_verdict(result, where, thesis_for(result))))

@@ -230,4 +230,7 @@ def run(args) -> int:
           f"{bus['frames_tx']} sent, {bus['frames_rx']} received")
     if "safe_stop" in r:
         print("SAFE STOP:", r["safe_stop"])
+    from nnctl.common import print_verdict
+
+    print_verdict(r, f"HIL {h['transport']} {h['clock']} {h['rate_hz']:g} Hz")
     return 0

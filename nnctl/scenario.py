@@ -44,6 +44,9 @@ def run_cli(args) -> int:
         emit_json(r)
         return 0
     print(summary(r))
+    from firmware_py.system.verdict import force_verdict
+
+    print("\n".join(force_verdict(r)))
     return 0
 
 

@@ -169,4 +169,7 @@ def run(args) -> int:
             print("SAFE STOP:", result["safe_stop"])
         if args.plot:
             print("plot:", args.plot)
+        from nnctl.common import print_verdict
+
+        print_verdict(result, f"offline simulation T = {T * 1000:g} ms")
     return 0

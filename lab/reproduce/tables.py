@@ -212,3 +212,24 @@ TABLES = {t.id: t for t in [
     _t55("table-5.6", "composite", (0.001, 0.000009, 0.00001, 0.01, 0.005)),
     _t57(),
 ]}
+
+
+def thesis_figure(controller: str, trajectory: str, kp, kd) -> dict | None:
+    """The thesis's published E_p for this scheme on this trajectory with these gains (the
+    first table cell with a number and no options but eta), for the run verdict; None if the
+    thesis has none."""
+    import numpy as np
+
+    for t in TABLES.values():
+        for c in t.cells:
+            ep = c.thesis.get("E_p")
+            if c.controller != controller or c.trajectory != trajectory or \
+                    not isinstance(ep, (int, float)) or set(c.options) - {"eta"}:
+                continue
+            g = c.gain_set()
+            if g is None or not (np.allclose(g.kp, kp) and np.allclose(g.kd, kd)):
+                continue
+            which = "second iteration" if "second iteration" in t.title else "after convergence"
+            return {"id": t.id, "label": c.label, "E_p": float(ep), "eta": c.thesis.get("eta"),
+                    "which": which}
+    return None
