@@ -68,3 +68,42 @@ else:
             return numba.njit(cache=True, fastmath=False, nogil=True)(fn)
     except ImportError:  # numba missing: run the reference code
         jit = _identity
+
+
+
+COMPILING_LINE = "compiling kernels, first run only (later runs load them from the cache)"
+#: set in a child process (the emulator) so it reports its first compile to the parent
+ANNOUNCE_ENV = "FIRMWARE_PY_ANNOUNCE_COMPILE"
+_announce = {"out": None, "done": False, "installed": False}
+
+
+def compiling() -> None:
+    """Say :data:`COMPILING_LINE` once per process through the ``out`` given to
+    :func:`announce_compile` (nothing if none was given)."""
+    out = _announce["out"]
+    if out is not None and not _announce["done"]:
+        _announce["done"] = True
+        out(COMPILING_LINE)
+
+
+def announce_compile(out) -> None:
+    """From now on the first kernel numba has to compile (a cache miss: the first run after an
+    install or an edit; a cache hit never triggers it) makes ``out`` print one line. Children
+    that see :data:`ANNOUNCE_ENV` report theirs to the parent (hil.emulator_process)."""
+    _announce["out"] = out
+    if NOJIT or _announce["installed"]:
+        return
+    try:
+        from numba.core import event
+    except ImportError:
+        return
+
+    class _FirstCompile(event.Listener):
+        def on_start(self, ev):
+            compiling()
+
+        def on_end(self, ev):
+            pass
+
+    event.register("numba:compile", _FirstCompile())
+    _announce["installed"] = True

@@ -29,6 +29,7 @@ import threading
 
 import numpy as np
 
+from firmware_py._jit import ANNOUNCE_ENV, announce_compile
 from firmware_py.errors import ConfigError, check_positive
 from drivers.can_timing import check_bitrate
 from hil.emulator_core import CLOCKS, TRANSPORTS, Emulator, drive_factory  # noqa: F401
@@ -211,6 +212,9 @@ def _die_with_parent() -> None:
 
 
 def run(args) -> int:
+    if os.environ.get(ANNOUNCE_ENV):       # tell the parent (one JSON line) if we compile
+        announce_compile(lambda line: (sys.stdout.write(json.dumps({"event": "compiling"})
+                                                        + "\n"), sys.stdout.flush()))
     emu, server, slcan, ft = build(args)
     stop = threading.Event()
 

@@ -16,6 +16,7 @@ import sys
 import tempfile
 import time
 
+from firmware_py._jit import ANNOUNCE_ENV, compiling
 from firmware_py.errors import ConfigError
 
 
@@ -24,6 +25,7 @@ class HilError(RuntimeError):
 
 
 _LIVE: set = set()
+COMPILE_GRACE_S = 240.0     # a first run compiles the emulator's kernels before it is ready
 
 
 def _kill_all_at_exit():
@@ -41,6 +43,7 @@ class EmulatorProcess:
         self.stderr = tempfile.TemporaryFile()
         env = dict(os.environ)
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env[ANNOUNCE_ENV] = "1"      # it reports its first compile: {"event": "compiling"}
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         self.proc = subprocess.Popen([sys.executable, "-m", "hil.emulator", *argv],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE,
@@ -77,6 +80,10 @@ class EmulatorProcess:
                                           "valid emulator options")
                     raise HilError(f"emulator exited with code {code} before it was ready{err}")
                 buf += chunk
+                while buf.startswith(b'{"event": "compiling"}\n'):
+                    compiling()         # the emulator compiles its kernels: say so, once,
+                    t_end = max(t_end, time.monotonic() + COMPILE_GRACE_S)   # and wait for it
+                    buf = buf.split(b"\n", 1)[1]
         return json.loads(buf.split(b"\n", 1)[0])
 
     def _tail(self, n: int = 2000) -> str:

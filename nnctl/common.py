@@ -92,3 +92,11 @@ def print_verdict(result: dict, where: str) -> None:
     from firmware_py.system.verdict import joint_verdict
 
     print("\n".join(joint_verdict(result, where, thesis_for(result))))
+
+
+def announce_compile(quiet: bool = False) -> None:
+    """Print 'compiling kernels, first run only' on stderr when numba has to compile (a cache
+    miss in this process or in the emulator it starts; firmware_py._jit.announce_compile)."""
+    from firmware_py._jit import announce_compile as install
+
+    install(None if quiet else (lambda line: print(line, file=sys.stderr, flush=True)))

@@ -154,6 +154,9 @@ def run_faults(args, gains) -> int:
 
 
 def run(args) -> int:
+    from nnctl.common import announce_compile
+
+    announce_compile(getattr(args, "quiet", False))
     if args.scenario is not None:
         from nnctl.scenario import run_cli
 

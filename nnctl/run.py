@@ -23,6 +23,9 @@ def run(args) -> int:
     from firmware_py.system import deploy
     from firmware_py.config import load_config
 
+    from nnctl.common import announce_compile
+
+    announce_compile()
     cfg = load_config(args.config)
     for w in cfg.warnings:
         print("warning:", w)

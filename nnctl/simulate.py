@@ -107,6 +107,9 @@ def run_force(args) -> int:
 
 
 def run(args) -> int:
+    from nnctl.common import announce_compile
+
+    announce_compile(getattr(args, "quiet", False))
     from firmware_py.controllers import CONTROLLERS
     from firmware_py.system.setup import default_gains
     from firmware_py.trajectories import TRAJECTORIES
