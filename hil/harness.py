@@ -53,6 +53,7 @@ class HilOptions:
     spin_s: float = 0.0002
     rt_priority: int = 0
     busy_poll: bool = False
+    progress: object = None          # progress(done, total), from a thread of its own, or None
 
 
 class StopRun(Exception):
@@ -261,6 +262,7 @@ class HilRun:
         self.stats0 = ds.stats.as_dict()
         self.clock.hook = self._health_hook(ds, ex)
         t_wall = time.perf_counter()
+        stop_progress = _progress_thread(o.progress, ex, s.n_steps)
         self.clock.begin()
         try:
             ex.run(s.n_steps)
@@ -277,6 +279,7 @@ class HilRun:
             except Exception:  # noqa: BLE001 - the bus is gone
                 pass
         finally:
+            stop_progress()
             gc.unfreeze()
             restore_scheduler(before)
         self.wall = time.perf_counter() - t_wall
@@ -564,6 +567,36 @@ def run(cfg, opts: HilOptions, *, setup=None, **overrides) -> dict:
         if in_main:
             signal.signal(signal.SIGTERM, old_term)
         h.close()
+
+
+def _progress_thread(progress, ex, total: int, interval: float = 0.25):
+    """Call ``progress(ex.k, total)`` every ``interval`` s from a daemon thread while the loop
+    runs (the loop itself never calls it); returns the function that stops it."""
+    if progress is None:
+        return lambda: None
+    import threading
+
+    stop = threading.Event()
+
+    def run():
+        while not stop.wait(interval):
+            try:
+                progress(int(ex.k), total)
+            except Exception:  # noqa: BLE001 - a progress display never stops the run
+                return
+
+    t = threading.Thread(target=run, name="hil-progress", daemon=True)
+    t.start()
+
+    def halt():
+        stop.set()
+        t.join(timeout=1.0)
+        try:
+            progress(int(ex.k), total)
+        except Exception:  # noqa: BLE001
+            pass
+
+    return halt
 
 
 def _in_main_thread() -> bool:

@@ -86,7 +86,7 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             node_ids=(1, 2, 3), channel: str | None = None, ft_port: str | None = None,
             ft_baud: int = 921_600, faults=None, safety=None,
             telemetry_path: str | None = None, model=None, setup=None,
-            sync_offset: float = 0.0, config=None) -> dict:
+            sync_offset: float = 0.0, config=None, progress=None) -> dict:
     """Run one scheme on one trajectory against the emulator; the JSON-ready result.
 
     The run's deployment config is ``config`` (a DeploymentConfig, e.g. ``--config``; None: the
@@ -115,6 +115,7 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
                         seed=seed, imperfections=imperfections, can_log=can_log, faults=faults,
                         read_timeout=read_timeout, spin_s=spin_s, rt_priority=rt_priority,
                         busy_poll=busy_poll)
+    opts.progress = progress        # progress(done, total) while the loop runs (nnctl's bar)
     ft = bool(ft or ft_port is not None or ft_baud != 921_600)
     if setup is not None:
         controller, trajectory = getattr(setup, "controller_name", controller), None

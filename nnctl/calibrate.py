@@ -20,6 +20,7 @@ def register(sub):
                    help="seed of the emulator's hidden imperfections (default 0)")
     p.add_argument("--imperfections", default="default", help="default or none")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
@@ -34,8 +35,15 @@ def run(args) -> int:
         raise ConfigError("imperfections", args.imperfections, "default or none")
     rid = robot_id(args.emulator_seed, args.imperfections)
     cal = cf.load_or_new(args.out, rid)      # refuses a corrupt / foreign file before running
-    rows = run_procedure(args.procedure, cal, seed=args.emulator_seed, transport=args.transport,
-                         imperfections=args.imperfections)
+    from nnctl.common import announce_compile
+    from nnctl.progress import Bar, enabled, watch
+
+    announce_compile(args.json or args.quiet)
+    bar = Bar(f"calibrate {args.procedure}", unit="s",
+              on=enabled(args.json or args.quiet))
+    with watch(bar):                         # no per-step count: the elapsed time ticks
+        rows = run_procedure(args.procedure, cal, seed=args.emulator_seed,
+                             transport=args.transport, imperfections=args.imperfections)
     cf.save(cal, args.out)                   # only now: an interrupted run leaves the old file
     ok = all(r["ok"] is not False for r in rows)
     if args.json:

@@ -50,6 +50,8 @@ def register(sub):
     p.add_argument("--alpha", type=finite_float, default=None,
                    help="NN schemes: momentum (overrides --config's nn.alpha)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress bar (there is none either when stdout is not a terminal)")
     p.add_argument("--faults", default=None, metavar="SCENARIO.toml",
                    help="fault campaign: one episode per [[fault]] of the scenario "
                         "(docs/reliability.md); 'random' with --duration: soak")
@@ -192,6 +194,10 @@ def run(args) -> int:
         cal = cf.load(args.calibration)       # a bad file: named error, exit 2
         calibration, torque_offset = cal.drive_calibration(), cal.torque_offset()
         model = cal.robot_params()            # identified payload/friction (nominal if none)
+    from nnctl.progress import Bar, enabled
+
+    bar = Bar(f"{args.controller} on {args.trajectory}", unit="cycle",
+              on=enabled(args.quiet or args.json))
     try:
         r = run_hil(args.controller, args.trajectory, cycles=args.cycles, rate=args.rate,
                     transport=args.transport, clock=args.clock, can_log=args.can_log,
@@ -202,7 +208,8 @@ def run(args) -> int:
                     torque_offset=torque_offset, model=model, sync_offset=args.sync_offset,
                     safety=args._config.get("safety"),
                     telemetry_path=args._config.get("telemetry_path"),
-                    options=_nn_options(args), config=args._config.get("config"))
+                    options=_nn_options(args), config=args._config.get("config"),
+                    progress=bar.set)
     except HilError as exc:
         print(f"nnctl hil: error: {exc}", file=sys.stderr)
         return 1
@@ -212,6 +219,8 @@ def run(args) -> int:
         name = str(exc).split("got an unexpected keyword argument ")[-1].strip("'\"")
         raise ConfigError("option", "--" + name.replace("_", "-"),
                           f"an option that '{args.controller}' takes") from None
+    finally:
+        bar.close()
     if args.json:
         emit_json(r)
         return 0

@@ -24,6 +24,9 @@ def run_cli(args) -> int:
         if os.path.splitext(args.plot)[1].lower() != ".png" or \
                 not os.path.isdir(os.path.dirname(os.path.abspath(args.plot))):
             raise ConfigError("plot", args.plot, "FILE.png in an existing directory")
+    from nnctl.progress import Bar, enabled
+
+    bar = Bar(args.scenario, unit="cycle", on=enabled(getattr(args, "quiet", False) or args.json))
     try:
         r = run_scenario_hil(args.scenario, clock=args.clock or "realtime",
                              transport=args.transport, rate=args.rate, seed=args.seed,
@@ -31,10 +34,13 @@ def run_cli(args) -> int:
                              bitrate=args.bitrate, can_log=args.can_log,
                              uncertainty=not args.no_uncertainty,
                              tool=getattr(args, "tool", None),
-                             calibration=getattr(args, "calibration", None))
+                             calibration=getattr(args, "calibration", None),
+                             progress=bar.set)
     except HilError as exc:
         print(f"nnctl hil: error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        bar.close()
     setup = r.pop("_setup")
     if args.plot is not None:
         from lab.force_scenarios import figure

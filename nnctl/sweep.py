@@ -62,6 +62,7 @@ def register(sub):
     p.add_argument("--plot", metavar="FILE.png", default=None,
                    help="E_p and E_c (second cycle) along the swept axis")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--dry-run", action="store_true",
                    help="print how many points the sweep has and how many are still to run")
     p.set_defaults(func=run)
@@ -204,7 +205,8 @@ def _fmt(v):
 
 
 def run(args) -> int:
-    from lab.sweep import Progress, best_rows, plot_sweep, read_results, run_sweep
+    from lab.sweep import best_rows, plot_sweep, read_results, run_sweep
+    from nnctl.progress import Bar, enabled
 
     spec = spec_from_args(args)
     spec.validate()
@@ -222,7 +224,8 @@ def run(args) -> int:
         return 0
     if args.plot and not args.plot.endswith(".png"):
         raise ConfigError("plot", args.plot, "a file name ending in .png")
-    prog = Progress(enabled=None if not args.json else False)
+    prog = Bar(args.grid or "sweep", unit="point",
+               on=enabled(args.json or getattr(args, "quiet", False)))
     try:
         res = run_sweep(points, args.out, engine=args.engine, workers=args.workers,
                         ray_address=args.ray_address, ray_ship_code=args.ray_ship_code,
