@@ -39,7 +39,8 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
                   (drivers/canopen_config.py; checked against the EDS on load)
     [drivers.ft]  enabled, port, baud, rate_hz
     [calibration] file (an existing JSON drive calibration, or the .toml of nnctl calibrate)
-    [telemetry]   path (.csv|.mcap), decimation (>= 1), capacity (>= 16)
+    [telemetry]   path (.csv|.mcap), decimation (>= 1), capacity (>= 16), live_port (0..65535:
+                  stream live to Foxglove on 127.0.0.1)
     [checkpoint]  path, period_s (> 0), keep (1..100)
     [security]    allow_remote (bool)
     [realtime]    priority (SCHED_FIFO 1..99, default 20), cpus (1-8 CPU numbers: the loop's
@@ -268,6 +269,8 @@ SCHEMA: dict = {
         "path": (_path((".csv", ".mcap")), None, False),
         "decimation": (_int(1, 10_000), 1, False),
         "capacity": (_int(16, 1 << 24), 8192, False),
+        # stream the records live to Foxglove on 127.0.0.1:PORT (0: any free port; extra live)
+        "live_port": (_int(0, 65535), None, False),
     },
     "checkpoint": {
         "path": (_path((".npz",)), None, False),

@@ -268,31 +268,17 @@ class McapSink:
         self._w = Writer(self._f)
         self._w.start(profile="", library="firmware_py")
         self._layout = _message_layout(self.cols)
-        props = {}
-        for name, idx in self._layout:
-            if isinstance(idx, list):
-                props[name] = {"type": "array", "items": {"type": "number"}}
-            else:
-                props[name] = {"type": "integer" if name in INTEGER_COLUMNS else "number"}
-        schema = {"type": "object", "title": "firmware_py.Telemetry", "properties": props}
         sid = self._w.register_schema(name="firmware_py.Telemetry", encoding="jsonschema",
-                                      data=json.dumps(schema).encode())
+                                      data=json.dumps(message_schema(self._layout)).encode())
         self._ch = self._w.register_channel(topic=self.TOPIC, message_encoding="json",
-                                            schema_id=sid)
+                                            schema_id=sid, metadata=unit_metadata(self._layout))
         self.rows = 0
 
     def write(self, rows: np.ndarray) -> None:
         lay, ch, add, ep = self._layout, self._ch, self._w.add_message, self.epoch_ns
         for i in range(rows.shape[0]):
             r = rows[i].tolist()          # row by row: short GIL holds (see CsvSink.write)
-            msg = {}
-            for name, idx in lay:
-                if isinstance(idx, list):
-                    msg[name] = [r[i] for i in idx]
-                elif name in INTEGER_COLUMNS:
-                    msg[name] = int(r[idx])
-                else:
-                    msg[name] = r[idx]
+            msg = row_message(lay, r)
             ns = ep + int(round(r[0] * 1e9))
             add(channel_id=ch, log_time=ns, publish_time=ns, data=json.dumps(msg).encode(),
                 sequence=self.rows)
@@ -302,6 +288,45 @@ class McapSink:
         if not self._f.closed:
             self._w.finish()
             self._f.close()
+
+
+#: the unit of each message field (MCAP and live channel metadata ``unit.FIELD``)
+UNITS = {"t": "s", "cycle": "1", "q": "rad", "qdot": "rad/s", "q_d": "rad", "qdot_d": "rad/s",
+         "tau": "N m", "tau_raw": "N m", "f_e": "N", "f_d": "N", "nn": "N m",
+         "t_read_us": "us", "t_update_us": "us", "t_write_us": "us", "t_cycle_us": "us",
+         "latency_us": "us", "missed": "cycles", "safety_flags": "bit set of Reason",
+         "seq": "1"}
+
+
+def message_schema(layout) -> dict:
+    """The JSON Schema of one record message (:func:`_message_layout`)."""
+    props = {}
+    for name, idx in layout:
+        if isinstance(idx, list):
+            props[name] = {"type": "array", "items": {"type": "number"}}
+        else:
+            props[name] = {"type": "integer" if name in INTEGER_COLUMNS else "number"}
+        if name in UNITS:
+            props[name]["description"] = UNITS[name]
+    return {"type": "object", "title": "firmware_py.Telemetry", "properties": props}
+
+
+def unit_metadata(layout) -> dict:
+    """Channel metadata: ``unit.FIELD`` -> unit, strings only (MCAP and Foxglove)."""
+    return {f"unit.{name}": UNITS[name] for name, _ in layout if name in UNITS}
+
+
+def row_message(layout, r) -> dict:
+    """One record (a list of floats) as the message dict of :func:`message_schema`."""
+    msg = {}
+    for name, idx in layout:
+        if isinstance(idx, list):
+            msg[name] = [r[i] for i in idx]
+        elif name in INTEGER_COLUMNS:
+            msg[name] = int(r[idx])
+        else:
+            msg[name] = r[idx]
+    return msg
 
 
 def _message_layout(cols):
@@ -328,7 +353,7 @@ def _message_layout(cols):
 
 def sinks_for(path, cols, fmt: str | None = None) -> list:
     """Sinks for a log path: ``.csv`` -> CSV, ``.mcap`` -> MCAP (``fmt`` overrides; "both"
-    writes PATH.csv and PATH.mcap)."""
+    writes PATH.csv and PATH.mcap). The live view: :mod:`firmware_py.telemetry_live`."""
     path = str(path)
     fmt = fmt or ("mcap" if path.endswith(".mcap") else "csv" if path.endswith(".csv") else None)
     if fmt == "csv":

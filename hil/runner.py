@@ -52,7 +52,8 @@ def check_options(*, transport: str, clock: str, rate: float, can_log: str | Non
 def hil_config(controller: str, trajectory: str | None, *, cycles: int = 2, rate: float = 200.0,
                transport: str = "socketcand", bitrate: int = 1_000_000, node_ids=(1, 2, 3),
                ft: bool = False, ft_baud: int = 921_600, telemetry_path: str | None = None,
-               uncertainty: bool = True, sync_offset: float = 0.0, base=None):
+               uncertainty: bool = True, sync_offset: float = 0.0, base=None,
+               live_port: int | None = None):
     """The deployment config of a HIL run: ``base`` (``--config``; None: the defaults of
     firmware_py.config, robot id ``emulator``) with these settings laid over it. The bus
     endpoints are filled in once the emulator runs (:meth:`hil.harness.HilRun.point_bus`)."""
@@ -68,8 +69,9 @@ def hil_config(controller: str, trajectory: str | None, *, cycles: int = 2, rate
                           "rate_hz": min(1000, ftp.max_rate_hz(ft_baud))}}
     if trajectory is not None:
         doc["controller"]["trajectory"] = trajectory
-    if telemetry_path is not None:
-        doc["telemetry"] = {"path": telemetry_path}
+    if telemetry_path is not None or live_port is not None:
+        doc["telemetry"] = {k: v for k, v in (("path", telemetry_path), ("live_port", live_port))
+                            if v is not None}
     if base is None:
         doc["robot"]["id"] = "emulator"
         return validate(doc, "nnctl hil")
@@ -86,7 +88,8 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             node_ids=(1, 2, 3), channel: str | None = None, ft_port: str | None = None,
             ft_baud: int = 921_600, faults=None, safety=None,
             telemetry_path: str | None = None, model=None, setup=None,
-            sync_offset: float = 0.0, config=None, progress=None) -> dict:
+            sync_offset: float = 0.0, config=None, progress=None,
+            live_port: int | None = None) -> dict:
     """Run one scheme on one trajectory against the emulator; the JSON-ready result.
 
     The run's deployment config is ``config`` (a DeploymentConfig, e.g. ``--config``; None: the
@@ -123,7 +126,7 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
         cfg = hil_config(controller, trajectory, cycles=cycles, rate=rate, transport=transport,
                          bitrate=bitrate, node_ids=node_ids, ft=ft, ft_baud=ft_baud,
                          telemetry_path=telemetry_path, uncertainty=uncertainty,
-                         sync_offset=sync_offset, base=config)
+                         sync_offset=sync_offset, base=config, live_port=live_port)
     except ConfigError as exc:      # name the flag, not the config key
         raise ConfigError(_FLAG_OF.get(exc.field, exc.field), exc.value, exc.allowed) from None
     if safety is None:
@@ -151,7 +154,8 @@ _FLAG_OF = {"drivers.can.node_ids": "node-ids", "drivers.can.bitrate": "bitrate"
             "drivers.can.interface": "transport", "controller.rate_hz": "rate",
             "controller.cycles": "cycles", "controller.name": "controller",
             "controller.trajectory": "trajectory", "drivers.ft.baud": "ft-baud",
-            "telemetry.path": "telemetry", "controller.sync_offset": "sync-offset"}
+            "telemetry.path": "telemetry", "controller.sync_offset": "sync-offset",
+            "telemetry.live_port": "live-port"}
 
 
 def _hil_options(*, transport, clock, channel, ft_port, seed, imperfections, can_log, faults,

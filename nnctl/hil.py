@@ -50,6 +50,14 @@ def register(sub):
     p.add_argument("--alpha", type=finite_float, default=None,
                    help="NN schemes: momentum (overrides --config's nn.alpha)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--telemetry", default=None, metavar="FILE.mcap|FILE.csv",
+                   help="per-cycle telemetry log (docs/deploy.md columns; overrides --config's "
+                        "[telemetry] path)")
+    p.add_argument("--live", action="store_true",
+                   help="stream the telemetry live to Foxglove through a WebSocket server on "
+                        "127.0.0.1 (extra live: foxglove-sdk)")
+    p.add_argument("--live-port", type=int, default=8765,
+                   help="port of the --live server (default 8765; 0: any free port)")
     p.add_argument("--quiet", action="store_true",
                    help="no progress bar (there is none either when stdout is not a terminal)")
     p.add_argument("--faults", default=None, metavar="SCENARIO.toml",
@@ -194,6 +202,8 @@ def run(args) -> int:
         cal = cf.load(args.calibration)       # a bad file: named error, exit 2
         calibration, torque_offset = cal.drive_calibration(), cal.torque_offset()
         model = cal.robot_params()            # identified payload/friction (nominal if none)
+    if args.live and not args.json and args.live_port:
+        print(f"live: ws://127.0.0.1:{args.live_port} (Foxglove: Open connection)", flush=True)
     from nnctl.progress import Bar, enabled
 
     bar = Bar(f"{args.controller} on {args.trajectory}", unit="cycle",
@@ -207,7 +217,8 @@ def run(args) -> int:
                     ft_baud=args.ft_baud, calibration=calibration,
                     torque_offset=torque_offset, model=model, sync_offset=args.sync_offset,
                     safety=args._config.get("safety"),
-                    telemetry_path=args._config.get("telemetry_path"),
+                    telemetry_path=args.telemetry or args._config.get("telemetry_path"),
+                    live_port=args.live_port if args.live else None,
                     options=_nn_options(args), config=args._config.get("config"),
                     progress=bar.set)
     except HilError as exc:

@@ -35,7 +35,8 @@ def run_cli(args) -> int:
                              uncertainty=not args.no_uncertainty,
                              tool=getattr(args, "tool", None),
                              calibration=getattr(args, "calibration", None),
-                             progress=bar.set)
+                             progress=bar.set, telemetry_path=getattr(args, "telemetry", None),
+                             live_port=args.live_port if getattr(args, "live", False) else None)
     except HilError as exc:
         print(f"nnctl hil: error: {exc}", file=sys.stderr)
         return 1

@@ -45,6 +45,12 @@ class System:
                 tel.stop_writer()
             except Exception:  # noqa: BLE001 - closing must not raise
                 pass
+        elif tel is not None:          # never started (a dry run): its sinks are still open
+            for sink in getattr(tel, "sinks", None) or ():
+                try:
+                    sink.close()
+                except Exception:  # noqa: BLE001
+                    pass
         for obj in (self.force_sensor, self.drives):
             if obj is not None:
                 try:
@@ -197,16 +203,29 @@ def open_force_sensor(cfg, ds, cal_file, q_now, *, read_timeout=None, tare=True)
 
 
 def open_telemetry(cfg, controller):
-    """The executive's telemetry ring for ``[telemetry] path`` (None: no telemetry)."""
+    """The executive's telemetry ring for ``[telemetry] path`` and/or ``live_port`` (the live
+    Foxglove view); None: no telemetry."""
     sec = cfg.sections.get("telemetry")
     path = getattr(sec, "path", None) if sec is not None else None
-    if not path:
+    live = getattr(sec, "live_port", None) if sec is not None else None
+    if not path and live is None:
         return None
     from firmware_py.telemetry import Telemetry, sinks_for
 
     tel = Telemetry.for_controller(controller, capacity=max(1 << 16, sec.capacity),
                                    decimation=sec.decimation)
-    tel.sinks = sinks_for(path, tel.columns)
+    tel.sinks = []
+    if live is not None:                     # first: a taken port fails before a file opens
+        from firmware_py.telemetry_live import LiveSink
+
+        tel.sinks.append(LiveSink(tel.columns, port=live))
+    if path:
+        try:
+            tel.sinks += sinks_for(path, tel.columns)
+        except BaseException:
+            for sink in tel.sinks:
+                sink.close()
+            raise
     return tel
 
 
@@ -261,6 +280,9 @@ def build(cfg, *, clock, setup=None, model=None, gains=None, options=None, n_ste
         if wrap_encoder is not None:
             hw = wrap_encoder(hw)
         tel = open_telemetry(cfg, setup.controller)
+        for sink in getattr(tel, "sinks", None) or ():
+            if getattr(sink, "url", None):
+                lines.append(("live view", f"{sink.url} (Foxglove: Open connection)"))
         rec = Recorder(n_steps + 1)
         ex = Executive(setup.controller, hw, setup.table, clock, rec,
                        safety=cfg.safety_config() if safety is None else safety, telemetry=tel)
