@@ -64,31 +64,44 @@ def figure(setup: ForceSetup, r: dict, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from lab.plots import _atomic_savefig
+    from lab.plots import _atomic_savefig, num, zoom_inset
 
     s, sc = setup.sensor, setup.scenario
     t, f_log, x_log = s.cycles()
-    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    ax[0].plot(t, -f_log, lw=0.8, label="f_z measured")
-    ax[0].axhline(-sc.fd, color="k", ls="--", lw=0.8, label="f_d = -20 N")
+    fig, ax = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    ax[0].plot(t, -f_log, lw=1.2, label="f_z measured")
+    ax[0].axhline(-sc.fd, color="k", ls="--", lw=0.9, zorder=3, label=f"f_d = {num(-sc.fd)} N")
     for b in (0.8, 1.2):
         ax[0].axhline(-sc.fd * b, color="grey", ls=":", lw=0.8)
     ax[0].set_ylabel("force on the robot, z (N)")
-    ax[0].legend(fontsize=8)
+    ax[0].legend(fontsize=8, loc="upper right")
     f = r["force"]
-    ax[0].set_title(f"{sc.title}: eta = {setup.eta:g}, overshoot {f['overshoot_pct']:.0f} %, "
-                    f"settling {f['settling_s']} s, motion +-{f['motion_max_dev_pct']:.0f} %"
+    ax[0].set_title(f"{sc.title}: eta = {num(setup.eta)}, overshoot {num(f['overshoot_pct'], 2)} "
+                    f"%, settling {num(f['settling_s'])} s, motion +-"
+                    f"{num(f['motion_max_dev_pct'], 2)} %"
                     if f["overshoot_pct"] is not None else sc.title, fontsize=9)
-    k = np.minimum(np.rint(t / setup.T).astype(np.int64), setup.table.n - 1)
-    ax[1].plot(t, x_log[:, 0] * 1e3, lw=1.0, label="x")
-    ax[1].plot(t, setup.table.x[k, 0] * 1e3, "k--", lw=0.8, label="x_d")
-    ax[1].set_ylabel("x (mm)")
+    c0 = f.get("contact_s")
+    if c0 is not None:           # the contact transient, squeezed on the full axis: zoomed
+        zoom_inset(ax[0], t, [(-f_log, {"lw": 1.0}),
+                              (-sc.fd, {"color": "k", "ls": "--", "lw": 0.8})],
+                   max(0.0, c0 - 0.1), 2.0)
+    ax[1].plot(t, -(f_log - sc.fd), lw=1.0, color="C3", label="f_z - f_d")
+    ax[1].axhline(0.0, color="k", lw=0.6)
+    ax[1].set_ylabel("force error (N)")
     ax[1].legend(fontsize=8)
-    ax[2].plot(t, x_log[:, 2] * 1e3, lw=1.0, label="z tip")
-    ax[2].axhline(setup.ze_hat * 1e3, color="r", ls=":", lw=0.8, label="z'_e told")
-    ax[2].set_ylabel("z (mm)")
-    ax[2].set_xlabel("t (s)")
+    k = np.minimum(np.rint(t / setup.T).astype(np.int64), setup.table.n - 1)
+    ax[2].plot(t, x_log[:, 0] * 1e3, lw=1.4, label="x")
+    ax[2].plot(t, setup.table.x[k, 0] * 1e3, "k--", lw=0.9, zorder=3, label="x_d (dashed)")
+    ax[2].set_ylabel("x (mm)")
     ax[2].legend(fontsize=8)
+    ax[3].plot(t, x_log[:, 2] * 1e3, lw=1.0, label="z tip")
+    ax[3].axhline(setup.ze_hat * 1e3, color="r", ls=":", lw=0.8, label="z'_e told")
+    ax[3].set_ylabel("z (mm)")
+    ax[3].set_xlabel("t (s)")
+    ax[3].legend(fontsize=8)
+    for a in ax:                 # the phases: approach, move, hold
+        for tb in (sc.approach_s, sc.approach_s + sc.move_s):
+            a.axvline(tb, color="0.6", lw=0.7, ls=":", zorder=0)
     fig.tight_layout()
     _atomic_savefig(fig, path)
     plt.close(fig)

@@ -165,21 +165,32 @@ def force_figure(runs, path, title="", position="normal"):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from lab.plots import _atomic_savefig
+    from lab.plots import _atomic_savefig, zoom_inset
 
     fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
     ax = axes[0]
     first = True
+    zoom = []
     for label, r in runs:
         log = r["_log"]
         ax.plot(log["t"], log["fe"], label=f"f_e {label}", lw=1.2)
+        zoom.append((log["fe"], {"lw": 1.0}))
         if first:
-            ax.plot(log["t"], log["fd"], "k--", lw=1.0, label="f_d")
+            ax.plot(log["t"], log["fd"], "k--", lw=1.0, zorder=3, label="f_d (dashed)")
             first = False
     ax.set_ylabel("contact force (N)")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     ax.set_title(title)
+    log0 = runs[0][1]["_log"] if runs else None
+    if log0 is not None:          # the contact transient: first touch, zoomed in an inset
+        t0, fe0 = np.asarray(log0["t"]), np.asarray(log0["fe"])
+        touch = np.nonzero(np.abs(fe0) > 1e-6)[0]
+        span = float(t0[-1] - t0[0]) if len(t0) else 0.0
+        if len(touch) and span > 3.0:
+            zoom.append((log0["fd"], {"color": "k", "ls": "--", "lw": 0.8}))
+            zoom_inset(ax, t0, zoom, max(float(t0[0]), float(t0[touch[0]]) - 0.05),
+                       min(1.0, 0.15 * span))
     ax = axes[1]
     first = True
     for label, r in runs:

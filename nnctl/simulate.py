@@ -158,7 +158,10 @@ def run(args) -> int:
     if args.plot:
         from lab.plots import tracking_figure
 
-        tracking_figure(log, args.plot, title=f"{args.controller} on {args.trajectory}")
+        from firmware_py.trajectories import make
+
+        tracking_figure(log, args.plot, title=f"{args.controller} on {args.trajectory}",
+                        cycle_s=make(args.trajectory, chapter).cycle)
     if args.json:
         emit_json(result)
     else:

@@ -129,6 +129,8 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
             code = EXIT_DRIVE
         out(f"stopped: {status['stopped']} after {ex.k} cycles")
         _tracking(system.recorder, setup.table.n, out)
+        for line in _verdict(cfg, system, clock):
+            out(line)
         _checkpoint(cfg, setup.controller, out)
         return code
     except StopRequested as sig:
@@ -166,6 +168,32 @@ def _tracking(rec, n, out):
         s = slice(c * n + 1, min((c + 1) * n + 1, rec.n))
         e = float(np.sum((rec.q_d[s] - rec.q[s]) ** 2))
         out(f"tracking: cycle {c + 1} E_p = {e:.6g} rad^2")
+
+
+def _verdict(cfg, system, clock) -> list:
+    """The run's verdict lines (firmware_py.system.verdict), as nnctl hil prints them."""
+    from firmware_py.system.setup import tracking_result
+    from firmware_py.system.verdict import joint_verdict, torque_summary
+
+    ex, rec, setup = system.executive, system.recorder, system.setup
+    try:
+        r = tracking_result(setup, rec, uncertainty=cfg.robot.uncertainty,
+                            stopped_reason=ex.stopped_reason)
+    except Exception as exc:  # noqa: BLE001 - a report never turns a stop into a crash
+        return [f"verdict: not available ({exc})"]
+    drive = getattr(system.drives, "max_torque", None)
+    tmax = [float(v) for v in cfg.limits.tau_max]
+    if drive is not None:
+        tmax = [min(a, float(b)) if b == b else a for a, b in zip(tmax, drive)]
+    r["torque"] = torque_summary(rec.tau[:rec.n], tmax, "min of drive 0x6072 and [limits] "
+                                 "tau_max")
+    try:
+        lat = ex.summary().get("latency_us") or {}     # the executive's own timing window
+    except Exception:  # noqa: BLE001
+        lat = {}
+    r["run"] = {"rate_hz": cfg.controller.rate_hz, "clock": "realtime", "cycles_run": ex.cycles}
+    r["loop"] = {"missed": int(ex.missed), "latency_us": lat}
+    return joint_verdict(r, f"robot {cfg.robot.id} {cfg.controller.rate_hz:g} Hz")
 
 
 def _checkpoint(cfg, controller, out):

@@ -49,7 +49,7 @@ def ran_line(result: dict, where: str) -> str:
     g = result.get("gains") or {}
     diag = result.get("diagnostics") or {}
     parts = [f"ran: {result.get('controller')} on {result.get('trajectory')}, {where}, "
-             f"{len(result.get('cycles', []))} cycles"]
+             f"{len(result.get('cycles', []))} complete trajectory cycles"]
     if g:
         parts.append(f"K_P {_fmt_vec(g['kp'])}, K_D {_fmt_vec(g['kd'])}")
     if diag.get("eta") is not None:
@@ -97,7 +97,7 @@ def torque_line(torque: dict | None) -> str:
         return "torque: not recorded"
     peak = torque["peak_nm"]
     mx = torque.get("max_nm")
-    line = f"torque: peak |tau| {_fmt_vec(peak, '{:.1f}')} N m (joints 1/2/3)"
+    line = f"torque: peak commanded |tau| {_fmt_vec(peak, '{:.1f}')} N m (joints 1/2/3)"
     if mx is None or all(m is None or not math.isfinite(m) for m in mx):
         return line + f" vs max: none ({torque.get('max_source', 'no limit set')})"
     pct = [100.0 * p / m if m and math.isfinite(m) else float("nan") for p, m in zip(peak, mx)]
@@ -105,12 +105,12 @@ def torque_line(torque: dict | None) -> str:
              f"{_fmt_vec(pct, '{:.0f}')} %")
     sat = torque.get("saturated")
     if sat is not None:
-        line += f"; saturated in {sum(sat)} drive updates"
+        line += f"; the drives clamped {sum(sat)} updates to their max"
     return line
 
 
 def loop_line(result: dict) -> str:
-    loop, h = result.get("loop"), result.get("hil") or {}
+    loop, h = result.get("loop"), result.get("hil") or result.get("run") or {}
     if not loop:
         return "loop: offline simulation (simulated time: no deadlines, no misses possible)"
     cycles = h.get("cycles_run", loop.get("cycles"))
