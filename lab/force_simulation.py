@@ -190,7 +190,7 @@ def force_figure(runs, path, title="", position="normal"):
         if len(touch) and span > 3.0:
             zoom.append((log0["fd"], {"color": "k", "ls": "--", "lw": 0.8}))
             zoom_inset(ax, t0, zoom, max(float(t0[0]), float(t0[touch[0]]) - 0.05),
-                       min(1.0, 0.15 * span))
+                       min(0.4, 0.08 * span))
     ax = axes[1]
     first = True
     for label, r in runs:

@@ -103,6 +103,10 @@ def run_force(args) -> int:
             print(f"  {k:<22} {v}")
         if args.plot:
             print("plot:", args.plot)
+        from firmware_py.system.verdict import force_sim_verdict
+
+        print("\n".join(force_sim_verdict(r, (r.get("diagnostics") or {}).get("eta",
+                                                                             args.eta))))
     return 0
 
 

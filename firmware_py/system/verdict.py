@@ -188,3 +188,30 @@ def torque_summary(tau, limit=None, source: str = "", saturated=None) -> dict:
     if saturated is not None:
         out["saturated"] = list(saturated)
     return out
+
+
+def force_sim_verdict(r: dict, eta=None) -> list[str]:
+    """The verdict lines of an offline force simulation (``nnctl simulate --controller raic``)."""
+    m = r.get("metrics") or {}
+    ss, fd, settle = m.get("ss_error"), m.get("fd_ss"), m.get("settling_s")
+    g = r.get("gains") or {}
+    env = r.get("environment") if isinstance(r.get("environment"), dict) else {}
+    ran = (f"  ran: {r.get('controller')} on the {env.get('surface', '?')} surface "
+           f"(k_e {env.get('ke', '?')}), offline T = {float(r.get('T', 0)) * 1e3:g} ms")
+    if g:
+        ran += f", K_P {_fmt_vec(g['kp'])}, K_D {_fmt_vec(g['kd'])}"
+    ran += f", eta {eta:g}" if eta is not None else ""
+    if ss is None or fd is None or not fd:
+        held, fig = False, "no steady state"
+    else:
+        held = abs(ss) <= FORCE_TRACK_PCT / 100.0 * abs(fd) and settle is not None
+        st = "-" if settle is None else f"{settle:.2f}"
+        fig = f"steady error {ss:.3g} N of f_d {fd:.3g} N, settling {st} s"
+    return ["verdict:", ran,
+            f"  force: {'held' if held else 'did NOT hold'} the force: {fig} (threshold "
+            f"{FORCE_TRACK_PCT:g} % of f_d over the last 20 % of the run, and settled)",
+            "  thesis: see nnctl reproduce list (Ch. 7-8 figures) for the published runs",
+            "  torque: not recorded in the force simulation",
+            "  loop: offline simulation (simulated time: no deadlines, no misses possible)",
+            "  columns: docs/force.md (contact_s, overshoot_pct, settling_s, f_ss, ss_error, "
+            "rms_force_error)"]
