@@ -82,8 +82,8 @@ def figure(setup: ForceSetup, r: dict, path: str) -> None:
                     if f["overshoot_pct"] is not None else sc.title, fontsize=9)
     c0 = f.get("contact_s")
     if c0 is not None:           # the contact transient, squeezed on the full axis: zoomed
-        zoom_inset(ax[0], t, [(-f_log, {"lw": 1.0}),
-                              (-sc.fd, {"color": "k", "ls": "--", "lw": 0.8})],
+        zoom_inset(ax[0], [(t, -f_log, {"lw": 1.0}),
+                           (t, -sc.fd, {"color": "k", "ls": "--", "lw": 0.8})],
                    max(0.0, c0 - 0.1), 2.0)
     ax[1].plot(t, -(f_log - sc.fd), lw=1.0, color="C3", label="f_z - f_d")
     ax[1].axhline(0.0, color="k", lw=0.6)

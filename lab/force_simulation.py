@@ -174,7 +174,7 @@ def force_figure(runs, path, title="", position="normal"):
     for label, r in runs:
         log = r["_log"]
         ax.plot(log["t"], log["fe"], label=f"f_e {label}", lw=1.2)
-        zoom.append((log["fe"], {"lw": 1.0}))
+        zoom.append((log["t"], log["fe"], {"lw": 1.0}))
         if first:
             ax.plot(log["t"], log["fd"], "k--", lw=1.0, zorder=3, label="f_d (dashed)")
             first = False
@@ -188,8 +188,8 @@ def force_figure(runs, path, title="", position="normal"):
         touch = np.nonzero(np.abs(fe0) > 1e-6)[0]
         span = float(t0[-1] - t0[0]) if len(t0) else 0.0
         if len(touch) and span > 3.0:
-            zoom.append((log0["fd"], {"color": "k", "ls": "--", "lw": 0.8}))
-            zoom_inset(ax, t0, zoom, max(float(t0[0]), float(t0[touch[0]]) - 0.05),
+            zoom.append((t0, log0["fd"], {"color": "k", "ls": "--", "lw": 0.8}))
+            zoom_inset(ax, zoom, max(float(t0[0]), float(t0[touch[0]]) - 0.05),
                        min(0.4, 0.08 * span))
     ax = axes[1]
     first = True

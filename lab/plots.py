@@ -90,19 +90,23 @@ def tracking_figure(log, path, title="", cycle_s=None):
     plt.close(fig)
 
 
-def zoom_inset(ax, t, series, t0: float, width: float, *, loc=(0.55, 0.08, 0.42, 0.45)):
-    """An inset on ``ax`` showing ``series`` [(y, style kwargs)] over [t0, t0 + width] (e.g. a
-    contact transient), with the zoomed region outlined on the main axis."""
-    t = np.asarray(t)
-    win = (t >= t0) & (t <= t0 + width)
-    if win.sum() < 2:
-        return None
-    ins = ax.inset_axes(list(loc))
-    lo, hi = np.inf, -np.inf
-    for y, kw in series:
+def zoom_inset(ax, series, t0: float, width: float, *, loc=(0.55, 0.08, 0.42, 0.45)):
+    """An inset on ``ax`` showing ``series`` [(t, y, style kwargs)] over [t0, t0 + width] (e.g.
+    a contact transient), with the zoomed region outlined on the main axis. ``y`` may be a
+    scalar (a constant reference)."""
+    ins, lo, hi = None, np.inf, -np.inf
+    for t, y, kw in series:
+        t = np.asarray(t, float)
         y = np.broadcast_to(np.asarray(y, float), t.shape)
+        win = (t >= t0) & (t <= t0 + width)
+        if win.sum() < 2:
+            continue
+        if ins is None:
+            ins = ax.inset_axes(list(loc))
         ins.plot(t[win], y[win], **kw)
         lo, hi = min(lo, float(np.min(y[win]))), max(hi, float(np.max(y[win])))
+    if ins is None:
+        return None
     pad = 0.05 * (hi - lo or 1.0)
     ins.set_xlim(t0, t0 + width)
     ins.set_ylim(lo - pad, hi + pad)

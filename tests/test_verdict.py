@@ -80,3 +80,23 @@ def test_loop_line_separates_latency_from_misses():
     assert "missed 0 of 1600" in line and "max 150000 us" in line
     assert "12 cycles longer than the 5000 us period" in line and "not misses" in line
     assert "no misses possible" in v.loop_line({})
+
+
+def _scenario(steady, settling=1.63):
+    f = {"contact_s": 0.07, "overshoot_pct": 55.4, "settling_s": settling,
+         "motion_max_dev_pct": 12.0, "steady_error_n": steady}
+    return {"scenario": "fig-8.15", "eta": 0.3, "fd_n": 20.0, "force": f, "force_true": f,
+            "hil": {"transport": "socketcand", "clock": "realtime", "rate_hz": 200.0,
+                    "cycles_run": 4000},
+            "loop": {"missed": 2, "latency_us": {"p50": 300.0, "max": 6000.0},
+                     "over_period": 1}}
+
+
+def test_scenario_holds_the_force_only_within_the_band():
+    held = v.force_verdict(_scenario(0.5))
+    assert any("force: held" in ln and "true contact force" in ln for ln in held)
+    assert any("thesis 8.2.6" in ln and "ours 55 %, 1.63 s, 12 %" in ln for ln in held)
+    assert any("force: did NOT hold" in ln for ln in v.force_verdict(_scenario(5.0)))
+    assert any("did NOT hold" in ln for ln in v.force_verdict(_scenario(0.5, settling=None)))
+    loop = next(ln for ln in held if "loop:" in ln)
+    assert "missed 2 of 4000" in loop and "overrun or ran late" in loop
