@@ -182,15 +182,18 @@ def force_figure(runs, path, title="", position="normal"):
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     ax.set_title(title)
-    log0 = runs[0][1]["_log"] if runs else None
-    if log0 is not None:          # the contact transient: first touch, zoomed in an inset
-        t0, fe0 = np.asarray(log0["t"]), np.asarray(log0["fe"])
-        touch = np.nonzero(np.abs(fe0) > 1e-6)[0]
-        span = float(t0[-1] - t0[0]) if len(t0) else 0.0
-        if len(touch) and span > 3.0:
-            zoom.append((t0, log0["fd"], {"color": "k", "ls": "--", "lw": 0.8}))
-            zoom_inset(ax, zoom, max(float(t0[0]), float(t0[touch[0]]) - 0.05),
-                       min(0.4, 0.08 * span))
+    touches, span = [], 0.0        # the contact transients: from the first touch of any run
+    for _, r in runs:
+        t_r, fe_r = np.asarray(r["_log"]["t"]), np.asarray(r["_log"]["fe"])
+        hit = np.nonzero(np.abs(fe_r) > 1e-6)[0]
+        if len(hit):
+            touches.append(float(t_r[hit[0]]))
+        span = max(span, float(t_r[-1] - t_r[0]) if len(t_r) else 0.0)
+    if touches and span > 3.0:
+        log0 = runs[0][1]["_log"]
+        zoom.append((log0["t"], log0["fd"], {"color": "k", "ls": "--", "lw": 0.8}))
+        width = min(0.6, max(0.3, max(touches) - min(touches) + 0.25), 0.1 * span)
+        zoom_inset(ax, zoom, max(0.0, min(touches) - 0.05), width)
     ax = axes[1]
     first = True
     for label, r in runs:

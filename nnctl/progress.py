@@ -46,10 +46,15 @@ class Bar:
     def set(self, done: int, total: int | None = None) -> None:
         b = self._bar
         if b is not None:
-            if total is not None and b.total != total:
+            if not getattr(self, "_started", False):   # the rate counts from the loop's start
+                self._started = True
+                b.reset(total=total if total is not None else b.total)
+            elif total is not None and b.total != total:
                 b.total = total
-            b.n = done
-            b.refresh()
+            if done > b.n:
+                b.update(done - b.n)        # update(): tqdm's rate and ETA stay right
+            else:
+                b.refresh()
 
     def close(self) -> None:
         if self._bar is not None:
