@@ -62,7 +62,8 @@ class Trajectory:
 class Rectangular(Trajectory):
     """Step sequence, 8 s cycle: q_c, q_c + a, q_c, q_c - a, each held 2 s (all joints together).
 
-    q_c = (0, 0.6, -0.6) rad, a = (0.3, 0.3, 0.3) rad. qd_d = qdd_d = 0: the steps are set-point
+    q_c = (0, 0.6, -0.6) rad, a = (0.3, 0.3, 0.3) rad (published; ``amplitude`` selects another
+    step size, e.g. the thesis-condition guess). qd_d = qdd_d = 0: the steps are set-point
     changes, so the ideal response q_f of (4.30) is the critically damped step response.
     """
 
@@ -71,6 +72,15 @@ class Rectangular(Trajectory):
     hold = "zoh"
     centre = np.array([0.0, 0.6, -0.6])
     amplitude = np.array([0.3, 0.3, 0.3])
+
+    def __init__(self, amplitude=None, centre=None):
+        if amplitude is not None:
+            a = np.broadcast_to(np.asarray(amplitude, float), (3,)).copy()
+            if not np.all(np.isfinite(a)) or np.any(a < 0) or np.any(a > 1.0):
+                raise ConfigError("rectangular amplitude", amplitude, "0..1 rad per joint")
+            self.amplitude = a
+        if centre is not None:
+            self.centre = np.asarray(centre, float).reshape(3).copy()
 
     def sample(self, t):
         phase = np.floor(np.mod(t, self.cycle) / 2.0).astype(int) % 4
@@ -133,50 +143,110 @@ def _quintic(q0, q1, tau, duration):
     return q0 + d * pos, d * vel, d * acc
 
 
-class Composite(Trajectory):
-    """Joint-space segments of 4 s each, periodic (Ch. 4: 16 s; Ch. 5: 12 s).
+# Via points of the composite (rad). "bent" is the published path since issue 17: the elbow
+# stays bent (q3 <= -1.2) so that every printed gain set, up to K_D = 200, runs as a stable
+# sampled loop along the whole path (K_D T / lambda_min(D) < 2, :func:`sampled_loop_ratio`).
+# "stretched" is the first published path (A and C nearly stretched: 2.7 at K_D = 200 with the
+# tip payload), kept by name for the record.
+COMPOSITE_POSES = {
+    "bent": {"A": (0.0, 0.2, -1.4), "B": (1.0, 0.8, -2.2), "C": (-0.8, 0.6, -1.2),
+             "osc": (0.4, -0.3, 0.4)},
+    "stretched": {"A": (0.0, 0.2, -0.4), "B": (1.0, 0.8, -1.2), "C": (-0.8, 0.6, -0.2),
+                  "osc": (0.4, -0.3, 0.4)},
+}
+# How the 12 s Ch. 5 composite relates to the 16 s Ch. 4 one: "drop" (published: the C segment
+# is left out) or "scaled" (the same four segments, time-scaled to 3 s each).
+COMPOSITE_CH5 = ("drop", "scaled")
+# The oscillation segment: "smooth" (published) B + a (1 - cos w tau) / 2, q and qd continuous;
+# "sine" B + a sin w tau, a sinusoid simply concatenated with the point-to-point moves (q
+# continuous, qd jumps by a w at both ends of the segment).
+COMPOSITE_OSC = ("smooth", "sine")
 
-    Via points A = (0, 0.2, -0.4), B = (1.0, 0.8, -1.2), C = (-0.8, 0.6, -0.2) rad.
-    Ch. 4 (16 s): quintic A->B, oscillation about B, quintic B->C, quintic C->A.
-    Ch. 5 (12 s): quintic A->B, oscillation about B, quintic B->A.
-    Oscillation: q = B + a (1 - cos(2 pi tau / 2 s)) / 2 with a = (0.4, -0.3, 0.4) rad, two
-    periods (q and qd continuous; qdd steps at the segment ends).
+
+class Composite(Trajectory):
+    """Joint-space segments, periodic (Ch. 4: 16 s; Ch. 5: 12 s).
+
+    Via points A, B, C and oscillation amplitude a from :data:`COMPOSITE_POSES` (``pose``,
+    default "bent": A = (0, 0.2, -1.4), B = (1.0, 0.8, -2.2), C = (-0.8, 0.6, -1.2) rad,
+    a = (0.4, -0.3, 0.4) rad).
+    Ch. 4 (16 s, four 4 s segments): quintic A->B, oscillation about B, quintic B->C, quintic C->A.
+    Ch. 5 (12 s): ``ch5="drop"`` quintic A->B, oscillation about B, quintic B->A (4 s each);
+    ``ch5="scaled"`` the Ch. 4 path with 3 s segments.
+    Oscillation (``osc``): "smooth" q = B + a (1 - cos(w tau)) / 2 (q and qd continuous; qdd
+    steps at the segment ends) or "sine" q = B + a sin(w tau) (qd steps by a w at both ends),
+    w = 2 pi / (segment / 2): two periods per segment.
     """
 
     name = "composite"
-    A = np.array([0.0, 0.2, -0.4])
-    B = np.array([1.0, 0.8, -1.2])
-    C = np.array([-0.8, 0.6, -0.2])
-    osc = np.array([0.4, -0.3, 0.4])
-    segment = 4.0
 
-    def __init__(self, variant: str = "ch4"):
+    def __init__(self, variant: str = "ch4", pose: str = "bent", ch5: str = "drop",
+                 osc: str = "smooth"):
         if variant not in ("ch4", "ch5"):
             raise ConfigError("composite variant", variant, "ch4 (16 s) or ch5 (12 s)")
-        self.variant = variant
+        if pose not in COMPOSITE_POSES:
+            raise ConfigError("composite pose", pose, "one of " + ", ".join(COMPOSITE_POSES))
+        if ch5 not in COMPOSITE_CH5:
+            raise ConfigError("composite ch5", ch5, "one of " + ", ".join(COMPOSITE_CH5))
+        if osc not in COMPOSITE_OSC:
+            raise ConfigError("composite osc", osc, "one of " + ", ".join(COMPOSITE_OSC))
+        self.variant, self.pose, self.ch5, self.osc_shape = variant, pose, ch5, osc
+        p = COMPOSITE_POSES[pose]
+        self.A, self.B, self.C = (np.array(p[k], float) for k in ("A", "B", "C"))
+        self.osc = np.array(p["osc"], float)
         self.cycle = 16.0 if variant == "ch4" else 12.0
+        four = variant == "ch4" or ch5 == "scaled"
+        self.segment = self.cycle / (4 if four else 3)
+        self.moves = ([(self.A, self.B), None, (self.B, self.C), (self.C, self.A)] if four
+                      else [(self.A, self.B), None, (self.B, self.A)])
 
     def sample(self, t):
         t = np.mod(np.asarray(t, float), self.cycle)
         n = len(t)
         q, qd, qdd = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
-        seg = np.minimum((t // self.segment).astype(int), int(self.cycle / self.segment) - 1)
+        seg = np.minimum((t // self.segment).astype(int), len(self.moves) - 1)
         tau = t - seg * self.segment
-        moves = ([(self.A, self.B), None, (self.B, self.C), (self.C, self.A)]
-                 if self.variant == "ch4" else [(self.A, self.B), None, (self.B, self.A)])
-        for i, mv in enumerate(moves):
+        for i, mv in enumerate(self.moves):
             sel = seg == i
             if not sel.any():
                 continue
             if mv is None:
-                w = 2.0 * math.pi / 2.0
+                w = 2.0 * math.pi / (self.segment / 2.0)
                 ts = tau[sel][:, None]
-                q[sel] = self.B + 0.5 * self.osc * (1 - np.cos(w * ts))
-                qd[sel] = 0.5 * self.osc * w * np.sin(w * ts)
-                qdd[sel] = 0.5 * self.osc * w * w * np.cos(w * ts)
+                if self.osc_shape == "sine":
+                    q[sel] = self.B + self.osc * np.sin(w * ts)
+                    qd[sel] = self.osc * w * np.cos(w * ts)
+                    qdd[sel] = -self.osc * w * w * np.sin(w * ts)
+                else:
+                    q[sel] = self.B + 0.5 * self.osc * (1 - np.cos(w * ts))
+                    qd[sel] = 0.5 * self.osc * w * np.sin(w * ts)
+                    qdd[sel] = 0.5 * self.osc * w * w * np.cos(w * ts)
             else:
                 q[sel], qd[sel], qdd[sel] = _quintic(mv[0], mv[1], tau[sel], self.segment)
         return q, qd, qdd
+
+
+def sampled_loop_ratio(table: TrajectoryTable, kd, params, nominal_params=None) -> tuple:
+    """(max over the path of K_D T lambda_max(D^-1 M), sample index): the sampled velocity loop
+    qd(k+1) = qd(k) - T D^-1 M K_D qd(k) is stable only below 2 (issue 17).
+
+    ``params``: the plant (true robot) whose inertia D(q) the loop drives. ``nominal_params``:
+    None for a PD loop (M = I: K_D T / lambda_min(D)); the controller's model for computed
+    torque (M = D^(q), the nominal inertia the law multiplies K_D by).
+    """
+    kd = float(np.max(kd))
+    plant = RobotModel(params)
+    nom = None if nominal_params is None else RobotModel(nominal_params)
+    worst, at = 0.0, 0
+    for k, q in enumerate(table.q):
+        D = plant.inertia(q)
+        if nom is None:
+            r = kd * table.T / float(np.linalg.eigvalsh(D).min())
+        else:
+            r = kd * table.T * float(np.max(np.abs(np.linalg.eigvals(
+                np.linalg.solve(D, nom.inertia(q))))))
+        if r > worst:
+            worst, at = r, k
+    return worst, at
 
 
 TRAJECTORIES = {
@@ -186,9 +256,11 @@ TRAJECTORIES = {
 }
 
 
-def make(name: str, chapter: int = 4) -> Trajectory:
+def make(name: str, chapter: int = 4, **details) -> Trajectory:
+    """The published trajectory ``name`` (Ch. 5 variant of the composite for chapter 5);
+    ``details`` select documented variants (Rectangular: amplitude; Composite: pose, ch5)."""
     if name not in TRAJECTORIES:
         raise ConfigError("trajectory", name, "one of " + ", ".join(TRAJECTORIES))
     if name == "composite":
-        return Composite("ch5" if chapter == 5 else "ch4")
-    return TRAJECTORIES[name]()
+        return Composite("ch5" if chapter == 5 else "ch4", **details)
+    return TRAJECTORIES[name](**details)

@@ -48,7 +48,8 @@ class RunSetup:
     """
 
     def __init__(self, controller: str, trajectory: str, *, gains=None, cycles: int = 2,
-                 T: float = 0.005, options: dict | None = None, model=None):
+                 T: float = 0.005, options: dict | None = None, model=None,
+                 trajectory_obj=None):
         if controller not in ctl.CONTROLLERS:
             raise ConfigError("controller", controller, "one of " + ", ".join(sorted(ctl.CONTROLLERS)))
         if int(cycles) != cycles or cycles < 1:
@@ -58,7 +59,8 @@ class RunSetup:
         self.chapter = ctl.CONTROLLERS[controller][1]
         self.gains = gains or ctl.gains_preset(default_gains(self.chapter))
         self.T = T
-        self.table = trajectories.make(trajectory, chapter=self.chapter).table(T)
+        traj = trajectory_obj or trajectories.make(trajectory, chapter=self.chapter)
+        self.table = traj.table(T)
         self.model = _controller_model(model)
         self.controller = ctl.make(controller, self.model, self.gains, T, **(options or {}))
         self.n_steps = self.table.n * int(cycles)
@@ -126,13 +128,18 @@ def tracking_result(setup: RunSetup, rec: Recorder, *, uncertainty: bool,
 
 def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T: float = 0.005,
              uncertainty: bool = True, friction=(5.0, 8.0), payload: float = 10.0,
-             options: dict | None = None, keep_log: bool = False, model=None) -> dict:
+             options: dict | None = None, keep_log: bool = False, model=None,
+             payload_model: str = "tip", trajectory_obj=None) -> dict:
     """Run one scheme on one trajectory; return the JSON-ready result of ``nnctl simulate``.
-    ``model``: the controllers' model (:class:`RunSetup`); the plant is ``true_robot`` as ever."""
+    ``model``: the controllers' model (:class:`RunSetup`); the plant is ``true_robot`` with the
+    given ``payload_model`` ("tip" or "rod", :func:`firmware_py.model.params.true_robot`).
+    ``trajectory_obj``: a :class:`firmware_py.trajectories.Trajectory` to run instead of the
+    published one named ``trajectory`` (the thesis-condition variants of lab/reproduce)."""
     setup = RunSetup(controller, trajectory, gains=gains, cycles=cycles, T=T, options=options,
-                     model=model)
+                     model=model, trajectory_obj=trajectory_obj)
     table, n_steps = setup.table, setup.n_steps
-    true_params = true_robot(payload, *friction) if uncertainty else nominal()
+    true_params = (true_robot(payload, *friction, payload_model=payload_model) if uncertainty
+                   else nominal())
     plant = Plant(true_params, T, q0=table.q[0], qd0=table.qd[0])
     hw = Hardware(MemoryEncoder(plant), MemoryAmplifier(plant))
     rec = Recorder(n_steps + 1)

@@ -17,8 +17,9 @@ from hil.simulation import simulate
 # The etas are points inside each scheme's stable range found by the search (docs/results).
 LEARNS = [
     ("nn-ff", 0.01, 1000), ("nn-fb", 0.01, 1000), ("ishiguro", 0.01, 5), ("fe-a", 1e-4, 100),
-    ("fe-b", 2e-4, 1000), ("fe-c", 1e-5, 5), ("inv-b", 1e-4, 100), ("inv-c", 3e-4, 20),
-    ("fel1", 2.4e-4, 50), ("fel2", 1e-7, 1000), ("rct1", 8e-4, 1000), ("rct2", 4.6e-4, 1000),
+    ("fe-b", 2e-4, 1000), ("fe-c", 1e-5, 5), ("inv-b", 0.06, 1000), ("inv-c", 0.01, 100),
+    ("fel1", 2.4e-4, 50), ("fel2", 3e-6, 10), ("fel2-fd", 1e-7, 1000), ("rct1", 8e-4, 1000),
+    ("rct2", 4.6e-4, 1000),
     ("rct2-pos", 1e-6, 50),
     ("pre2", 1e-4, 10),
 ]
@@ -44,18 +45,30 @@ def test_prefilter_one_learns_from_scratch():
     assert e[2] < 0.7 * e[0]
 
 
+@pytest.mark.parametrize("name,eta,gains", [("inv-b", 0.06, "ch4"), ("pre2", 0.009, "ch5")])
+def test_jacobian_schemes_run_at_the_printed_eta_only_as_the_product(name, eta, gains):
+    """Issue 17 (b): at Table 4.3's / 5.5's eta J_p E tracks, J_p^T E (signal=jacobian) diverges."""
+    g = gains_preset(gains)
+    ok = simulate(name, "circle", gains=g, cycles=2, options={"eta": eta})
+    assert "safe_stop" not in ok and ok["cycles"][1]["E_p"] < 0.01
+    bad = simulate(name, "circle", gains=g, cycles=2, options={"eta": eta, "signal": "jacobian"})
+    assert "safe_stop" in bad
+
+
 def test_every_scheme_is_a_controller_by_name():
     for name in SCHEMES:
         assert name in CONTROLLERS
 
 
-def test_rct1_and_fel2_are_the_same_loop_when_trained_alike():
-    """Fig. 5.4: FEL II (K_P phi + K_D phi' added to the torque) is RCT I's loop moved inside the
-    controller. With the same gradient scaling both give identical torques."""
+def test_rct1_and_fel2_fd_are_the_same_loop_when_trained_alike():
+    """The earlier FEL II reading (fel2-fd: K_P phi + K_D phi' added to the torque) is RCT I's
+    loop moved inside the controller. With the same gradient scaling both give identical
+    torques: why it cannot be the thesis's FEL II (docs/schemes.md, "Readings")."""
     model, g, T = RobotModel(nominal()), gains_preset("high"), 0.005
     tb = trajectories.make("circle").table(T)
     a = NeuralScheme(model, g, T, SCHEMES["rct1"], eta=5e-4)
-    b = NeuralScheme(model, g, T, dataclasses.replace(SCHEMES["fel2"], grad_gain="unit"), eta=5e-4)
+    b = NeuralScheme(model, g, T, dataclasses.replace(SCHEMES["fel2-fd"], grad_gain="unit"),
+                     eta=5e-4)
     meas, ref = Measurement(), Reference()
     ta, tb_ = np.zeros(3), np.zeros(3)
     rng = np.random.default_rng(1)
@@ -154,3 +167,78 @@ def test_direct_inverse_needs_pd_stabilisation():
     stab = simulate("direct-inverse", "circle", cycles=3,
                     options={"eta": 1.0, "stabilised": True})["cycles"]
     assert stab[2]["E_p"] < 0.5 * stab[0]["E_p"]
+
+
+def _one_step(name, opts, q_err, qd_err, gains="ch4"):
+    model, g, T = RobotModel(nominal()), gains_preset(gains), 0.005
+    c = make(name, model, g, T, **opts)
+    meas, ref = Measurement(), Reference()
+    ref.q[:], ref.qd[:], ref.qdd[:] = [0.1, 0.5, -1.2], [0.2, -0.1, 0.3], [1.0, -0.5, 0.2]
+    meas.q[:] = ref.q - q_err
+    meas.qd[:] = ref.qd - qd_err
+    c.reset(meas, ref)
+    c._have_prev = True          # measured acceleration from the previous sample
+    c._qd_prev[:] = meas.qd - 0.005 * np.array([0.7, -0.2, 0.4])
+    c._a[:] = (meas.qd - c._qd_prev) / 0.005
+    c._signal(meas, ref)
+    return c, ref, meas
+
+
+def test_jp_product_is_v_over_the_gains_and_the_transpose_stays_selectable():
+    """(4.42) read as the product J_p E = [v/K_P; v/K_D; v]; signal="jacobian" is J_p^T E."""
+    e, ed = np.array([0.01, -0.02, 0.03]), np.array([0.1, 0.05, -0.2])
+    c, ref, meas = _one_step("inv-b", {}, e, ed)
+    kp, kd = c.gains.kp, c.gains.kd
+    edd = ref.qdd - c._a
+    v = edd + kd * ed + kp * e
+    np.testing.assert_allclose(c._e, np.concatenate([v / kp, v / kd, v]).astype(np.float32),
+                               rtol=1e-6)
+    t, _, _ = _one_step("inv-b", {"signal": "jacobian"}, e, ed)
+    np.testing.assert_allclose(t._e[0:3], (e + kp / kd * ed + kp * edd).astype(np.float32),
+                               rtol=1e-6)
+    p, _, _ = _one_step("pre2", {}, e, ed, "high")       # 2x2 block: [v_PD/K_P; v_PD/K_D]
+    vpd = p.gains.kd * ed + p.gains.kp * e
+    np.testing.assert_allclose(p._e, np.concatenate([vpd / p.gains.kp, vpd / p.gains.kd])
+                               .astype(np.float32), rtol=1e-6)
+
+
+def test_fel2_is_two_output_groups_through_the_pd_gains_trained_on_v_pd():
+    """Fig. 5.4 read as PD + K_P phi_p + K_D phi_d, both groups trained on v_PD: the same loop
+    as PD on (q_d + phi_p, qd_d + phi_d); the old reading stays as fel2-fd."""
+    assert SCHEMES["fel2"].groups == ("p", "d") and SCHEMES["fel2"].signal == "v_pd"
+    assert SCHEMES["fel2-fd"].place == "tau_pd" and SCHEMES["fel2-fd"].grad_gain == "pd"
+    model, g, T = RobotModel(nominal()), gains_preset("high"), 0.005
+    a = make("fel2", model, g, T, eta=1e-4, init="uniform", seed=2)
+    b = NeuralScheme(model, g, T, dataclasses.replace(SCHEMES["pre2"], signal="v_pd"), eta=1e-4,
+                     init="uniform", seed=2)
+    tb = trajectories.make("circle").table(T)
+    meas, ref, ta, tb_ = Measurement(), Reference(), np.zeros(3), np.zeros(3)
+    rng = np.random.default_rng(4)
+    for k in range(200):
+        i = k % tb.n
+        ref.q[:], ref.qd[:], ref.qdd[:] = tb.q[i], tb.qd[i], tb.qdd[i]
+        meas.q[:] = tb.q[i] + 0.01 * rng.standard_normal(3)
+        meas.qd[:] = tb.qd[i] + 0.05 * rng.standard_normal(3)
+        if k == 0:
+            a.reset(meas, ref)
+            b.reset(meas, ref)
+        a.update(k * T, T, meas, ref, ta)
+        b.update(k * T, T, meas, ref, tb_)
+        np.testing.assert_array_equal(ta, tb_)
+        phi = a._phi.astype(float)
+        pd = g.kp * (ref.q - meas.q) + g.kd * (ref.qd - meas.qd)
+        np.testing.assert_allclose(ta, pd + g.kp * phi[0:3] + g.kd * phi[3:6], rtol=1e-9,
+                                   atol=1e-9)
+
+
+def test_craig_gamma_is_a_per_sample_increment_and_per_second_stays_selectable():
+    """Appendix A's gamma read like eta: gamma / T per second; the earlier units by name."""
+    model, g = RobotModel(nominal()), gains_preset("ch4")
+    c = make("craig", model, g, 0.005, gamma=0.01)
+    assert c.gamma_rate == pytest.approx(2.0)
+    r1 = simulate("craig", "circle", cycles=1, options={"gamma": 0.05})
+    r2 = simulate("craig", "circle", cycles=1, options={"gamma": 10.0, "gamma_units": "per_second"})
+    assert r1["cycles"] == r2["cycles"]
+    with pytest.raises(ConfigError) as e:
+        make("craig", model, g, 0.005, gamma_units="hertz")
+    assert e.value.field == "gamma_units"

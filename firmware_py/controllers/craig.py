@@ -6,7 +6,7 @@ import numpy as np
 from firmware_py.controllers import fused_joint
 from firmware_py.controllers.base import ModelBased
 from firmware_py.controllers.kernels import craig_step
-from firmware_py.errors import check_positive
+from firmware_py.errors import ConfigError, check_positive
 
 PARAM_NAMES = ("M2", "M3", "m_p", "Kc1", "Kv1", "Kc2", "Kv2", "Kc3", "Kv3")
 
@@ -18,17 +18,24 @@ class CraigAdaptive(ModelBased):
     (m_p = 0, no friction); theta^' = gamma W^T D^-1 (E' + beta E) (A.5) with W derived from the
     dynamics (the printed W is damaged; see kernels.craig_regressor). The acceleration in W is
     the measured mean acceleration over the last period, (qd(t) - qd(t - T)) / T.
-    gamma: adaptive gain; beta: filter parameter (10, as Table 4.1). The thesis's gamma of 0.01
-    to 0.05 belongs to its own (lost) scaling of W: with W in SI units as here, gamma = 0.05
-    adapts the payload at ~0.02 kg/s, so the default is 10 (see docs/controllers.md).
+    gamma: adaptive gain; beta: filter parameter (10, as Table 4.1).
+    ``gamma_units``: "per_sample" (default; the thesis's reading, SPEC section 6): gamma is a
+    per-sample increment like eta, theta^(k+1) = theta^(k) + gamma W^T D^-1 S, so the
+    continuous-time gain is gamma / T (Table 4.1's 0.01 / 0.05 / 0.01 -> 2, 10, 2 1/s at 5 ms);
+    "per_second": gamma is the continuous gain itself (the earlier reading, kept by name).
+    The default 0.05 per sample is the earlier default of 10 1/s at T = 5 ms.
     """
 
     name = "craig"
 
-    def __init__(self, model, gains, period, gamma: float = 10.0, beta: float = 10.0,
-                 ct_eval: str = "midpoint"):
+    def __init__(self, model, gains, period, gamma: float = 0.05, beta: float = 10.0,
+                 ct_eval: str = "midpoint", gamma_units: str = "per_sample"):
         super().__init__(model, gains, period, ct_eval)
         self.gamma = check_positive("gamma", gamma)
+        if gamma_units not in ("per_sample", "per_second"):
+            raise ConfigError("gamma_units", gamma_units, "per_sample or per_second")
+        self.gamma_units = gamma_units
+        self.gamma_rate = self.gamma / self.period if gamma_units == "per_sample" else self.gamma
         self.beta = check_positive("beta", beta)
         par = model.params
         self.theta0 = np.array([par.M2, par.M3, par.payload, par.coulomb[0], par.viscous[0],
@@ -40,7 +47,7 @@ class CraigAdaptive(ModelBased):
         self._inv_t = np.full(3, 1.0 / self.period)
         self._have = False
         self._ws = np.zeros((5, 6))      # lumped theta, qm, vm, u, s (kernels.craig_step)
-        self._cfg = np.array([0.0, self.gamma, self.beta, self.period, self.half_t])
+        self._cfg = np.array([0.0, self.gamma_rate, self.beta, self.period, self.half_t])
         self._Y = np.zeros((3, 6))
         self._W = np.zeros((3, 9))
         self._D = np.zeros((3, 3))
@@ -70,4 +77,6 @@ class CraigAdaptive(ModelBased):
             self._cfg[0] = 1.0
 
     def diagnostics(self):
-        return {"theta_hat": dict(zip(PARAM_NAMES, map(float, self.theta_hat)))}
+        return {"theta_hat": dict(zip(PARAM_NAMES, map(float, self.theta_hat))),
+                "gamma": self.gamma, "gamma_units": self.gamma_units,
+                "gamma_per_second": self.gamma_rate}

@@ -36,7 +36,7 @@ KNOWN_FIELDS = {"name", "title", "equations", "chapter", "base", "place", "group
                 "grad_gain", "bound"}
 BASES = {"pd": 0, "ct": 1, "ct_desired": 2}
 PLACES = {"ref": 0, "u": 1, "tau": 2, "tau_pd": 3}
-SIGNAL_CODES = {"v_p": 0, "v_pd": 1, "v": 2, "jacobian": 3, "ishiguro": 4}
+SIGNAL_CODES = {"v_p": 0, "v_pd": 1, "v": 2, "jacobian": 3, "ishiguro": 4, "jp_product": 3}
 INPUT_CODES = {"qd_hist": 0, "q_hist": 1, "qd_derivs": 2, "q_derivs": 3, "qd_vel": 4, "q_vel": 5}
 
 # address-table slots
@@ -151,7 +151,7 @@ if ptr.AVAILABLE:
                 v[i] = tau_prev[i] - tm[i]
                 v[i] = v[i] - tn_prev[i]
                 e[i] = v[i]
-        elif sig == 3:                                # J_p^T [e; e'; e'']
+        elif sig == 3:                                # J_p E or J_p^T E (the table _jp)
             g = P[S_NG]
             orders = 3 if g == 3 else 2
             for gi in range(g):

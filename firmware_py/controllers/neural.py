@@ -24,7 +24,10 @@ from firmware_py.nn.network import Network
 from firmware_py.rt.ring import RingBuffer
 
 INPUTS = ("qd_hist", "q_hist", "qd_derivs", "q_derivs", "q_vel", "qd_vel")
-SIGNALS = ("v", "v_pd", "v_p", "jacobian", "ishiguro")
+# "jp_product": J_p E of (4.42)/(5.30) read as the product, [v/K_P; v/K_D; v] (2 groups:
+# [v_PD/K_P; v_PD/K_D]), the default of the Jacobian schemes; "jacobian": the earlier reading
+# J_p^T E (weights e'' by K_P), kept by name (docs/schemes.md, "Readings").
+SIGNALS = ("v", "v_pd", "v_p", "jacobian", "ishiguro", "jp_product")
 
 
 @dataclass(frozen=True)
@@ -61,12 +64,12 @@ SCHEMES: dict[str, SchemeSpec] = {s.name: s for s in [
        signal="ishiguro", inputs="qd_hist", eta=0.01, bound=50.0),
     # Ch. 4.7.1, inverse control, Jacobian approach (J_p of 4.43)
     _s("inv-a", "Inverse control Scheme A (NN generates q_r, qd_r, qdd_r)", "(4.32-4.44)", 4,
-       "ct", "ref", groups=("p", "d", "a"), ref_mode="replace", signal="jacobian",
+       "ct", "ref", groups=("p", "d", "a"), ref_mode="replace", signal="jp_product",
        inputs="qd_derivs", eta=0.006),
     _s("inv-b", "Inverse control Scheme B (NN corrects q_d, qd_d, qdd_d)", "(4.36-4.44)", 4,
-       "ct", "ref", groups=("p", "d", "a"), signal="jacobian", inputs="qd_derivs", eta=0.06),
+       "ct", "ref", groups=("p", "d", "a"), signal="jp_product", inputs="qd_derivs", eta=0.06),
     _s("inv-c", "Inverse control Scheme C (phi_a by finite difference)", "(4.45-4.46)", 4,
-       "ct", "ref", groups=("p", "d"), fd_accel=True, signal="jacobian", inputs="qd_derivs",
+       "ct", "ref", groups=("p", "d"), fd_accel=True, signal="jp_product", inputs="qd_derivs",
        eta=0.05),
     # Ch. 4.7.2, feedback-error approach (no Jacobian); fe-a is the model-based RCT (Table 4.7)
     _s("fe-a", "Feedback-error Scheme A (model-based RCT)", "(4.50-4.52), v", 4, "ct", "ref",
@@ -78,8 +81,14 @@ SCHEMES: dict[str, SchemeSpec] = {s.name: s for s in [
     # Ch. 5, no model (PD base)
     _s("fel1", "Feedback-error learning I (torque level)", "(5.5-5.8)", 5, "pd", "tau",
        signal="v_pd", eta=0.0008),
-    _s("fel2", "Feedback-error learning II (outputs through the PD gains)", "Fig. 5.4", 5, "pd",
-       "tau_pd", signal="v_pd", eta=0.000003, grad_gain="pd"),
+    # FEL II (Fig. 5.4): two output groups phi_p, phi_d multiplied by K_P, K_D, trained on v_PD
+    # like the other v-schemes: PD + K_P phi_p + K_D phi_d, the same arithmetic as PD on
+    # q_d + phi_p, qd_d + phi_d. fel2-fd is the earlier reading (K_P phi + K_D FD(phi) through a
+    # (K_P + K_D / T) gradient: RCT I in discrete time), kept by name.
+    _s("fel2", "Feedback-error learning II (outputs phi_p, phi_d through K_P, K_D)", "Fig. 5.4",
+       5, "pd", "ref", groups=("p", "d"), signal="v_pd", eta=0.000003),
+    _s("fel2-fd", "FEL II read as K_P phi + K_D d(phi)/dt (RCT I in discrete time)", "Fig. 5.4",
+       5, "pd", "tau_pd", signal="v_pd", eta=0.000003, grad_gain="pd"),
     _s("rct1", "Reference compensation technique I", "(5.9-5.16)", 5, "pd", "ref",
        groups=("p",), fd_velocity=True, signal="v_pd", eta=0.0008),
     _s("rct2", "Reference compensation technique II (position only, qd_r by finite difference)",
@@ -88,9 +97,9 @@ SCHEMES: dict[str, SchemeSpec] = {s.name: s for s in [
     _s("rct2-pos", "RCT II read literally: qd_r = qd_d, no velocity compensation", "(5.17-5.18)",
        5, "pd", "ref", groups=("p",), signal="v_pd", eta=0.000002),
     _s("pre1", "Prefilter Scheme I (NN generates q_r, qd_r)", "(5.22-5.25), J_p (5.31)", 5, "pd",
-       "ref", groups=("p", "d"), ref_mode="replace", signal="jacobian", eta=0.01),
+       "ref", groups=("p", "d"), ref_mode="replace", signal="jp_product", eta=0.01),
     _s("pre2", "Prefilter Scheme II (NN corrects q_d, qd_d)", "(5.26-5.33)", 5, "pd", "ref",
-       groups=("p", "d"), signal="jacobian", eta=0.009),
+       groups=("p", "d"), signal="jp_product", eta=0.009),
 ]}
 
 
@@ -158,11 +167,17 @@ class NeuralScheme(ModelBased):
         self.phi_min = np.full(n_out, np.inf)
         self.phi_max = np.full(n_out, -np.inf)
         kp, kd, T = self.gains.kp, self.gains.kd, self.period
-        # J_p^T of (4.43) / (5.31): maps [e, e', e''] onto the phi_p, phi_d, phi_a errors.
+        # J_p of (4.43) / (5.31) applied to [e, e', e''], giving the phi_p, phi_d, phi_a errors:
+        # "jp_product" J_p E = [v/K_P; v/K_D; v], "jacobian" J_p^T E (the earlier reading).
         self._jp = np.zeros((3, 3, 3))   # [group, error order, joint]
-        self._jp[0] = [np.ones(3), kp / kd, kp]
-        self._jp[1] = [kd / kp, np.ones(3), kd]
-        self._jp[2] = [1 / kp, 1 / kd, np.ones(3)]
+        if spec.signal == "jp_product":
+            self._jp[0] = [np.ones(3), kd / kp, 1 / kp]
+            self._jp[1] = [kp / kd, np.ones(3), 1 / kd]
+            self._jp[2] = [kp, kd, np.ones(3)]
+        else:
+            self._jp[0] = [np.ones(3), kp / kd, kp]
+            self._jp[1] = [kd / kp, np.ones(3), kd]
+            self._jp[2] = [1 / kp, 1 / kd, np.ones(3)]
         self._grad_pd = (kp + kd / T) if spec.grad_gain == "pd" else np.ones(3)
         # fused compiled cycle for the specs fast_rct implements (None: the generic path below)
         self._fast = fast_rct.attach(self)
@@ -206,8 +221,8 @@ class NeuralScheme(ModelBased):
             np.subtract(v, self._tn_prev, out=v)
             e[:] = v
             return
-        if sig == "jacobian":
-            # J_p^T [e; e'; e''] (4.42, 5.30); two-group schemes use the e, e' block only
+        if sig == "jacobian" or sig == "jp_product":
+            # J_p E or J_p^T E (4.42, 5.30); two-group schemes use the e, e' block only
             g = len(spec.groups)
             orders = 3 if g == 3 else 2
             for gi in range(g):

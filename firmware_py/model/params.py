@@ -109,7 +109,23 @@ def nominal() -> RobotParams:
     return RobotParams()
 
 
-def true_robot(payload: float = 10.0, coulomb: float = 5.0, viscous: float = 8.0) -> RobotParams:
-    """The plant of the thesis's simulations: 10 kg tip payload, friction 5 sgn(qdot) + 8 qdot."""
+PAYLOAD_MODELS = ("tip", "rod")
+
+
+def true_robot(payload: float = 10.0, coulomb: float = 5.0, viscous: float = 8.0,
+               payload_model: str = "tip") -> RobotParams:
+    """The plant of the thesis's simulations: a 10 kg payload, friction 5 sgn(qdot) + 8 qdot.
+
+    ``payload_model`` reads "a 10 Kg payload attached to the third link" (4.6): "tip" (a point
+    mass at the end of link 3, the firmware default) or "rod" (the mass spread along link 3 as
+    a uniform rod: M3 -> M3 + payload, the reading under which the thesis's tables reproduce,
+    docs/schemes.md "Readings").
+    """
+    if payload_model not in PAYLOAD_MODELS:
+        raise ConfigError("payload_model", payload_model, "tip or rod")
+    if payload_model == "rod":
+        base = RobotParams()
+        return RobotParams(name="puma560-true-rod", M3=base.M3 + payload, payload=0.0,
+                           coulomb=(coulomb,) * 3, viscous=(viscous,) * 3)
     return RobotParams(name="puma560-true", payload=payload, coulomb=(coulomb,) * 3,
                        viscous=(viscous,) * 3)

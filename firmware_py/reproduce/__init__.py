@@ -1,12 +1,20 @@
 """``nnctl reproduce``: the thesis's tables and figures, run by the code.
 
 Each provider module in this package exposes ``IDS``: a dict from reproduction ID (e.g.
-"table-5.1", "fig-7.29") to a callable ``run(search: bool, progress) -> Reproduction``.
-``progress`` is a callable ``progress(done, total)`` (or None). :func:`providers` collects them.
+"table-5.1", "fig-7.29") to a callable ``run(search: bool, progress, conditions="thesis")
+-> Reproduction``. ``progress`` is a callable ``progress()`` per finished run (or None);
+``conditions`` names the world (:mod:`.conditions`: "thesis" or "firmware"); a provider that
+does not take it runs its one world (:func:`run_id` calls it without). :func:`providers`
+collects them.
+
+A table whose cells the thesis prints fills :attr:`Reproduction.compare` with
+:class:`.compare.Compared` values (thesis, ours, ratio, ranks); ``nnctl reproduce all``
+summarises every provider's ``GIVEN`` IDs from them (:func:`.compare.summary`).
 """
 from __future__ import annotations
 
 import importlib
+import inspect
 from dataclasses import dataclass, field
 
 # Modules of this package that provide IDs.
@@ -28,16 +36,38 @@ class Reproduction:
     table_md: str
     notes: list = field(default_factory=list)
     figures: list = field(default_factory=list)
+    compare: list = field(default_factory=list)      # compare.Compared, per printed value
+    summary: dict | None = None                      # compare.summary(compare)
+    conditions: str | None = None                    # the world it ran in (None: its only one)
+
+
+def _modules():
+    for name in PROVIDER_MODULES:
+        try:
+            yield importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"{__name__}.{name}":
+                continue
+            raise
 
 
 def providers() -> dict:
     ids = {}
-    for name in PROVIDER_MODULES:
-        try:
-            mod = importlib.import_module(f"firmware_py.reproduce.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"firmware_py.reproduce.{name}":
-                continue
-            raise
+    for mod in _modules():
         ids.update(mod.IDS)
     return ids
+
+
+def given_ids() -> list:
+    """The IDs whose result cells the thesis prints (each provider's ``GIVEN``), in order."""
+    out = []
+    for mod in _modules():
+        out += [i for i in getattr(mod, "GIVEN", ()) if i in mod.IDS and i not in out]
+    return out
+
+
+def run_id(run, search: bool = False, progress=None, conditions: str | None = None):
+    """Call a provider's ``run`` with ``conditions`` if it takes them (see the module doc)."""
+    if conditions is not None and "conditions" in inspect.signature(run).parameters:
+        return run(search, progress, conditions=conditions)
+    return run(search, progress)

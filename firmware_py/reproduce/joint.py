@@ -10,9 +10,14 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from firmware_py.reproduce import Reproduction
+from firmware_py.reproduce.compare import Compared, markdown, summary
+from firmware_py.reproduce.conditions import DEFAULT as DEFAULT_CONDITIONS
+from firmware_py.reproduce.conditions import FIRMWARE
+from firmware_py.reproduce.conditions import get as get_conditions
 from firmware_py.reproduce.search import DEFAULT_GRIDS, search
+from firmware_py.reproduce.cells import run_cell
+from firmware_py.reproduce.tables import GIVEN as TABLE_GIVEN
 from firmware_py.reproduce.tables import TABLES, Cell, W, th
-from hil.simulation import simulate
 
 RESULTS_DIR = os.path.join(os.path.dirname(__file__), "..", "..", "docs", "results")
 CACHE_PATH = os.path.normpath(os.path.join(RESULTS_DIR, "tuned.json"))
@@ -47,14 +52,20 @@ def save_cache(entries: dict, path: str = CACHE_PATH) -> None:
             os.unlink(tmp)
 
 
-def tuned_value(cell: Cell, do_search: bool, cache: dict, progress=None) -> tuple:
-    """(value, entry) of the cell's optimized parameter, from the cache or a fresh search."""
-    entry = cache.get(cell.key, {}).get(cell.tune)
+def tuned_value(cell: Cell, do_search: bool, cache: dict, progress=None,
+                conditions=FIRMWARE, search_missing: bool = False) -> tuple:
+    """(value, entry) of the cell's optimized parameter, from the cache or a fresh search in the
+    given world; (None, None) when it is not cached and no search was asked for (a search runs
+    for a missing entry only with ``search_missing``)."""
+    key = cell.key + conditions.signature(cell.trajectory)
+    entry = cache.get(key, {}).get(cell.tune)
+    if entry is None and not (do_search or search_missing):
+        return None, None
     if entry is None or do_search:
-        res = search(cell, cell.tune, progress=progress)
+        res = search(cell, cell.tune, progress=progress, conditions=conditions)
         entry = {"value": res["best"], "E_p2": res["E_p2"],
                  "stable_range": _stable_range(res["points"]), "n_points": len(res["points"])}
-        cache.setdefault(cell.key, {})[cell.tune] = entry
+        cache.setdefault(key, {})[cell.tune] = entry
     return entry["value"], entry
 
 
@@ -64,30 +75,9 @@ def _stable_range(points):
 
 
 # -- running cells ------------------------------------------------------------------------------
-def run_cell(cell: Cell, value=None, cycles: int = 2) -> dict:
-    opts = dict(cell.options)
-    if cell.tune and value is not None:
-        opts[cell.tune] = value
-    r = simulate(cell.controller, cell.trajectory, gains=cell.gain_set(), cycles=cycles,
-                 options=opts)
-    cyc = r["cycles"]
-    second = cyc[1] if len(cyc) > 1 else {"E_p": math.inf, "E_v": math.inf, "E_c": math.inf}
-    diag = r.get("diagnostics", {})
-    row = {"scheme": cell.label, "controller": cell.controller, "trajectory": cell.trajectory,
-           "gains": r["gains"], "eta": diag.get("eta"),
-           "E_p": second["E_p"], "E_v": second["E_v"], "E_c": second["E_c"],
-           "E_p_cycle1": cyc[0]["E_p"] if cyc else math.inf}
-    if cell.tune and cell.tune != "eta":
-        row[cell.tune] = value
-    if "phi_min" in diag:
-        row["phi_min"], row["phi_max"] = diag["phi_min"], diag["phi_max"]
-    if "safe_stop" in r:
-        row["safe_stop"] = r["safe_stop"]
-    return row
-
-
 def _run_star(args):
-    return run_cell(*args)
+    cell, value, conditions = args if len(args) == 3 else (*args, FIRMWARE)
+    return run_cell(cell, value, conditions=conditions)
 
 
 def run_cells(cells_and_values, workers=2, progress=None):
@@ -166,15 +156,38 @@ def bar_figure(rows, cells, title):
 
 
 # -- tables -------------------------------------------------------------------------------------
-def run_table(tid: str, do_search: bool = False, progress=None) -> Reproduction:
+METRICS = ("E_p", "E_v", "E_c")
+
+
+def compared(rows, cells, search_rows=None, search_values=None) -> list:
+    """The per-value comparison (compare.py) of a table's rows against the thesis."""
+    out = []
+    for i, (r, c) in enumerate(zip(rows, cells)):
+        for m in METRICS:
+            t = c.thesis.get(m)
+            if t is None:
+                continue
+            s = search_rows[i] if search_rows else None
+            out.append(Compared(f"{c.group} {m}".strip(), c.label, m, t, r[m],
+                                None if s is None else s[m],
+                                None if search_values is None else search_values[i]))
+    return out
+
+
+def run_table(tid: str, do_search: bool = False, progress=None,
+              conditions=DEFAULT_CONDITIONS) -> Reproduction:
+    conditions = get_conditions(conditions)
     table = TABLES[tid]
     cache = load_cache()
-    jobs, notes = [], []
+    jobs, notes, svals = [], [], []
     for cell in table.cells:
+        jobs.append((cell, None, conditions))
         value = None
         if cell.tune:
-            value, entry = tuned_value(cell, do_search, cache)
-            if value is None:
+            value, entry = tuned_value(cell, do_search, cache, conditions=conditions)
+            if entry is None:
+                pass
+            elif value is None:
                 notes.append(f"{cell.label}: no stable {cell.tune} found on the search grid")
             elif entry.get("stable_range") and value <= entry["stable_range"][0] * (1 + 1e-9):
                 notes.append(f"{cell.label}: the best {cell.tune} is the smallest stable one "
@@ -182,17 +195,51 @@ def run_table(tid: str, do_search: bool = False, progress=None) -> Reproduction:
             elif value >= DEFAULT_GRIDS[cell.tune][1] * (1 - 1e-9):
                 notes.append(f"{cell.label}: the best {cell.tune} is the top of the search grid "
                              f"({value:.3g}): larger values were not tried")
-        jobs.append((cell, value))
+        svals.append(value)
     if do_search:
         save_cache(cache)
-    rows = run_cells(jobs, progress=progress)
-    return Reproduction(tid, table.title, rows, table_markdown(rows, table.cells), notes,
-                        [(tid, bar_figure(rows, table.cells, f"{tid}: {table.title}"))])
+    searched = [i for i, (c, v) in enumerate(zip(table.cells, svals)) if c.tune and v is not None]
+    rows = run_cells(jobs + [(table.cells[i], svals[i], conditions) for i in searched],
+                     progress=progress)
+    rows, extra = rows[:len(jobs)], rows[len(jobs):]
+    srows = None
+    if searched and len(searched) == sum(1 for c in table.cells if c.tune):
+        srows = list(rows)
+        for i, r in zip(searched, extra):
+            srows[i] = r
+    for i, r in zip(searched, extra):
+        rows[i]["search"] = {cell_tune(table.cells[i]): svals[i], "E_p": r["E_p"],
+                             "E_v": r["E_v"], "E_c": r["E_c"]}
+    comp = compared(rows, table.cells, srows, svals if srows else None)
+    summ = summary(comp)
+    notes = [f"conditions: {conditions.name} ({_world_text(conditions)}); parameters as printed "
+             "(no search)"] + notes
+    if not searched:
+        notes.append("eta search column: not cached for these conditions "
+                     "(`--search` runs it)")
+    layout = table_markdown(rows, table.cells)
+    rep = Reproduction(tid, table.title, rows, layout + "\n\nPer value (issue 17; ranks: "
+                       "compare.py):\n\n" + markdown(comp), notes,
+                       [(_stem(tid, conditions), bar_figure(rows, table.cells,
+                                                            f"{tid}: {table.title}"))])
+    rep.compare, rep.summary, rep.conditions = comp, summ, conditions.name
+    return rep
+
+
+def cell_tune(cell):
+    return cell.tune
+
+
+def _world_text(c) -> str:
+    w = c.world()
+    comp = w["composite"]
+    return (f"payload {w['payload_model']}, rectangle +-{w['rect_amplitude']:g} rad, composite "
+            f"pose {comp['pose']}, oscillation {comp['osc']}, Ch. 5 composite {comp['ch5']}")
 
 
 # -- figures ------------------------------------------------------------------------------------
 def _sweep(tid, title, param, values, schemes, trajectories, base_opts, xlabel, log_x=False,
-           extra_sets=None, progress=None):
+           extra_sets=None, progress=None, conditions=FIRMWARE):
     sets = extra_sets or [("", {})]
     cells, jobs = [], []
     for s in schemes:
@@ -203,7 +250,7 @@ def _sweep(tid, title, param, values, schemes, trajectories, base_opts, xlabel, 
                     c = Cell(f"{s} {tr} {set_label}{param}={v:g}".replace("  ", " "), s, tr,
                              "ch4", opts, None, th())
                     cells.append((c, s, tr, set_label, v))
-                    jobs.append((c, None))
+                    jobs.append((c, None, conditions))
     rows = run_cells(jobs, progress=progress)
     for r, (c, s, tr, set_label, v) in zip(rows, cells):
         r[param] = v
@@ -250,23 +297,30 @@ def _sweep(tid, title, param, values, schemes, trajectories, base_opts, xlabel, 
         _atomic_savefig(fig, path)
         plt.close(fig)
 
-    return Reproduction(tid, title, rows, "\n".join(lines), [], [(tid, draw)])
+    return Reproduction(tid, title, rows, "\n".join(lines),
+                        [f"conditions: {conditions.name} ({_world_text(conditions)})"],
+                        [(_stem(tid, conditions), draw)])
 
 
-def fig_4_12(do_search=False, progress=None):
+def _stem(tid, conditions) -> str:
+    """Figure file stem: ID under the default conditions, ID.NAME under the others."""
+    return tid if conditions.name == DEFAULT_CONDITIONS else f"{tid}.{conditions.name}"
+
+
+def fig_4_12(do_search=False, progress=None, conditions=DEFAULT_CONDITIONS):
     return _sweep("fig-4.12", "Errors versus hidden neurons n_H (alpha = 0.9, eta = 0.01): "
                   "w(0) = 0 (thesis) and uniform +-0.5 (seed 0)", "hidden", list(range(1, 11)),
                   ["nn-ff", "nn-fb"], ["rectangular", "circle", "composite"], {"eta": 0.01},
                   "n_H", extra_sets=[("w0=zero ", {"init": "zero"}),
                                      ("w0=uniform ", {"init": "uniform", "seed": 0})],
-                  progress=progress)
+                  progress=progress, conditions=get_conditions(conditions))
 
 
-def fig_4_13(do_search=False, progress=None):
+def fig_4_13(do_search=False, progress=None, conditions=DEFAULT_CONDITIONS):
     etas = [0.001, 0.002, 0.005, 0.01, 0.015, 0.02, 0.03, 0.05]
     return _sweep("fig-4.13", "Errors versus update rate eta (alpha = 0.9, n_H = 6, w(0) = 0)",
                   "eta", etas, ["nn-ff", "nn-fb"], ["rectangular", "circle", "composite"], {},
-                  "eta", log_x=True, progress=progress)
+                  "eta", log_x=True, progress=progress, conditions=get_conditions(conditions))
 
 
 FAMILIES = {
@@ -277,15 +331,20 @@ FAMILIES = {
 }
 
 
-def fig_5_10(do_search=False, progress=None):
+def fig_5_10(do_search=False, progress=None, conditions=DEFAULT_CONDITIONS):
+    conditions = get_conditions(conditions)
     cache = load_cache()
+    missing = []
     rows, jobs, meta = [], [], []
     for fam, pts in FAMILIES.items():
         for a, (kp, kd) in pts:
             for scheme in ("rct1", "fel1"):
                 cell = Cell(f"{scheme} {fam} A={a}", scheme, "circle", (kp, kd), {}, "eta", th())
-                value, entry = tuned_value(cell, do_search, cache)
-                jobs.append((cell, value))
+                value, entry = tuned_value(cell, do_search, cache, conditions=conditions,
+                                           search_missing=conditions is FIRMWARE)
+                if entry is None:
+                    missing.append(cell.label)
+                jobs.append((cell, value, conditions))
                 meta.append((fam, a, kp, kd, scheme))
     if do_search:
         save_cache(cache)
@@ -300,7 +359,10 @@ def fig_5_10(do_search=False, progress=None):
             lines.append(f"| {fam} | {a} | {kp:g} | {kd:g} | {fmt(rr['rct1']['eta'])} | "
                          f"{fmt(rr['rct1']['E_c'])} | {fmt(rr['fel1']['eta'])} | "
                          f"{fmt(rr['fel1']['E_c'])} |")
-    notes = []
+    notes = [f"conditions: {conditions.name} ({_world_text(conditions)})"]
+    if missing:
+        notes.append(f"no searched eta cached for {len(missing)} points in these conditions: "
+                     "they run at the scheme's default eta (`--search` searches them)")
     for fam in FAMILIES:
         for scheme in ("rct1", "fel1"):
             ec = [r["E_c"] for r in rows if r["family"] == fam and r["controller"] == scheme]
@@ -339,15 +401,16 @@ def fig_5_10(do_search=False, progress=None):
     return Reproduction("fig-5.10", "Optimal eta and E_c versus PD-gain factor, RCT I vs FEL I "
                         "(Fig. 5.10 family K_D = 10A, K_P = 25A^2; Fig. 5.16 family K_P = 50A, "
                         "K_D = 20A); circle, second cycle", rows, "\n".join(lines), notes,
-                        [("fig-5.10", draw)])
+                        [(_stem("fig-5.10", conditions), draw)])
 
 
 def _table_runner(tid):
-    def run(do_search=False, progress=None):
-        return run_table(tid, do_search, progress)
+    def run(do_search=False, progress=None, conditions=DEFAULT_CONDITIONS):
+        return run_table(tid, do_search, progress, conditions)
 
     return run
 
 
 IDS = {tid: _table_runner(tid) for tid in TABLES}
+GIVEN = tuple(t for t in TABLE_GIVEN if t in IDS)
 IDS.update({"fig-4.12": fig_4_12, "fig-4.13": fig_4_13, "fig-5.10": fig_5_10})

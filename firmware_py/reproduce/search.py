@@ -19,7 +19,7 @@ from hil.simulation import simulate
 DEFAULT_GRIDS = {
     "eta": (1e-9, 1.0),
     "bound": (5.0, 500.0),
-    "gamma": (0.01, 1000.0),
+    "gamma": (5e-5, 5.0),        # per-sample increment (Craig; 0.01 .. 1000 1/s at T = 5 ms)
 }
 
 
@@ -28,12 +28,17 @@ def log_grid(lo: float, hi: float, per_decade: int = 3) -> list[float]:
     return [float(v) for v in np.logspace(math.log10(lo), math.log10(hi), n)]
 
 
-def evaluate(cell, param: str, value: float, check_cycles: int = 5) -> dict:
-    """Run one candidate; return {"value", "E_p2", "stable", "cycles"}."""
-    opts = dict(cell.options)
+def evaluate(cell, param: str, value: float, check_cycles: int = 5, conditions=None) -> dict:
+    """Run one candidate in ``conditions``' world (None: the firmware world); return
+    {"value", "E_p2", "stable"}. The other parameters are the thesis's printed ones."""
+    from firmware_py.reproduce.cells import cell_options, sim_kwargs
+    from firmware_py.reproduce.conditions import FIRMWARE
+
+    conditions = conditions or FIRMWARE
+    kw = sim_kwargs(cell, conditions)
+    opts = cell_options(cell, conditions)
     opts[param] = value
-    r = simulate(cell.controller, cell.trajectory, gains=cell.gain_set(), cycles=check_cycles,
-                 options=opts)
+    r = simulate(kw.pop("controller"), cell.trajectory, cycles=check_cycles, options=opts, **kw)
     cyc = r["cycles"]
     stable = (len(cyc) == check_cycles and "safe_stop" not in r
               and all(math.isfinite(c["E_p"]) for c in cyc))
@@ -49,17 +54,17 @@ def _eval_star(args):
 
 
 def search(cell, param: str = "eta", grid=None, check_cycles: int = 5, workers: int = 2,
-           refine: bool = True, progress=None) -> dict:
+           refine: bool = True, progress=None, conditions=None) -> dict:
     """Return {"best": value, "E_p2": ..., "points": [...]} for one table cell."""
     grid = list(grid) if grid is not None else log_grid(*DEFAULT_GRIDS[param])
-    points = _run(cell, param, grid, check_cycles, workers, progress)
+    points = _run(cell, param, grid, check_cycles, workers, progress, conditions)
     best = _best(points)
     if refine and best is not None and len(grid) > 2:
         i = grid.index(best["value"])
         lo = grid[max(i - 1, 0)]
         hi = grid[min(i + 1, len(grid) - 1)]
         fine = [v for v in log_grid(lo, hi, 6) if all(abs(v / g - 1) > 1e-9 for g in grid)]
-        points += _run(cell, param, fine, check_cycles, workers, progress)
+        points += _run(cell, param, fine, check_cycles, workers, progress, conditions)
         best = _best(points)
     return {"param": param, "best": None if best is None else best["value"],
             "E_p2": None if best is None else best["E_p2"],
@@ -71,8 +76,8 @@ def _best(points):
     return min(stable, key=lambda p: p["E_p2"]) if stable else None
 
 
-def _run(cell, param, values, check_cycles, workers, progress):
-    jobs = [(cell, param, v, check_cycles) for v in values]
+def _run(cell, param, values, check_cycles, workers, progress, conditions=None):
+    jobs = [(cell, param, v, check_cycles, conditions) for v in values]
     out = []
     if workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(max_workers=workers) as ex:

@@ -23,6 +23,7 @@ class Cell:
     options: dict = field(default_factory=dict)
     tune: str | None = None       # "eta" | "bound" | "gamma" (thesis: optimized)
     thesis: dict = field(default_factory=dict)
+    group: str = ""               # the cells the thesis ranks against each other (compare.py)
 
     def gain_set(self):
         if self.gains is None:
@@ -73,7 +74,8 @@ def _t41():
             tune = {"ishiguro": "bound", "craig": "gamma"}.get(scheme)
             opts = {"eta": 0.01} if scheme.startswith("nn") or scheme == "ishiguro" else {}
             cells.append(Cell(f"{scheme} {SHORT[tr]}", scheme, tr, "ch4", opts, tune,
-                              th(0.01 if opts else None, vals[i][0], vals[i][1], **e)))
+                              th(0.01 if opts else None, vals[i][0], vals[i][1], **e),
+                              SHORT[tr]))
     return Table("table-4.1", "Tracking errors after convergence (eta = 0.01, alpha = 0.9, "
                  "n_H = 6, w(0) = 0); Ishiguro's BR and Craig's gamma optimized", cells)
 
@@ -98,16 +100,17 @@ def _t42():
                 else:
                     opts = {"eta": 0.01, "inputs": "qd_vel" if s == "nn-ff" else "q_vel"}
                 cells.append(Cell(f"{s[3:].upper()} {label} {SHORT[tr]}", s, tr, "ch4", opts,
-                                  None, th(0.01, ep, ev)))
+                                  None, th(0.01, ep, ev), SHORT[tr]))
     return Table("table-4.2", "Performances with different inputs and trajectories "
                  "(eta = 0.01, alpha = 0.9, n_H = 6, w(0) = 0)", cells)
 
 
 def _inverse(tid, traj, etas):
-    cells = [Cell(lbl, c, traj, "ch4", {}, "eta", th(eta, W, W, W))
+    cells = [Cell(lbl, c, traj, "ch4", {}, "eta", th(eta, W, W, W), SHORT[traj])
              for (lbl, c), eta in zip([("Scheme A", "inv-a"), ("Scheme B", "inv-b"),
                                        ("Scheme C", "inv-c"), ("Ishiguro's", "ishiguro")], etas)]
-    cells.append(Cell("Uncompensated", "ct", traj, "ch4", {}, None, th(None, W, W, W)))
+    cells.append(Cell("Uncompensated", "ct", traj, "ch4", {}, None, th(None, W, W, W),
+                      SHORT[traj]))
     return Table(tid, f"{traj.capitalize()} tracking errors during the second iteration, "
                  "inverse control (Jacobian approach; eta optimized)", cells)
 
@@ -127,7 +130,7 @@ def _t47():
            "low": [("v", (0.0045, 0.006652, 0.083, 0.000974)),
                    ("v_pd", (0.0045, 0.013218, 10.6534, 0.003)),
                    ("v_p", (0.00001, 76.2080, 189.6862, 13.0064))]}
-    cells = [Cell(f"{g} gains {sig}", "fe-b", "circle", g, {"signal": sig}, "eta", th(*v))
+    cells = [Cell(f"{g} gains {sig}", "fe-b", "circle", g, {"signal": sig}, "eta", th(*v), g)
              for g, rows in pub.items() for sig, v in rows]
     return Table("table-4.7", "Scheme B (feedback-error) with the training signals v, v_PD, "
                  "v_P, circle, second iteration (eta optimized)", cells)
@@ -136,7 +139,7 @@ def _t47():
 def _t47s():
     schemes = [("FF", "nn-ff"), ("FB", "nn-fb"), ("Ishiguro", "ishiguro"),
                ("Prefilter (A)", "inv-a"), ("Modified (B)", "inv-b"), ("RCT", "fe-a")]
-    cells = [Cell(f"{lbl} {SHORT[tr]}", c, tr, "ch4", {}, "eta", th(None, W))
+    cells = [Cell(f"{lbl} {SHORT[tr]}", c, tr, "ch4", {}, "eta", th(None, W), SHORT[tr])
              for tr in ("circle", "composite") for lbl, c in schemes]
     return Table("table-4.7s", "Summary of the model-based schemes (the second Table 4.7): "
                  "E_p for circle and composite (eta optimized)", cells)
@@ -151,7 +154,7 @@ def _ch5(tid, traj, gains, pub, title):
 
 
 def _t53():
-    cells = [Cell(f"{lbl} {SHORT[tr]}", c, tr, "low", {}, "eta", th(eta, W, W, W))
+    cells = [Cell(f"{lbl} {SHORT[tr]}", c, tr, "low", {}, "eta", th(eta, W, W, W), SHORT[tr])
              for tr, etas in (("circle", (0.01, 0.005)), ("composite", (0.015, 0.005)))
              for (lbl, c), eta in zip((("RCT I", "rct1"), ("RCT II", "rct2")), etas)]
     return Table("table-5.3", "Tracking errors during the second iteration (K_D = 10, "
@@ -172,12 +175,33 @@ def _t57():
     circ = [("RCT I", "rct1", 0.005), ("RCT II", "rct2", 0.005), ("FEL", "fel1", 0.001),
             ("Prefilter I", "pre1", 0.003), ("Prefilter II", "pre2", 0.001)]
     comp = [("RCT I", "rct1", 0.005), ("RCT II", "rct2", 0.005)]
-    cells = [Cell(f"{lbl} circ", c, "circle", "ch5-low", {}, "eta", th(e, W, W, W))
+    cells = [Cell(f"{lbl} circ", c, "circle", "ch5-low", {}, "eta", th(e, W, W, W), "circ")
              for lbl, c, e in circ]
-    cells += [Cell(f"{lbl} comp", c, "composite", "ch5-low", {}, "eta", th(e, W, W, W))
+    cells += [Cell(f"{lbl} comp", c, "composite", "ch5-low", {}, "eta", th(e, W, W, W), "comp")
               for lbl, c, e in comp]
     return Table("table-5.7", "Tracking errors during the second iteration (K_D = 20, "
                  "K_P = 50; eta optimized)", cells)
+
+
+def printed_options(cell: Cell) -> dict:
+    """The cell's options at the thesis's printed parameters (issue 17: no search): eta where
+    the table prints it, Ishiguro's BR (no bound where the BR cell is blank: Table 4.1's
+    rectangle), Craig's gamma (a per-sample increment, the controller's default units)."""
+    opts = dict(cell.options)
+    t = cell.thesis
+    if isinstance(t.get("eta"), (int, float)):
+        opts["eta"] = float(t["eta"])
+    if cell.controller == "ishiguro" and "BR" in t:
+        opts["bound"] = float(t["BR"]) if t["BR"] is not None else 0.0
+    if cell.controller == "craig" and isinstance(t.get("gamma"), (int, float)):
+        opts["gamma"] = float(t["gamma"])
+    return opts
+
+
+# The tables whose result cells the thesis prints (issue 17's "given tables"; Table 6.2 lives
+# with the Cartesian reproductions).
+GIVEN = ("table-4.1", "table-4.2", "table-4.5", "table-4.6", "table-4.7", "table-5.1",
+         "table-5.2")
 
 
 TABLES = {t.id: t for t in [
