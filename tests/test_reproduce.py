@@ -69,6 +69,12 @@ def test_reproduce_json_rows_have_the_issue_keys(tmp_path):
     assert len(d["rows"]) == 3
     for r in d["rows"]:
         assert {"scheme", "eta", "E_p", "E_v", "E_c"} <= set(r)
+    assert d["conditions"] == "thesis"
+    assert [r["eta"] for r in d["rows"]] == [0.0045, 0.0045, 0.00001]     # printed, no search
+    assert len(d["compare"]) == 9
+    for c in d["compare"]:
+        assert {"thesis", "ours", "ratio", "rank_ok", "search"} <= set(c)
+    assert {"ordering_matches", "max_ratio", "search"} <= set(d["summary"])
     assert (tmp_path / "table-4.6.png").exists()
 
 
@@ -76,3 +82,79 @@ def test_unknown_id_is_a_named_error():
     out = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "reproduce", "table-9.9"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "error: id:" in out.stderr
+
+
+def test_every_printed_gain_set_runs_a_stable_sampled_loop_in_both_conditions():
+    """Issue 17: K_D T / lambda_min(D) < 2 at every sample of every table cell's path (PD loops
+    with the true inertia; computed torque with D^-1 D^), under thesis and firmware."""
+    from firmware_py.controllers import CONTROLLERS
+    from firmware_py.reproduce.cells import sampled_loop
+    from firmware_py.reproduce.conditions import CONDITIONS
+    from firmware_py.reproduce.joint import FAMILIES
+    from firmware_py.reproduce.tables import Cell
+
+    cells = [(tid, c) for tid, t in TABLES.items() for c in t.cells]
+    cells += [("fig-5.10", Cell(f"{fam} A={a}", "rct1", "circle", g))    # gain families
+              for fam, pts in FAMILIES.items() for a, g in pts]
+    seen = {}
+    for cond in CONDITIONS.values():
+        for tid, cell in cells:
+            key = (cond.name, cell.trajectory, repr(cell.gains), CONTROLLERS[cell.controller][1])
+            if key not in seen:
+                seen[key] = sampled_loop(cell, cond)
+            r, k, loop = seen[key]
+            assert r < 2.0, (cond.name, tid, cell.label, r, k, loop)
+    assert max(r for r, _, _ in seen.values()) > 0.5     # the check measures something
+
+
+def test_the_stretched_composite_fails_the_sampled_loop_check():
+    """The first published composite (elbow nearly stretched) is unstable at K_D = 200."""
+    from firmware_py import trajectories
+    from firmware_py.model import true_robot
+
+    tb = trajectories.make("composite", 5, pose="stretched").table(0.005)
+    r, k = trajectories.sampled_loop_ratio(tb, 200.0, true_robot())
+    assert r > 2.0
+    tb = trajectories.make("composite", 5).table(0.005)
+    assert trajectories.sampled_loop_ratio(tb, 200.0, true_robot())[0] < 2.0
+
+
+def test_compare_ratio_ties_and_reversed_ranks():
+    from firmware_py.reproduce.compare import Compared, summary
+
+    vals = [Compared("g", "a", "E_p", 1.0, 1.0), Compared("g", "b", "E_p", 2.0, 30.0),
+            Compared("g", "c", "E_p", 10.0, 20.0), Compared("g", "d", "E_p", 10.5, 5.0),
+            Compared("g", "w", "E_p", "withheld", 3.0), Compared("h", "x", "E_p", 1.0, math.inf)]
+    s = summary(vals)
+    by = {c.scheme: c for c in vals}
+    assert by["b"].ratio == pytest.approx(15.0) and by["w"].ratio is None
+    assert by["x"].ratio == math.inf and s["max_ratio"] == "inf"
+    # b (2) < c (10) and b < d (10.5) are reversed in ours; c ~ d is a tie (not checked)
+    assert by["b"].rank_ok is False and by["c"].rank_ok is False and by["a"].rank_ok is True
+    assert by["w"].rank_ok is None and by["x"].rank_ok is None
+    assert s["ordering_matches"] is False and s["within_10x"] == 3 and s["withheld"] == 1
+    ok = [Compared("g", "a", "E_p", 1.0, 2.0), Compared("g", "b", "E_p", 3.0, 9.0)]
+    assert summary(ok)["ordering_matches"] is True and summary(ok)["max_ratio"] == 3.0
+
+
+def test_the_two_conditions_differ_only_in_the_world():
+    from firmware_py.reproduce.conditions import FIRMWARE, THESIS
+
+    assert THESIS.scheme == FIRMWARE.scheme == {} and THESIS.rename == FIRMWARE.rename == {}
+    assert THESIS.payload_model == "rod" and FIRMWARE.payload_model == "tip"
+    assert FIRMWARE.composite_osc == "smooth" and FIRMWARE.composite_ch5 == "drop"
+
+
+def test_reproduce_all_json_summarises_the_given_tables(monkeypatch, capsys):
+    import firmware_py.cli.reproduce as cli
+    from firmware_py.cli.main import build_parser
+
+    monkeypatch.setattr(cli, "given_ids", lambda: ["table-4.6"])
+    args = build_parser().parse_args(["reproduce", "all", "--json", "--no-write",
+                                      "--conditions", "firmware"])
+    assert cli.run(args) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["conditions"] == "firmware"
+    t = d["tables"]["table-4.6"]
+    assert isinstance(t["ordering_matches"], bool) and t["max_ratio"] is not None
+    assert "search" in t

@@ -168,3 +168,22 @@ def test_cli_force_controller_runs_and_rejects_bad_stiffness():
     assert abs(out["metrics"]["f_ss"] - 10.0) < 1.0
     bad = run_cli("simulate", "--controller", "srnn", "--ke", "-1")
     assert bad.returncode == 2 and "error: ke:" in bad.stderr
+
+
+def test_thesis_condition_composite_jumps_in_velocity_and_scales_to_12_s():
+    """Issue 17 (e): the sine oscillation is concatenated with the moves (q continuous, qd jumps
+    by a w at both ends); the Ch. 5 path is the Ch. 4 one time-scaled to 12 s."""
+    c4 = trajectories.make("composite", 4, osc="sine")
+    c5 = trajectories.make("composite", 5, osc="sine", ch5="scaled")
+    assert (c4.cycle, c4.segment, c5.cycle, c5.segment) == (16.0, 4.0, 12.0, 3.0)
+    for c in (c4, c5):
+        t = np.array([c.segment - 1e-9, c.segment + 1e-9, 2 * c.segment - 1e-9,
+                      2 * c.segment + 1e-9])
+        q, qd, _ = c.sample(t)
+        assert np.allclose(q[0], q[1], atol=1e-6) and np.allclose(q[2], q[3], atol=1e-6)
+        w = 2 * np.pi / (c.segment / 2)
+        assert np.allclose(qd[1] - qd[0], c.osc * w, atol=1e-6)
+        assert np.allclose(qd[2] - qd[3], c.osc * w, atol=1e-6)
+    s4 = c4.sample(np.linspace(0, 16, 9)[:-1])[0]
+    s5 = c5.sample(np.linspace(0, 12, 9)[:-1])[0]
+    assert np.allclose(s4, s5)                  # the same path, 3/4 of the time

@@ -38,7 +38,8 @@ def register(sub):
     p.add_argument("--search", action="store_true",
                    help="redo the optimized-parameter search (the labelled eta-search column) "
                    "instead of the cached result")
-    p.add_argument("--no-write", action="store_true", help="do not write docs/results/ID.md")
+    p.add_argument("--no-write", action="store_true", help="do not write docs/results/ID.md "
+                   "(nor the PNGs, unless --plot-dir is given)")
     p.set_defaults(func=run)
 
 
@@ -75,7 +76,7 @@ def run(args) -> int:
     rep = run_id(ids[args.id], args.search, prog, args.conditions)
     prog.close()
     elapsed = time.monotonic() - t0
-    images = _draw(rep, args)
+    images = _draw(rep, args) if not args.no_write or args.plot_dir else []
     cmd = _command(args)
     if not args.no_write:
         _write_md(rep, cmd, images)

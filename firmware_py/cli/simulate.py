@@ -39,7 +39,8 @@ def register(sub):
                    help="plant = nominal model (no payload, no friction)")
     p.add_argument("--friction", choices=["thesis", "light"], default="thesis",
                    help="thesis: 5 sgn + 8 qdot; light: 0.5 sgn + 0.8 qdot (Ch. 7.9.6)")
-    p.add_argument("--gamma", type=finite_float, default=None, help="Craig: adaptive gain")
+    p.add_argument("--gamma", type=finite_float, default=None,
+                   help="Craig: adaptive gain, a per-sample increment (continuous gain gamma / T)")
     p.add_argument("--beta", type=finite_float, default=None, help="Craig: filter parameter")
     nn = p.add_argument_group("neural schemes")
     nn.add_argument("--eta", type=finite_float, default=None, help="update rate (scheme default)")

@@ -60,8 +60,11 @@ SCHEMES: dict[str, SchemeSpec] = {s.name: s for s in [
        inputs="qd_hist", eta=0.01),
     _s("nn-fb", "NN feedback auxiliary compensator", "(4.13), v (4.16)", 4, "ct", "u",
        inputs="q_hist", eta=0.01),
+    # Ishiguro's network sees [q, qd, qdd] (qdd by finite difference): the thesis blames its
+    # poor performance on "using accelerations as neural network controller inputs" (8.1.3).
+    # inputs=qd_hist is the earlier reading, kept as an option.
     _s("ishiguro", "Ishiguro's torque-level compensator", "(4.7-4.11)", 4, "ct", "tau",
-       signal="ishiguro", inputs="qd_hist", eta=0.01, bound=50.0),
+       signal="ishiguro", inputs="q_derivs", eta=0.01, bound=50.0),
     # Ch. 4.7.1, inverse control, Jacobian approach (J_p of 4.43)
     _s("inv-a", "Inverse control Scheme A (NN generates q_r, qd_r, qdd_r)", "(4.32-4.44)", 4,
        "ct", "ref", groups=("p", "d", "a"), ref_mode="replace", signal="jp_product",

@@ -34,6 +34,7 @@ def cell_options(cell: Cell, conditions=FIRMWARE, value=None) -> dict:
     opts = printed_options(cell)
     controller = conditions.rename.get(cell.controller, cell.controller)
     opts.update(conditions.scheme.get(controller, {}))
+    opts.update(conditions.scheme.get(f"{controller}@{cell.trajectory}", {}))
     if cell.tune and value is not None:
         opts[cell.tune] = value
     return opts
@@ -59,3 +60,26 @@ def run_cell(cell: Cell, value=None, cycles: int = 2, conditions=FIRMWARE) -> di
     if "safe_stop" in r:
         row["safe_stop"] = r["safe_stop"]
     return row
+
+
+def sampled_loop(cell: Cell, conditions=FIRMWARE) -> tuple:
+    """(max K_D T lambda_max(D^-1 M) along the cell's path, sample index, loop): the sampled
+    velocity loop must stay below 2 (issue 17). "pd": M = I (K_D T / lambda_min(D), the Ch. 5
+    schemes); "ct": M = D^ (computed torque multiplies K_D by the nominal inertia)."""
+    from firmware_py import trajectories
+    from firmware_py.model import nominal, true_robot
+
+    kw = sim_kwargs(cell, conditions)
+    chapter = CONTROLLERS[kw["controller"]][1]
+    table = kw["trajectory_obj"].table(0.005)
+    gains = kw["gains"]
+    if gains is None:
+        from hil.simulation import default_gains
+        from firmware_py.controllers import gains_preset
+
+        gains = gains_preset(default_gains(chapter))
+    plant = true_robot(payload_model=conditions.payload_model)
+    loop = "pd" if chapter == 5 else "ct"
+    r, k = trajectories.sampled_loop_ratio(table, gains.kd, plant,
+                                           None if loop == "pd" else nominal())
+    return r, k, loop
