@@ -19,7 +19,7 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
     [robot]       id* (str [A-Za-z0-9_.-]{1,64}), payload (kg, 0..50), friction ([visc, coul] >= 0),
                   uncertainty (bool)
     [controller]  name* (a scheme), trajectory, gains (preset) | kp + kd (1 or 3 numbers > 0),
-                  rate_hz (1..10000), cycles (>= 1)
+                  rate_hz (1..10000), cycles (>= 1), sync_offset (0..0.1 s)
     [nn]          eta (0, 10], alpha [0, 1), n_hidden 1..256, allow_unstable
     [force]       m, b, ke, lam (> 0), eta (> 0), realisation, allow_unstable
     [limits]      q_min, q_max (3 rad), qd_max, tau_max, tau_rate_max (3 > 0), stale_hold (>= 0),
@@ -30,7 +30,13 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
     [faults]      scenario (an existing fault scenario TOML), duration_s (soak, > 0), seed
     [drivers.can] interface (socketcand|slcan|virtual|socketcan), channel, host, port, bitrate,
                   node_ids (3 distinct 1..127), attach (bool: nnctl hil attaches to the bus
-                  instead of starting the emulator)
+                  instead of starting the emulator), nodes (the bus description, below)
+    [[drivers.can.nodes]]  one table per joint (3, in joint order): node_id*, eds | dcf (path,
+                  default our drive's EDS), rpdo / tpdo (lists of PDOs, each a list of objects
+                  "0x6040" or "0x6040:0"; default RPDO1 = 0x6040 + 0x6071, TPDO1 = 0x6064 +
+                  0x606C, TPDO2 = 0x6041 + 0x6077), mode ("cst" / 10), heartbeat_ms,
+                  rpdo_timeout_ms, identity {device_type, vendor_id, product_code, revision}
+                  (drivers/canopen_config.py; checked against the EDS on load)
     [drivers.ft]  enabled, port, baud, rate_hz
     [calibration] file (an existing JSON drive calibration, or the .toml of nnctl calibrate)
     [telemetry]   path (.csv|.mcap), decimation (>= 1), capacity (>= 16)
@@ -134,7 +140,8 @@ def _path(suffixes=None, must_exist=False):
 
 def _controllers():
     from firmware_py.controllers import CONTROLLERS
-    return sorted(CONTROLLERS)
+    from firmware_py.force import FORCE_CONTROLLERS
+    return sorted(CONTROLLERS) + sorted(FORCE_CONTROLLERS)
 
 
 def _trajectories():
@@ -196,6 +203,9 @@ SCHEMA: dict = {
         "kd": (_vec((1, 3), _pos, "numbers > 0"), None, False),
         "rate_hz": (_num(1.0, 10_000.0, unit="Hz"), 200.0, False),
         "cycles": (_int(1, 10**7), 2, False),
+        # predict each sample this far ahead, to when its torque acts (docs/schemes.md,
+        # "Actuation latency"); 0: off
+        "sync_offset": (_num(0.0, 0.1, unit="s"), 0.0, False),
     },
     "nn": {
         "eta": (_num(0.0, 10.0, lo_open=True), None, False),
@@ -243,6 +253,7 @@ SCHEMA: dict = {
         "bitrate": (None, 1_000_000, False),   # set below
         "node_ids": (_vec((3,), _int(1, 127), "integers 1..127"), (1, 2, 3), False),
         "attach": (_bool, False, False),     # nnctl hil: attach to host:port / channel
+        "nodes": (None, None, False),        # the bus description: _nodes_check (needs the dir)
     },
     "drivers.ft": {
         "enabled": (_bool, False, False),
@@ -274,7 +285,7 @@ SCHEMA: dict = {
 
 
 def _bitrate_check(f, v):
-    from hil.can_timing import check_bitrate
+    from drivers.can_timing import check_bitrate
 
     if isinstance(v, bool) or not isinstance(v, int):
         raise ConfigError(f, v, "an integer bit rate in bit/s")
@@ -326,6 +337,15 @@ class DeploymentConfig:
     sections: dict
     source: str = "<string>"
     warnings: tuple = field(default=())
+    doc: dict = field(default_factory=dict, repr=False)   # the validated input, sections flat
+
+    def override(self, updates: dict, source: str | None = None) -> "DeploymentConfig":
+        """A new config: this one's input with ``updates`` ({section: {key: value}}) laid over
+        it, validated again (so an override is checked exactly like the file)."""
+        doc = {name: dict(body) for name, body in self.doc.items()}
+        for name, body in updates.items():
+            doc.setdefault(name, {}).update(body)
+        return validate(doc, source or self.source)
 
     def __getattr__(self, k):
         s = self.__dict__.get("sections", {})
@@ -363,7 +383,9 @@ class DeploymentConfig:
         out = {"controller": c.name, "trajectory": c.trajectory, "cycles": c.cycles,
                "rate": c.rate_hz, "gains": self.gains(), "safety": self.safety_config(),
                "uncertainty": s["robot"].uncertainty, "bitrate": can.bitrate,
-               "node_ids": tuple(can.node_ids), "ft": bool(ft.enabled), "ft_baud": ft.baud,
+               "node_ids": tuple(can.node_ids) if can.nodes is None else
+               tuple(n.node_id for n in can.nodes), "nodes": can.nodes,
+               "ft": bool(ft.enabled), "ft_baud": ft.baud,
                "ft_port": ft.port, "telemetry_path": tel.path,
                "calibration": s["calibration"].file,
                "faults": fa.scenario, "duration": fa.duration_s, "seed": fa.seed}
@@ -470,7 +492,9 @@ def validate(doc: dict, source: str = "<dict>") -> DeploymentConfig:
         vals = {}
         for k, (check, default, required) in keys.items():
             f = f"{name}.{k}"
-            if k in body:
+            if name == "drivers.can" and k == "nodes":
+                vals[k] = _nodes_check(f, body[k], source) if k in body else None
+            elif k in body:
                 vals[k] = check(f, body[k])
             elif required:
                 raise ConfigError(f, None, "a value (required)")
@@ -478,7 +502,25 @@ def validate(doc: dict, source: str = "<dict>") -> DeploymentConfig:
                 vals[k] = default
         sections[name] = Section(name, vals, set(body))
     warnings = _cross_checks(sections)
-    return DeploymentConfig(sections=sections, source=source, warnings=tuple(warnings))
+    return DeploymentConfig(sections=sections, source=source, warnings=tuple(warnings),
+                            doc={name: dict(body) for name, body in flat.items()})
+
+
+def _nodes_check(f, v, source: str):
+    """[[drivers.can.nodes]]: three node tables, validated against their EDS (relative paths:
+    from the working directory, else from the configuration file's directory)."""
+    from drivers.canopen_config import node_spec
+
+    if not isinstance(v, list) or len(v) != 3:
+        raise ConfigError(f, v if not isinstance(v, list) else f"{len(v)} tables",
+                          "three [[drivers.can.nodes]] tables (joints 1, 2, 3 in order)")
+    path = str(source).split(" (+ ", 1)[0]          # an override's source: "FILE (+ ...)"
+    base = os.path.dirname(os.path.abspath(path)) if os.path.isfile(path) else None
+    specs = tuple(node_spec(t, f"{f}[{i}]", base) for i, t in enumerate(v))
+    ids = [n.node_id for n in specs]
+    if len(set(ids)) != 3:
+        raise ConfigError(f, ids, "three different node ids")
+    return specs
 
 
 def _is_loopback(host: str) -> bool:
@@ -534,6 +576,11 @@ def _cross_checks(s: dict) -> list:
                           "a loopback address (127.0.0.0/8, ::1) unless security.allow_remote = true")
     if len(set(can.node_ids)) != 3:
         raise ConfigError("drivers.can.node_ids", list(can.node_ids), "three different node ids")
+    if can.nodes is not None and "node_ids" in can.given and \
+            tuple(can.node_ids) != tuple(n.node_id for n in can.nodes):
+        raise ConfigError("drivers.can.node_ids", list(can.node_ids),
+                          "the node ids of [[drivers.can.nodes]] "
+                          f"({[n.node_id for n in can.nodes]}), or leave node_ids out")
     ft = s["drivers.ft"]
     if ft.enabled:
         from drivers import ft_protocol as ftp
@@ -553,7 +600,7 @@ def _check_calibration(path: str) -> None:
     import json
 
     if path.lower().endswith(".toml"):        # the file of nnctl calibrate (checksummed, versioned)
-        from calibration.file import load
+        from firmware_py.calibration_file import load
 
         try:
             load(path)

@@ -17,13 +17,13 @@ from firmware_py.errors import ConfigError
 from firmware_py.executive import Clock, Executive, Recorder
 from firmware_py.model import RobotModel, nominal, true_robot
 from firmware_py.rt import ptr
-from firmware_py.rt.loopback import loopback_hardware
+from drivers.memory import memory_hardware as loopback_hardware
 from firmware_py.rt.realtime import (RealtimeClock, RealtimeConfig, RealtimeError,
                                      RealtimeSession, parse_cpus)
 from firmware_py.safety import Reason, SafetyConfig
 from firmware_py.telemetry import Telemetry
 from hil.plant import Plant
-from hil.simulation import LockstepClock
+from lab.simulate import LockstepClock
 
 T = 0.005
 
@@ -207,7 +207,7 @@ def test_fast_and_reference_paths_agree(name):
 
 
 def test_simulation_uses_the_same_executive_with_the_lockstep_clock():
-    from hil.simulation import simulate
+    from lab.simulate import simulate
 
     r = simulate("tdc", "circle", cycles=1)
     assert "safe_stop" not in r and r["cycles"][0]["E_p"] < 0.1
@@ -234,6 +234,43 @@ def test_summary_has_the_run_report():
             t = clk.now() + 1e-3
             clk.sleep_until(t)
             assert clk.now() >= t
+
+
+
+def test_realtime_clock_keeps_the_loop_statistics():
+    """The one RealtimeClock (the HIL harness's too): response time from each release to the
+    next sleep_until, wake-up lateness, overruns (a deadline already past: no sleep), the hook
+    once per cycle before sleeping; at most ``stats`` cycles kept, none without it."""
+    calls = []
+    clk = RealtimeClock("spin", 2e-4, stats=4, hook=lambda: calls.append(1))
+    clk.begin()
+    for _ in range(3):
+        clk.sleep_until(clk.now() + 1e-3)
+    clk.sleep_until(clk.now() - 1.0)                 # already past: an overrun
+    for _ in range(3):
+        clk.sleep_until(clk.now() + 5e-4)            # beyond capacity: not recorded
+    assert len(calls) == 7 and clk.overruns == 1
+    assert clk.n == 4 and clk.nw == 4
+    assert np.all(clk.wake[:4] >= 0.0) and np.all(clk.resp[:4] >= 0.0)
+    s = clk.summary()
+    assert s["overruns"] == 1 and s["latency_us"]["n"] == 4 and s["wake_us"]["n"] == 4
+    assert s["wake_us"]["max"] < 1e6
+    plain = RealtimeClock("sleep")
+    plain.sleep_until(plain.now() + 1e-4)
+    assert plain.n == 0 and plain.summary()["latency_us"] == {"n": 0}
+
+
+def test_one_place_sets_scheduling_affinity_and_memory_locking():
+    """Only firmware_py/rt/realtime.py calls the OS for SCHED_FIFO, affinity and mlockall."""
+    import pathlib
+    import re
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    pat = re.compile(r"os\.sched_setscheduler|os\.sched_setaffinity|\.mlockall\(")
+    found = sorted(str(p.relative_to(root)) for d in ("firmware_py", "drivers", "hil", "calibration",
+                                                      "lab", "nnctl")
+                   for p in (root / d).rglob("*.py") if pat.search(p.read_text()))
+    assert found == ["firmware_py/rt/realtime.py"]
 
 
 # -- real-time setup -------------------------------------------------------------------------------
@@ -311,7 +348,7 @@ def test_nnctl_bench_json_shape():
     import subprocess
     import sys
 
-    p = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "bench", "--json",
+    p = subprocess.run([sys.executable, "-m", "nnctl", "bench", "--json",
                         "--controllers", "pd,rct1", "--steps", "200", "--alloc-steps", "20",
                         "--rates", "1000,200", "--duration", "0.1", "--no-rt",
                         "--telemetry", "ring"], capture_output=True, text=True, timeout=300)
@@ -325,6 +362,6 @@ def test_nnctl_bench_json_shape():
         assert {"missed", "cycles", "latency_us", "cpu_pct"} <= set(loop)
         assert set(loop["latency_us"]) == {"median", "p99", "p999", "max"}
     assert out["plant"]["realtime_factor"] > 0 and "load" in out
-    bad = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "bench", "--rates", "0"],
+    bad = subprocess.run([sys.executable, "-m", "nnctl", "bench", "--rates", "0"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "error: rates:" in bad.stderr

@@ -6,10 +6,10 @@ import sys
 
 import pytest
 
-from firmware_py.reproduce import providers
-from firmware_py.reproduce.joint import load_cache, save_cache
-from firmware_py.reproduce.search import log_grid, search
-from firmware_py.reproduce.tables import TABLES
+from lab.reproduce import providers
+from lab.reproduce.joint import load_cache, save_cache
+from lab.reproduce.search import log_grid, search
+from lab.reproduce.tables import TABLES
 
 REQUIRED = ["table-4.1", "table-4.2", "table-4.3", "table-4.4", "table-4.5", "table-4.6",
             "table-4.7", "table-5.1", "table-5.2", "table-5.3", "table-5.5", "table-5.6",
@@ -60,7 +60,7 @@ def test_cache_write_is_atomic_and_versioned(tmp_path):
 
 
 def test_reproduce_json_rows_have_the_issue_keys(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "reproduce", "table-4.6",
+    out = subprocess.run([sys.executable, "-m", "nnctl", "reproduce", "table-4.6",
                           "--json", "--no-write", "--plot-dir", str(tmp_path)],
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
@@ -79,7 +79,7 @@ def test_reproduce_json_rows_have_the_issue_keys(tmp_path):
 
 
 def test_unknown_id_is_a_named_error():
-    out = subprocess.run([sys.executable, "-m", "firmware_py.cli.main", "reproduce", "table-9.9"],
+    out = subprocess.run([sys.executable, "-m", "nnctl", "reproduce", "table-9.9"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "error: id:" in out.stderr
 
@@ -88,10 +88,10 @@ def test_every_printed_gain_set_runs_a_stable_sampled_loop_in_both_conditions():
     """Issue 17: K_D T / lambda_min(D) < 2 at every sample of every table cell's path (PD loops
     with the true inertia; computed torque with D^-1 D^), under thesis and firmware."""
     from firmware_py.controllers import CONTROLLERS
-    from firmware_py.reproduce.cells import sampled_loop
-    from firmware_py.reproduce.conditions import CONDITIONS
-    from firmware_py.reproduce.joint import FAMILIES
-    from firmware_py.reproduce.tables import Cell
+    from lab.reproduce.cells import sampled_loop
+    from lab.reproduce.conditions import CONDITIONS
+    from lab.reproduce.joint import FAMILIES
+    from lab.reproduce.tables import Cell
 
     cells = [(tid, c) for tid, t in TABLES.items() for c in t.cells]
     cells += [("fig-5.10", Cell(f"{fam} A={a}", "rct1", "circle", g))    # gain families
@@ -120,7 +120,7 @@ def test_the_stretched_composite_fails_the_sampled_loop_check():
 
 
 def test_compare_ratio_ties_and_reversed_ranks():
-    from firmware_py.reproduce.compare import Compared, summary
+    from lab.reproduce.compare import Compared, summary
 
     vals = [Compared("g", "a", "E_p", 1.0, 1.0), Compared("g", "b", "E_p", 2.0, 30.0),
             Compared("g", "c", "E_p", 10.0, 20.0), Compared("g", "d", "E_p", 10.5, 5.0),
@@ -138,7 +138,7 @@ def test_compare_ratio_ties_and_reversed_ranks():
 
 
 def test_the_two_conditions_differ_only_in_the_world():
-    from firmware_py.reproduce.conditions import FIRMWARE, THESIS
+    from lab.reproduce.conditions import FIRMWARE, THESIS
 
     assert THESIS.scheme == FIRMWARE.scheme == {} and THESIS.rename == FIRMWARE.rename == {}
     assert THESIS.payload_model == "rod" and FIRMWARE.payload_model == "tip"
@@ -146,8 +146,8 @@ def test_the_two_conditions_differ_only_in_the_world():
 
 
 def test_reproduce_all_json_summarises_the_given_tables(monkeypatch, capsys):
-    import firmware_py.cli.reproduce as cli
-    from firmware_py.cli.main import build_parser
+    import nnctl.reproduce as cli
+    from nnctl.main import build_parser
 
     monkeypatch.setattr(cli, "given_ids", lambda: ["table-4.6"])
     args = build_parser().parse_args(["reproduce", "all", "--json", "--no-write",
