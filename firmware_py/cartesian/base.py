@@ -183,8 +183,13 @@ class CartesianController(Controller):
             self._tau_hist.delayed(self.delay - 1, self._tau_d)
             self._qd_hist.delayed(self.delay - 1, self._qd_d)
             w = self._w
-            np.subtract(meas.qd, self._qd_d, out=w)
-            w /= self.lam
+            if self.delay > 1:   # qdd(t - lam): the period that tau(t - lam) drove
+                self._qd_hist.delayed(self.delay - 2, self._qm)
+                np.subtract(self._qm, self._qd_d, out=w)
+                w /= self.period
+            else:
+                np.subtract(meas.qd, self._qd_d, out=w)
+                w /= self.lam
             np.subtract(qdd, w, out=w)
             dyn.inertia_lumped(th, meas.q, self.D)
             np.dot(self.D, w, out=tau_out)

@@ -194,10 +194,17 @@ def torque(th, q, qd, V, cfg, sc, J, Jd, tau, W, A, LU, tbuf, tidx, qbuf, qidx, 
         k = int(cfg[5]) - 1
         ring_delayed(tbuf, tidx, k, tau_d)
         ring_delayed(qbuf, qidx, k, qd_d)
-        for i in range(3):
-            w[i] = qd[i] - qd_d[i]
-            w[i] = w[i] / cfg[6]
-            w[i] = qdd[i] - w[i]
+        if k > 0:                 # qdd(t - lam): the period that tau(t - lam) drove
+            ring_delayed(qbuf, qidx, k - 1, qm)
+            for i in range(3):
+                w[i] = qm[i] - qd_d[i]
+                w[i] = w[i] / (cfg[6] / cfg[5])
+                w[i] = qdd[i] - w[i]
+        else:
+            for i in range(3):
+                w[i] = qd[i] - qd_d[i]
+                w[i] = w[i] / cfg[6]
+                w[i] = qdd[i] - w[i]
         inertia_lumped(th, q, D)
         for i in range(3):
             tau[i] = D[i, 0] * w[0] + D[i, 1] * w[1] + D[i, 2] * w[2]

@@ -637,12 +637,17 @@ class RobustAdaptiveImpedance(ForceController):
     the test that shows so. Tangent axes: V = x_d'' + M^-1 [B e' + K e]. No force feedforward:
     the time-delay estimate absorbs the contact torque with the rest of h-bar (8.35).
     Omega(t - lam) and the force error (t - lam) are kept in ring buffers (delay lam / T samples).
+    With lam > T (the law run faster than the delay, e.g. T = 1 ms, lam = 5 ms), ``omega_update``
+    says how (8.18) is read: "held" (default) updates Omega once per lam and holds it in between
+    (one recursion sampled at lam, the thesis's sampled adaptation); "per_sample" evaluates the
+    recursion over lam at every cycle (lam / T interleaved chains; measured unstable on the crack
+    at T = 1 ms, lam = 5 ms, eta = 0.3: docs/force.md). At lam = T the two are the same law.
     """
 
     name = "raic"
 
     def __init__(self, model, gains, period, *, eta=0.0, omega_sign=1.0, ke_estimate=None,
-                 force_unstable=False, **kw):
+                 force_unstable=False, omega_update="held", **kw):
         kw.setdefault("inner", "tdc")
         kw.setdefault("feedforward", False)
         super().__init__(model, gains, period, **kw)
@@ -650,6 +655,9 @@ class RobustAdaptiveImpedance(ForceController):
         if omega_sign not in (1, -1, 1.0, -1.0):
             raise ConfigError("omega_sign", omega_sign, "+1 (correct) or -1 (the sign trap)")
         self.omega_sign = float(omega_sign)
+        if omega_update not in ("held", "per_sample"):
+            raise ConfigError("omega_update", omega_update, "held or per_sample")
+        self.omega_update = omega_update
         self.b = self.m * self.kd
         self.k = self.m * self.kp
         self.stability = None
@@ -687,7 +695,8 @@ class RobustAdaptiveImpedance(ForceController):
         Vf = self.Vf
         e = self.xe - self.Xf[0]
         if self.in_contact:
-            if self.eta > 0.0:
+            if self.eta > 0.0 and (self.omega_update == "per_sample"
+                                   or int(round(t / self.period)) % self.delay == 0):
                 self._omega.delayed(self.delay - 1, self._o)     # Omega(t - lam)
                 self._ferr.delayed(self.delay - 1, self._e)      # (f_d - f_e)(t - lam)
                 self.omega = float(self._o[0] + self.eta * self._e[0] / b[0])

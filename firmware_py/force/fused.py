@@ -46,7 +46,7 @@ REF_CODES = {"sensed": 0, "known": 1, "fixed": 2}
 
 # fcfg[] slots (parameters, fixed after construction)
 (G_LAW, G_FON, G_LATCH, G_FF, G_XE, G_REF, G_KEHAT, G_DXR, G_KPF, G_KDF, G_NN, G_WF, G_FSC,
- G_OSIGN, G_EXPL, G_T, G_TT, G_PER, G_NB, G_SIZE) = range(20)
+ G_OSIGN, G_EXPL, G_T, G_TT, G_PER, G_NB, G_OHOLD, G_SIZE) = range(21)
 
 
 def attach(controller):
@@ -124,7 +124,10 @@ if ptr.AVAILABLE:
             if touching and sc[F_CT] != sc[F_CT]:
                 sc[F_CT] = t
             sc[F_INC] = 1.0 if ((sc[F_INC] > 0.5 and g[G_LATCH] > 0.5) or touching) else 0.0
-            ran_nn = _law(P, law, g, sc, T, eta, alpha, primed, Xf, Vf, Ff, Xdf, Xddf, Xr, Xdr,
+            eta_l = eta
+            if law == 5 and g[G_OHOLD] > 0.5 and int(round(t / T)) % P[S_DEL] != 0:
+                eta_l = 0.0     # omega_update "held": (8.18) once per lambda, held in between
+            ran_nn = _law(P, law, g, sc, T, eta_l, alpha, primed, Xf, Vf, Ff, Xdf, Xddf, Xr, Xdr,
                           Xddr, kp, kd, m, b, k)
         use_ff = (not hold) and g[G_FF] > 0.5
         ki, xi = v3(S_KI), v3(S_XI)
@@ -365,6 +368,7 @@ class FusedForce(_cf.TaskSpaceStep):
         g[G_T], g[G_TT] = c.period, (task.T if task is not None else 1.0)
         g[G_PER] = task is not None and task.periodic
         g[G_NB] = max(1, c.blend_cycles)
+        g[G_OHOLD] = getattr(c, "omega_update", "held") == "held"
         t.put(S_FCFG, g, np.float64, (G_SIZE,))
         self._z3 = np.zeros((6, 3))                   # placeholders for absent law arrays
         lv = getattr(c, "_v9", None) if law == 2 else getattr(c, "_v", None)
