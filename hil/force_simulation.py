@@ -259,10 +259,12 @@ def force_figure(runs, path, title="", position="normal"):
 
 def simulate_cartesian(scheme: str = "none", *, cycles: int = 2, T: float = 0.005, gains=None,
                        uncertainty: bool = True, friction=(5.0, 8.0), payload: float = 10.0,
-                       keep_log: bool = False, **options) -> dict:
+                       robot=None, keep_log: bool = False, **options) -> dict:
     """Ch. 6: one Cartesian scheme (:mod:`firmware_py.cartesian.schemes`) on the 45-degree
     circle, through the executive; per cycle E_p = sum ||X_d - X||^2, E_v = sum ||Xd_d - Xd||^2
-    (6.25) over samples k = cN+1 .. (c+1)N, and the NN output range during the cycle."""
+    (6.25) over samples k = cN+1 .. (c+1)N, and the NN output range during the cycle.
+    ``robot``: the true plant's RobotParams (overrides uncertainty / friction / payload, e.g.
+    the payload spread along link 3 of the thesis condition)."""
     from firmware_py.cartesian.schemes import CartesianScheme
     from firmware_py.cartesian.table import circle_table
 
@@ -271,10 +273,14 @@ def simulate_cartesian(scheme: str = "none", *, cycles: int = 2, T: float = 0.00
     table = circle_table(T)
     model = RobotModel(nominal())
     if gains is None:
-        gains = Gains.of(100.0, 20.0) if scheme not in ("fel", "rct") else Gains.of(1e4, 500.0)
+        gains = (Gains.of(100.0, 20.0) if scheme not in ("fel", "rct", "pd")
+                 else Gains.of(1e4, 500.0))
     elif not isinstance(gains, Gains):
         gains = Gains.of(*gains)
-    true_params = true_robot(payload, *friction) if uncertainty else nominal()
+    if robot is not None:
+        true_params = robot
+    else:
+        true_params = true_robot(payload, *friction) if uncertainty else nominal()
     plant = Plant(true_params, T, q0=table.q[0], qd0=table.qd[0])
     hw = Hardware(MemoryEncoder(plant), MemoryAmplifier(plant))
     ctl = CartesianScheme(model, gains, T, task=table, scheme=scheme, **options)

@@ -2,7 +2,7 @@
 
 Same pattern as :mod:`firmware_py.force.fused`: one compiled call per cycle on an address table
 of the scheme's own arrays (no allocator call), the numpy ``CartesianScheme.update`` staying the
-reference (``detach(controller)`` forces it). Schemes: none, s1-s4 (filters 1-3), fel, rct.
+reference (``detach(controller)`` forces it). Schemes: none, s1-s4 (filters 1-3), fel, rct, pd.
 """
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from firmware_py.nn import kernels as _nk
 from firmware_py.rt import ptr
 from firmware_py.rt import ring as _ring
 
-SCHEME_CODES = {"none": 0, "s1": 1, "s2": 2, "s3": 3, "s4": 4, "fel": 5, "rct": 6}
+SCHEME_CODES = {"none": 0, "s1": 1, "s2": 2, "s3": 3, "s4": 4, "fel": 5, "rct": 6, "pd": 7}
 
 # address-table slots every task-space step has (TaskSpaceStep fills them; force/fused.py
 # extends the list), then this module's own
@@ -90,7 +90,7 @@ if ptr.AVAILABLE:
         nout = P[S_NOUT]
         phi = carray(ptr.f64p(P[S_PHI]), nout)
         ran = 0
-        if sch != 0:
+        if sch != 0 and sch != 7:
             if sch == 1 or sch == 2:
                 _dyn.inertia_lumped(th, q, D)
                 for j in range(3):

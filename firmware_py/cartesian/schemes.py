@@ -19,6 +19,10 @@ the position error only (6.19); ``filter=2`` also its finite difference in the v
 (E = X_d + Phi_x - X, E' = Xd_d + Phi_x' - Xd, as (6.29)); ``filter=3`` also the second
 difference in the acceleration.
 
+Uncompensated: "none" is Cartesian computed torque (6.5)-(6.6) without a network; "pd" is the
+non-model Cartesian PD (6.26) with Phi = 0, F = K_D eps' + K_P eps, tau = J^T F (the baseline of
+the non-model Table 6.3).
+
 Non-model (6.26)-(6.29), ``base="pd"``: F = K_D eps' + K_P eps (+ Phi_f: Cartesian FEL, "fel"),
 or with Phi_x in the reference (RCT, "rct", filters 1 and 2; inputs X_d(t), X_d(t-1)); training
 signal v' = K_D eps' + K_P eps, back-propagated as v' for both (as the joint-space RCT of
@@ -34,7 +38,8 @@ from firmware_py.errors import ConfigError
 from firmware_py.force.controllers import _NNMixin
 from firmware_py.model import dyn
 
-SCHEMES = ("none", "s1", "s2", "s3", "s4", "fel", "rct")
+SCHEMES = ("none", "s1", "s2", "s3", "s4", "fel", "rct", "pd")
+NO_NN = ("none", "pd")            # no network: Cartesian computed torque / non-model PD
 
 
 class CartesianScheme(CartesianController, _NNMixin):
@@ -56,13 +61,13 @@ class CartesianScheme(CartesianController, _NNMixin):
             raise ConfigError("task", task, "a CartesianTable (e.g. cartesian.circle_table)")
         self.scheme = scheme
         self.filter = int(filter)
-        self.base = "pd" if scheme in ("fel", "rct") else "ct"
+        self.base = "pd" if scheme in ("fel", "rct", "pd") else "ct"
         self.name = f"cart-{scheme}" + (f"-f{filter}" if scheme in ("s4", "rct") else "")
         self.kp = np.array(self.gains.kp, float)
         self.kd = np.array(self.gains.kd, float)
         if taps is None:
             taps = 2 if scheme == "rct" else 3
-        self._init_nn(3, eta if scheme != "none" else 0.0, alpha, hidden, init, seed, taps=taps)
+        self._init_nn(3, eta if scheme not in NO_NN else 0.0, alpha, hidden, init, seed, taps=taps)
         self.U = np.zeros(3)
         self.v = np.zeros(3)
         self.err = np.zeros(3)
@@ -95,7 +100,7 @@ class CartesianScheme(CartesianController, _NNMixin):
         else:
             self.v[:] = pos                                                # v' (6.27)
         sch = self.scheme
-        if sch != "none":
+        if sch not in NO_NN:
             th = self.model.theta
             if sch in ("s1", "s2"):
                 dyn.inertia_lumped(th, meas.q, self.D)
@@ -141,4 +146,4 @@ class CartesianScheme(CartesianController, _NNMixin):
         d["scheme"] = self.scheme
         d["filter"] = self.filter
         d["path"] = "fused" if self._fast is not None else "reference"
-        return self._nn_diag(d) if self.scheme != "none" else d
+        return self._nn_diag(d) if self.scheme not in NO_NN else d
