@@ -23,7 +23,7 @@ SCHEME_CODES = {"none": 0, "s1": 1, "s2": 2, "s3": 3, "s4": 4, "fel": 5, "rct": 
  S_TH, S_SC, S_X, S_XD, S_XDDM, S_J, S_JD, S_XDP, S_QDP, S_TBUF, S_TIDX, S_QBUF, S_QIDX, S_DEL,
  S_W, S_A, S_LU, S_D, S_CFG, S_KP, S_KD, S_MEM, S_NIN, S_NH, S_NOUT, S_NR, S_NX, S_NV, S_NPHI,
  S_PHI, S_HBUF, S_HIDX, S_TAPS, S_PMIN, S_PMAX, TASK_SLOTS) = range(50)
-S_U, S_VV, S_ERR, S_F, S_PP, S_PP2, S_Y, S_SIZE = range(TASK_SLOTS, TASK_SLOTS + 8)
+S_U, S_VV, S_ERR, S_F, S_PP, S_PP2, S_Y, S_GE, S_SIZE = range(TASK_SLOTS, TASK_SLOTS + 9)
 # scheme cfg: code, filter, base ct, T, table T, periodic
 G_SCH, G_FIL, G_CT, G_T, G_TT, G_PER, G_SIZE = range(7)
 NNS = _ck.C_SIZE      # the scheme's "network started" scalar slot
@@ -69,7 +69,7 @@ if ptr.AVAILABLE:
         W = carray(ptr.f64p(P[S_W]), (8, 3))
         cfg = carray(ptr.f64p(P[S_CFG]), 7 + G_SIZE)
         kp, kd, U, v, err, F = v3(S_KP), v3(S_KD), v3(S_U), v3(S_VV), v3(S_ERR), v3(S_F)
-        pp, pp2, y = v3(S_PP), v3(S_PP2), v3(S_Y)
+        pp, pp2, y, ge = v3(S_PP), v3(S_PP2), v3(S_Y), v3(S_GE)
         g = cfg[7:]
         sch = int(g[G_SCH])
         fil = int(g[G_FIL])
@@ -103,7 +103,7 @@ if ptr.AVAILABLE:
                         err[i] = J[i, 0] * y[0] + J[i, 1] * y[1] + J[i, 2] * y[2]
             elif sch == 4:
                 for i in range(3):
-                    err[i] = kp[i] * v[i]
+                    err[i] = ge[i] * v[i]
             else:
                 for i in range(3):
                     err[i] = v[i]
@@ -257,6 +257,7 @@ class FusedCartesian(TaskSpaceStep):
             t.put(slot, a, np.float64, (3,))
         self._y = np.zeros(3)
         t.put(S_Y, self._y, np.float64, (3,))
+        t.put(S_GE, c.grad_gain, np.float64, (3,))
         nn = self._net = c.net
         if nn._packed[3] != 3:
             raise ValueError("cartesian fused step: the network must have 3 outputs")

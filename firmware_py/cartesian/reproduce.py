@@ -240,6 +240,74 @@ def table_6_2(search=False, progress=None, conditions="thesis"):
                 "(eta as printed, alpha = 0.9)", rows, notes, conditions)
 
 
+# Table 6.2's readings: each a switch on top of the thesis condition (name, payload, options)
+READINGS_6_2 = (
+    ("thesis condition (payload along link 3, K_P v)", "rod", {}),
+    ("payload at the tip (the firmware condition)", "tip", {}),
+    ("exact gradient K_P (+ K_D/T) (+ 1/T^2)", "rod", {"grad": "exact"}),
+    ("unit error v", "rod", {"grad": "unit"}),
+    ("computed torque at the sample, not the hold midpoint", "rod", {"ct_eval": "sample"}),
+    ("random initial weights +-0.5 (seed 1)", "rod", {"init": "uniform", "seed": 1}),
+    ("two input taps X_d(t), X_d(t-1)", "rod", {"taps": 2}),
+)
+
+
+def table_6_2_readings(search=False, progress=None, conditions="thesis"):
+    """Each reading of READINGS_6_2 at the printed eta: the three filters, ordering, max ratio."""
+    _check_condition(conditions)
+    cells = [(1, 0.00001, (0.0011, 0.0721, -0.025, 0.144)),
+             (2, 0.0000015, (0.0016, 0.0186, -0.019, 0.14)),
+             (3, 0.0000001, (0.1927, 0.9922, -0.019, 0.14))]
+    out = []
+    for name, payload, opts in READINGS_6_2:
+        cond = "thesis" if payload == "rod" else "firmware"
+        rows = []
+        for f, eta, (ep, ev, lo, hi) in cells:
+            r = _run("s4", eta, cond, filter=f, **opts)
+            if progress:
+                progress()
+            r["thesis"] = {"E_p": ep, "E_v": ev, "phi_min": lo, "phi_max": hi}
+            r["ratio"] = {q: _ratio(r.get(q), r["thesis"][q]) for q in QUANTITIES}
+            rows.append(r)
+        c = compare(rows)
+        row = {"case": name, "payload": payload, "options": opts,
+               "ordering_matches": c["ordering_matches"], "max_ratio": c["max_ratio"],
+               "ranks_agree": c["ranks_agree"]}
+        for i, r in enumerate(rows, 1):
+            row[f"F{i}"] = {k: r.get(k) for k in ("E_p", "E_v", "phi_min", "phi_max", "stable")}
+        out.append(row)
+    head = ["reading"] + [f"F{i} {q}" for i in (1, 2, 3) for q in ("E_p", "E_v")] + [
+        "phi_max F1/F2/F3", "ranks E_p / E_v", "max ratio"]
+    md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head),
+          "| thesis (Table 6.2) | 0.0011 | 0.0721 | 0.0016 | 0.0186 | 0.1927 | 0.9922 | "
+          "0.144 / 0.14 / 0.14 | - | 1 |"]
+    for row in out:
+        cells_ = [row["case"]]
+        for i in (1, 2, 3):
+            cells_ += [_fmt(row[f"F{i}"]["E_p"]), _fmt(row[f"F{i}"]["E_v"])]
+        cells_.append(" / ".join(_fmt(row[f"F{i}"]["phi_max"]) for i in (1, 2, 3)))
+        rk = row["ranks_agree"]
+        cells_ += [f"{_fmt(rk['E_p'])} / {_fmt(rk['E_v'])}", _fmt(row["max_ratio"])]
+        md.append("| " + " | ".join(cells_) + " |")
+    sens = []
+    for f in (0.1, 0.3, 1.0, 3.0):
+        r = _run("s4", 1e-5 * f, "thesis", filter=1)
+        if progress:
+            progress()
+        sens.append(f"eta {1e-5 * f:.1e}: E_p {r['E_p']:.3g}, E_v {r['E_v']:.3g}")
+    notes = ["Scheme 4, filters 1-3, at the printed eta (1e-5, 1.5e-6, 1e-7), second cycle; each "
+             "row switches one reading on top of the thesis condition; 'inf' is a diverged run "
+             "(safe stop).",
+             "Filter 1 against its eta (thesis condition; an explanation, not a search): "
+             + "; ".join(sens) + ". E_p goes as eta^-2: the filter-1 loop is an integrator on "
+             "the network's output biases (w(0) = 0 keeps the hidden layer at 0.5)."]
+    rep = Reproduction("table-6.2-readings", "Table 6.2 under each reading (printed eta)", out,
+                       "\n".join(md), notes, [])
+    rep.compare = {"conditions": conditions, "ranks_agree": {}, "ordering_matches": None,
+                   "max_ratio": None}
+    return rep
+
+
 def table_6_3(search=False, progress=None, conditions="thesis"):
     _check_condition(conditions)
     g = GAINS_6_3[conditions]
@@ -332,4 +400,4 @@ def fig_6_7(search=False, progress=None, conditions="thesis"):
 
 
 IDS = {"table-6.1": table_6_1, "table-6.2": table_6_2, "table-6.3": table_6_3,
-       "fig-6.7": fig_6_7}
+       "fig-6.7": fig_6_7, "table-6.2-readings": table_6_2_readings}

@@ -14,6 +14,11 @@ s3      tau = J^T [D*^ (U + Phi_u) + h*^]   (6.16)       v
 s4      U with X_d + Phi_x (6.19), filter 1              K_P v
 ======  ==============================================  =========================================
 
+Scheme 4's error: ``grad="kp"`` (default) K_P v for every filter, the factor (6.23) states for
+Scheme 4; ``"exact"`` the full dv/dPhi_x of the filter, K_P (+ K_D / T) (+ 1 / T^2); ``"unit"``
+v itself. Measured at the printed eta of Table 6.2 (docs/schemes.md): "exact" diverges for
+filters 2 and 3, "unit" learns ~100 x too slowly; "kp" reproduces filters 2 and 3.
+
 Scheme 4 filters (Table 6.2; the thesis does not define them, ours): ``filter=1`` Phi_x enters
 the position error only (6.19); ``filter=2`` also its finite difference in the velocity error
 (E = X_d + Phi_x - X, E' = Xd_d + Phi_x' - Xd, as (6.29)); ``filter=3`` also the second
@@ -39,7 +44,8 @@ from firmware_py.force.controllers import _NNMixin
 from firmware_py.model import dyn
 
 SCHEMES = ("none", "s1", "s2", "s3", "s4", "fel", "rct", "pd")
-NO_NN = ("none", "pd")            # no network: Cartesian computed torque / non-model PD
+NO_NN = ("none", "pd")
+GRADS = ("kp", "exact", "unit")            # no network: Cartesian computed torque / non-model PD
 
 
 class CartesianScheme(CartesianController, _NNMixin):
@@ -51,7 +57,7 @@ class CartesianScheme(CartesianController, _NNMixin):
     _nn_started = _scalar(C_SIZE, bool)
 
     def __init__(self, model, gains, period, *, task=None, scheme="s3", filter=1, eta=0.01,
-                 alpha=0.9, hidden=6, init="zero", seed=0, taps=None, **kw):
+                 alpha=0.9, hidden=6, init="zero", seed=0, taps=None, grad="kp", **kw):
         super().__init__(model, gains, period, task=task, **kw)
         if scheme not in SCHEMES:
             raise ConfigError("scheme", scheme, "one of " + ", ".join(SCHEMES))
@@ -65,6 +71,13 @@ class CartesianScheme(CartesianController, _NNMixin):
         self.name = f"cart-{scheme}" + (f"-f{filter}" if scheme in ("s4", "rct") else "")
         self.kp = np.array(self.gains.kp, float)
         self.kd = np.array(self.gains.kd, float)
+        if grad not in GRADS:
+            raise ConfigError("grad", grad, "one of " + ", ".join(GRADS))
+        self.grad = grad
+        g = {"kp": self.kp, "unit": np.ones(3),
+             "exact": self.kp + (self.kd / self.period if self.filter >= 2 else 0.0)
+             + (1.0 / self.period ** 2 if self.filter >= 3 else 0.0)}[grad]
+        self.grad_gain = np.array(g, float)        # Scheme 4: error = grad_gain * v
         if taps is None:
             taps = 2 if scheme == "rct" else 3
         self._init_nn(3, eta if scheme not in NO_NN else 0.0, alpha, hidden, init, seed, taps=taps)
@@ -107,7 +120,7 @@ class CartesianScheme(CartesianController, _NNMixin):
                 Dinv_JT_v = np.linalg.solve(self.D, self.J.T @ self.v)
                 self.err[:] = Dinv_JT_v if sch == "s1" else self.J @ Dinv_JT_v
             elif sch == "s4":
-                self.err[:] = kp * self.v
+                np.multiply(self.grad_gain, self.v, out=self.err)
             else:
                 self.err[:] = self.v
             self._nn_step(ref.x, self.err)
