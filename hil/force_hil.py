@@ -318,6 +318,8 @@ def force_block(t, f, sc, table_T):
     fd = np.full(len(t), float(sc.fd))
     m = force_metrics(t, f, fd, None, band_frac=BAND_FRAC, band_min=0.0, hold=0.5,
                       contact_level=1.0)
+    m10 = force_metrics(t, f, fd, None, band_frac=0.10, band_min=0.0, hold=0.5,
+                        contact_level=1.0)
     mv = _window(t, sc.approach_s, sc.approach_s + sc.move_s)
     hold = _window(t, sc.approach_s - 1.0, sc.approach_s)
     end = t >= sc.approach_s + sc.move_s
@@ -328,6 +330,7 @@ def force_block(t, f, sc, table_T):
         "peak_n": float(np.max(f)) if len(f) else None,
         "settling_s": m["settling_s"],
         "settling_band_pct": 100 * BAND_FRAC,
+        "settling_10pct_s": m10["settling_s"],
         "motion_max_dev_pct": float(100 * np.max(np.abs(dev))) if dev.size else None,
         "motion_min_n": float(np.min(f[mv])) if mv.any() else None,
         "motion_max_n": float(np.max(f[mv])) if mv.any() else None,

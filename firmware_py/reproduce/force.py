@@ -10,6 +10,18 @@ Parameters where the thesis is silent are fixed in docs/force.md. Two rules appl
 * Update rates at 1 ms: every on-line law here (back-propagation with momentum, the Omega
   update (8.18)) is a per-sample integrator, so the thesis's eta (tuned at 5 ms) is scaled by
   T / 5 ms to keep the same adaptation per second (eta_1ms = eta_thesis / 5).
+
+``--conditions`` (issue 17): the Ch. 8.2 IDs (fig-8.9 .. fig-8.14) run under
+
+* ``thesis``: lambda = 5 ms, the thesis's delay of the time-delay inner loop and of (8.18),
+  with the printed eta, Omega updated once per lambda; the impedance law itself evaluated at
+  T = 1 ms ("continuous impedance": the thesis's own analysis (8.19)-(8.32) treats f_e and x'
+  as continuous). Beside each adaptive case: the same sampled at T = lambda = 5 ms, the same
+  with a 10x softer environment, and the firmware 1 ms run;
+* ``firmware``: lambda = T = 1 ms, eta x T / 5 ms (the runs of docs/results before issue 17).
+
+The Ch. 7 IDs have no delay in their laws and run the same under both conditions (the law at
+1 ms where the 5 ms loop is unstable, eta x T / 5 ms).
 """
 from __future__ import annotations
 
@@ -91,7 +103,8 @@ def _figs(stem, runs, title, position="normal"):
 # -- Chapter 7.6: TBNNIC ------------------------------------------------------------------------------
 def _tbnnic(fid, title, env, task, ke, eta, gains, reference, fixed_ke_run=False,
             duration=8.0):
-    def run(search=False, progress=None):
+    def run(search=False, progress=None, conditions="thesis"):
+        _check_conditions(conditions)
         m, b, k = 1.0, gains[1][0], gains[0][0]
         T = choose_period(m, b, k, ke if not isinstance(ke, str) else 11000.0)
         base = dict(environment=env, ke=ke, xe_error=0.0, fd=5.0, task=task, T=T,
@@ -127,7 +140,8 @@ def _tbnnic(fid, title, env, task, ke, eta, gains, reference, fixed_ke_run=False
 
 # -- Chapter 7.6.2: PBNNIC ----------------------------------------------------------------------------
 def _pbnnic(fid, title, env, task, table):
-    def run(search=False, progress=None):
+    def run(search=False, progress=None, conditions="thesis"):
+        _check_conditions(conditions)
         cases = []
         for ke, kd, kp, eta in table:
             T = choose_period(1.0, kd[0], kp[0], ke)
@@ -153,7 +167,8 @@ def _pbnnic(fid, title, env, task, table):
 def _nlimp(fid, title, dxes, uncertainty=False, ke=5e4, fd=10.0, gains=((500, 100, 100),
                                                                          (200, 20, 20)),
            eta=0.01, duration=4.0, explicit=True, notes_extra=()):
-    def run(search=False, progress=None):
+    def run(search=False, progress=None, conditions="thesis"):
+        _check_conditions(conditions)
         from firmware_py.stability.nonlinear import analyse
 
         T = 0.001
@@ -200,7 +215,8 @@ def _nlimp(fid, title, dxes, uncertainty=False, ke=5e4, fd=10.0, gains=((500, 10
     return run
 
 
-def fig_7_34(search=False, progress=None):
+def fig_7_34(search=False, progress=None, conditions="thesis"):
+    _check_conditions(conditions)
     T = 0.001
     base = dict(environment="flat", ke="7.85", xe_error=0.01, fd="7.86", task="polish", T=T,
                 duration=8.0, gains=((500, 100, 100), (400, 20, 20)), friction=(0.5, 0.8),
@@ -219,7 +235,8 @@ def fig_7_34(search=False, progress=None):
 
 # -- 7.10 simple robust NN force control --------------------------------------------------------------
 def _srnn(fid, env, title):
-    def run(search=False, progress=None):
+    def run(search=False, progress=None, conditions="thesis"):
+        _check_conditions(conditions)
         T = 0.001
         base = dict(environment=env, ke="7.93", xe_error=0.01, fd="7.94", task="slide", T=T,
                     duration=12.0, gains=((100, 100, 100), (60, 40, 40)), friction=(0.5, 0.8),
@@ -250,48 +267,123 @@ def _eta_checks(b, ke, lam, eta, m=1.0):
                                                  thesis_simulation_expression)
 
     star = exact_eta_star("sampled_impedance", m, b, ke, lam)
-    return {"eta": eta, "eta_star_exact": star, "taylor_bound_8_32": taylor_bound(m, b, lam),
+    eta = float(eta)
+    return {"eta": eta, "eta_star_exact": star,
+            "eta_star_continuous": exact_eta_star("continuous_impedance", m, b, ke, lam),
+            "taylor_bound_8_32": taylor_bound(m, b, lam),
             "thesis_expression": thesis_simulation_expression(b, ke, lam),
             "eta_within_exact": bool(eta < star)}
 
 
-def fig_8_9(search=False, progress=None):
-    T = 0.001
+CONDITIONS = ("thesis", "firmware")
+
+
+def _check_conditions(conditions):
+    from firmware_py.errors import ConfigError
+
+    if conditions not in CONDITIONS:
+        raise ConfigError("conditions", conditions, "thesis or firmware")
+    return conditions
+
+
+def _ch8(conditions, eta_thesis):
+    """(run kwargs, eta) of a Ch. 8.2 case under ``conditions``."""
+    if _check_conditions(conditions) == "thesis":
+        return {"T": 0.001, "lam": 0.005}, eta_thesis
+    return {"T": 0.001}, scaled_eta(eta_thesis, 0.001)
+
+
+def _ch8_label(conditions):
+    return ("lambda = 5 ms (delay and Omega update, as printed), impedance law at T = 1 ms "
+            "(continuous impedance), printed eta" if conditions == "thesis" else
+            "lambda = T = 1 ms, eta x T / 5 ms (firmware)")
+
+
+def _alternatives(label, base, eta_thesis, ke_soft):
+    """The 5 ms alternatives beside a thesis-condition case: sampled at T = lambda = 5 ms, the
+    same with a 10x softer environment, and today's 1 ms run."""
+    b5 = dict(base, T=0.005)
+    b5.pop("lam", None)
+    soft = dict(b5, ke=ke_soft)
+    fw = dict(base, T=0.001, eta=scaled_eta(eta_thesis, 0.001))
+    fw.pop("lam", None)
+    return [(f"{label} @ sampled T = lambda = 5 ms", "raic", dict(b5, eta=eta_thesis),
+             {"eta": eta_thesis, "condition": "5 ms sampled"}),
+            (f"{label} @ 5 ms, k_e / 10", "raic", dict(soft, eta=eta_thesis),
+             {"eta": eta_thesis, "condition": "5 ms, softer environment"}),
+            (f"{label} @ firmware 1 ms", "raic", fw,
+             {"eta": scaled_eta(eta_thesis, 0.001), "condition": "firmware"})]
+
+
+def _soft_845(t):
+    """(8.45) divided by 10: 4000 N/m before 3 s, 8000 N/m after."""
+    return 4000.0 if t < 3.0 else 8000.0
+
+
+def _lam_note(conditions, rows):
+    if conditions != "thesis":
+        return []
+    alt = {r["condition"]: r for r in rows if r.get("condition") and r["condition"] != "thesis"}
+    th = next((r for r in rows if r.get("condition") == "thesis" and r["eta"]), None) or \
+        next((r for r in rows if r.get("condition") == "thesis"), None)
+    parts = [f"{k}: RMS after contact {_fmt(v['rms_force_error_contact'])} N"
+             + (f" (safe stop {v['safe_stop']})" if v.get("safe_stop") else "")
+             for k, v in alt.items()]
+    return [f"At 5 ms (issue 17): the thesis condition ({th['case']}) gives "
+            f"{_fmt(th['rms_force_error_contact'])} N RMS after contact; " + "; ".join(parts)
+            + ". Sampled at 5 ms with M = I the contact loop (omega_n = sqrt(k_e / m) = 283 "
+            "rad/s at 8e4 N/m: omega_n T = 1.4) does not settle; a 10x softer surface "
+            "(omega_n T = 0.45) or a law evaluated faster than lambda does."]
+
+
+def fig_8_9(search=False, progress=None, conditions="thesis"):
+    kw, eta = _ch8(conditions, 0.0)
     cases = []
     for dx in (0.03, 0.06, 0.1):
-        cases.append((f"dx_e={dx} m", "raic",
-                      dict(environment="flat", ke="8.45", xe_error=dx, fd=20.0, task="slide",
-                           T=T, duration=6.0, gains=((300, 100, 300), (500, 40, 500)), eta=0.0),
-                      {"eta": 0.0, "dx_e": dx}))
+        base = dict(environment="flat", ke="8.45", xe_error=dx, fd=20.0, task="slide",
+                    duration=6.0, gains=((300, 100, 300), (500, 40, 500)), eta=eta, **kw)
+        cases.append((f"dx_e={dx} m", "raic", base,
+                      {"eta": eta, "dx_e": dx, "condition": conditions}))
+        if conditions == "thesis" and dx == 0.03:
+            cases += _alternatives(f"dx_e={dx} m", base, 0.0, _soft_845)
     rows, runs = _runner(cases, progress)
+    main = [r for r in rows if r["condition"] == conditions]
     title = "Force tracking with different environment position inaccuracies dx_e (8.45)"
     notes = ["Robust adaptive impedance (8.11)-(8.16) with the time-delay inner loop (8.42), "
-             "lambda = T = 1 ms; M = I, B = diag(500, 40, 500), K = diag(300, 100, 300), K -> "
-             "diag(0, 100, 100) on contact; stiffness (8.45); f_d = 20 N (our choice); flat wall, "
-             "tool sliding along y at 0.1 m/s from 5 cm off the wall; 10 kg payload, friction "
-             "5 sgn + 8 qdot. No Omega adaptation (flat wall).",
+             f"{_ch8_label(conditions)}; M = I, B = diag(500, 40, 500), K = diag(300, 100, 300), "
+             "K -> diag(0, 100, 100) on contact; stiffness (8.45); f_d = 20 N (our choice); flat "
+             "wall, tool sliding along y at 0.1 m/s from 5 cm off the wall; 10 kg payload, "
+             "friction 5 sgn + 8 qdot. No Omega adaptation (flat wall).",
              "Thesis: the larger dx_e, the shorter the contact time and the larger the overshoot. "
              "Here the contact time shortens with dx_e ("
-             + ", ".join(f"{r['contact_s']:.3f} s" for r in rows) + ") but the impact overshoot "
-             "stays below 0.01 % for all three: with b = 500 and k = 0 on contact the force "
-             "rises without overshoot in this model (the stiffness step at t = 3 s then gives "
-             "the largest error)."]
-    return Reproduction("fig-8.9", title, rows, _table(rows), notes, _figs("fig-8.9", runs, title))
+             + ", ".join(f"{r['contact_s']:.3f} s" for r in main) + "), overshoot "
+             + ", ".join(f"{r['overshoot_pct']:.2f} %" for r in main) + "."]
+    notes += _lam_note(conditions, rows)
+    return Reproduction("fig-8.9", title, rows, _table(rows), notes,
+                        _figs("fig-8.9", [x for x, r in zip(runs, rows)
+                                          if r["condition"] == conditions], title))
 
 
 def _crack(adapt: bool, position=False, fid="fig-8.10"):
-    def run(search=False, progress=None):
-        T = 0.001
+    def run(search=False, progress=None, conditions="thesis"):
+        kw, eta = _ch8(conditions, 0.3)
         b, ke = 440.0, 8e4
-        base = dict(environment="crack", ke=ke, xe_error=0.03, fd=20.0, task="slide", T=T,
-                    duration=6.0, gains=((300, 100, 300), (440, 40, 440)))
-        eta = scaled_eta(0.3, T)
-        cases = [("crack, no Omega (x_e' = 0)", "raic", dict(base, eta=0.0), {"eta": 0.0})]
+        lam = kw.get("lam", kw["T"])
+        base = dict(environment="crack", ke=ke, xe_error=0.03, fd=20.0, task="slide",
+                    duration=6.0, gains=((300, 100, 300), (440, 40, 440)), **kw)
+        cases = [("crack, no Omega (x_e' = 0)", "raic", dict(base, eta=0.0),
+                  {"eta": 0.0, "condition": conditions})]
         if adapt:
-            cases.append((f"crack, Omega eta={eta:g} (0.3 x T/5 ms)", "raic", dict(base, eta=eta),
-                          _eta_checks(b, ke, T, eta)))
-            cases.append(("crack, Omega eta=0.3 literal at 1 ms", "raic", dict(base, eta=0.3),
-                          _eta_checks(b, ke, T, 0.3)))
+            lbl = (f"crack, Omega eta={eta:g}" + (" (printed)" if conditions == "thesis" else
+                                                  " (0.3 x T/5 ms)"))
+            cases.append((lbl, "raic", dict(base, eta=eta),
+                          dict(_eta_checks(b, ke, lam, eta), condition=conditions)))
+            if conditions == "firmware":
+                cases.append(("crack, Omega eta=0.3 literal at 1 ms", "raic",
+                              dict(base, eta=0.3),
+                              dict(_eta_checks(b, ke, lam, 0.3), condition="firmware-literal")))
+            else:
+                cases += _alternatives(lbl, dict(base, eta=eta), 0.3, ke / 10)
         rows, runs = _runner(cases, progress)
         for row, (_, res) in zip(rows, runs):
             lg = res["_log"]
@@ -303,8 +395,8 @@ def _crack(adapt: bool, position=False, fid="fig-8.10"):
                  "along y at 0.1 m/s, so the surface moves at |x_e'| = 0.02 m/s along n inside "
                  "the crack (t = 2.5-4.5 s), as the thesis assumes; x'_e = x_e + 0.03 m; "
                  "M = I, B = diag(440, 40, 440), K = diag(300, 100, 300) -> diag(0, 100, 100) on "
-                 "contact; k_e = 80000 N/m; f_d = 20 N; lambda = T = 1 ms; 10 kg payload, "
-                 "friction 5 sgn + 8 qdot.",
+                 f"contact; k_e = 80000 N/m; f_d = 20 N; {_ch8_label(conditions)}; 10 kg "
+                 "payload, friction 5 sgn + 8 qdot.",
                  f"Without Omega the force deviates by {dev:.2f} N on the crack's slopes (median "
                  f"|f_d - f_e| over t = 2.7-3.3 s and 3.7-4.3 s; peak "
                  f"{r0['max_abs_error_contact']:.2f} N at the corners, where m x_e'' adds); the "
@@ -316,50 +408,69 @@ def _crack(adapt: bool, position=False, fid="fig-8.10"):
             notes.append(f"RMS force error after contact: {r0['rms_force_error_contact']:.3f} N "
                          f"without Omega, {r1['rms_force_error_contact']:.3f} N with Omega "
                          f"(eta = {eta:g}): {ratio:.1f}x smaller.")
-            notes.append(f"eta bounds at lambda = 1 ms, b = 440, k_e = 80000 (from "
-                         f"firmware_py.stability.impedance): exact sampled-loop eta* = "
-                         f"{r1['eta_star_exact']:.3f}, Taylor (8.32) {r1['taylor_bound_8_32']:.3f}, "
-                         f"thesis's b/(k_e lambda) = {r1['thesis_expression']:.2f}. At the "
-                         "thesis's lambda = 5 ms the sampled loop is unstable for every eta "
-                         "(inner loop already unstable: eta* = 0), which is why the runs use 1 ms.")
-            notes.append("eta = 0.3 taken literally at 1 ms is 5x the thesis's adaptation per "
-                         "second and sits near the exact bound; on the full plant it "
-                         + ("diverges." if rows[2]["safe_stop"] or
-                            (rows[2]["rms_force_error_contact"] or 0) > 10 * (r1["rms_force_error_contact"] or 1)
-                            else "is still stable here."))
-        show = runs[:2]
+            notes.append(f"eta bounds at lambda = {lam * 1e3:g} ms, b = 440, k_e = 80000 (from "
+                         f"firmware_py.stability.impedance, the sampled loop with the whole law "
+                         f"held over lambda): exact eta* = {r1['eta_star_exact']:.3f}, Taylor "
+                         f"(8.32) {r1['taylor_bound_8_32']:.3f}, thesis's b/(k_e lambda) = "
+                         f"{r1['thesis_expression']:.2f}.")
+            if conditions == "firmware":
+                notes.append("eta = 0.3 taken literally at 1 ms is 5x the thesis's adaptation "
+                             "per second and sits near the exact bound; on the full plant it "
+                             + ("diverges." if rows[2]["safe_stop"] or
+                                (rows[2]["rms_force_error_contact"] or 0)
+                                > 10 * (r1["rms_force_error_contact"] or 1)
+                                else "is still stable here."))
+            else:
+                notes.append("In the thesis condition the law runs at 1 ms, so the 'sampled "
+                             "impedance' bound at lambda = 5 ms (the whole law held over "
+                             "lambda) does not apply to it; the relevant model is "
+                             "'continuous_impedance' of firmware_py.stability.impedance (f_e "
+                             "and x' continuous, Omega held): its exact eta* = "
+                             f"{r1['eta_star_continuous']:.3f} at lambda = 5 ms, so the "
+                             f"printed eta = {eta:g} is inside (the thesis: 0.3 < 1.1).")
+        notes += _lam_note(conditions, rows)
+        main = [x for x, r in zip(runs, rows) if r["condition"] == conditions][:2]
         cols = ("case", "scheme", "eta", "T", "contact_s", "overshoot_pct", "settling_s", "f_ss",
                 "slope_deviation", "rms_force_error", "rms_force_error_contact",
                 "rms_position_error")
         return Reproduction(fid, "Force tracking on the crack " + ("with the adaptive law (8.18)"
                                                                    if adapt else "with x_e' = 0"),
                             rows, _table(rows, cols), notes,
-                            _figs(fid, show, fid + (" position" if position else " force"),
+                            _figs(fid, main, fid + (" position" if position else " force"),
                                   "normal"))
     return run
 
 
 def _sine_raic(fid):
-    def run(search=False, progress=None):
-        T = 0.001
+    def run(search=False, progress=None, conditions="thesis"):
+        kw, eta = _ch8(conditions, 0.2)
         b, ke = 600.0, 8e4
-        base = dict(environment="sine", ke=ke, xe_error=0.03, fd=20.0, task="slide", T=T,
-                    duration=6.0, gains=((500, 100, 100), (600, 20, 20)))
-        eta = scaled_eta(0.2, T)
-        cases = [("sine, no Omega", "raic", dict(base, eta=0.0), {"eta": 0.0}),
-                 (f"sine, Omega eta={eta:g} (0.2 x T/5 ms)", "raic", dict(base, eta=eta),
-                  _eta_checks(b, ke, T, eta))]
+        lam = kw.get("lam", kw["T"])
+        base = dict(environment="sine", ke=ke, xe_error=0.03, fd=20.0, task="slide",
+                    duration=6.0, gains=((500, 100, 100), (600, 20, 20)), **kw)
+        lbl = f"sine, Omega eta={eta:g}" + (" (printed)" if conditions == "thesis"
+                                             else " (0.2 x T/5 ms)")
+        cases = [("sine, no Omega", "raic", dict(base, eta=0.0),
+                  {"eta": 0.0, "condition": conditions}),
+                 (lbl, "raic", dict(base, eta=eta),
+                  dict(_eta_checks(b, ke, lam, eta), condition=conditions))]
+        if conditions == "thesis":
+            cases += _alternatives(lbl, dict(base, eta=eta), 0.2, ke / 10)
         rows, runs = _runner(cases, progress)
         notes = ["Sinusoidal surface: amplitude 0.01 m, wavelength 0.2 m along y (max surface "
                  "speed 0.031 m/s at 0.1 m/s sliding); M = I, B = diag(600, 20, 20), "
                  "K = diag(500, 100, 100) -> diag(0, 100, 100) on contact; k_e = 80000 N/m; "
-                 "f_d = 20 N; x'_e = x_e + 0.03 m; lambda = T = 1 ms; 10 kg payload, friction "
-                 "5 sgn + 8 qdot.",
+                 f"f_d = 20 N; x'_e = x_e + 0.03 m; {_ch8_label(conditions)}; 10 kg payload, "
+                 "friction 5 sgn + 8 qdot.",
                  f"RMS force error after contact: {rows[0]['rms_force_error_contact']:.3f} N "
-                 f"without, {rows[1]['rms_force_error_contact']:.3f} N with Omega; exact eta* = "
-                 f"{rows[1]['eta_star_exact']:.3f}."]
+                 f"without, {rows[1]['rms_force_error_contact']:.3f} N with Omega; exact eta* "
+                 f"(whole law held over lambda = {lam * 1e3:g} ms) = "
+                 f"{rows[1]['eta_star_exact']:.3f}; continuous impedance (the thesis "
+                 f"condition's model) eta* = {rows[1]['eta_star_continuous']:.3f}."]
+        notes += _lam_note(conditions, rows)
+        main = [x for x, r in zip(runs, rows) if r["condition"] == conditions]
         return Reproduction(fid, "Robust adaptive impedance on the sinusoidal surface", rows,
-                            _table(rows), notes, _figs(fid, runs, fid, "normal"))
+                            _table(rows), notes, _figs(fid, main, fid, "normal"))
     return run
 
 
