@@ -41,6 +41,20 @@ from hil import scenarios as scn
 
 SCENARIO_NAMES = tuple(scn.SCENARIOS)
 BAND_FRAC = 0.05            # settling band: +-5 % of f_d (1 N at 20 N)
+#: the thesis's stated figures (8.2.6) read as bands (ours: "approximately" = +-25 % of 60 %
+#: overshoot, +-30 % of 2 s settling to +-5 %; "within +-20 %" during the motion as printed)
+THESIS_BANDS = {"overshoot_pct": (45.0, 75.0), "settling_s": (1.4, 2.6),
+                "motion_max_dev_pct": (0.0, 20.0)}
+
+
+def thesis_bands(force: dict) -> dict:
+    """Each banded figure of a force block: value, band, inside; and ``all`` inside."""
+    out = {}
+    for k, (lo, hi) in THESIS_BANDS.items():
+        v = force.get(k)
+        out[k] = {"value": v, "band": [lo, hi], "inside": v is not None and lo <= v <= hi}
+    out["all"] = all(b["inside"] for b in out.values())
+    return out
 
 
 # -- the wrist sensor, in the base frame ---------------------------------------------------------
@@ -372,6 +386,7 @@ def score_run(setup: ForceSetup, t, f, x, estimator, *, hidden=None, t_true=None
             "y_max_error_mm": float(1e3 * np.max(np.abs(ey[mv]))) if mv.any() else None},
         "thesis": {"overshoot_pct": 60.0, "settling_s": 2.0, "motion_band_pct": 20.0,
                    "note": sc.thesis},
+        "thesis_bands": None,
         "cycles_logged": int(len(t)),
     }
     hk = hs = None
@@ -389,6 +404,7 @@ def score_run(setup: ForceSetup, t, f, x, estimator, *, hidden=None, t_true=None
             hs = float(n @ env.p0 + env.offset(uu))
         out["hidden"] = {"ke_n_per_m": hk, "surface": hidden.get("surface"),
                          "p0": hidden.get("p0"), "ft_noise_pct": hidden.get("ft_noise_pct")}
+    out["thesis_bands"] = thesis_bands(out["force"])
     out["ke_online"] = estimator.report(hk, hs)
     if fe_true is not None and len(fe_true):
         out["force_true"] = force_block(t_true - t_true[0], fe_true, sc, setup.T)
@@ -588,6 +604,12 @@ def summary(r: dict) -> str:
                f"{err['tangent_max_abs_n']:.2f} N along x on the path)" if err else "")
             + "; " + (f"compensated: {comp['mass_kg']:.4g} kg from {comp['source']}"
                       if comp else "not compensated (tare only)"))
+    tb = r.get("thesis_bands")
+    if tb is not None:
+        lines.append("thesis bands (overshoot 45-75 %, settling 1.4-2.6 s, motion <= 20 %): "
+                     + ", ".join(f"{k} {'in' if b['inside'] else 'OUT'}" for k, b in tb.items()
+                                 if k != "all") + ("  -> inside" if tb["all"] else
+                                                   "  -> outside"))
     ft = r.get("force_true")
     if ft is not None:
         lines.append(f"true contact force: overshoot {g(ft['overshoot_pct'])} %, settling "

@@ -102,3 +102,65 @@ def test_bad_scheme_options():
     for kw in ({"scheme": "s9"}, {"filter": 4}, {"singular": "panic"}, {"inner": "x"}):
         with pytest.raises(ConfigError):
             CartesianScheme(m, Gains.of(100.0, 20.0), 0.005, task=tab, **kw)
+
+
+# -- issue 17: readings and conditions of the Ch. 6 tables --------------------------------------
+def test_pd_scheme_is_the_network_free_cartesian_pd_not_computed_torque():
+    g = (100.0, 20.0)
+    pd = simulate_cartesian("pd", cycles=1, gains=g)
+    fel0 = simulate_cartesian("fel", cycles=1, gains=g, eta=0.0)     # w(0) = 0: Phi stays 0
+    ct = simulate_cartesian("none", cycles=1, gains=g)
+    assert pd["cycles"][0]["E_p"] == pytest.approx(fel0["cycles"][0]["E_p"], rel=1e-9)
+    # without the model K_P = 100 N/m cannot hold the arm up; computed torque nearly can
+    assert pd["cycles"][0]["E_p"] > 10 * ct["cycles"][0]["E_p"]
+    assert "eta" not in pd["diagnostics"]
+
+
+def test_scheme_4_error_gain_readings():
+    m, table = RobotModel(nominal()), circle_table(0.005)
+    g = Gains.of(100.0, 20.0)
+    for f, exact in ((1, 100.0), (2, 100.0 + 20.0 / 0.005), (3, 100.0 + 4000.0 + 40000.0)):
+        c = CartesianScheme(m, g, 0.005, task=table, scheme="s4", filter=f, grad="exact")
+        assert c.grad_gain == pytest.approx([exact] * 3)
+        c = CartesianScheme(m, g, 0.005, task=table, scheme="s4", filter=f)
+        assert c.grad_gain == pytest.approx([100.0] * 3)      # (6.23): K_P for every filter
+    with pytest.raises(ConfigError) as e:
+        CartesianScheme(m, g, 0.005, task=table, scheme="s4", grad="newton")
+    assert e.value.field == "grad"
+
+
+def test_table_6_2_thesis_condition_reproduces_filters_2_and_3_at_the_printed_eta():
+    from firmware_py.cartesian.reproduce import _run
+
+    for f, eta, ep, ev, hi in ((2, 1.5e-6, 0.0016, 0.0186, 0.14), (3, 1e-7, 0.1927, 0.9922, 0.14)):
+        r = _run("s4", eta, "thesis", filter=f)
+        assert r["stable"]
+        assert 0.5 < r["E_p"] / ep < 2.0 and 0.5 < r["E_v"] / ev < 2.0
+        assert r["phi_max"] == pytest.approx(hi, rel=0.1)
+    tip = _run("s4", 1.5e-6, "firmware", filter=2)       # the tip payload: Phi_x 1.7 x larger
+    assert tip["phi_max"] > 1.5 * 0.14
+
+
+def test_ranks_agree_orders_strict_pairs_and_ignores_thesis_ties():
+    from firmware_py.cartesian.reproduce import compare, ranks_agree
+
+    rows = [{"thesis": {"E_p": 1.0}, "E_p": 0.1, "ratio": {"E_p": 0.1}},
+            {"thesis": {"E_p": 2.0}, "E_p": 0.3, "ratio": {"E_p": 0.15}},
+            {"thesis": {"E_p": 2.0}, "E_p": 0.2, "ratio": {"E_p": 0.1}}]
+    assert ranks_agree(rows, "E_p") is True          # the tie (2.0, 2.0) imposes nothing
+    rows[0]["E_p"] = 0.25
+    assert ranks_agree(rows, "E_p") is False
+    c = compare(rows)
+    assert c["ordering_matches"] is False and c["max_ratio"] == pytest.approx(10.0)
+    assert ranks_agree([{"thesis": {"E_p": "withheld"}, "E_p": 1.0}], "E_p") is None
+
+
+def test_conditions_are_checked_and_change_the_world():
+    from firmware_py.cartesian.reproduce import GAINS_6_3, table_6_2, true_params
+
+    assert true_params("thesis").M3 == pytest.approx(21.36) and true_params("thesis").payload == 0
+    assert true_params("firmware").payload == 10.0
+    assert GAINS_6_3["thesis"] == (100.0, 20.0)
+    with pytest.raises(ConfigError) as e:
+        table_6_2(conditions="lab")
+    assert e.value.field == "conditions"
