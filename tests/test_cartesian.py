@@ -8,7 +8,7 @@ from firmware_py.cartesian.table import make_table
 from firmware_py.controllers.base import Gains, Measurement, Reference
 from firmware_py.errors import ConfigError
 from firmware_py.model import RobotModel, nominal
-from hil.force_simulation import simulate_cartesian
+from lab.force_simulation import simulate_cartesian
 
 
 def test_circle_table_is_consistent_with_the_kinematics():
@@ -130,7 +130,7 @@ def test_scheme_4_error_gain_readings():
 
 
 def test_table_6_2_thesis_condition_reproduces_filters_2_and_3_at_the_printed_eta():
-    from firmware_py.cartesian.reproduce import _run
+    from lab.reproduce.cartesian import _run
 
     for f, eta, ep, ev, hi in ((2, 1.5e-6, 0.0016, 0.0186, 0.14), (3, 1e-7, 0.1927, 0.9922, 0.14)):
         r = _run("s4", eta, "thesis", filter=f)
@@ -142,7 +142,7 @@ def test_table_6_2_thesis_condition_reproduces_filters_2_and_3_at_the_printed_et
 
 
 def test_ranks_agree_orders_strict_pairs_and_ignores_thesis_ties():
-    from firmware_py.cartesian.reproduce import compare, ranks_agree
+    from lab.reproduce.cartesian import compare, ranks_agree
 
     rows = [{"thesis": {"E_p": 1.0}, "E_p": 0.1, "ratio": {"E_p": 0.1}},
             {"thesis": {"E_p": 2.0}, "E_p": 0.3, "ratio": {"E_p": 0.15}},
@@ -156,7 +156,7 @@ def test_ranks_agree_orders_strict_pairs_and_ignores_thesis_ties():
 
 
 def test_conditions_are_checked_and_change_the_world():
-    from firmware_py.cartesian.reproduce import GAINS_6_3, table_6_2, true_params
+    from lab.reproduce.cartesian import GAINS_6_3, table_6_2, true_params
 
     assert true_params("thesis").M3 == pytest.approx(21.36) and true_params("thesis").payload == 0
     assert true_params("firmware").payload == 10.0

@@ -9,7 +9,7 @@ from firmware_py.errors import ConfigError
 from firmware_py.force import fused
 from firmware_py.force.tasks import make_task
 from firmware_py.model import RobotModel, nominal
-from hil.force_simulation import simulate_force
+from lab.force_simulation import simulate_force
 
 GAINS = ((300, 100, 300), (440, 40, 440))
 
@@ -23,9 +23,11 @@ def _omegas(omega_update, numpy_path, n=16):
     meas, ref, tau = Measurement(), Reference(), np.zeros(3)
     meas.q[:] = table.q[0]
     c.reset(meas, ref)
-    meas.wrench[0] = 15.0               # in contact, 5 N short of f_d
     out = []
     for k in range(n):
+        # in contact, short of f_d by a varying amount (a constant error would make the
+        # lam / T interleaved chains of "per_sample" step together, like "held")
+        meas.wrench[0] = 12.0 + 0.5 * k
         c.update(k * 0.001, 0.001, meas, ref, tau)
         out.append(c.omega)
     return np.array(out)

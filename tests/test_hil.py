@@ -11,7 +11,7 @@ import time
 import can
 import pytest
 
-from firmware_py.cli.main import main
+from nnctl.main import main
 from hil.procs import alive, children, kill_tree, wait_gone
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -19,7 +19,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 @pytest.fixture(scope="module")
 def sim_rct1():
-    from hil.simulation import simulate
+    from lab.simulate import simulate
 
     return simulate("rct1", "circle", cycles=2)
 
@@ -51,8 +51,9 @@ def test_hil_matches_simulate_within_quantisation(hil_rct1, sim_rct1):
     # ... plus loop and bus statistics
     assert r["bus"]["frames_lost"] == 0 and r["loop"]["missed"] == 0
     assert set(r["loop"]["latency_us"]) >= {"p50", "p99", "max"}
-    # SYNC + 3 TPDO + 3 RxPDO (+ heartbeats) at 200 Hz, 1 Mbit/s: ~13.9 %
-    assert 12.8 < r["bus"]["load_pct"] < 15.5
+    # SYNC + 3 x (TPDO1 + TPDO2 + RPDO1) (+ heartbeats) at 200 Hz, 1 Mbit/s: ~18.4 %, between
+    # no stuffing (854 bits a cycle: 17.1 %) and worst-case stuffing (1030 bits: 20.6 %)
+    assert 17.0 < r["bus"]["load_pct"] < 20.7
     assert r["bus"]["rpdo_lost"] == 0 and r["bus"]["tpdo_missing"] == 0
     # the true states: the uncalibrated encoder zero offsets show up there only
     assert "cycles_true" in r and r["cycles_true"][1]["E_p"] > e_hil
@@ -83,6 +84,12 @@ def test_can_log_decodes_with_the_dbc(tmp_path):
     for m in msgs:
         db.decode_message(m.arbitration_id, m.data)
     assert r["bus"]["frames_lost"] == 0
+    # timestamp order, the master's frames as sent (is_rx False), the run's JSON says complete
+    ts = [m.timestamp for m in msgs]
+    assert all(b >= a for a, b in zip(ts, ts[1:]))
+    assert {m.arbitration_id for m in msgs if not m.is_rx} == {0x000, 0x080, 0x201, 0x202, 0x203}
+    assert r["can_log_complete"] is True and r["can_log_error"] is None
+    assert r["can_log_frames"] == len(msgs)
     e = r["cycles"][0]["E_p"]
     assert e == pytest.approx(r["cycles_true"][0]["E_p"], rel=0.05)   # no offsets: same
 
@@ -134,7 +141,7 @@ def test_unknown_controller_exit_2(capsys):
 
 def _spawn_hil(*args):
     env = dict(os.environ, PYTHONPATH=ROOT)
-    return subprocess.Popen([sys.executable, "-m", "firmware_py.cli.main", "hil", *args],
+    return subprocess.Popen([sys.executable, "-m", "nnctl", "hil", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
 
 
@@ -200,7 +207,7 @@ def test_realtime_clock_reports_loop_and_bus_statistics():
     assert h["clock"] == "realtime" and "sched" in h and h["wall_s"] < 6.0
     assert set(loop) >= {"missed", "miss_rate", "overruns", "stale_reads", "wake_us", "latency_us"}
     assert loop["latency_us"]["n"] > 0 and loop["latency_us"]["p50"] < 5000
-    assert bus["enforce_timing"] is True and 12.5 < bus["load_pct"] < 15.5
+    assert bus["enforce_timing"] is True and 17.0 < bus["load_pct"] < 20.7   # standard mapping
     assert children() == []
     if "safe_stop" not in r:       # a loaded machine may end the run early (stale TPDOs): then
         assert 3.9 < h["wall_s"]   # only the statistics are checked
