@@ -164,3 +164,26 @@ def test_conditions_are_checked_and_change_the_world():
     with pytest.raises(ConfigError) as e:
         table_6_2(conditions="lab")
     assert e.value.field == "conditions"
+
+
+def test_cartesian_rows_feed_the_shared_comparison():
+    """table-6.x reports carry Compared values and the summary of lab/reproduce/compare.py, so
+    ``nnctl reproduce all`` and ``--json`` treat Table 6.2 like the joint tables."""
+    from lab.reproduce.cartesian import compared
+    from lab.reproduce.compare import summary
+
+    rows = [{"case": "F1", "thesis": {"E_p": 0.0011, "phi_min": -0.025, "phi_max": 0.144},
+             "E_p": 1e-4, "phi_min": -0.05, "phi_max": 0.15,
+             "search": {"eta": 1e-4, "E_p": 2e-4, "E_v": 1.0}},
+            {"case": "F2", "thesis": {"E_p": 0.0016, "phi_min": -0.019, "phi_max": 0.14},
+             "E_p": 2e-3, "phi_min": -0.01, "phi_max": None, "search": None}]
+    items = compared(rows)
+    assert [(c.scheme, c.metric) for c in items] == [
+        ("F1", "E_p"), ("F1", "phi_min"), ("F1", "phi_max"),
+        ("F2", "E_p"), ("F2", "phi_min"), ("F2", "phi_max")]
+    s = summary(items)
+    assert items[0].search == 2e-4 and items[0].search_value == 1e-4 and items[3].search is None
+    assert items[5].ratio == float("inf")          # a diverged cell has no phi
+    # E_p 0.0011 < 0.0016 kept; phi_min -0.025 < -0.019 (x 1.3) kept; phi_max a tie
+    assert items[0].rank_ok is True and items[1].rank_ok is True and items[2].rank_ok is None
+    assert s["ordering_matches"] is True and s["max_ratio"] == "inf" and s["cells"] == 6

@@ -158,3 +158,11 @@ def test_reproduce_all_json_summarises_the_given_tables(monkeypatch, capsys):
     t = d["tables"]["table-4.6"]
     assert isinstance(t["ordering_matches"], bool) and t["max_ratio"] is not None
     assert "search" in t
+
+
+def test_ties_are_judged_by_magnitude_for_negative_values():
+    from lab.reproduce.compare import ordered
+
+    assert ordered(1.0, 2.0) and not ordered(1.0, 1.2) and not ordered(2.0, 1.0)
+    assert ordered(-0.025, -0.019) and not ordered(-0.020, -0.019)     # x 1.32, x 1.05
+    assert ordered(-0.1, 0.1) and ordered(0.0, 0.1)

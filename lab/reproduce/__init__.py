@@ -18,7 +18,7 @@ import inspect
 from dataclasses import dataclass, field
 
 # Modules of this package that provide IDs.
-PROVIDER_MODULES = ["joint", "background", "force"]
+PROVIDER_MODULES = ["joint", "background", "force", "cartesian"]
 
 
 @dataclass
@@ -69,5 +69,8 @@ def given_ids() -> list:
 def run_id(run, search: bool = False, progress=None, conditions: str | None = None):
     """Call a provider's ``run`` with ``conditions`` if it takes them (see the module doc)."""
     if conditions is not None and "conditions" in inspect.signature(run).parameters:
-        return run(search, progress, conditions=conditions)
+        rep = run(search, progress, conditions=conditions)
+        if rep.conditions is None:      # the world it ran in names its results page
+            rep.conditions = conditions
+        return rep
     return run(search, progress)

@@ -24,9 +24,12 @@ and E_p of cycle 3 <= 2 x cycle 2 + 1e-9; the column shows the stable eta with t
 E_p (the rule of the joint tables' search on a 7-point grid).
 
 Per cell: ours, the thesis's value (given tables), their ratio ours / thesis; per table:
-whether the ranks agree quantity by quantity (a pair the thesis orders strictly must be ordered
-the same way; the thesis's ties impose nothing), ``ordering_matches`` (all of them) and
-``max_ratio`` (the largest max(r, 1/r) over the cells). They are in ``Reproduction.compare``.
+whether the ranks agree quantity by quantity (a pair the thesis orders must be ordered the same
+way; values within x 1.25 of each other are the thesis's ties and impose nothing: the rule of
+lab/reproduce/compare.py), ``ordering_matches`` (all of them) and ``max_ratio`` (the largest
+max(r, 1/r) over the cells). ``Reproduction.compare`` holds the cells as
+:class:`~lab.reproduce.compare.Compared` values and ``Reproduction.summary`` their summary, as
+for the joint tables (``nnctl reproduce all``).
 """
 from __future__ import annotations
 
@@ -34,6 +37,7 @@ import math
 import re
 
 from lab.reproduce import Reproduction
+from lab.reproduce.compare import Compared, ordered, summary
 
 W = "withheld"
 GRID = (1.0, 0.1, 10 ** -0.5, 10 ** 0.5, 10.0, 10 ** 1.5, 100.0)   # x eta_thesis
@@ -117,15 +121,16 @@ def _cell(label, scheme, eta, thesis, conditions, progress, **kw):
 
 
 def ranks_agree(rows, q) -> bool | None:
-    """Every pair the thesis orders strictly by ``q`` is ordered the same way by ours (None if
-    fewer than two thesis values)."""
+    """Every pair the thesis orders by ``q`` (values more than ``compare.TIE`` apart, the rule
+    of :mod:`lab.reproduce.compare`) is ordered the same way by ours (None if fewer than two
+    thesis values)."""
     pairs = [(r["thesis"].get(q), r.get(q)) for r in rows]
     pairs = [(t, o) for t, o in pairs if isinstance(t, (int, float)) and o is not None]
     if len(pairs) < 2:
         return None
     for i, (ti, oi) in enumerate(pairs):
         for tj, oj in pairs[i + 1:]:
-            if ti < tj and not oi < oj or ti > tj and not oi > oj:
+            if ordered(ti, tj) and not oi < oj or ordered(tj, ti) and not oi > oj:
                 return False
     return True
 
@@ -169,10 +174,31 @@ def _md(rows, cmp):
     return "\n".join(lines)
 
 
+def _num(v):
+    return None if v is None else float(v)
+
+
+def compared(rows) -> list:
+    """The rows as :class:`Compared` values (group = quantity, scheme = case) for
+    ``nnctl reproduce --json`` and ``all``; the search column where it has the quantity."""
+    items = []
+    for r in rows:
+        s = r.get("search") or {}
+        for q in QUANTITIES:
+            th = r["thesis"].get(q)
+            if th is None:
+                continue
+            items.append(Compared(q, r["case"], q, th, _num(r.get(q)),
+                                  search=_num(s.get(q)), search_value=s.get("eta")))
+    return items
+
+
 def _rep(rid, title, rows, notes, conditions, figures=()):
     cmp = compare(rows)
     rep = Reproduction(rid, title, rows, _md(rows, cmp), notes, list(figures))
-    rep.compare = dict(cmp, conditions=conditions)
+    rep.compare = compared(rows)
+    rep.summary = summary(rep.compare)
+    rep.conditions = conditions
     return rep
 
 
@@ -303,8 +329,7 @@ def table_6_2_readings(search=False, progress=None, conditions="thesis"):
              "the network's output biases (w(0) = 0 keeps the hidden layer at 0.5)."]
     rep = Reproduction("table-6.2-readings", "Table 6.2 under each reading (printed eta)", out,
                        "\n".join(md), notes, [])
-    rep.compare = {"conditions": conditions, "ranks_agree": {}, "ordering_matches": None,
-                   "max_ratio": None}
+    rep.conditions = conditions
     return rep
 
 
@@ -394,10 +419,10 @@ def fig_6_7(search=False, progress=None, conditions="thesis"):
              "K_D = 20 I, K_P = 100 I; ranges are of the second cycle."]
     rep = Reproduction("fig-6.7", "NN outputs per compensation location (Schemes 1-4)", rows,
                        "\n".join(md), notes, [("fig-6.7", draw)])
-    rep.compare = {"conditions": conditions, "ranks_agree": {}, "ordering_matches": None,
-                   "max_ratio": None}
+    rep.conditions = conditions
     return rep
 
 
+GIVEN = ("table-6.2",)      # the Cartesian table whose cells the thesis prints
 IDS = {"table-6.1": table_6_1, "table-6.2": table_6_2, "table-6.3": table_6_3,
        "fig-6.7": fig_6_7, "table-6.2-readings": table_6_2_readings}

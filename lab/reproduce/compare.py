@@ -6,8 +6,8 @@ the table's schemes). Rules, the same for every table (joint and Cartesian):
 
 * ``ratio`` = ours / thesis where the thesis prints a number (None where it reads [withheld] or
   has no entry; inf where ours is unstable). ``fold`` = max(ratio, 1 / ratio).
-* Ranks: two values of a group whose thesis numbers differ by more than ``TIE`` (x 1.25) must
-  come out in the same order in ours; closer pairs are ties in the thesis (the text calls such
+* Ranks: two values of a group whose thesis numbers differ by more than ``TIE`` (x 1.25, in
+  magnitude for two values of one sign: :func:`ordered`) must come out in the same order in ours; closer pairs are ties in the thesis (the text calls such
   schemes "comparable") and are not checked. A value's ``rank_ok`` is False if any checked pair
   it belongs to is reversed (or ours is not finite); None if it has no checked pair.
 * A table's ``ordering_matches``: every checked pair in every group agrees; ``max_ratio``: the
@@ -63,12 +63,23 @@ def fold(r):
     return max(r, 1.0 / r) if math.isfinite(r) else math.inf
 
 
+def ordered(a, b) -> bool:
+    """The thesis orders a before b: a < b and not a tie (same sign and magnitudes within
+    ``TIE`` of each other; for positive values a * TIE < b)."""
+    if not a < b:
+        return False
+    if (a > 0) == (b > 0) and a != 0 and b != 0:
+        lo, hi = sorted((abs(a), abs(b)))
+        return hi > TIE * lo
+    return True
+
+
 def _pairs(items):
-    """Checked pairs (a, b) of one group with thesis a < thesis b / TIE."""
+    """Checked pairs (a, b) of one group whose thesis values are ordered a before b."""
     num = [c for c in items if numeric(c.thesis)]
     for a in num:
         for b in num:
-            if a.thesis * TIE < b.thesis:
+            if ordered(a.thesis, b.thesis):
                 yield a, b
 
 
