@@ -63,3 +63,15 @@ def test_the_thesis_condition_settles_where_5_ms_sampling_does_not():
     assert "safe_stop" not in thesis and e["thesis"] < 2.0
     assert e["sampled"] > 5 * e["thesis"]
     assert e["softer"] < 2.0
+
+
+def test_thesis_bands_report_each_figure_and_all():
+    from hil.force_hil import THESIS_BANDS, thesis_bands
+
+    inside = {"overshoot_pct": 60.0, "settling_s": 2.0, "motion_max_dev_pct": 12.0}
+    b = thesis_bands(inside)
+    assert b["all"] is True and b["settling_s"]["band"] == list(THESIS_BANDS["settling_s"])
+    b = thesis_bands(dict(inside, settling_s=None, overshoot_pct=90.0))
+    assert b["all"] is False
+    assert b["settling_s"]["inside"] is False and b["overshoot_pct"]["inside"] is False
+    assert b["motion_max_dev_pct"]["inside"] is True
