@@ -6,7 +6,7 @@ summarised by :func:`.compare.summary` (``ordering_matches``, ``max_ratio``). Th
 cells are withheld give only how many of their cells run stable (finite second cycle) at the
 printed eta: their values are never compared.
 
-    python -m lab.reproduce.hypotheses [--only a,c] [--json]
+    python -m lab.reproduce.hypotheses [--only a,c] [--given] [--json] [--detail thesis]
 
 A cell whose run does not depend on the switch (same controller, options, plant and
 trajectory) is run once and shared between switches.
@@ -130,7 +130,8 @@ def markdown(result, switches) -> str:
                          f"{s['within_10x']}/{s['cells']}")
         st = sum(r[t]["stable_at_printed_eta"] for t in WITHHELD if t in r)
         n = sum(r[t]["cells"] for t in WITHHELD if t in r)
-        lines.append(f"| {key} | {what} | " + " | ".join(cells) + f" | {st}/{n} |")
+        lines.append(f"| {key} | {what} | " + " | ".join(cells) + (f" | {st}/{n} |" if n
+                                                                    else " | - |"))
     return "\n".join(lines)
 
 
@@ -158,6 +159,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--detail", default=None, help="also print every compared value of this "
                     "switch (e.g. thesis)")
+    ap.add_argument("--given", action="store_true", help="only the given tables (skip the "
+                    "withheld tables' stable-cell counts)")
+    ap.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     args = ap.parse_args(argv)
     sw = SWITCHES
     if args.only:
@@ -169,7 +173,8 @@ def main(argv=None) -> int:
             sys.stderr.write(f"\r{done}/{total} runs")
             sys.stderr.flush()
 
-    res = evaluate(sw, progress=prog)
+    res = evaluate(sw, tables=GIVEN if args.given else GIVEN + WITHHELD,
+                   workers=max(1, args.workers), progress=prog)
     if args.json:
         json.dump(res, sys.stdout, indent=1, default=str)
         sys.stdout.write("\n")
