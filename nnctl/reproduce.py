@@ -158,11 +158,12 @@ def _write_md(rep, cmd, images):
     stem = rep.id if rep.conditions in (None, DEFAULT) else f"{rep.id}.{rep.conditions}"
     path = os.path.join(DOCS_RESULTS, f"{stem}.md")
     rel = [os.path.relpath(p, DOCS_RESULTS) for p in images]
+    search = rep.search_note or ("The eta-search column comes from the search rule of "
+                                 "`lab/reproduce/search.py`, cached in `docs/results/tuned.json` "
+                                 "(`--search` redoes it).")
     body = [f"# {rep.id}: {rep.title}", "", f"Produced by `{cmd}`. Cells: ours (thesis's "
             "published value in parentheses; 'withheld' where the thesis's cell is kept back), "
-            "at the thesis's printed parameters. The eta-search column comes from the search "
-            "rule of `lab/reproduce/search.py`, cached in `docs/results/tuned.json` "
-            "(`--search` redoes it).", "", rep.table_md, ""]
+            "at the thesis's printed parameters. " + search, "", rep.table_md, ""]
     body += [f"- {n}" for n in rep.notes]
     if rep.summary:
         body += ["", _summary_line(rep.summary)]

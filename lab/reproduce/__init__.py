@@ -39,6 +39,7 @@ class Reproduction:
     compare: list = field(default_factory=list)      # compare.Compared, per printed value
     summary: dict | None = None                      # compare.summary(compare)
     conditions: str | None = None                    # the world it ran in (None: its only one)
+    search_note: str | None = None                   # where its search column comes from
 
 
 def _modules():

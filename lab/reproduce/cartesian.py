@@ -199,6 +199,8 @@ def _rep(rid, title, rows, notes, conditions, figures=()):
     rep.compare = compared(rows)
     rep.summary = summary(rep.compare)
     rep.conditions = conditions
+    rep.search_note = ("The search columns are run afresh: the stable eta with the lowest "
+                       "cycle-2 E_p on the grid eta_thesis x 10^(-1, -0.5, 0, 0.5, 1, 1.5, 2).")
     return rep
 
 
