@@ -76,6 +76,7 @@ nav:
       - Deployment: deploy.md
       - Wire protocols: protocols.md
   - Results:
+      - "The given tables at the printed eta": reproduction.md
       - "Baseline controllers": results/baseline.md
       - "Chapter 3 (identification, inverse control)": results/ch3.md
       - "Table 4.1": results/table-4.1.md
