@@ -11,6 +11,8 @@ from __future__ import annotations
 import re
 
 CATALOG = {
+    'table-6.2-readings': ('Table 6.2 under each reading (printed eta)',
+        None),
     'ch3': ('Chapter 3: neural identification and direct/indirect inverse control',
         5),
     'fig-4.12': ('Errors versus hidden neurons n_H (alpha = 0.9, eta = 0.01): w(0) = 0 (thesis) and uniform +-0.5 (seed 0)',
@@ -83,11 +85,11 @@ CATALOG = {
         9),
     'table-5.7': ('Tracking errors during the second iteration (K_D = 20, K_P = 50; eta optimized)',
         7),
-    'table-6.1': ('Circular trajectory tracking errors after convergence (eta optimized, alpha = 0.9, n_H = 6, w(0) = 0)',
+    'table-6.1': ('Circular trajectory tracking errors after convergence (eta as printed, alpha = 0.9, n_H = 6, w(0) = 0)',
         28),
-    'table-6.2': ('Model-based approach with different filters of Scheme 4 (eta optimized, alpha = 0.9)',
+    'table-6.2': ('Model-based approach with different filters of Scheme 4 (eta as printed, alpha = 0.9)',
         6),
-    'table-6.3': ('Non-model approach, circular tracking errors during the second iteration (eta optimized, alpha = 0.9)',
+    'table-6.3': ('Non-model approach, circular tracking errors during the second iteration (eta as printed, alpha = 0.9)',
         3),
 }
 
@@ -95,7 +97,7 @@ CATALOG = {
 def chapter_key(rid: str):
     """Sort key: by chapter and number (fig-7.9 before fig-7.43), tables before figures within a
     chapter; IDs without a number (ch3) at their chapter's start."""
-    m = re.match(r"^(table|fig)-(\d+)\.(\d+)(\w*)$", rid)
+    m = re.match(r"^(table|fig)-(\d+)\.(\d+)(.*)$", rid)
     if m:
         return (int(m.group(2)), 1 if m.group(1) == "table" else 2, int(m.group(3)), m.group(4))
     m = re.match(r"^ch(\d+)$", rid)
