@@ -20,8 +20,9 @@ Every value is a table ``[SECTION.NAME]`` with ``estimate`` (a number or a list 
 free-form but the consumers (:meth:`CalibrationFile.drive_calibration`, ...) look up the ones the
 procedures write (docs/calibration.md).
 
-Writing (:func:`save`): the whole text is built in memory, written to ``PATH.tmp.<pid>`` in the
-same directory, flushed and fsync'ed, then ``os.replace``'d over ``PATH`` (atomic on POSIX) and
+Writing (:func:`save`): the whole text is built in memory, written to a temp file in the same
+directory (``O_EXCL | O_NOFOLLOW``, an unpredictable name: :func:`firmware_py.files.atomic_write`),
+flushed and fsync'ed, then ``os.replace``'d over ``PATH`` (atomic on POSIX) and
 the directory fsync'ed: a run interrupted at any point leaves either the previous file or the new
 one, never a mixture. Reading (:func:`load`) refuses, with a named error (all are
 :class:`~firmware_py.errors.ConfigError`, so the CLI exits 2):
@@ -40,6 +41,7 @@ import os
 import tomllib
 from dataclasses import dataclass, field
 
+from firmware_py import files
 from firmware_py.errors import ConfigError
 
 SCHEMA = "firmware_py-calibration"
@@ -205,36 +207,19 @@ def _str(s) -> str:
 
 # ============================================================================ save / load
 def save(cal: CalibrationFile, path, *, _before_replace=None) -> None:
-    """Write ``cal`` to ``path`` atomically (temporary file + fsync + os.replace + dir fsync)."""
+    """Write ``cal`` to ``path`` atomically (:func:`firmware_py.files.atomic_write`: an O_EXCL
+    temp file under an unpredictable name, fsync, os.replace, dir fsync; a symlink planted at a
+    temp name is never followed). ConfigError("out") if the path cannot be written."""
     path = os.fspath(path)
     cal.created = now_utc()
     text = cal.to_toml()
-    d = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(d):
-        raise ConfigError("out", path, "a file in an existing directory")
-    tmp = os.path.join(d, f".{os.path.basename(path)}.tmp.{os.getpid()}")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        if _before_replace is not None:       # tests: interrupt between write and replace
-            _before_replace(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.remove(tmp)
-        except OSError:
-            pass
-        raise
-    try:
-        fd = os.open(d, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:
-        pass
+    files.atomic_write(path, text, "out", what="calibration file",
+                       before_replace=_before_replace)
+
+
+def check_out(path) -> str:
+    """``path`` can take the calibration file (checked before a procedure runs)."""
+    return files.check_output(path, "out", suffixes=(".toml",), what="calibration file")
 
 
 def loads(data: bytes, path="<bytes>") -> CalibrationFile:
@@ -245,6 +230,8 @@ def loads(data: bytes, path="<bytes>") -> CalibrationFile:
     first, sep, rest = text.partition("\n")
     try:
         doc = tomllib.loads(text)
+    except RecursionError:
+        raise CalibrationCorrupt(path, "valid TOML (nested too deeply)") from None
     except tomllib.TOMLDecodeError as exc:
         if not text.endswith("\n"):
             raise CalibrationTruncated(path, f"a complete calibration file (cut short: {exc})") from None
@@ -320,20 +307,18 @@ def _check_consumers(cal: CalibrationFile, path) -> None:
 
 
 def load(path) -> CalibrationFile:
+    """The calibration file at ``path``: a regular file of at most 1 MiB (a FIFO or a device
+    such as /dev/zero is refused without blocking or reading it), validated (see the module)."""
     path = os.fspath(path)
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-    except FileNotFoundError:
-        raise ConfigError("calibration", path, "an existing calibration file") from None
-    except OSError as exc:
-        raise ConfigError("calibration", path, f"a readable calibration file ({exc})") from None
+    data = files.read_bytes(path, "calibration", cap=files.TEXT_CAP, what="calibration file")
     return loads(data, path)
 
 
 def load_or_new(path, robot_id: str) -> CalibrationFile:
-    """The file at ``path`` to update (it must be this robot's), or a new one if there is none."""
-    if not os.path.exists(path):
+    """The file at ``path`` to update (it must be this robot's), or a new one if there is none.
+    ``path`` must be writable (:func:`check_out`): refused before any procedure runs."""
+    check_out(path)
+    if not os.path.lexists(path):
         return CalibrationFile(robot_id=robot_id)
     cal = load(path)
     if cal.robot_id != robot_id:

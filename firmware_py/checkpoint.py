@@ -5,16 +5,18 @@ Format: one ``.npz`` (``np.savez``; loaded with ``allow_pickle=False``) holding 
 ``__robot_id`` (uint8 UTF-8), ``__format`` (int64 [version]), ``__cycle`` (int64), ``__time``
 (float64 epoch seconds).
 
-Writing (:func:`save_checkpoint`): the bytes go to a temp file in the same directory (mode 0600,
-``O_EXCL``), are fsync'ed, the temp file is renamed over the target (``os.replace``: atomic on
+Writing (:func:`save_checkpoint`, :func:`firmware_py.files.atomic_write`): the bytes go to a
+temp file in the same directory (mode 0600, ``O_EXCL | O_NOFOLLOW``, unpredictable name), are
+fsync'ed, the temp file is renamed over the target (``os.replace``: atomic on
 POSIX) and the directory is fsync'ed. A crash (kill -9, power loss) at any point leaves either
 the previous file or the new one, never a half-written one. :class:`Checkpointer` keeps the
 ``keep`` most recent files ``STEM.NNNNNN.npz`` and writes periodically (non-real-time side:
 call :meth:`Checkpointer.maybe_save` outside the loop's cycle, e.g. from the telemetry thread's
 ``on_drain``) and at shutdown (:meth:`Checkpointer.close`).
 
-Loading (:func:`load_checkpoint`, :func:`warm_start`): a file that is not a valid npz, has
-pickled objects, the wrong robot id, or arrays of the wrong shape is refused with a
+Loading (:func:`load_checkpoint`, :func:`warm_start`): a file that is not a regular file of
+at most FILE_CAP, not a valid npz, whose arrays would exceed DATA_CAP or whose headers disagree
+with their sizes (checked before anything is decompressed or allocated), has pickled objects, the wrong robot id, or arrays of the wrong shape is refused with a
 :class:`~firmware_py.errors.ConfigError`; :func:`load_latest` falls back to the previous file.
 """
 from __future__ import annotations
@@ -28,46 +30,21 @@ import zipfile
 
 import numpy as np
 
+from firmware_py import files
 from firmware_py.errors import ConfigError
 
 FORMAT_VERSION = 1
 _META = ("__robot_id", "__format", "__cycle", "__time")
 FILE_MODE = 0o600
+FILE_CAP = 64 * files.MiB       # a checkpoint file on disk (a network of 256 hidden units: < 1 MiB)
+DATA_CAP = 256 * files.MiB      # all its arrays together, uncompressed (checked before reading)
+MAX_MEMBERS = 64
 
 
-def _fsync_dir(d: str) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def atomic_write(path: str, data: bytes, mode: int = FILE_MODE) -> None:
-    """Write ``data`` to ``path`` atomically (temp file, fsync, rename, fsync of the dir)."""
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path)) or "."
-    tmp = os.path.join(d, f".{os.path.basename(path)}.{os.getpid()}.{time.monotonic_ns()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.remove(tmp)
-        except OSError:
-            pass
-        raise
-    _fsync_dir(d)
+def atomic_write(path: str, data: bytes, mode: int = FILE_MODE, field: str = "checkpoint") -> None:
+    """Write ``data`` to ``path`` atomically (:func:`firmware_py.files.atomic_write`: O_EXCL temp
+    under an unpredictable name, fsync, rename, fsync of the dir); ConfigError(field) on failure."""
+    files.atomic_write(path, data, field, mode=mode, what="checkpoint file")
 
 
 def _check_robot_id(robot_id) -> str:
@@ -90,22 +67,30 @@ def state_bytes(net, robot_id: str, cycle: int = 0) -> bytes:
     return buf.getvalue()
 
 
-def save_checkpoint(path, net, robot_id: str, cycle: int = 0) -> str:
-    """Atomically write ``net``'s learned state (weights, momentum, memory) to ``path``."""
+def save_checkpoint(path, net, robot_id: str, cycle: int = 0, field: str = "checkpoint") -> str:
+    """Atomically write ``net``'s learned state (weights, momentum, memory) to ``path``
+    (ConfigError(field) if it cannot be written: a directory, read-only, a full disk)."""
     data = state_bytes(net, robot_id, cycle)
-    atomic_write(os.fspath(path), data)
+    atomic_write(os.fspath(path), data, field=field)
     return os.fspath(path)
 
 
 def read_checkpoint(path) -> tuple[dict, dict]:
-    """(state arrays, metadata) of a checkpoint file; ConfigError if it is not a valid one."""
+    """(state arrays, metadata) of a checkpoint file; ConfigError if it is not a valid one.
+
+    Bounded before anything is decompressed or allocated: a regular file of at most FILE_CAP,
+    at most MAX_MEMBERS arrays, the members' declared sizes summing to at most DATA_CAP, and
+    each array's header (dtype, shape) agreeing with its member's size (a header that claims
+    2^40 floats in a small member is refused without allocating them). No object arrays."""
     path = os.fspath(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise ConfigError("checkpoint", path, "an existing checkpoint file") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+        with files.open_input(path, "checkpoint", cap=FILE_CAP, what="checkpoint file") as f:
+            arrays = _read_npz(f)
+    except ConfigError as exc:
+        got = "" if exc.value in (path, None) else f" (got {exc.value})"
+        raise ConfigError("checkpoint", path, exc.allowed + got) from None
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError,
+            NotImplementedError, RuntimeError) as exc:
         raise ConfigError("checkpoint", path, f"a complete npz checkpoint without pickled "
                           f"objects ({exc.__class__.__name__}: {exc})") from None
     missing = [k for k in _META if k not in arrays]
@@ -120,6 +105,48 @@ def read_checkpoint(path) -> tuple[dict, dict]:
     if meta["format"] != FORMAT_VERSION:
         raise ConfigError("checkpoint format", meta["format"], f"{FORMAT_VERSION}")
     return arrays, meta
+
+
+def _read_npz(f) -> dict:
+    """The arrays of an npz (a zip of .npy members) under the caps of :func:`read_checkpoint`."""
+    from numpy.lib import format as npf
+
+    with zipfile.ZipFile(f) as z:
+        infos = z.infolist()
+        if len(infos) > MAX_MEMBERS:
+            raise ConfigError("checkpoint", len(infos), f"at most {MAX_MEMBERS} arrays")
+        if sum(i.file_size for i in infos) > DATA_CAP:
+            raise ConfigError("checkpoint", sum(i.file_size for i in infos),
+                              f"arrays of at most {DATA_CAP >> 20} MiB together (uncompressed)")
+        out = {}
+        for info in infos:
+            name = info.filename
+            if not name.endswith(".npy") or name[:-4] in out or "/" in name:
+                raise ConfigError("checkpoint", name, "npy members with distinct plain names")
+            with z.open(info) as m:
+                version = npf.read_magic(m)
+                if version == (1, 0):
+                    shape, fortran, dtype = npf.read_array_header_1_0(m)
+                elif version == (2, 0):
+                    shape, fortran, dtype = npf.read_array_header_2_0(m)
+                else:
+                    raise ConfigError("checkpoint", f"{name}: npy version {version}", "1.0 or 2.0")
+                if dtype.hasobject:
+                    raise ConfigError("checkpoint", name, "arrays without pickled objects")
+                count = 1
+                for d in shape:
+                    count *= int(d)
+                nbytes = count * dtype.itemsize
+                if nbytes != info.file_size - m.tell():
+                    raise ConfigError("checkpoint", f"{name}: header {dtype}{tuple(shape)}",
+                                      f"a header matching the member's {info.file_size} bytes")
+                data = m.read(nbytes + 1)
+                if len(data) != nbytes:
+                    raise ConfigError("checkpoint", name, "a complete array")
+            a = np.frombuffer(data, dtype=dtype, count=count)
+            a = a.reshape(shape[::-1]).T if fortran else a.reshape(shape)
+            out[name[:-4]] = a.copy()
+    return out
 
 
 def load_checkpoint(path, net, robot_id: str) -> dict:
@@ -166,9 +193,7 @@ class Checkpointer:
                  clock=time.monotonic):
         self.stem = os.fspath(stem)
         self.base = self.stem[:-4] if self.stem.endswith(".npz") else self.stem
-        d = os.path.dirname(os.path.abspath(self.base))
-        if not os.path.isdir(d):
-            raise ConfigError("checkpoint.path", self.stem, "a path in an existing directory")
+        files.check_output(self.stem, "checkpoint.path", what="checkpoint file")
         self.net = net
         self.robot_id = _check_robot_id(robot_id)
         if not (period_s > 0):

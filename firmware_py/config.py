@@ -33,8 +33,8 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
                   instead of starting the emulator)
     [drivers.ft]  enabled, port, baud, rate_hz
     [calibration] file (an existing JSON drive calibration, or the .toml of nnctl calibrate)
-    [telemetry]   path (.csv|.mcap), decimation (>= 1), capacity (>= 16)
-    [checkpoint]  path, period_s (> 0), keep (1..100)
+    [telemetry]   path (.csv|.mcap), decimation (>= 1), capacity (16..2^20 records)
+    [checkpoint]  path, period_s (> 0), keep (1..100), fallback_path (used when path fails)
     [security]    allow_remote (bool)
     [realtime]    priority (SCHED_FIFO 1..99, default 20), cpus (1-8 CPU numbers: the loop's
                   affinity, e.g. the isolated core)
@@ -49,6 +49,7 @@ import tomllib
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
+from firmware_py import files
 from firmware_py.errors import ConfigError
 
 # ----------------------------------------------------------------------------- value checkers
@@ -117,17 +118,18 @@ def _vec(n_allowed, elem, what):
 
 
 def _path(suffixes=None, must_exist=False):
+    """An input file (``must_exist``: a readable regular file within files.TEXT_CAP, opened
+    without blocking) or an output path (files.check_output: not a directory / FIFO / device,
+    writable, in an existing directory): refused at load, before any work starts."""
     def check(f, v):
         if not isinstance(v, str) or not v or "\x00" in v:
             raise ConfigError(f, v, "a file path")
         if suffixes and not v.lower().endswith(tuple(suffixes)):
             raise ConfigError(f, v, "a path ending in " + " or ".join(suffixes))
-        if must_exist and not os.path.isfile(v):
-            raise ConfigError(f, v, "an existing file")
-        if not must_exist:
-            d = os.path.dirname(os.path.abspath(v))
-            if not os.path.isdir(d):
-                raise ConfigError(f, v, "a file in an existing directory")
+        if must_exist:
+            files.check_input(v, f)
+        else:
+            files.check_output(v, f)
         return v
     return check
 
@@ -260,12 +262,15 @@ SCHEMA: dict = {
     "telemetry": {
         "path": (_path((".csv", ".mcap")), None, False),
         "decimation": (_int(1, 10_000), 1, False),
-        "capacity": (_int(16, 1 << 24), 8192, False),
+        "capacity": (_int(16, 1 << 20), 8192, False),     # records (~330 B each): <= 350 MB
     },
     "checkpoint": {
         "path": (_path((".npz",)), None, False),
         "period_s": (_num(0.0, 86_400.0, lo_open=True, unit="s"), 10.0, False),
         "keep": (_int(1, 100), 2, False),
+        # where the shutdown checkpoint goes when path cannot be written (disk full, read-only);
+        # default: nnctl-checkpoint-ROBOT.npz in the system's temp directory
+        "fallback_path": (_path((".npz",)), None, False),
     },
     "security": {
         "allow_remote": (_bool, False, False),
@@ -423,17 +428,7 @@ def load_config(path) -> DeploymentConfig:
     p = os.fspath(path) if isinstance(path, (str, os.PathLike)) else path
     if not isinstance(p, str):
         raise ConfigError("config", path, "a file path")
-    try:
-        with open(p, "rb") as f:
-            raw = f.read((1 << 20) + 1)
-    except (OSError, ValueError) as exc:
-        raise ConfigError("config", p, f"a readable file ({exc.__class__.__name__})") from None
-    if len(raw) > 1 << 20:
-        raise ConfigError("config", p, "a file of at most 1 MiB")
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ConfigError("config", f"{p}: byte {exc.start}", "UTF-8 text") from None
+    text = files.read_text(p, "config", cap=files.TEXT_CAP, what="deployment config")
     return parse_config(text, source=p)
 
 
@@ -557,6 +552,11 @@ def _cross_checks(s: dict) -> list:
         except ConfigError as exc:
             raise ConfigError(f"drivers.ft.{exc.field.replace('-', '_')}", exc.value,
                               exc.allowed) from None
+    ck = s["checkpoint"]
+    if ck.fallback_path is not None and ck.path is not None and \
+            os.path.abspath(ck.fallback_path) == os.path.abspath(ck.path):
+        raise ConfigError("checkpoint.fallback_path", ck.fallback_path, "another path than "
+                          "checkpoint.path")
     cal = s["calibration"]
     if cal.file is not None:
         _check_calibration(cal.file)
@@ -577,10 +577,10 @@ def _check_calibration(path: str) -> None:
 
     from drivers.can_drives import DriveCalibration
 
+    text = files.read_text(path, "calibration.file", what="JSON drive calibration")
     try:
-        with open(path, "rb") as f:
-            d = json.loads(f.read(1 << 20).decode("utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        d = json.loads(text)
+    except (ValueError, RecursionError) as exc:
         raise ConfigError("calibration.file", path, f"a readable JSON file ({exc.__class__.__name__})") from None
     try:
         DriveCalibration.from_dict(d.get("drives", d) if isinstance(d, dict) else d)

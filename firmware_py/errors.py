@@ -43,3 +43,23 @@ def check_choice(field: str, value, choices) -> str:
     if value not in choices:
         raise ConfigError(field, value, "one of " + ", ".join(sorted(choices)))
     return value
+
+
+# One run's length: the recorder preallocates 19 floats per control cycle (q, qd, q_d, qd_d,
+# qdd_d, tau, t), 5e6 cycles = 760 MB: 83 min at 1 kHz, 7 h at 200 Hz. Longer runs are refused
+# before anything is allocated (telemetry streams to disk and is not bounded by this).
+MAX_STEPS = 5_000_000
+PERIOD_RANGE = (1e-5, 1.0)      # s: the sampling periods a run may use (100 kHz .. 1 Hz)
+
+
+def check_steps(field: str, value, n_steps) -> int:
+    """``n_steps`` (the cycles a setting ``value`` of ``field`` asks for) if <= MAX_STEPS."""
+    if not n_steps <= MAX_STEPS:
+        raise ConfigError(field, value, f"a run of at most {MAX_STEPS} control cycles "
+                          f"(this one: {n_steps:.3g})")
+    return int(n_steps)
+
+
+def check_period(field: str, T) -> float:
+    """A sampling period in PERIOD_RANGE (s)."""
+    return check_range(field, T, *PERIOD_RANGE)

@@ -19,10 +19,21 @@ f_d_x/y/z (desired), nn_1..n (network output, if any), t_read_us, t_update_us, t
 t_cycle_us (the cycle's work), latency_us (wake-up latency), missed (cycles skipped before the
 next one), safety_flags (bit set of :class:`firmware_py.safety.Reason`), seq (encoder sequence).
 
-:func:`read_log` reads either format back into {column: array}.
+:func:`read_log` reads either format back into {column: array}, also from a killed run (an
+MCAP without its footer is read with the stream reader up to the last complete chunk; a CSV
+without its last line's newline loses that line only).
+
+Nothing lost silently, and never at the loop's expense: a sink that fails (disk full, file
+system read-only) is closed and dropped by the writer thread, the others go on; the loop never
+sees it. :meth:`Telemetry.status` says whether the log is complete (``telemetry_complete``) and
+if not why (``telemetry_error``): a failed sink, records dropped because the ring was full, or a
+writer thread that did not finish. The MCAP writer closes a chunk at every drain (every
+``period``, 50 ms) and at most every ``McapSink.CHUNK`` bytes, and flushes it to the OS: a
+SIGKILL loses at most the last drain period.
 """
 from __future__ import annotations
 
+import io
 import json
 import logging
 import os
@@ -31,6 +42,7 @@ import time
 
 import numpy as np
 
+from firmware_py import files
 from firmware_py.errors import ConfigError
 from firmware_py.rt.ring import RingBuffer
 from firmware_py.rt.ringpush import _gil_jit, storage
@@ -106,6 +118,9 @@ class Telemetry:
         self._nn = np.zeros(self.n_nn, np.float32)
         self.writer: TelemetryWriter | None = None
         self.sinks: list = []
+        self.errors: list = []          # sink failures (text), kept after the writer stopped
+        self.rows_lost = 0              # records drained but not written by a failed sink
+        self.unfinished = False         # the writer thread did not finish its last drain
 
     @staticmethod
     def for_controller(controller, capacity: int = 8192, decimation: int = 1) -> "Telemetry":
@@ -146,7 +161,23 @@ class Telemetry:
     def stop_writer(self) -> None:
         if self.writer is not None:
             self.writer.stop()
+            if self.writer.is_alive():
+                self.unfinished = True
             self.writer = None
+
+    def status(self) -> dict:
+        """``telemetry_complete`` (every record pushed reached every sink) and, if not, the
+        reason in ``telemetry_error``; plus the counts."""
+        why = list(self.errors)
+        if self.dropped:
+            why.append(f"{self.dropped} record(s) dropped: the ring was full (the writer fell "
+                       "behind or stopped)")
+        if self.unfinished:
+            why.append("the telemetry writer did not finish its last drain")
+        return {"telemetry_complete": not why, "telemetry_error": "; ".join(why) or None,
+                "records": int(self.pushed), "dropped": int(self.dropped),
+                "rows_lost": int(self.rows_lost),
+                "paths": [getattr(s, "path", None) for s in self.sinks]}
 
     def drain_to(self, sinks, chunk: int = 4096) -> int:
         """Drain everything pending into ``sinks`` from the calling thread (no writer thread)."""
@@ -159,7 +190,21 @@ class Telemetry:
                     s.write(buf[:n])
             total += n
             if n < chunk:
+                for s in sinks:
+                    getattr(s, "flush", lambda: None)()
                 return total
+
+    def sink_failed(self, sink, exc: BaseException, rows: int) -> None:
+        """Writer side: ``sink`` raised; it is closed and dropped, the reason kept."""
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else repr(exc)
+        self.errors.append(f"{getattr(sink, 'path', type(sink).__name__)}: {why}")
+        self.rows_lost += rows
+        log.error("telemetry sink %s failed, its log is incomplete: %s",
+                  getattr(sink, "path", sink), why)
+        try:
+            sink.close()
+        except Exception:  # noqa: BLE001 - already failing: the first error is the one kept
+            pass
 
 
 class TelemetryWriter(threading.Thread):
@@ -197,26 +242,35 @@ class TelemetryWriter(threading.Thread):
                 self._drain(buf)
                 self._stop_ev.wait(self.period)
             self._drain(buf)
-        except BaseException as e:   # a failing sink must not take the loop down
+        except BaseException as e:   # never the loop's problem: counted as lost records
             self.error = e
+            self.tel.errors.append(f"telemetry writer stopped: {e!r}")
             log.error("telemetry writer stopped: %s", e)
         finally:
             for s in self.sinks:
                 try:
                     s.close()
-                except Exception as e:
-                    log.error("telemetry sink close failed: %s", e)
+                except Exception as e:  # noqa: BLE001
+                    self.tel.sink_failed(s, e, 0)
+
+    def _each(self, method: str, *a, rows: int = 0) -> None:
+        for s in list(self.sinks):
+            try:
+                getattr(s, method, lambda *_: None)(*a)
+            except Exception as e:  # noqa: BLE001 - a failed sink is dropped, the others go on
+                self.sinks.remove(s)
+                self.tel.sink_failed(s, e, rows)
 
     def _drain(self, buf):
         while True:
             n = self.tel.ring.drain(buf)
             if n:
-                for s in self.sinks:
-                    s.write(buf[:n])
+                self._each("write", buf[:n], rows=n)
                 self.written += n
             if self.on_drain is not None:
                 self.on_drain()
             if n < buf.shape[0]:
+                self._each("flush")
                 return
 
     def stop(self, timeout: float = 10.0):
@@ -232,7 +286,8 @@ class CsvSink:
     def __init__(self, path, cols):
         self.path = str(path)
         self.cols = list(cols)
-        self._f = open(self.path, "w", buffering=1 << 16)
+        self._f = files.open_output(self.path, "telemetry.path", buffering=1 << 16,
+                                    what="telemetry log")
         self._f.write(",".join(self.cols) + "\n")
         fmts = ["%.6f"] + ["%d" if c in INTEGER_COLUMNS else "%.9g" for c in self.cols[1:]]
         self._fmt = ",".join(fmts) + "\n"
@@ -246,6 +301,9 @@ class CsvSink:
             w(fmt % tuple(rows[i].tolist()))
         self.rows += rows.shape[0]
 
+    def flush(self) -> None:
+        self._f.flush()               # to the OS at every drain: a killed run keeps its rows
+
     def close(self) -> None:
         if not self._f.closed:
             self._f.close()
@@ -255,6 +313,7 @@ class McapSink:
     """MCAP (Foxglove): JSON messages with a JSON Schema on topic ``/telemetry``."""
 
     TOPIC = "/telemetry"
+    CHUNK = 32 * 1024      # bytes: a chunk is closed at every drain, at the latest at this size
 
     def __init__(self, path, cols, epoch_ns: int | None = None):
         try:
@@ -264,8 +323,9 @@ class McapSink:
         self.path = str(path)
         self.cols = list(cols)
         self.epoch_ns = time.time_ns() if epoch_ns is None else int(epoch_ns)
-        self._f = open(self.path, "wb")
-        self._w = Writer(self._f)
+        self._f = files.open_output(self.path, "telemetry.path", binary=True,
+                                    what="telemetry log")
+        self._w = Writer(self._f, chunk_size=self.CHUNK)
         self._w.start(profile="", library="firmware_py")
         self._layout = _message_layout(self.cols)
         props = {}
@@ -298,10 +358,15 @@ class McapSink:
                 sequence=self.rows)
             self.rows += 1
 
+    def flush(self) -> None:
+        self._w.flush()      # the chunk in progress is closed and written: readable after a kill
+
     def close(self) -> None:
         if not self._f.closed:
-            self._w.finish()
-            self._f.close()
+            try:
+                self._w.finish()
+            finally:
+                self._f.close()
 
 
 def _message_layout(cols):
@@ -328,51 +393,105 @@ def _message_layout(cols):
 
 def sinks_for(path, cols, fmt: str | None = None) -> list:
     """Sinks for a log path: ``.csv`` -> CSV, ``.mcap`` -> MCAP (``fmt`` overrides; "both"
-    writes PATH.csv and PATH.mcap)."""
+    writes PATH.csv and PATH.mcap). A path that cannot be written: ConfigError(telemetry.path)."""
     path = str(path)
     fmt = fmt or ("mcap" if path.endswith(".mcap") else "csv" if path.endswith(".csv") else None)
     if fmt == "csv":
-        return [CsvSink(path, cols)]
-    if fmt == "mcap":
-        return [McapSink(path, cols)]
-    if fmt == "both":
+        makers = [(CsvSink, path)]
+    elif fmt == "mcap":
+        makers = [(McapSink, path)]
+    elif fmt == "both":
         stem = path.rsplit(".", 1)[0] if path.endswith((".csv", ".mcap")) else path
-        return [CsvSink(stem + ".csv", cols), McapSink(stem + ".mcap", cols)]
-    raise ConfigError("log", path, "a path ending in .csv or .mcap")
+        makers = [(CsvSink, stem + ".csv"), (McapSink, stem + ".mcap")]
+    else:
+        raise ConfigError("log", path, "a path ending in .csv or .mcap")
+    out = []
+    try:
+        for cls, p in makers:
+            try:
+                out.append(cls(p, cols))
+            except OSError as exc:
+                raise ConfigError("telemetry.path", p, f"a writable telemetry log "
+                                  f"({exc.strerror or exc!r})") from None
+    except BaseException:
+        for s in out:
+            s.close()
+        raise
+    return out
 
 
-def read_log(path) -> dict:
-    """{column: float64 array} from a CSV or MCAP telemetry log."""
+def read_log(path, info: dict | None = None) -> dict:
+    """{column: float64 array} from a CSV or MCAP telemetry log, also of a killed run.
+
+    ``info`` (optional dict) receives ``complete`` (False: the MCAP had no footer / summary and
+    was read with the stream reader up to its last complete record, or the CSV's last line was
+    cut) and ``reader``. Only a regular file of at most ``files.LOG_CAP`` is read; anything
+    else, or a file that is not a telemetry log, is ConfigError("log")."""
     path = str(path)
-    if not os.path.exists(path):
-        raise ConfigError("log", path, "an existing .csv or .mcap telemetry file")
+    info = {} if info is None else info
     if path.endswith(".mcap"):
-        return _read_mcap(path)
-    with open(path) as f:
-        header = f.readline().strip().split(",")
-    if not header or header[0] != "t":
+        with files.open_input(path, "log", cap=files.LOG_CAP, what="telemetry log") as f:
+            return _read_mcap(f, path, info)
+    data = files.read_bytes(path, "log", cap=files.LOG_CAP, what="telemetry log")
+    info.update(complete=True, reader="csv")
+    if data and not data.endswith(b"\n"):        # a killed writer: the last line may be cut
+        data = data[:data.rfind(b"\n") + 1]
+        info["complete"] = False
+    head, _, body = data.partition(b"\n")
+    header = head.decode("utf-8", "replace").strip().split(",")
+    if not header or header[0] != "t" or len(header) != len(set(header)):
         raise ConfigError("log", path, "a telemetry CSV whose first column is t")
-    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    if data.shape[0] == 0:
-        data = np.zeros((0, len(header)))
-    return {c: data[:, i] for i, c in enumerate(header)}
+    try:
+        arr = np.loadtxt(io.BytesIO(body), delimiter=",", ndmin=2) if body.strip() \
+            else np.zeros((0, len(header)))
+    except ValueError as exc:
+        raise ConfigError("log", path, f"a telemetry CSV of numbers ({exc})") from None
+    if arr.shape[1] != len(header):
+        raise ConfigError("log", path, f"rows of {len(header)} numbers (the header's columns)")
+    return {c: arr[:, i] for i, c in enumerate(header)}
 
 
-def _read_mcap(path) -> dict:
+def _read_mcap(f, path, info) -> dict:
     from mcap.reader import make_reader
 
     rows = []
-    with open(path, "rb") as f:
+    try:
         for _schema, _ch, msg in make_reader(f).iter_messages(topics=[McapSink.TOPIC]):
             rows.append(json.loads(msg.data))
+        info.update(complete=True, reader="mcap")
+    except Exception:  # noqa: BLE001 - no footer / summary, or damaged (a killed run)
+        f.seek(0)                 # no footer / summary (a killed run): the stream reader
+        rows = _stream_rows(f, path)
+        info.update(complete=False, reader="mcap stream")
     if not rows:
         raise ConfigError("log", path, "an MCAP file with /telemetry messages")
     out = {}
-    for key, val in rows[0].items():
-        if isinstance(val, list):
-            names = dict(GROUPS).get(key) or [f"nn_{i + 1}" for i in range(len(val))]
-            for i, n in enumerate(names):
-                out[n] = np.array([r[key][i] for r in rows], float)
-        else:
-            out[key] = np.array([r[key] for r in rows], float)
+    try:
+        for key, val in rows[0].items():
+            if isinstance(val, list):
+                names = dict(GROUPS).get(key) or [f"nn_{i + 1}" for i in range(len(val))]
+                for i, n in enumerate(names):
+                    out[n] = np.array([r[key][i] for r in rows], float)
+            else:
+                out[key] = np.array([r[key] for r in rows], float)
+    except (KeyError, IndexError, TypeError, ValueError) as exc:
+        raise ConfigError("log", path, f"telemetry messages of one layout ({exc!r})") from None
     return out
+
+
+def _stream_rows(f, path) -> list:
+    """The /telemetry messages of an MCAP read record by record, up to the first record that is
+    cut or damaged (the tail of a killed run)."""
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    rows, topic_ids = [], set()
+    try:
+        for rec in StreamReader(f, record_size_limit=64 << 20).records:
+            if isinstance(rec, Channel) and rec.topic == McapSink.TOPIC:
+                topic_ids.add(rec.id)
+            elif isinstance(rec, Message) and rec.channel_id in topic_ids:
+                rows.append(json.loads(rec.data))
+    except Exception:  # noqa: BLE001 - the damaged tail (any decoder's error): keep the rest
+        pass
+    return rows

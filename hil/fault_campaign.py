@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from hil.faults import KINDS, Fault, Scenario, episode_report, secure_file
+from hil.faults import KINDS, Fault, Scenario, episode_report, fault_events, secure_file
 
 
 def _max_error(fr: dict, fault: Fault, T: float, settle: int = 20):
@@ -23,18 +23,34 @@ def _max_error(fr: dict, fault: Fault, T: float, settle: int = 20):
     return float(e.max()) if e.size else None
 
 
-def _csv_rows(path) -> int | None:
+def _episode_log(path):
+    """(rows, [(cycle, safety_flags)]) of an episode's telemetry CSV; (None, None) if unreadable."""
+    from firmware_py.errors import ConfigError
+    from firmware_py.telemetry import read_log
+
     try:
-        with open(path, "rb") as f:
-            return max(0, sum(1 for _ in f) - 1)
-    except OSError:
-        return None
+        log = read_log(path)
+    except ConfigError:
+        return None, None
+    k, fl = log.get("cycle"), log.get("safety_flags")
+    if k is None or fl is None:
+        return int(log["t"].size), None
+    return int(k.size), list(zip(k.tolist(), fl.tolist()))
+
+
+def _stops(fr: dict) -> list:
+    """(cycle, reason) of every safe stop of a run: each recovery's, and the one that stood."""
+    out = [(r["stop_cycle"], r["reason"]) for r in fr.get("recoveries") or []]
+    final = fr.get("final_stop")
+    if final:
+        out.append((int(fr.get("k_end", 0)), final.split(":", 1)[0]))
+    return out
 
 
 def run_campaign(scenario: Scenario, *, controller: str, trajectory: str, cycles: int = 1,
                  rate: float = 200.0, transport: str = "virtual", clock: str = "lockstep",
                  seed: int = 0, telemetry_dir: str | None = None, gains=None,
-                 episode_timeout: float = 120.0, progress=None, safety=None) -> dict:
+                 episode_timeout: float = 600.0, progress=None, safety=None) -> dict:
     """One HIL run per fault (an episode: the drives are enabled afresh, the fault is
     injected at its cycle, the reaction observed, then re-armed if the table says so). Never
     raises for a fault's consequences: an exception is a crash, counted."""
@@ -81,11 +97,13 @@ def run_campaign(scenario: Scenario, *, controller: str, trajectory: str, cycles
             inj = (emu.get("injected") or [0])[0] if spec.side == "emulator" else \
                 (fr.get("master_injected") or [0])[0]
             r["completed"] = r.get("safe_stop") is None and r.get("stopped_reason") is None
-            line = episode_report(fault, r, inj, rearmed=fr.get("rearmed"),
+            rows, flags = _episode_log(tel_path)
+            late = (fr.get("late_after") or [None])[0]
+            line = episode_report(fault, r, inj, events=fault_events(flags, _stops(fr)),
+                                  rearmed=fr.get("rearmed"), late_after=late,
                                   max_error=_max_error(fr, fault, T), stale_hold=safety.stale_hold,
                                   frozen_frames=safety.force_frozen_frames)
             line["completed"] = bool(r["completed"])
-            rows = _csv_rows(tel_path)
             tel = fr.get("telemetry") or {}
             ran = int(fr.get("cycles_run", 0))
             lost = int(tel.get("dropped", 0)) + (max(0, ran - rows) if rows is not None else ran)
@@ -93,8 +111,6 @@ def run_campaign(scenario: Scenario, *, controller: str, trajectory: str, cycles
             line["cycles_run"] = ran
             line["telemetry_cycles_lost"] = lost
             out["telemetry_cycles_lost"] += lost
-            if fault.kind == "emulator_kill":
-                line["recovered"] = False
         except Exception as exc:  # noqa: BLE001 - counted: a crash of the fault run
             out["crashes"] += 1
             line = {"kind": fault.kind, "at": fault.at, "duration": fault.duration,

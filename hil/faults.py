@@ -213,13 +213,13 @@ def _cycles(field_name, v, scale) -> int:
 
 
 def load_scenario(path, period: float) -> Scenario:
+    from firmware_py import files
+
+    text = files.read_text(path, "faults", what="fault scenario")   # regular, <= 1 MiB
     try:
-        with open(path, "rb") as f:
-            text = f.read(1 << 20).decode("utf-8")
         doc = tomllib.loads(text)
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError("faults", str(path), f"a readable UTF-8 file ({exc.__class__.__name__})") \
-            from None
+    except RecursionError:
+        raise ConfigError("faults", str(path), "valid TOML (nested too deeply)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("faults", str(path), f"valid TOML ({exc})") from None
     return parse_scenario(doc, period, str(path))
@@ -379,6 +379,8 @@ class MasterFaults:
 
     def __init__(self, inner, faults, *, period: float, controller=None, kill=None):
         self.inner = inner
+        self.all_faults = list(faults)
+        self.late_at: dict = {}         # fault index -> late TPDO count when it was injected
         self.faults = [f for f in faults if KINDS[f.kind].side == "controller"]
         self.period = float(period)
         self.controller = controller
@@ -393,9 +395,17 @@ class MasterFaults:
     def _k(self) -> int:
         return self.ex.k if self.ex is not None else -1
 
+    def late_tpdos(self) -> int | None:
+        st = getattr(self.inner, "stats", None)
+        return None if st is None else int(getattr(st, "tpdo_late", 0))
+
     def read(self, q_out, qd_out) -> int:
         seq = self.inner.read(q_out, qd_out)
         k = self._k()
+        if len(self.late_at) < len(self.all_faults):     # the report's "after the injection"
+            for i, f in enumerate(self.all_faults):
+                if i not in self.late_at and k >= f.at:
+                    self.late_at[i] = self.late_tpdos()
         for i, f in enumerate(self.faults):
             if not f.active(k):
                 continue
@@ -472,51 +482,99 @@ def expected_reaction(fault: Fault, stale_hold: int = 2, frozen_frames: int = 10
     return "hold" if bad <= stale_hold else "safe stop"
 
 
-def episode_report(fault: Fault, result: dict, injected: int, *, rearmed=None,
-                   max_error=None, stale_hold: int = 2, frozen_frames: int = 10) -> dict:
-    """One line of the --faults report from a run's result."""
+DETECT_WINDOW = 20      # cycles after a fault's last cycle in which its reaction must show
+
+
+def fault_events(flags_rows=None, stops=()) -> list:
+    """Every safety reason of a run with its cycle: ``(cycle, reason name, "flag" | "stop")``.
+
+    ``flags_rows``: (cycle, safety_flags) per recorded cycle (the episode's telemetry);
+    ``stops``: (cycle, reason name) of every safe stop (the executive's recoveries and its final
+    stop: a stop that ends the loop has no telemetry row of its own)."""
+    from firmware_py.safety import Reason
+
+    out = []
+    for k, fl in (flags_rows if flags_rows is not None else ()):
+        f = int(fl)
+        r = 0
+        while f:
+            if f & 1:
+                out.append((int(k), Reason(r).name, "flag"))
+            f >>= 1
+            r += 1
+    out += [(int(k), str(r), "stop") for k, r in stops]
+    return sorted(out)
+
+
+def observed_reaction(fault: Fault, events: list, window: int = DETECT_WINDOW) -> tuple:
+    """(reaction, reason, first cycle) seen in the fault's window [at, at + duration + window):
+    only what happened after the injection counts, never a reason from before it."""
+    spec = KINDS[fault.kind]
+    lo, hi = fault.at, fault.at + fault.duration + window
+    inw = [e for e in events if lo <= e[0] < hi]
+    stops = [e for e in inw if e[2] == "stop"]
+    if stops:
+        return "safe stop", stops[0][1], stops[0][0]
+    for name, reaction in (("NN_DIVERGED", "fallback"),
+                           (spec.reason, "count" if spec.reason == "WATCHDOG_CYCLE" else "hold"),
+                           ("SENSOR_STALE", "hold"), ("FORCE_STALE", "hold")):
+        hit = [e for e in inw if e[1] == name]
+        if hit:
+            return reaction, name, hit[0][0]
+    return "ignore", "NONE", None
+
+
+def episode_report(fault: Fault, result: dict, injected: int, *, events=None, rearmed=None,
+                   max_error=None, stale_hold: int = 2, frozen_frames: int = 10,
+                   n_steps=None, late_after=None) -> dict:
+    """One line of the --faults report from a run's result, by the honest definitions:
+
+    * ``detected``: the fault was injected and *its kind's* reason (KINDS[kind].reason) fired at
+      or after the injection cycle, within DETECT_WINDOW cycles after the fault's end (a reason
+      that fired before the injection, or another kind's reason, does not count);
+      ``can_duplicate`` (reason NONE: the copy is discarded) is detected when late TPDOs were
+      counted after the injection (``late_after``);
+    * ``reaction`` / ``reason``: what happened in that window (:func:`observed_reaction`);
+    * ``recovered``: the run resumed after every stop and finished its cycles (``n_steps``); a
+      stop that stood, or drives re-armed only after the run ended, is not a recovery.
+
+    ``events``: :func:`fault_events` of the run."""
     spec = KINDS[fault.kind]
     expected = expected_reaction(fault, stale_hold, frozen_frames)
     exs = ((result.get("loop") or {}).get("executive") or {})
-    counts = exs.get("safety", {}).get("counts", {})
-    recs = exs.get("recoveries") or (result.get("fault_run") or {}).get("recoveries") or []
-    stop = result.get("safe_stop") or result.get("stopped_reason") or \
-        (recs[0]["stop"] if recs else "")
-    fallback = exs.get("safety", {}).get("fallback")
-    late = (result.get("bus") or {}).get("tpdo_late", 0)
-    observed_reason = "NONE"
-    if stop:
-        observed_reason = stop.split(":", 1)[0]
-        reaction = "safe stop"
-    elif fallback:
-        reaction, observed_reason = "fallback", "NN_DIVERGED"
-    elif counts.get(spec.reason):
-        reaction, observed_reason = ({"WATCHDOG_CYCLE": "count"}.get(spec.reason, "hold"),
-                                     spec.reason)
-    elif counts.get("SENSOR_STALE") or counts.get("FORCE_STALE"):
-        reaction = "hold"
-        observed_reason = "SENSOR_STALE" if counts.get("SENSOR_STALE") else "FORCE_STALE"
-    else:
-        reaction = "ignore"
+    fr = result.get("fault_run") or {}
+    recs = exs.get("recoveries") or fr.get("recoveries") or []
+    final_stop = result.get("safe_stop") or result.get("stopped_reason")
+    events = events or []
+    reaction, observed_reason, at_cycle = observed_reaction(fault, events)
     if fault.kind == "can_duplicate":
-        detected = late > 0
+        detected = bool(injected) and bool(late_after)
     else:
-        detected = observed_reason != "NONE"
+        lo, hi = fault.at, fault.at + fault.duration + DETECT_WINDOW
+        detected = bool(injected) and any(lo <= k < hi and r == spec.reason
+                                          for k, r, _ in events)
+    k_end = fr.get("k_end")
+    n = n_steps if n_steps is not None else fr.get("n_steps")
+    finished = k_end is not None and n is not None and int(k_end) >= int(n)
+    stopped_ever = bool(recs) or bool(final_stop)
+    recovered = finished and not final_stop and all(r.get("recovered") for r in recs)
     resume_cycle = None
     if reaction == "safe stop":
-        recovered = bool(rearmed) or bool(recs and recs[0].get("recovered"))
-        if recs and recs[0].get("recovered"):
-            resume_cycle = recs[0]["resume_cycle"]
-    else:
-        recovered = result.get("completed", True)
+        for r in recs:
+            if r.get("recovered") and r.get("stop_cycle", -1) >= fault.at:
+                resume_cycle = r["resume_cycle"]
+                break
     expected_reason = spec.reason if expected != "ignore" else "NONE"
     return {"kind": fault.kind, "at": fault.at, "duration": fault.duration,
             "injected": int(injected), "detected": bool(detected), "reaction": reaction,
-            "reason": observed_reason, "expected_reaction": expected,
-            "expected_reason": expected_reason,
-            "as_documented": reaction == expected and observed_reason == expected_reason,
-            "recovered": bool(recovered), "resume_cycle": resume_cycle,
-            "resumes": len(recs), "max_error": max_error, "stop": stop or None}
+            "reason": observed_reason, "reaction_cycle": at_cycle,
+            "expected_reaction": expected, "expected_reason": expected_reason,
+            "as_documented": reaction == expected and observed_reason == expected_reason and (
+                detected or (expected == "ignore" and fault.kind != "can_duplicate")),
+            "recovered": bool(recovered), "stopped": stopped_ever, "finished": bool(finished),
+            "rearmed_after_run": bool(rearmed) and not recs, "resume_cycle": resume_cycle,
+            "resumes": len(recs), "max_error": max_error,
+            "stop": (recs[0]["stop"] if recs else final_stop) or None}
 
 
 def reaction_table_md() -> str:

@@ -257,7 +257,9 @@ class HilRun:
         self.drive_info = ds.describe()
         self.ft_stats = s.hardware.force_sensor.stats() if s.hardware.force_sensor is not None \
             else None
-        s.close()
+        tel = s.telemetry
+        s.close()                          # stops the telemetry writer: its status is final
+        self.telemetry_status = tel.status() if tel is not None else None
         self._stop_emulator()
 
     def _health_hook(self, ds, ex):
@@ -313,6 +315,8 @@ class HilRun:
 
         s, faults = self.system, self.opts.faults
         ds, ex, rec, tel = s.drives, s.executive, s.recorder, s.telemetry
+        mf = self.master_faults
+        late_end = mf.late_tpdos()            # before any re-arm below reads the bus again
         rearmed, waited = (None, 0)
         # the runner re-arms only where the executive did not try itself (resume off): an
         # executive that tried and gave up has not recovered, whatever the drives do later
@@ -325,9 +329,13 @@ class HilRun:
         recs = [dict(r) for r in getattr(ex, "recoveries", [])]
         if recs and rearmed is None:      # re-armed and resumed by the executive
             rearmed = all(r["recovered"] for r in recs)
-        self.fault_run = {"master_injected": list(self.master_faults.injected),
+        self.fault_run = {"master_injected": list(mf.injected),
                           "recoveries": recs, "rearmed": rearmed, "rearm_cycles": waited,
                           "cycles_run": int(ex.cycles), "k_end": int(ex.k),
+                          "n_steps": int(s.n_steps), "final_stop": self.stopped,
+                          "late_after": [None if mf.late_at.get(i) is None or late_end is None
+                                         else late_end - mf.late_at[i]
+                                         for i in range(len(mf.all_faults))],
                           "t": rec.t[:rec.n].copy(), "q": rec.q[:rec.n].copy(),
                           "q_d": rec.q_d[:rec.n].copy()}
         if tel is not None:
@@ -432,6 +440,11 @@ class HilRun:
                             "imperfections": emu.get("imperfections")}
         if self.ft_stats is not None:
             result["ft"] = self.ft_stats
+        ts = getattr(self, "telemetry_status", None)      # None: no telemetry configured
+        result["telemetry_complete"] = None if ts is None else ts["telemetry_complete"]
+        result["telemetry_error"] = None if ts is None else ts["telemetry_error"]
+        if ts is not None:
+            result["telemetry"] = ts
         if self.fault_run is not None:
             self.fault_run["emulator"] = emu.get("fault_injection")
             result["fault_run"] = self.fault_run

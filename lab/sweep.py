@@ -42,9 +42,10 @@ import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 
-from firmware_py.errors import ConfigError
+from firmware_py.errors import ConfigError, check_period
 
 SCHEMA = 1
+MAX_POINTS = 100_000      # one sweep's points (split a larger one: every --out is resumable)
 
 #: Output columns, in file order. ``E_*1`` is the first cycle, ``E_*2`` the second.
 COLUMNS = ["point_id", "scheme", "trajectory", "eta", "kp", "kd", "gains", "options", "seed",
@@ -257,16 +258,28 @@ class SweepSpec:
         for s in self.seeds:
             if not isinstance(s, int) or s < 0:
                 raise ConfigError("seeds", s, "integers >= 0")
-        if not isinstance(self.cycles, int) or self.cycles < 2:
-            raise ConfigError("cycles", self.cycles, "an integer >= 2 (cycle 2 is the score)")
-        if not (math.isfinite(self.T) and self.T > 0):
-            raise ConfigError("T", self.T, "a finite number > 0")
+        if isinstance(self.cycles, bool) or not isinstance(self.cycles, int) or self.cycles < 2 \
+                or self.cycles > 1000:
+            raise ConfigError("cycles", self.cycles, "an integer in [2, 1000] (cycle 2 is the "
+                              "score)")
+        check_period("T", self.T)
         for name, values in self.option_axes:
             if name == "eta":
                 raise ConfigError("option", name, "an option other than eta (use --eta)")
             if not values:
                 raise ConfigError("option", name, "one or more values")
+        n = self.size()
+        if n > MAX_POINTS:      # before anything is enumerated or run
+            raise ConfigError("sweep", f"{n:.3g} points", f"at most {MAX_POINTS} points (split "
+                              "the sweep; each --out file is resumable)")
         self._check_controllers()
+
+    def size(self) -> int:
+        """The number of points before duplicates are removed (the product of the axes)."""
+        n = len(self.schemes) * len(self.trajectories) * len(self.etas) * len(self.seeds)
+        for _, values in self.option_axes:
+            n *= len(values)
+        return n * max((len(self._gains_for(s)) for s in self.schemes), default=1)
 
     def _check_controllers(self) -> None:
         """Build each scheme once per option combination: a bad option fails before the run."""
@@ -330,8 +343,10 @@ def eta_grid(lo: float, hi: float, per_decade: int) -> list[float]:
 
     if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
         raise ConfigError("eta-grid", f"{lo}:{hi}", "lo:hi:per-decade with 0 < lo <= hi")
-    if per_decade < 1:
-        raise ConfigError("eta-grid", per_decade, "per-decade >= 1")
+    if not 1 <= per_decade <= 1000:
+        raise ConfigError("eta-grid", per_decade, "per-decade in [1, 1000]")
+    if math.log10(hi / lo) * per_decade > MAX_POINTS:
+        raise ConfigError("eta-grid", f"{lo}:{hi}:{per_decade}", f"at most {MAX_POINTS} etas")
     if lo == hi:
         return [float(lo)]
     return round_grid(log_grid(lo, hi, per_decade))
@@ -426,11 +441,24 @@ class Journal:
         """Lock and read the journal (creating it with its header); return its rows."""
         import fcntl
 
+        import stat
+
+        from firmware_py import files
+
         try:
             os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
         except OSError as exc:
             raise ConfigError("out", self.path, f"a writable file ({exc.strerror})") from None
+        files.check_output(self.path, "out", what="sweep file")   # no directory, FIFO, device
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_APPEND | os.O_NONBLOCK
+                         | os.O_CLOEXEC, 0o644)
+        except OSError as exc:
+            raise ConfigError("out", self.path, f"a writable file ({exc.strerror})") from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise ConfigError("out", self.path, "a regular file")
+        os.set_blocking(fd, True)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -438,8 +466,11 @@ class Journal:
             raise ConfigError("out", self.path, "a file no other running sweep writes "
                               "(it is locked by another nnctl sweep)") from None
         self.fd = fd
-        with open(self.path, "rb") as f:
-            data = f.read()
+        try:
+            data = files.read_bytes(self.path, "out", cap=files.LOG_CAP, what="sweep file")
+        except ConfigError:
+            self.close()
+            raise
         end = data.rfind(b"\n") + 1
         if end < len(data):                   # torn last line: cut it off before appending
             self.torn = True
@@ -554,8 +585,10 @@ def _read_parquet(path):
 
 
 def _read_csv(path):
-    with open(path, newline="") as f:
-        data = f.read()
+    from firmware_py import files
+
+    data = files.read_bytes(path, "out", cap=files.LOG_CAP, what="sweep file").decode(
+        "utf-8", errors="replace").replace("\r\n", "\n")
     end = data.rfind("\n") + 1
     lines = data[:end].splitlines()
     if not lines or lines[0] + "\n" != HEADER:

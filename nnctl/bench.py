@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import math
 import os
 import tempfile
 import time
@@ -45,13 +46,13 @@ def register(sub):
     p.add_argument("--alloc-steps", type=int, default=2000,
                    help="steps over which allocator calls are counted")
     p.add_argument("--rates", default="1000,200", help="loop rates in Hz (default 1000,200)")
-    p.add_argument("--duration", type=float, default=10.0,
+    p.add_argument("--duration", type=float, default=10.0,  # checked: (0, 86400] s
                    help="seconds per loop rate (default 10; the targets use 60 at 1 kHz and "
                         "600 at 200 Hz)")
     p.add_argument("--loop-controller", default="rct1", help="controller the loop runs (rct1)")
     p.add_argument("--pacing", choices=["sleep", "spin"], default="sleep",
                    help="sleep, or sleep then spin for the last --spin-us")
-    p.add_argument("--spin-us", type=float, default=100.0, help="spin window (pacing spin)")
+    p.add_argument("--spin-us", type=float, default=100.0,  # checked: [0, 100000] help="spin window (pacing spin)")
     p.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority (1-99)")
     p.add_argument("--cpu", default=None,
                    help="CPU(s) for the loop thread, e.g. 1 (default: the last CPU)")
@@ -320,12 +321,14 @@ def run(args) -> int:
     for p in parts:
         if p not in ("controllers", "plant", "loop"):
             raise ConfigError("only", args.only, "a comma-separated subset of controllers, plant, loop")
-    if args.steps < 100:
-        raise ConfigError("steps", args.steps, "an integer >= 100")
-    if args.alloc_steps < 10:
-        raise ConfigError("alloc_steps", args.alloc_steps, "an integer >= 10")
-    if not (args.duration > 0):
-        raise ConfigError("duration", args.duration, "a number of seconds > 0")
+    from nnctl.common import check_int, check_seconds
+
+    check_int("steps", args.steps, 100, 10_000_000)         # one int64 per step is kept
+    check_int("alloc-steps", args.alloc_steps, 10, 1_000_000)
+    check_int("priority", args.priority, 1, 99)
+    check_seconds("duration", args.duration, 0.0, 86_400.0)
+    if not (math.isfinite(args.spin_us) and 0.0 <= args.spin_us <= 100_000.0):
+        raise ConfigError("spin-us", args.spin_us, "a number of microseconds in [0, 100000]")
     rates = _parse_rates(args.rates)
     names = sorted(ctl.CONTROLLERS)
     if args.controllers:
@@ -396,12 +399,12 @@ def run(args) -> int:
             r = bench_loop(rate, args.duration, args.loop_controller, args.pacing, args.spin_us,
                            rt, args.telemetry, args.log)
             result["loop"][key] = r
-            lat = r["latency_us"]
+            lat = r["latency_us"]       # empty when the loop stopped before its first cycle
             say(f"  cycles {r['cycles']}  missed {r['missed']} ({r['missed_pct']:.3f} %)  "
-                f"latency us median {lat['median']:.1f} p99 {lat['p99']:.1f} p99.9 "
-                f"{lat['p999']:.1f} max {lat['max']:.1f}")
+                f"latency us median {_f(lat['median'])} p99 {_f(lat['p99'])} p99.9 "
+                f"{_f(lat['p999'])} max {_f(lat['max'])}")
             cpu = r["cpu_pct"]
-            say(f"  cpu %: loop thread {cpu['loop_thread']:.1f}, process {cpu['process']:.1f}, "
+            say(f"  cpu %: loop thread {_f(cpu['loop_thread'])}, process {_f(cpu['process'])}, "
                 f"machine {cpu['machine_busy'] if cpu['machine_busy'] is not None else float('nan'):.1f}"
                 f" (hypervisor steal {cpu['steal'] if cpu['steal'] is not None else float('nan'):.2f})"
                 f"   load {r['load']['before'].get('loadavg')} -> {r['load']['after'].get('loadavg')}")
@@ -413,13 +416,20 @@ def run(args) -> int:
                 say(f"  real-time: {', '.join(k for k, v in r['realtime'].items() if v['applied'])}"
                     f" applied" + (f"; refused: {', '.join(refused)}" if refused else ""))
             if r["stopped_reason"]:
-                say(f"  STOPPED: {r['stopped_reason']}")
+                say(f"  SAFE STOP: {r['stopped_reason']}")
     result["load"]["end"] = machine_load()
+    stops = [r["stopped_reason"] for r in result.get("loop", {}).values() if r["stopped_reason"]]
+    result["safe_stop"] = stops[0] if stops else None
     if args.json:
         from nnctl.common import emit_json
 
         emit_json(_jsonable(result))
-    return 0
+    return 4 if stops else 0      # a safe stop is exit 4, as in nnctl run and nnctl hil
+
+
+def _f(v, fmt="{:.1f}") -> str:
+    """A figure that may be missing (a loop stopped at cycle 0 has no latency)."""
+    return "-" if v is None else fmt.format(v)
 
 
 def _jsonable(o):

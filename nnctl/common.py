@@ -15,7 +15,25 @@ def finite_float(text: str) -> float:
         v = float(text)
     except ValueError:
         raise ConfigError("number", text, "a finite number") from None
+    if not math.isfinite(v):
+        raise ConfigError("number", text, "a finite number")
     return v
+
+
+def check_int(field: str, value, lo: int, hi: int) -> int:
+    """An integer flag in [lo, hi] (ConfigError naming the flag otherwise)."""
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ConfigError(field, value, f"an integer in [{lo}, {hi}]")
+    return value
+
+
+def check_seconds(field: str, value, lo: float = 0.0, hi: float = 86400.0):
+    """A duration flag in seconds: finite, in (lo, hi] (None passes: not given)."""
+    if value is None:
+        return None
+    if not (math.isfinite(value) and lo < value <= hi):
+        raise ConfigError(field, value, f"a number of seconds in ({lo:g}, {hi:g}]")
+    return float(value)
 
 
 def add_gain_args(p):

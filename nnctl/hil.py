@@ -8,6 +8,8 @@ from firmware_py.controllers import CONTROLLERS
 from firmware_py.errors import ConfigError
 from firmware_py.trajectories import TRAJECTORIES
 
+EXIT_SAFE_STOP = 4      # the safety layer stopped the run (nnctl run, hil and bench alike)
+
 
 def register(sub):
     p = sub.add_parser("hil", help="hardware-in-the-loop run against the emulator",
@@ -207,9 +209,10 @@ def run(args) -> int:
         name = str(exc).split("got an unexpected keyword argument ")[-1].strip("'\"")
         raise ConfigError("option", "--" + name.replace("_", "-"),
                           f"an option that '{args.controller}' takes") from None
+    code = EXIT_SAFE_STOP if "safe_stop" in r else 0      # as nnctl run (docs/reliability.md)
     if args.json:
         emit_json(r)
-        return 0
+        return code
     h, loop, bus = r["hil"], r["loop"], r["bus"]
     print(f"{r['controller']} on {r['trajectory']}  HIL {h['transport']} {h['clock']}  "
           f"{h['rate_hz']:g} Hz  CAN {h['bitrate'] / 1e6:g} Mbit/s  reference: {r['reference']}")
@@ -226,6 +229,8 @@ def run(args) -> int:
     load = bus["load_pct"]
     print(f"bus: load {load if load is None else round(load, 1)} %, frames lost {bus['frames_lost']}, "
           f"{bus['frames_tx']} sent, {bus['frames_rx']} received")
+    if r.get("telemetry_complete") is False:
+        print("telemetry: INCOMPLETE:", r.get("telemetry_error"))
     if "safe_stop" in r:
         print("SAFE STOP:", r["safe_stop"])
-    return 0
+    return code

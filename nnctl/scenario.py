@@ -40,11 +40,12 @@ def run_cli(args) -> int:
         from lab.force_scenarios import figure
 
         figure(setup, r, args.plot)
+    code = 4 if "safe_stop" in r else 0       # a safe stop is exit 4 (docs/reliability.md)
     if args.json:
         emit_json(r)
-        return 0
+        return code
     print(summary(r))
-    return 0
+    return code
 
 
 def summary(r: dict) -> str:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 
-from firmware_py.errors import ConfigError, check_positive
+from firmware_py.errors import ConfigError, check_positive, check_range
 
 
 def _num(field):
@@ -82,12 +82,22 @@ def register(subparsers) -> None:
 def _cmd_impedance(args) -> int:
     from firmware_py.stability.impedance import impedance_report, REALISATIONS, IMPLEMENTED
 
-    m = check_positive("m", args.m)
-    b = check_positive("b", args.b)
-    ke = check_positive("ke", args.ke)
-    lam = check_positive("lam", args.lam)
-    eta = None if args.eta is None else check_positive("eta", args.eta)
-    rep = impedance_report(m, b, ke, lam, eta, args.realisation)
+    m = check_range("m", args.m, 1e-9, 1e9, lo_open=False)
+    b = check_range("b", args.b, 1e-9, 1e12)
+    ke = check_range("ke", args.ke, 1e-9, 1e12)
+    lam = check_range("lam", args.lam, 1e-9, 1e3)
+    eta = None if args.eta is None else check_range("eta", args.eta, 1e-15, 1e9)
+    # the analysis is numerically sound for the dimensionless p = b lam / m and a = ke lam / b
+    # in [1e-6, 1e6] (the thesis's settings: p ~ 0.2, a ~ 0.5); outside, a named error
+    for name, v, what in (("b", b * lam / m, "p = b*lam/m"), ("ke", ke * lam / b, "a = ke*lam/b")):
+        if not 1e-6 <= v <= 1e6:
+            raise ConfigError(name, getattr(args, name), f"a value giving {what} in [1e-06, "
+                              f"1e+06] (here {v:.3g})")
+    try:
+        rep = impedance_report(m, b, ke, lam, eta, args.realisation)
+    except (ArithmeticError, ValueError) as exc:
+        raise ConfigError("m, b, ke, lam", [m, b, ke, lam], "parameters the stability analysis "
+                          f"can evaluate ({exc.__class__.__name__}: {exc})") from None
     if args.json:
         print(json.dumps(rep, indent=2, allow_nan=False))
     else:

@@ -90,6 +90,8 @@ def _pos_float(s):
 
 
 def _seeds(text):
+    from lab.sweep import MAX_POINTS
+
     out = []
     for part in [s.strip() for s in text.split(",") if s.strip()]:
         try:
@@ -97,11 +99,17 @@ def _seeds(text):
                 a, b = (int(x) for x in part.split(".."))
                 if b < a:
                     raise ValueError
+                if b - a + 1 + len(out) > MAX_POINTS:      # checked before it is expanded
+                    raise ConfigError("seeds", text, f"at most {MAX_POINTS} seeds")
                 out += list(range(a, b + 1))
             else:
                 out.append(int(part))
-        except ValueError:
+        except ValueError as exc:
+            if isinstance(exc, ConfigError):
+                raise
             raise ConfigError("seeds", text, "integers >= 0, comma-separated, or A..B") from None
+    if len(out) > MAX_POINTS:
+        raise ConfigError("seeds", text, f"at most {MAX_POINTS} seeds")
     if not out or any(s < 0 for s in out):
         raise ConfigError("seeds", text, "integers >= 0, comma-separated, or A..B")
     return list(dict.fromkeys(out))

@@ -83,3 +83,67 @@ def test_reaction_table_doc_is_generated_from_kinds():
 
     doc = open(os.path.join(HERE, "..", "docs", "reliability.md")).read()
     assert reaction_table_md() in doc
+
+
+# -- honest report definitions (item 10), on synthetic runs ---------------------------------------
+def _run(recoveries=(), final_stop=None, k_end=800, n_steps=800):
+    return {"loop": {"executive": {"recoveries": list(recoveries)}},
+            "safe_stop": final_stop,
+            "fault_run": {"recoveries": list(recoveries), "final_stop": final_stop,
+                          "k_end": k_end, "n_steps": n_steps}}
+
+
+def _flags(*cycle_reasons):
+    return [(k, 1 << int(Reason[r])) for k, r in cycle_reasons]
+
+
+def test_a_reason_before_the_injection_or_of_another_kind_is_not_a_detection():
+    from hil.faults import episode_report, fault_events
+
+    f = Fault("can_drop", 60, 1, {"rate": 1.0})
+    early = fault_events(_flags((5, "SENSOR_STALE"), (6, "SENSOR_STALE")))
+    line = episode_report(f, _run(), 1, events=early)
+    assert not line["detected"] and line["reaction"] == "ignore" and not line["as_documented"]
+    other = fault_events(_flags((60, "FORCE_STALE")))
+    assert not episode_report(f, _run(), 1, events=other)["detected"]
+    late = fault_events(_flags((5, "SENSOR_STALE"), (60, "SENSOR_STALE")))
+    line = episode_report(f, _run(), 1, events=late)
+    assert line["detected"] and line["reaction"] == "hold" and line["as_documented"]
+    assert line["reaction_cycle"] == 60
+    # long after the fault (beyond the detection window): scheduling, not this fault
+    assert not episode_report(f, _run(), 1, events=fault_events(_flags((300, "SENSOR_STALE"))))[
+        "detected"]
+    # never injected: nothing to detect
+    assert not episode_report(f, _run(), 0, events=late)["detected"]
+
+
+def test_a_stop_before_the_fault_is_not_its_reaction():
+    from hil.faults import episode_report, fault_events
+
+    f = Fault("nan", 60, 1, {"joint": 0, "value": "nan"})
+    rec = {"reason": "SENSOR_STALE", "stop_cycle": 5, "stop": "SENSOR_STALE: x",
+           "resume_cycle": 20, "recovered": True}
+    ev = fault_events(None, [(5, "SENSOR_STALE")])
+    line = episode_report(f, _run([rec]), 1, events=ev)
+    assert not line["detected"] and line["reaction"] == "ignore" and not line["as_documented"]
+
+
+def test_recovered_only_if_resumed_and_finished():
+    from hil.faults import episode_report, fault_events
+
+    f = Fault("amp_fault", 60, 1, {"joint": 0, "code": 0x2310})
+    ev = fault_events(None, [(60, "DRIVE_FAULT")])
+    ok = {"reason": "DRIVE_FAULT", "stop_cycle": 60, "stop": "DRIVE_FAULT: x",
+          "resume_cycle": 70, "recovered": True}
+    line = episode_report(f, _run([ok]), 1, events=ev)
+    assert line["detected"] and line["recovered"] and line["resume_cycle"] == 70
+    # the stop stood (the executive gave up): not recovered, even if the runner re-armed later
+    gave_up = dict(ok, resume_cycle=None, recovered=False, gave_up="no fresh data")
+    line = episode_report(f, _run([gave_up], final_stop="DRIVE_FAULT: x", k_end=60), 1,
+                          events=ev, rearmed=True)
+    assert line["detected"] and not line["recovered"]
+    line = episode_report(f, _run([], final_stop="DRIVE_FAULT: x", k_end=60), 1, events=ev,
+                          rearmed=True)
+    assert not line["recovered"] and line["rearmed_after_run"]
+    # resumed but the run did not finish its cycles
+    assert not episode_report(f, _run([ok], k_end=500), 1, events=ev)["recovered"]

@@ -60,12 +60,15 @@ def test_columns_unique_time_first():
 
 
 def test_full_ring_drops_new_records_counts_them_and_never_blocks():
+    executive(capacity=8)[0].run(2)              # compiled first (minutes on a busy machine)
     ex, tel = executive(capacity=8)
     t0 = time.perf_counter()
     ex.run(20)                                   # nobody drains: 8 kept, 12 dropped
     assert ex.cycles == 20 and ex.stopped_reason is None
     assert tel.pushed == 8 and tel.dropped == 12
     assert ex.summary()["telemetry"] == {"pushed": 8, "dropped": 12}
+    st = tel.status()                            # and the log says it is incomplete, and why
+    assert st["telemetry_complete"] is False and "12 record(s) dropped" in st["telemetry_error"]
     rows = np.zeros((16, tel.width))
     n = tel.ring.drain(rows)
     assert n == 8

@@ -109,8 +109,16 @@ def drive_calibration_json(path):
 
     from drivers.can_drives import DriveCalibration
 
-    with open(path, "rb") as f:
-        d = json.loads(f.read(1 << 20).decode("utf-8"))
+    from firmware_py import files
+
+    try:
+        d = json.loads(files.read_text(path, "calibration.file", what="JSON drive calibration"))
+    except (ValueError, RecursionError) as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError("calibration.file", path, f"JSON ({exc.__class__.__name__})") from None
+    if not isinstance(d, dict):
+        raise ConfigError("calibration.file", path, "a JSON object")
     return DriveCalibration.from_dict(d.get("drives", d))
 
 

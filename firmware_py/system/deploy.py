@@ -9,11 +9,16 @@ Sequence (libfranka-like: small, explicit, every step bounded in time):
   4. CiA 402 arming (shutdown -> switch on -> enable operation), then the executive at the
      configured rate with the safety layer and telemetry, for the configured cycles or until
      SIGINT/SIGTERM;
-  5. clean stop: the torque ramps to zero over ``RAMP_S``, the drives brake and are disabled,
-     the network's weights are checkpointed, the bus is released.
+  5. clean stop, on every way out once armed: the torque ramps to zero over ``RAMP_S``, the
+     drives brake and are disabled, the telemetry's completeness is reported, the network's
+     weights are checkpointed (to the fallback path if the configured one fails), the bus is
+     released. A second SIGINT/SIGTERM during the stop is noted and ignored.
 
-Exit codes (EXIT_*): 0 completed or stopped on request, 2 bad config, 3 a pre-flight check
-failed, 4 the safety layer stopped the robot, 5 the bus or a drive failed during the run.
+Exit codes (EXIT_*, docs/reliability.md): 0 completed or stopped on request, 2 bad config,
+3 a pre-flight check failed, 4 the safety layer stopped the robot, 5 the bus or a drive failed
+during the run, 6 the run ended with 0 but the checkpoint was not written to checkpoint.path
+(it went to the fallback path, or was lost) or the telemetry log is incomplete (the reason is
+printed; with 4 or 5 the code stays 4 / 5 and the data problem is printed too).
 """
 from __future__ import annotations
 
@@ -23,8 +28,12 @@ import signal
 import numpy as np
 
 
+from firmware_py.errors import ConfigError, check_steps
+
 EXIT_OK, EXIT_CONFIG, EXIT_PREFLIGHT, EXIT_SAFE_STOP, EXIT_DRIVE = 0, 2, 3, 4, 5
+EXIT_DATA = 6           # the run ended well, but its checkpoint or telemetry was not saved as set
 RAMP_S = 0.2            # torque ramp to zero on a requested stop
+MAX_DURATION_S = 86_400.0
 
 
 class StopRequested(BaseException):
@@ -76,13 +85,22 @@ def preflight(cfg, ds, waive_rt: bool, rt_session, q_start=None) -> list:
 
 def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
     """``nnctl run``: build the system from ``cfg`` (firmware_py.system.builder, the same wiring
-    ``nnctl hil`` runs), pre-flight, arm, run, stop; the exit code."""
+    ``nnctl hil`` runs), pre-flight, arm, run, stop; the exit code.
+
+    Once armed, every way out (completed, safe stop, SIGINT/SIGTERM, a second signal during the
+    stop, a bus failure) goes through the same clean stop: ramp, brake, tracking, telemetry
+    status and the checkpoint (:func:`_checkpoint`: the fallback path if the configured one
+    fails). A signal during the stop is noted, never allowed to interrupt it."""
     from firmware_py.rt.realtime import RealtimeClock, RealtimeConfig, RealtimeSession
     from firmware_py.system.builder import build
 
     c = cfg.controller
     T = 1.0 / c.rate_hz
-    n_steps = None if duration is None else max(1, int(round(duration / T)))
+    n_steps = None
+    if duration is not None:
+        if not (math.isfinite(duration) and 0 < duration <= MAX_DURATION_S):
+            raise ConfigError("duration", duration, f"a number of seconds in (0, {MAX_DURATION_S:g}]")
+        n_steps = check_steps("duration", duration, max(1, int(round(duration / T))))
     clock = RealtimeClock()
     rts = cfg.sections.get("realtime")
     rt = RealtimeSession(RealtimeConfig(priority=rts.priority if rts is not None else 20,
@@ -90,12 +108,14 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
                                         require=False))
     system = build(cfg, clock=clock, n_steps=n_steps)
     ds, setup, ex = system.drives, system.setup, system.executive
-    status = {"armed": False, "stopped": None}
-    code = EXIT_OK
+    status = {"armed": False, "stopped": None, "signals": 0, "stopping": False}
     old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def on_signal(signum, frame):
-        raise StopRequested(signum)
+        status["signals"] += 1
+        if not status["stopping"]:        # the first one stops the run; later ones are noted only
+            status["stopping"] = True
+            raise StopRequested(signum)
 
     try:
         rt.apply()
@@ -112,28 +132,13 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
         ex.warmup()             # compile every kernel now: the first armed cycle runs at speed
         for s in old:
             signal.signal(s, on_signal)
-        ds.enable()
-        status["armed"] = True
-        out(f"armed: drives {', '.join(map(str, ds.node_ids))} operation enabled; running "
-            f"{c.name} on {setup.table.name} at {c.rate_hz:g} Hz")
         try:
-            ex.run(system.n_steps)
-            status["stopped"] = ex.stopped_reason or "completed"
-            if ex.stopped_reason:
-                code = EXIT_SAFE_STOP
+            ds.enable()
         except StopRequested as sig:
-            status["stopped"] = f"{sig} (requested)"
-            _ramp_to_zero(ds, ex.tau, T, clock)
-        except Exception as exc:  # noqa: BLE001 - a transport failure ends in the safe state
-            status["stopped"] = f"DRIVE_OR_BUS: {exc}"
-            code = EXIT_DRIVE
-        out(f"stopped: {status['stopped']} after {ex.k} cycles")
-        _tracking(system.recorder, setup.table.n, out)
-        _checkpoint(cfg, setup.controller, out)
-        return code
-    except StopRequested as sig:
-        out(f"stopped: {sig} before arming")
-        return EXIT_OK
+            out(f"stopped: {sig} before arming")
+            return EXIT_OK
+        status["armed"] = True
+        return _armed(cfg, system, status, clock, T, out)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -145,6 +150,67 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
         finally:
             system.close()
             rt.restore()
+
+
+def _armed(cfg, system, status, clock, T, out) -> int:
+    """From arming to the end of the clean stop; every path ends in the checkpoint."""
+    ds, setup, ex, c = system.drives, system.setup, system.executive, cfg.controller
+    code = EXIT_OK
+    try:
+        try:
+            out(f"armed: drives {', '.join(map(str, ds.node_ids))} operation enabled; running "
+                f"{c.name} on {setup.table.name} at {c.rate_hz:g} Hz")
+            ex.run(system.n_steps)
+        finally:
+            status["stopping"] = True     # from here on a signal is noted, never raised
+        status["stopped"] = ex.stopped_reason or "completed"
+        if ex.stopped_reason:
+            code = EXIT_SAFE_STOP
+    except StopRequested as sig:
+        status["stopped"] = f"{sig} (requested)"
+        _quietly(_ramp_to_zero, ds, ex.tau, T, clock)
+    except Exception as exc:  # noqa: BLE001 - a transport failure ends in the safe state
+        status["stopped"] = f"DRIVE_OR_BUS: {exc}"
+        code = EXIT_DRIVE
+    out(f"stopped: {status['stopped']} after {ex.k} cycles")
+    _quietly(_tracking, system.recorder, setup.table.n, out)
+    data_ok = _telemetry_status(system, out)
+    data_ok = _checkpoint(cfg, setup.controller, out, cycle=int(ex.k)) and data_ok
+    if status["signals"] > 1:
+        out(f"note: {status['signals'] - 1} more signal(s) during the stop were ignored: the "
+            "stop and the checkpoint always complete")
+    if code == EXIT_OK and not data_ok:
+        code = EXIT_DATA
+    return code
+
+
+def _quietly(fn, *a):
+    """A step of the clean stop that must not prevent the next ones (the checkpoint)."""
+    try:
+        fn(*a)
+    except Exception as exc:  # noqa: BLE001 - reported; the stop goes on
+        import sys
+
+        print(f"nnctl run: {getattr(fn, '__name__', fn)} failed during the stop: {exc}",
+              file=sys.stderr)
+
+
+def _telemetry_status(system, out) -> bool:
+    """The telemetry log's completeness (the writer is stopped first: the log is final)."""
+    tel = system.telemetry
+    if tel is None:
+        return True
+    try:
+        tel.stop_writer()
+    except Exception:  # noqa: BLE001
+        pass
+    st = tel.status()
+    paths = ", ".join(p for p in st["paths"] if p)
+    if st["telemetry_complete"]:
+        out(f"telemetry: {st['records']} records in {paths} (complete)")
+        return True
+    out(f"telemetry: INCOMPLETE ({paths}): {st['telemetry_error']}")
+    return False
 
 
 def _ramp_to_zero(ds, tau_last, T, clock):
@@ -168,14 +234,40 @@ def _tracking(rec, n, out):
         out(f"tracking: cycle {c + 1} E_p = {e:.6g} rad^2")
 
 
-def _checkpoint(cfg, controller, out):
+def fallback_checkpoint_path(cfg) -> str:
+    """Where the shutdown checkpoint goes when ``checkpoint.path`` cannot be written:
+    ``checkpoint.fallback_path``, else nnctl-checkpoint-ROBOT-PID.npz in the temp directory."""
+    import os
+    import tempfile
+
+    ck = cfg.sections.get("checkpoint")
+    fb = getattr(ck, "fallback_path", None) if ck is not None else None
+    return fb or os.path.join(tempfile.gettempdir(),
+                              f"nnctl-checkpoint-{cfg.robot.id}-{os.getpid()}.npz")
+
+
+def _checkpoint(cfg, controller, out, cycle: int = 0) -> bool:
+    """The shutdown checkpoint of the network's weights; True if it is where the config says
+    (or none is configured). A failed write is retried at the fallback path, and said so."""
     net = getattr(controller, "net", None)
     ck = cfg.sections.get("checkpoint")
     if net is None or ck is None or not getattr(ck, "path", None):
-        return
+        return True
+    from firmware_py.checkpoint import save_checkpoint
+
     try:
-        from firmware_py.checkpoint import save_checkpoint
-    except ImportError:
-        return
-    save_checkpoint(ck.path, net, robot_id=cfg.robot.id)
-    out(f"checkpoint: {ck.path}")
+        save_checkpoint(ck.path, net, robot_id=cfg.robot.id, cycle=cycle, field="checkpoint.path")
+        out(f"checkpoint: {ck.path}")
+        return True
+    except (ConfigError, OSError) as exc:
+        first = exc.allowed if isinstance(exc, ConfigError) else str(exc)
+    fb = fallback_checkpoint_path(cfg)
+    try:
+        save_checkpoint(fb, net, robot_id=cfg.robot.id, cycle=cycle,
+                        field="checkpoint.fallback_path")
+        out(f"checkpoint: FAILED at {ck.path} ({first}); written to the fallback {fb} instead")
+    except (ConfigError, OSError) as exc:
+        second = exc.allowed if isinstance(exc, ConfigError) else str(exc)
+        out(f"checkpoint: FAILED at {ck.path} ({first}) and at the fallback {fb} ({second}): "
+            "the learned weights of this run are lost")
+    return False

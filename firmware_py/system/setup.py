@@ -7,9 +7,11 @@ offline simulation, so all three run the same controller with the same settings.
 """
 from __future__ import annotations
 
+import math
+
 from firmware_py import controllers as ctl
 from firmware_py import trajectories
-from firmware_py.errors import ConfigError
+from firmware_py.errors import ConfigError, check_period, check_steps
 from firmware_py.executive import Recorder
 from firmware_py.metrics import cycle_errors, ideal_response
 from firmware_py.model import RobotModel, RobotParams, nominal
@@ -33,14 +35,18 @@ class RunSetup:
                  T: float = 0.005, options: dict | None = None, model=None):
         if controller not in ctl.CONTROLLERS:
             raise ConfigError("controller", controller, "one of " + ", ".join(sorted(ctl.CONTROLLERS)))
-        if int(cycles) != cycles or cycles < 1:
+        if isinstance(cycles, bool) or not isinstance(cycles, (int, float)) or \
+                not math.isfinite(cycles) or int(cycles) != cycles or cycles < 1:
             raise ConfigError("cycles", cycles, "an integer >= 1")
+        T = check_period("T", T)
+        traj = trajectories.make(trajectory, chapter=ctl.CONTROLLERS[controller][1])
+        check_steps("cycles", cycles, traj.cycle / T * cycles)   # before anything is allocated
         self.controller_name = controller
         self.trajectory = trajectory
         self.chapter = ctl.CONTROLLERS[controller][1]
         self.gains = gains or ctl.gains_preset(default_gains(self.chapter))
         self.T = T
-        self.table = trajectories.make(trajectory, chapter=self.chapter).table(T)
+        self.table = traj.table(T)
         self.model = _controller_model(model)
         self.controller = ctl.make(controller, self.model, self.gains, T, **(options or {}))
         self.n_steps = self.table.n * int(cycles)
