@@ -43,9 +43,9 @@ def check_options(*, transport: str, clock: str, rate: float, can_log: str | Non
         suffix = os.path.splitext(can_log)[1].lower()
         if suffix not in CAN_LOG_SUFFIXES:
             raise ConfigError("can-log", can_log, "a file name ending in " + ", ".join(CAN_LOG_SUFFIXES))
-        d = os.path.dirname(os.path.abspath(can_log))
-        if not os.path.isdir(d):
-            raise ConfigError("can-log", can_log, "a file in an existing directory")
+        from firmware_py import files
+
+        files.check_output(can_log, "can-log", what="CAN log")   # no dir / FIFO / device
     return 1.0 / rate
 
 
@@ -139,6 +139,8 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
     try:
         return harness.run(cfg, opts, setup=setup, **overrides)
     except ConfigError as exc:
+        if exc.field == "drivers.can.host" and channel is not None:    # security.allow_remote
+            raise ConfigError("channel", channel, exc.allowed) from None
         if exc.field == "T":
             raise ConfigError("rate", rate, f"a rate whose period divides the trajectory cycle "
                               f"({exc.allowed})") from None
@@ -160,6 +162,8 @@ def _hil_options(*, transport, clock, channel, ft_port, seed, imperfections, can
 
     if imperfections not in ("default", "none"):
         raise ConfigError("imperfections", imperfections, "default or none")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise ConfigError("seed", seed, "an integer in [0, 2^32)")
     attach = channel
     if attach is not None and transport == "virtual":
         raise ConfigError("channel", channel, "only with --transport socketcand or slcan")

@@ -1,22 +1,16 @@
 """Figures like the thesis's: joint errors over time and tip path against the desired one."""
 from __future__ import annotations
 
-import os
-import tempfile
-
 import numpy as np
 
 
-def _atomic_savefig(fig, path):
-    d = os.path.dirname(os.path.abspath(path)) or "."
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=d)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+def _atomic_savefig(fig, path, field: str = "plot"):
+    """A PNG written atomically (firmware_py.files: O_EXCL temp, fsync, rename); a path that
+    cannot be written is ConfigError(field)."""
+    from firmware_py import files
+
+    with files.atomic_writer(path, field, what="PNG file") as f:
+        fig.savefig(f, dpi=110, format="png")
 
 
 def tracking_figure(log, path, title=""):

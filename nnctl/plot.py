@@ -11,6 +11,7 @@ time by reason). PREFIX defaults to the log path without its extension.
 from __future__ import annotations
 
 import os
+import sys
 
 import numpy as np
 
@@ -162,10 +163,17 @@ def figures(log: dict, prefix: str) -> list:
 def run(args) -> int:
     from firmware_py.telemetry import read_log
 
-    log = read_log(args.log)
+    from firmware_py import files as fs
+
+    prefix = args.out or os.path.splitext(args.log)[0]
+    fs.check_output(f"{prefix}_tracking.png", "out", what="figure")   # before reading the log
+    info = {}
+    log = read_log(args.log, info)
     if log["t"].size == 0:
         raise ConfigError("log", args.log, "a telemetry log with at least one record")
-    prefix = args.out or os.path.splitext(args.log)[0]
+    if info.get("complete") is False:   # a killed run: what was written before it is plotted
+        print(f"note: {args.log} is incomplete (no footer or a cut last line): read "
+              f"{log['t'].size} records with the {info.get('reader')} reader", file=sys.stderr)
     files = figures(log, prefix)
     if args.json:
         from nnctl.common import emit_json

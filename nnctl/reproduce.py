@@ -53,13 +53,23 @@ def run(args) -> int:
         return 0
     if args.id not in ids:
         raise ConfigError("id", args.id, "one of " + ", ".join(sorted(ids)))
+    from firmware_py import files
+
+    plot_dir = args.plot_dir or os.path.join(DOCS_RESULTS, "img")
+    try:                                    # the outputs are checked before the (long) run
+        os.makedirs(plot_dir, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError("plot-dir", plot_dir, f"a directory we may create files in "
+                          f"({exc.strerror})") from None
+    files.check_output(os.path.join(plot_dir, f"{args.id}.png"), "plot-dir", what="figure")
+    if not args.no_write:
+        files.check_output(os.path.join(DOCS_RESULTS, f"{args.id}.md"), "results",
+                           what="results page")
     prog = Progress(not args.json, args.id)
     t0 = time.monotonic()
     rep = ids[args.id](args.search, prog)
     prog.close()
     elapsed = time.monotonic() - t0
-    plot_dir = args.plot_dir or os.path.join(DOCS_RESULTS, "img")
-    os.makedirs(plot_dir, exist_ok=True)
     images = []
     for stem, draw in rep.figures:
         path = os.path.join(plot_dir, f"{stem}.png")
@@ -91,7 +101,6 @@ def _write_md(rep, cmd, images, elapsed):
             "(`--search` redoes it).", "", rep.table_md, ""]
     body += [f"- {n}" for n in rep.notes]
     body += ["", *[f"![{os.path.basename(r)}]({r})" for r in rel], ""]
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write("\n".join(body))
-    os.replace(tmp, path)
+    from firmware_py import files
+
+    files.atomic_write(path, "\n".join(body), "results", what="results page")

@@ -1,9 +1,12 @@
 """``nnctl simulate``: one scheme on one trajectory, offline (in-memory drivers, lockstep plant)."""
 from __future__ import annotations
 
-from nnctl.common import add_gain_args, emit_json, finite_float, gains_from_args
+import math
+
+from nnctl.common import add_gain_args, check_seconds, emit_json, finite_float, gains_from_args
 from firmware_py.controllers import CONTROLLERS
-from firmware_py.errors import ConfigError, check_positive
+from firmware_py.errors import (ConfigError, check_period, check_positive, check_range,
+                                check_steps)
 from firmware_py.trajectories import TRAJECTORIES
 
 
@@ -72,9 +75,12 @@ def _number_or_profile(field, text, profiles):
     if text in profiles:
         return text
     try:
-        return float(text)
+        v = float(text)
     except ValueError:
-        raise ConfigError(field, text, "a number > 0 or one of " + ", ".join(profiles)) from None
+        v = math.nan
+    if not (math.isfinite(v) and 0 < v <= 1e9):
+        raise ConfigError(field, text, "a number in (0, 1e9] or one of " + ", ".join(profiles))
+    return v
 
 
 def run_force(args) -> int:
@@ -91,8 +97,13 @@ def run_force(args) -> int:
         # the law's eta is checked against the exact sampled-loop interval for this k_e
         options["ke_estimate"] = ke
         options["force_unstable"] = bool(args.force)
+    T = check_period("T", args.T)
+    duration = check_seconds("duration", args.duration, 0.0, 3600.0) or 6.0
+    check_steps("duration", duration, duration / T)         # bounded before it is allocated
+    check_range("noise", args.noise, 0.0, 1.0)
+    check_range("xe-error", args.xe_error, -1.0, 1.0)
     r = simulate_force(args.controller, args.environment, ke, args.xe_error, _number_or_profile("fd", args.fd, ("7.86", "7.94")),
-                       T=check_positive("T", args.T), duration=args.duration or 6.0,
+                       T=T, duration=duration,
                        uncertainty=not args.no_uncertainty, friction=friction,
                        noise_pct=args.noise, keep_log=bool(args.plot), **options)
     if args.plot:

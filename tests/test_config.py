@@ -240,3 +240,37 @@ def test_realtime_section_reaches_the_loop_settings():
     assert rt.priority == 45 and rt.cpus == (1,)
     assert parse_config(MIN).sections.get("realtime") is None or \
         parse_config(MIN).sections.get("realtime").priority == 20
+
+
+def test_output_and_input_paths_are_checked_at_load(tmp_path):
+    """A directory, FIFO or device as an output path fails validation (it used to pass and
+    fail at the end of the run); inputs must be regular files (a FIFO never blocks the load)."""
+    fifo = tmp_path / "p.toml"
+    os.mkfifo(fifo)
+    d = tmp_path / "d.npz"
+    d.mkdir()
+    (tmp_path / "run.csv").mkdir()
+    for extra, field in ((f'[checkpoint]\npath = "{d}"\n', "checkpoint.path"),
+                         (f'[checkpoint]\npath = "{tmp_path}/nn.npz"\nfallback_path = '
+                          f'"{tmp_path}/nn.npz"\n', "checkpoint.fallback_path"),
+                         (f'[checkpoint]\nfallback_path = "{d}"\n', "checkpoint.fallback_path"),
+                         (f'[telemetry]\npath = "{tmp_path}/run.csv"\n', "telemetry.path"),
+                         (f'[telemetry]\npath = "{tmp_path}/none/run.csv"\n', "telemetry.path"),
+                         ('[telemetry]\ncapacity = 16777216\n', "telemetry.capacity"),
+                         (f'[faults]\nscenario = "{fifo}"\n', "faults.scenario")):
+        e = err(MIN + extra)
+        assert e.field == field, (extra, str(e))
+    cfg = load_config_text(tmp_path, MIN + f'[checkpoint]\npath = "{tmp_path}/nn.npz"\n')
+    assert cfg.sections["checkpoint"].fallback_path is None
+
+
+def load_config_text(tmp_path, text):
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    return load_config(p)
+
+
+def test_deeply_nested_toml_is_a_named_error(tmp_path):
+    with pytest.raises(ConfigError) as e:
+        load_config_text(tmp_path, "a = " + "[" * 5000 + "]" * 5000 + "\n")
+    assert e.value.field == "config"

@@ -3,6 +3,7 @@ thread, CSV that PlotJuggler reads, MCAP, read_log round trip, nnctl plot."""
 from __future__ import annotations
 
 import csv
+import os
 import json
 import subprocess
 import sys
@@ -215,3 +216,96 @@ def test_nnctl_plot_makes_the_standard_figures(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "nnctl", "plot",
                           str(tmp_path / "nope.csv")], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "error: log:" in bad.stderr
+
+
+# -- nothing lost (issue 16, item 8) -----------------------------------------------------------------
+def test_a_failing_sink_is_reported_and_never_stops_the_loop(tmp_path):
+    """A full disk (ENOSPC) in one sink: the loop runs every cycle, the other sink's log is
+    complete, the status says the telemetry is incomplete and why."""
+    import errno
+
+    class FullDisk:
+        path = str(tmp_path / "full.mcap")
+        rows = 0
+
+        def write(self, rows):
+            if self.rows > 100:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            self.rows += rows.shape[0]
+
+        def close(self):
+            pass
+
+    ex, tel = executive()
+    csv_path = tmp_path / "ok.csv"
+    tel.sinks = [FullDisk(), CsvSink(csv_path, tel.columns)]
+    ex.run(600)
+    assert ex.cycles == 600 and ex.stopped_reason is None
+    st = tel.status()
+    assert st["telemetry_complete"] is False
+    assert "No space left on device" in st["telemetry_error"] and "full.mcap" in st["telemetry_error"]
+    assert read_log(csv_path)["t"].size == 600         # the healthy sink kept every record
+    assert tel.dropped == 0
+
+
+def test_mcap_of_a_killed_run_is_readable(tmp_path):
+    """SIGKILL while the writer thread streams: no footer, but every chunk drained before the
+    kill is read back (the stream reader), by read_log and by nnctl plot."""
+    pytest.importorskip("mcap")
+    import signal
+    import textwrap
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = tmp_path / "killed.mcap"
+    code = textwrap.dedent(f"""
+        import sys, time
+        sys.path.insert(0, {root!r})
+        import numpy as np
+        from firmware_py.controllers import Measurement, Reference
+        from firmware_py.telemetry import Telemetry, sinks_for
+        tel = Telemetry(0, 4096)
+        w = tel.start_writer(sinks_for({str(path)!r}, tel.columns), period=0.02)
+        m, r, tau, tm = Measurement(), Reference(), np.zeros(3), np.zeros(5)
+        for k in range(1_000_000):
+            m.q[:] = k
+            tel.record(k * 0.005, k, m, r, tau, tau, None, tm, 0, 0, k)
+            if k == 500:
+                while w.written < 501:
+                    time.sleep(0.01)
+                time.sleep(0.1)                 # a drain period: its chunk is flushed too
+                print("drained", flush=True)
+            time.sleep(0.0005)
+        """)
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "drained"
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait(timeout=60)
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:                        # the summary-based reader cannot
+        with pytest.raises(Exception):
+            list(make_reader(f).iter_messages())
+    info = {}
+    log = read_log(path, info)
+    assert info == {"complete": False, "reader": "mcap stream"}
+    n = log["t"].size
+    assert n >= 501
+    np.testing.assert_array_equal(log["cycle"], np.arange(n))      # in order, no gap
+    np.testing.assert_array_equal(log["q_1"], np.arange(n))
+    out = subprocess.run([sys.executable, "-m", "nnctl", "plot", str(path), "-o",
+                          str(tmp_path / "fig")], capture_output=True, text=True, timeout=600,
+                         env=dict(os.environ, PYTHONPATH=root))
+    assert out.returncode == 0, out.stderr
+    assert "incomplete" in out.stderr and (tmp_path / "fig_tracking.png").exists()
+
+
+def test_csv_of_a_killed_run_loses_only_its_cut_line(tmp_path):
+    p = tmp_path / "cut.csv"
+    cols = columns(0)
+    rows = "\n".join(",".join(str(float(i)) for _ in cols) for i in range(5))
+    p.write_text(",".join(cols) + "\n" + rows + "\n" + "5.0,5.0,5")     # the last line cut
+    info = {}
+    log = read_log(p, info)
+    assert log["t"].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0] and info["complete"] is False
