@@ -30,9 +30,10 @@ import numpy as np
 from drivers.can_drives import DriveError
 from firmware_py.errors import ConfigError
 from firmware_py.executive import Recorder
-from hil.clocks import HilLockstepClock, RealtimeClock
+from hil.clocks import HilLockstepClock, realtime_clock
 from hil.emulator_process import EmulatorProcess, HilError, _exited
-from hil.host import _cpu_times, _get_sched, _loadavg, _restore_sched, _rt_competitors, _set_sched
+from firmware_py.rt.realtime import fifo_or_other, get_scheduler, restore_scheduler
+from hil.host import _cpu_times, _loadavg, _rt_competitors
 
 
 @dataclass
@@ -102,7 +103,7 @@ class HilRun:
         self.T = 1.0 / cfg.controller.rate_hz
         self.n_steps = setup.n_steps
         self.clock = None
-        self._clock_types = (HilLockstepClock, RealtimeClock)
+        self._clock_types = (HilLockstepClock, realtime_clock)
         self.tmpdir = tempfile.mkdtemp(prefix="nnctl-hil-")
         self.report_path = os.path.join(self.tmpdir, "report.json")
         self.truth_path = os.path.join(self.tmpdir, "truth.npz")
@@ -247,8 +248,8 @@ class HilRun:
         ex.warmup()      # every kernel now, before enable(): the drives time out without set-points
         gc.collect()
         gc.freeze()           # the loop's collections then only scan what it allocates itself
-        before = _get_sched()
-        self.sched = _set_sched(o.rt_priority)
+        before = get_scheduler()
+        self.sched = fifo_or_other(o.rt_priority)
         self.competitors = _rt_competitors(o.rt_priority) if o.rt_priority else []
         cpu0 = _cpu_times()
         if s.force_sensor is not None and o.clock == "lockstep":
@@ -276,7 +277,7 @@ class HilRun:
                 pass
         finally:
             gc.unfreeze()
-            _restore_sched(before)
+            restore_scheduler(before)
         self.wall = time.perf_counter() - t_wall
         if o.faults is not None:
             self._fault_run()

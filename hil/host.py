@@ -1,34 +1,8 @@
-"""What the HIL run reports about the host it ran on: scheduling, CPU steal, load, and other
-real-time processes that could preempt the loop."""
+"""What the HIL run reports about the host it ran on: CPU steal, load, and other real-time
+processes that could preempt the loop (scheduling itself is set in firmware_py/rt/realtime.py)."""
 from __future__ import annotations
 
 import os
-
-
-def _get_sched():
-    try:
-        return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
-    except (OSError, AttributeError):
-        return None
-
-
-def _set_sched(priority: int) -> str:
-    if priority == 0:
-        return "SCHED_OTHER"
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return f"SCHED_FIFO {priority}"
-    except (OSError, AttributeError) as exc:
-        return f"SCHED_OTHER (SCHED_FIFO refused: {exc})"
-
-
-def _restore_sched(before) -> None:
-    if before is None:
-        return
-    try:
-        os.sched_setscheduler(0, before[0], os.sched_param(before[1]))
-    except (OSError, AttributeError):
-        pass
 
 
 def _cpu_times():

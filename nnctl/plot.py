@@ -13,8 +13,6 @@ from __future__ import annotations
 import os
 import sys
 
-import numpy as np
-
 from firmware_py.errors import ConfigError
 
 
@@ -28,11 +26,14 @@ def register(sub):
 
 
 def _cols(d, names):
+    import numpy as np
+
     return np.column_stack([d[n] for n in names])
 
 
 def figures(log: dict, prefix: str) -> list:
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -147,3 +147,19 @@ def test_recovered_only_if_resumed_and_finished():
     assert not line["recovered"] and line["rearmed_after_run"]
     # resumed but the run did not finish its cycles
     assert not episode_report(f, _run([ok], k_end=500), 1, events=ev)["recovered"]
+
+
+@pytest.mark.parametrize("kind, params", [("can_delay", {"delay_cycles": 1}), ("can_reorder", {})])
+def test_delayed_tpdo_sets_are_never_fresh(kind, params, tmp_path):
+    """A TPDO set delivered a cycle late arrives inside the next cycle's SYNC window but
+    carries the bus timestamp of its own: it is discarded (tpdo_late), so 3 such cycles are 3
+    stale samples and a safe stop, as the table says (before the SYNC window: a hold, the
+    old set taken as the next cycle's data). The real-time case of the same rule, with the
+    arrival inside the window: tests/test_drivers_can.py (a scheduled bus, deterministic)."""
+    r = run_campaign(Scenario([Fault(kind, 60, 3, dict(params))], 1), controller="pd",
+                     trajectory="circle", cycles=1, transport="virtual",
+                     telemetry_dir=str(tmp_path))
+    line = r["faults"][0]
+    assert line["expected_reaction"] == "safe stop"
+    assert line["reaction"] == "safe stop" and line["reason"] == "SENSOR_STALE", line
+    assert line["recovered"], line

@@ -142,7 +142,7 @@ def open_drives(cfg, time_fn, calibration, *, listeners=(), read_timeout=None,
 
     can = cfg.sections["drivers.can"]
     T = 1.0 / cfg.controller.rate_hz
-    kw = dict(node_ids=tuple(can.node_ids), calibration=calibration,
+    kw = dict(node_ids=tuple(can.node_ids), nodes=can.nodes, calibration=calibration,
               read_timeout=0.8 * T if read_timeout is None else read_timeout,
               enable_timeout=5.0, probe_timeout=0.2, time_fn=time_fn, listeners=list(listeners),
               busy_wait=busy_wait)
