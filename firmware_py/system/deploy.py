@@ -83,14 +83,18 @@ def preflight(cfg, ds, waive_rt: bool, rt_session, q_start=None) -> list:
     return report
 
 
-def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
+def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print,
+        restore_signals=True) -> int:
     """``nnctl run``: build the system from ``cfg`` (firmware_py.system.builder, the same wiring
     ``nnctl hil`` runs), pre-flight, arm, run, stop; the exit code.
 
     Once armed, every way out (completed, safe stop, SIGINT/SIGTERM, a second signal during the
     stop, a bus failure) goes through the same clean stop: ramp, brake, tracking, telemetry
     status and the checkpoint (:func:`_checkpoint`: the fallback path if the configured one
-    fails). A signal during the stop is noted, never allowed to interrupt it."""
+    fails). A signal during the stop is noted, never allowed to interrupt it. With
+    ``restore_signals`` False (``nnctl run``) SIGINT/SIGTERM are ignored once the stop is
+    complete, so that a late signal cannot turn the run's exit code into an interrupt (130, or
+    -2 during the interpreter's exit, which resets Python-level handlers)."""
     from firmware_py.rt.realtime import RealtimeClock, RealtimeConfig, RealtimeSession
     from firmware_py.system.builder import build
 
@@ -108,14 +112,19 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
                                         require=False))
     system = build(cfg, clock=clock, n_steps=n_steps)
     ds, setup, ex = system.drives, system.setup, system.executive
-    status = {"armed": False, "stopped": None, "signals": 0, "stopping": False}
+    status = {"armed": False, "stopped": None, "signals": 0, "stopping": False,
+              "requested": None}
     old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def on_signal(signum, frame):
         status["signals"] += 1
-        if not status["stopping"]:        # the first one stops the run; later ones are noted only
-            status["stopping"] = True
-            raise StopRequested(signum)
+        if status["stopping"]:            # the first one stops the run; later ones are noted only
+            return
+        status["stopping"] = True
+        status["requested"] = signal.Signals(signum).name
+        if status["armed"] and not ex._running and ex.cycles > 0:
+            return    # the loop is winding down (its own finally): noted, the stop follows it
+        raise StopRequested(signum)
 
     try:
         rt.apply()
@@ -130,26 +139,29 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
             out("dry run: every check passed; drives not enabled")
             return EXIT_OK
         ex.warmup()             # compile every kernel now: the first armed cycle runs at speed
-        for s in old:
-            signal.signal(s, on_signal)
         try:
+            for s in old:
+                signal.signal(s, on_signal)
             ds.enable()
         except StopRequested as sig:
-            out(f"stopped: {sig} before arming")
+            out(f"stopped: {sig} (requested) before arming: no cycle ran; checkpoint not written "
+                "(the network has not run)")
             return EXIT_OK
-        status["armed"] = True
         return _armed(cfg, system, status, clock, T, out)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        try:
+        status["stopping"] = True         # a signal from here on is noted only: the drives are
+        try:                              # braked and disabled, the bus is released
             ds.brake()
             ds.disable()
             if status["armed"]:
                 out("drives braked and disabled")
         finally:
-            system.close()
-            rt.restore()
+            try:
+                system.close()
+                rt.restore()
+            finally:           # the run is over: its exit code stands (see restore_signals)
+                for s, h in old.items():
+                    signal.signal(s, h if restore_signals else signal.SIG_IGN)
 
 
 def _armed(cfg, system, status, clock, T, out) -> int:
@@ -158,6 +170,7 @@ def _armed(cfg, system, status, clock, T, out) -> int:
     code = EXIT_OK
     try:
         try:
+            status["armed"] = True
             out(f"armed: drives {', '.join(map(str, ds.node_ids))} operation enabled; running "
                 f"{c.name} on {setup.table.name} at {c.rate_hz:g} Hz")
             ex.run(system.n_steps)
@@ -166,6 +179,10 @@ def _armed(cfg, system, status, clock, T, out) -> int:
         status["stopped"] = ex.stopped_reason or "completed"
         if ex.stopped_reason:
             code = EXIT_SAFE_STOP
+        if status["requested"]:           # it came as the loop was ending: the loop's outcome
+            out(f"note: {status['requested']} arrived as the loop ended; the run is reported as "
+                "it ended")
+            _quietly(_ramp_to_zero, ds, ex.tau, T, clock)
     except StopRequested as sig:
         status["stopped"] = f"{sig} (requested)"
         _quietly(_ramp_to_zero, ds, ex.tau, T, clock)
@@ -246,6 +263,14 @@ def fallback_checkpoint_path(cfg) -> str:
                               f"nnctl-checkpoint-{cfg.robot.id}-{os.getpid()}.npz")
 
 
+def _why(exc) -> str:
+    if isinstance(exc, ConfigError):
+        return exc.allowed
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror + (f": {exc.filename}" if exc.filename else "")
+    return f"{type(exc).__name__}: {exc}"
+
+
 def _checkpoint(cfg, controller, out, cycle: int = 0) -> bool:
     """The shutdown checkpoint of the network's weights; True if it is where the config says
     (or none is configured). A failed write is retried at the fallback path, and said so."""
@@ -259,15 +284,15 @@ def _checkpoint(cfg, controller, out, cycle: int = 0) -> bool:
         save_checkpoint(ck.path, net, robot_id=cfg.robot.id, cycle=cycle, field="checkpoint.path")
         out(f"checkpoint: {ck.path}")
         return True
-    except (ConfigError, OSError) as exc:
-        first = exc.allowed if isinstance(exc, ConfigError) else str(exc)
+    except Exception as exc:  # noqa: BLE001 - any failure: said so, then the fallback
+        first = _why(exc)
     fb = fallback_checkpoint_path(cfg)
     try:
         save_checkpoint(fb, net, robot_id=cfg.robot.id, cycle=cycle,
                         field="checkpoint.fallback_path")
         out(f"checkpoint: FAILED at {ck.path} ({first}); written to the fallback {fb} instead")
-    except (ConfigError, OSError) as exc:
-        second = exc.allowed if isinstance(exc, ConfigError) else str(exc)
+    except Exception as exc:  # noqa: BLE001 - reported, exit 6: never a traceback
+        second = _why(exc)
         out(f"checkpoint: FAILED at {ck.path} ({first}) and at the fallback {fb} ({second}): "
             "the learned weights of this run are lost")
     return False
