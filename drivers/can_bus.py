@@ -440,20 +440,24 @@ def socketcand_token(token_file=None) -> str | None:
 # ============================================================================== CAN logs
 class GuardedListener(can.Listener):
     """Wraps a listener so that its exceptions never reach the control loop: the first one is
-    recorded (``error``) and the listener is switched off (``complete`` False)."""
+    recorded (``error``), the listener is switched off (``complete`` False) and the frames it
+    missed are counted (``frames_dropped``)."""
 
     def __init__(self, inner):
         self.inner = inner
         self.complete = True
         self.error: str | None = None
+        self.frames_dropped = 0      # frames the listener did not take (its error and after)
 
     def on_message_received(self, msg) -> None:
         if not self.complete:
+            self.frames_dropped += 1
             return
         try:
             self.inner.on_message_received(msg)
         except Exception as exc:  # noqa: BLE001 - disk full, bad timestamp, ...
             self.complete = False
+            self.frames_dropped += 1
             self.error = f"{type(exc).__name__}: {exc}"[:300]
 
     def stop(self) -> None:

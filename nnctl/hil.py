@@ -8,6 +8,17 @@ from nnctl.common import add_gain_args, emit_json, finite_float, gains_from_args
 from firmware_py.errors import ConfigError
 
 EXIT_SAFE_STOP = 4      # the safety layer stopped the run (nnctl run, hil and bench alike)
+EXIT_DATA = 6           # the run ended, but its telemetry or CAN log is incomplete (as nnctl run)
+
+
+def exit_code(r: dict) -> int:
+    """4 after a safe stop; else 6 if the telemetry or the CAN log lost records (the reason is
+    in telemetry_error / can_log_error); else 0 (docs/reliability.md)."""
+    if "safe_stop" in r:
+        return EXIT_SAFE_STOP
+    if r.get("telemetry_complete") is False or r.get("can_log_complete") is False:
+        return EXIT_DATA
+    return 0
 
 
 def register(sub):
@@ -211,7 +222,7 @@ def run(args) -> int:
         name = str(exc).split("got an unexpected keyword argument ")[-1].strip("'\"")
         raise ConfigError("option", "--" + name.replace("_", "-"),
                           f"an option that '{args.controller}' takes") from None
-    code = EXIT_SAFE_STOP if "safe_stop" in r else 0      # as nnctl run (docs/reliability.md)
+    code = exit_code(r)                                   # as nnctl run (docs/reliability.md)
     if args.json:
         emit_json(r)
         return code
@@ -233,6 +244,9 @@ def run(args) -> int:
           f"{bus['frames_tx']} sent, {bus['frames_rx']} received")
     if r.get("telemetry_complete") is False:
         print("telemetry: INCOMPLETE:", r.get("telemetry_error"))
+    if r.get("can_log_complete") is False:
+        print(f"can log: INCOMPLETE ({r.get('can_log')}): {r.get('can_log_error')}; "
+              f"{r.get('can_log_frames_dropped')} frames not logged")
     if "safe_stop" in r:
         print("SAFE STOP:", r["safe_stop"])
     return code

@@ -21,7 +21,8 @@ from hil.emulator import Emulator, EmulatorThread
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CHANNEL = "test-can-logs"
 MASTER_IDS = {0x000, 0x080, 0x201, 0x202, 0x203}
-DRIVE_IDS = {0x181, 0x182, 0x183, 0x701, 0x702, 0x703, 0x081, 0x082, 0x083}
+# what the drives send: TPDO1 and TPDO2 (drivers/pdo_map.py), SDO responses, heartbeat, EMCY
+DRIVE_IDS = {base + n for base in (0x180, 0x280, 0x580, 0x700, 0x080) for n in (1, 2, 3)}
 
 
 def _session(listeners, cycles=60, channel=CHANNEL):
@@ -143,7 +144,55 @@ def test_any_listener_is_guarded_in_the_drive_set(tmp_path):
     assert stats["syncs"] >= 23 and stats["tpdo_missing"] == 0
     g = GuardedListener(broken)
     g.on_message_received(can.Message())
+    g.on_message_received(can.Message())
     assert not g.complete and "No space left" in g.error
+    assert g.frames_dropped == 2                 # counted, also after it was switched off
+
+
+def test_hil_with_a_failing_can_log_runs_every_cycle_and_exits_6(tmp_path, monkeypatch, capsys):
+    """The CAN log's writer fails (ENOSPC) mid-run: nnctl hil runs all its cycles, says the log
+    is incomplete and why, in the text and the JSON, and exits 6 (it used to exit 0)."""
+    import errno
+    import json
+
+    from nnctl.main import main
+
+    real_logger = can.Logger
+
+    class FullAfter:                   # a python-can writer whose disk fills after 200 frames
+        def __init__(self, path):
+            self.inner, self.n = real_logger(path), 0
+
+        def on_message_received(self, msg):
+            self.n += 1
+            if self.n > 200:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            self.inner.on_message_received(msg)
+
+        def stop(self):
+            self.inner.stop()
+
+    monkeypatch.setattr(can, "Logger", FullAfter)
+    argv = ["hil", "--controller", "pd", "--trajectory", "circle", "--transport", "virtual",
+            "--cycles", "1", "--can-log", str(tmp_path / "run.asc")]
+    assert main(argv + ["--json"]) == 6
+    r = json.loads(capsys.readouterr().out)
+    assert r["hil"]["cycles_run"] == 800 and "safe_stop" not in r
+    assert r["can_log_complete"] is False and "No space left" in r["can_log_error"]
+    assert r["can_log_frames_dropped"] > 0
+    assert main(argv) == 6
+    assert "can log: INCOMPLETE" in capsys.readouterr().out
+
+
+def test_hil_exit_codes_are_the_documented_ones():
+    from nnctl.hil import exit_code
+
+    assert exit_code({}) == 0
+    assert exit_code({"telemetry_complete": True, "can_log_complete": True}) == 0
+    assert exit_code({"telemetry_complete": None}) == 0            # no telemetry configured
+    assert exit_code({"telemetry_complete": False, "telemetry_error": "ENOSPC"}) == 6
+    assert exit_code({"can_log_complete": False}) == 6
+    assert exit_code({"safe_stop": "VELOCITY_LIMIT: x", "telemetry_complete": False}) == 4
 
 
 def test_the_hil_accepts_exactly_the_formats_the_writer_writes():
