@@ -363,6 +363,10 @@ def bench_loop(rate: float, duration: float, controller: str = "rct1", pacing: s
     }
     if tel is not None and tel.sinks:
         out["log_rows"] = sum(getattr(sk, "rows", 0) for sk in tel.sinks)
+    if tel is not None:                 # a log that lost records says so (exit 6 with --log)
+        ts = tel.status()
+        out["telemetry_complete"], out["telemetry_error"] = (ts["telemetry_complete"],
+                                                             ts["telemetry_error"])
     if tmpdir is not None:
         for f in os.listdir(tmpdir):
             os.unlink(os.path.join(tmpdir, f))
@@ -380,6 +384,38 @@ def _parse_rates(text: str):
     if not rates or any(not (1.0 <= r <= 20000.0) for r in rates):
         raise ConfigError("rates", text, "rates in [1, 20000] Hz")
     return rates
+
+
+def _run_loops(args, rates, rt, say, result) -> None:
+    """The loop part: one bench_loop per rate, printed as it goes, into result["loop"]."""
+    result["loop"] = {}
+    for rate in rates:
+        key = f"{rate:g}"
+        say(f"loop at {key} Hz for {args.duration:g} s ({args.loop_controller}, pacing "
+            f"{args.pacing}, {'real-time setup' if rt else 'no real-time setup'}) ...")
+        r = bench_loop(rate, args.duration, args.loop_controller, args.pacing, args.spin_us,
+                       rt, args.telemetry, args.log)
+        result["loop"][key] = r
+        lat = r["latency_us"]       # empty when the loop stopped before its first cycle
+        say(f"  cycles {r['cycles']}  missed {r['missed']} ({r['missed_pct']:.3f} %)  "
+            f"latency us median {_f(lat['median'])} p99 {_f(lat['p99'])} p99.9 "
+            f"{_f(lat['p999'])} max {_f(lat['max'])}")
+        cpu = r["cpu_pct"]
+        say(f"  cpu %: loop thread {_f(cpu['loop_thread'])}, process {_f(cpu['process'])}, "
+            f"machine {cpu['machine_busy'] if cpu['machine_busy'] is not None else float('nan'):.1f}"
+            f" (hypervisor steal {cpu['steal'] if cpu['steal'] is not None else float('nan'):.2f})"
+            f"   load {r['load']['before'].get('loadavg')} -> {r['load']['after'].get('loadavg')}")
+        if r.get("telemetry"):
+            say(f"  telemetry pushed {r['telemetry']['pushed']} dropped "
+                f"{r['telemetry']['dropped']}")
+        if r["realtime"]:
+            refused = [k for k, v in r["realtime"].items() if not v["applied"]]
+            say(f"  real-time: {', '.join(k for k, v in r['realtime'].items() if v['applied'])}"
+                f" applied" + (f"; refused: {', '.join(refused)}" if refused else ""))
+        if r.get("telemetry_complete") is False:
+            say(f"  telemetry: INCOMPLETE: {r['telemetry_error']}")
+        if r["stopped_reason"]:
+            say(f"  SAFE STOP: {r['stopped_reason']}")
 
 
 def run(args) -> int:
@@ -479,40 +515,20 @@ def run(args) -> int:
             f"at rest {p['step_at_rest_us']['median_us']:.2f} us = "
             f"{p['realtime_factor_at_rest']:.0f}x   (target >= 1000x)")
     if "loop" in parts:
-        result["loop"] = {}
-        for rate in rates:
-            key = f"{rate:g}"
-            say(f"loop at {key} Hz for {args.duration:g} s ({args.loop_controller}, pacing "
-                f"{args.pacing}, {'real-time setup' if rt else 'no real-time setup'}) ...")
-            r = bench_loop(rate, args.duration, args.loop_controller, args.pacing, args.spin_us,
-                           rt, args.telemetry, args.log)
-            result["loop"][key] = r
-            lat = r["latency_us"]       # empty when the loop stopped before its first cycle
-            say(f"  cycles {r['cycles']}  missed {r['missed']} ({r['missed_pct']:.3f} %)  "
-                f"latency us median {_f(lat['median'])} p99 {_f(lat['p99'])} p99.9 "
-                f"{_f(lat['p999'])} max {_f(lat['max'])}")
-            cpu = r["cpu_pct"]
-            say(f"  cpu %: loop thread {_f(cpu['loop_thread'])}, process {_f(cpu['process'])}, "
-                f"machine {cpu['machine_busy'] if cpu['machine_busy'] is not None else float('nan'):.1f}"
-                f" (hypervisor steal {cpu['steal'] if cpu['steal'] is not None else float('nan'):.2f})"
-                f"   load {r['load']['before'].get('loadavg')} -> {r['load']['after'].get('loadavg')}")
-            if r.get("telemetry"):
-                say(f"  telemetry pushed {r['telemetry']['pushed']} dropped "
-                    f"{r['telemetry']['dropped']}")
-            if r["realtime"]:
-                refused = [k for k, v in r["realtime"].items() if not v["applied"]]
-                say(f"  real-time: {', '.join(k for k, v in r['realtime'].items() if v['applied'])}"
-                    f" applied" + (f"; refused: {', '.join(refused)}" if refused else ""))
-            if r["stopped_reason"]:
-                say(f"  SAFE STOP: {r['stopped_reason']}")
+        _run_loops(args, rates, rt, say, result)
     result["load"]["end"] = machine_load()
-    stops = [r["stopped_reason"] for r in result.get("loop", {}).values() if r["stopped_reason"]]
+    loops = result.get("loop", {}).values()
+    stops = [r["stopped_reason"] for r in loops if r["stopped_reason"]]
     result["safe_stop"] = stops[0] if stops else None
+    lost = [r["telemetry_error"] for r in loops if r.get("telemetry_complete") is False]
+    result["telemetry_complete"] = None if not loops else not lost
+    result["telemetry_error"] = lost[0] if lost else None
     if args.json:
         from nnctl.common import emit_json
 
         emit_json(_jsonable(result))
-    return 4 if stops else 0      # a safe stop is exit 4, as in nnctl run and nnctl hil
+    # a safe stop is exit 4, a log that lost records 6, as in nnctl run and nnctl hil
+    return 4 if stops else 6 if lost else 0
 
 
 def _f(v, fmt="{:.1f}") -> str:

@@ -309,3 +309,37 @@ def test_csv_of_a_killed_run_loses_only_its_cut_line(tmp_path):
     info = {}
     log = read_log(p, info)
     assert log["t"].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0] and info["complete"] is False
+
+
+def test_bench_loop_whose_log_hits_a_full_disk_says_so_and_exits_6(tmp_path, monkeypatch,
+                                                                   capsys):
+    """nnctl bench --log: a sink failing with ENOSPC is named in the text and the JSON, and the
+    exit code is 6 (it used to be 0); the loop still runs every cycle."""
+    import errno
+
+    from firmware_py import telemetry
+    from nnctl.main import main
+
+    class FullDisk:
+        rows = 0
+
+        def __init__(self, path):
+            self.path = str(path)
+
+        def write(self, rows):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+        def close(self):
+            pass
+    monkeypatch.setattr(telemetry, "sinks_for", lambda path, cols: [FullDisk(path)])
+    argv = ["bench", "--only", "loop", "--rates", "200", "--duration", "0.5", "--no-rt",
+            "--loop-controller", "pd", "--log", str(tmp_path / "loop.csv")]
+    code = main(argv + ["--json"])
+    r = json.loads(capsys.readouterr().out)
+    assert r["telemetry_complete"] is False and "No space left" in r["telemetry_error"]
+    if r["safe_stop"] is not None:      # both cores busy: the loop's watchdog (documented, 4)
+        assert code == 4 and r["safe_stop"].startswith("WATCHDOG"), r["safe_stop"]
+    else:
+        assert code == 6 and r["loop"]["200"]["cycles"] == 100
+    assert main(argv) in (4, 6)
+    assert "telemetry: INCOMPLETE" in capsys.readouterr().out
