@@ -436,6 +436,10 @@ def run(args) -> int:
     if not (math.isfinite(args.spin_us) and 0.0 <= args.spin_us <= 100_000.0):
         raise ConfigError("spin-us", args.spin_us, "a number of microseconds in [0, 100000]")
     rates = _parse_rates(args.rates)
+    if args.log is not None and "loop" in parts:    # checked before the benchmarks run
+        from firmware_py import files
+
+        files.check_output(args.log, "log", suffixes=(".csv", ".mcap"), what="telemetry log")
     names = sorted(ctl.CONTROLLERS)
     if args.controllers:
         names = [n.strip() for n in args.controllers.split(",") if n.strip()]

@@ -17,13 +17,10 @@ def run_cli(args) -> int:
     if args.controller not in (None, "raic"):
         raise ConfigError("controller", args.controller, "raic (or none) with --scenario")
     if args.plot is not None:
-        import os
-
         import lab.plots  # noqa: F401 - matplotlib present: fail before the run
+        from firmware_py import files
 
-        if os.path.splitext(args.plot)[1].lower() != ".png" or \
-                not os.path.isdir(os.path.dirname(os.path.abspath(args.plot))):
-            raise ConfigError("plot", args.plot, "FILE.png in an existing directory")
+        files.check_output(args.plot, "plot", suffixes=(".png",), what="figure")
     try:
         r = run_scenario_hil(args.scenario, clock=args.clock or "realtime",
                              transport=args.transport, rate=args.rate, seed=args.seed,

@@ -124,6 +124,10 @@ def run(args) -> int:
     from lab.force_simulation import FORCE_CONTROLLERS
     from lab.simulate import simulate
 
+    if args.plot:                           # checked before the run, not after it
+        from firmware_py import files
+
+        files.check_output(args.plot, "plot", what="figure")
     if args.controller in FORCE_CONTROLLERS:
         if args.calibration is not None:
             raise ConfigError("calibration", args.calibration, "joint schemes only (the force "

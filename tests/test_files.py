@@ -269,3 +269,40 @@ def test_hostile_flags_are_one_line_and_exit_2(name, argv, field, tmp_path, fifo
     assert code == 2, (name, err)
     assert len(err) == 1 and "Traceback" not in err[0], err
     assert f"error: {field}" in err[0] or f"argument --{field}" in err[0], err
+
+
+OUTPUT_BEFORE_WORK = [
+    ("simulate joint --plot", ["simulate", "--controller", "pd", "--trajectory", "circle",
+                               "--plot", "{d}"], "plot"),
+    ("simulate force --plot", ["simulate", "--controller", "raic", "--plot", "{d}"], "plot"),
+    ("bench --log", ["bench", "--only", "loop", "--no-rt", "--log", "{d}"], "log"),
+    ("hil --scenario --plot", ["hil", "--scenario", "fig-8.15", "--plot", "{d}"], "plot"),
+    ("calibrate --out", ["calibrate", "encoders", "--out", "{d}"], "out"),
+]
+
+
+@pytest.mark.parametrize("name, argv, field", OUTPUT_BEFORE_WORK,
+                         ids=[c[0] for c in OUTPUT_BEFORE_WORK])
+def test_an_unwritable_output_is_refused_before_any_work(name, argv, field, tmp_path,
+                                                         monkeypatch, capsys):
+    """A directory where the output file should go: exit 2 naming the flag, and the work
+    (simulation, benchmark loop, HIL scenario, calibration procedure) never starts. These used
+    to run to the end first."""
+    import hil.calibration_campaign
+    import hil.force_hil
+    import lab.force_simulation
+    import lab.simulate
+    import nnctl.bench
+
+    def no_work(*a, **k):
+        raise AssertionError(f"{name}: the work started before the output path was checked")
+    for mod, attr in ((lab.simulate, "simulate"), (lab.force_simulation, "simulate_force"),
+                      (nnctl.bench, "bench_loop"), (hil.force_hil, "run_scenario_hil"),
+                      (hil.calibration_campaign, "run")):
+        monkeypatch.setattr(mod, attr, no_work)
+    d = tmp_path / ("out.png" if field == "plot" else "out.csv" if field == "log"
+                    else "out.toml")
+    d.mkdir()
+    code, err = _rc([a.format(d=d) for a in argv], capsys)
+    assert code == 2, (name, err)
+    assert len(err) == 1 and f"error: {field}" in err[0] and "directory" in err[0], err
