@@ -149,8 +149,9 @@ def run_faults(args, gains) -> int:
         f"{ln['kind']:<18} injected {ln.get('injected')!s:>5}  detected {ln['detected']!s:<5} "
         f"{ln['reaction']:<10} {ln['reason']:<17} recovered {ln['recovered']}", flush=True))
     if args.duration is not None:
-        if not (args.duration > 0):
-            raise ConfigError("duration", args.duration, "a number of seconds > 0")
+        from nnctl.common import check_seconds
+
+        check_seconds("duration", args.duration, 0.0, 86_400.0)   # a soak of at most a day
         r = campaign.run_soak(args.duration, seed=args.seed, progress=progress, **kw)
     else:
         if args.faults is None or args.faults == "random":

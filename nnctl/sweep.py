@@ -216,6 +216,14 @@ def run(args) -> int:
 
     spec = spec_from_args(args)
     spec.validate()
+    if args.workers is not None:                 # processes (local) or CPUs (ray): bounded
+        from nnctl.common import check_int
+
+        check_int("workers", args.workers, 1, 1024)
+    if args.plot:                                # checked before the sweep, not after it
+        from firmware_py import files
+
+        files.check_output(args.plot, "plot", suffixes=(".png",), what="figure")
     points = spec.points()
     if args.dry_run:
         done = set()
@@ -228,8 +236,6 @@ def run(args) -> int:
             print(f"{len(points)} points, {todo} to run, {len(points) - todo} already in "
                   f"{args.out}")
         return 0
-    if args.plot and not args.plot.endswith(".png"):
-        raise ConfigError("plot", args.plot, "a file name ending in .png")
     prog = Progress(enabled=None if not args.json else False)
     try:
         res = run_sweep(points, args.out, engine=args.engine, workers=args.workers,

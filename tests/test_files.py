@@ -217,6 +217,13 @@ HOSTILE = [
     ("sweep eta grid", lambda t: ["sweep", "--schemes", "rct1", "--dry-run", "--out", t / "s.csv",
                                   "--eta-grid", "1e-6:1e-2:1000000000"], "eta-grid"),
     ("sweep out dir", lambda t: ["sweep", "--schemes", "pd", "--out", t], "out"),
+    ("sweep workers", lambda t: ["sweep", "--schemes", "pd", "--dry-run", "--out", t / "s.csv",
+                                 "--workers", "100000"], "workers"),
+    ("sweep plot dir", lambda t: ["sweep", "--schemes", "pd", "--dry-run", "--out",
+                                  t / "s.csv", "--plot", t / "d.png"], "plot"),
+    ("hil soak duration", lambda t: ["hil", "--controller", "pd", "--trajectory", "circle",
+                                     "--transport", "virtual", "--duration", "1e300"],
+     "duration"),
     ("simulate cycles", lambda t: ["simulate", "--controller", "pd", "--trajectory", "circle",
                                    "--cycles", "100000000000"], "cycles"),
     ("simulate T", lambda t: ["simulate", "--controller", "pd", "--trajectory", "circle",
@@ -259,6 +266,7 @@ HOSTILE = [
 @pytest.mark.parametrize("name, argv, field", HOSTILE, ids=[h[0] for h in HOSTILE])
 def test_hostile_flags_are_one_line_and_exit_2(name, argv, field, tmp_path, fifo, capsys):
     (tmp_path / "d.asc").mkdir()
+    (tmp_path / "d.png").mkdir()
     old = signal.signal(signal.SIGALRM, lambda *a: (_ for _ in ()).throw(TimeoutError(name)))
     signal.alarm(300)               # a hang fails the test instead of blocking the suite
     try:
