@@ -42,6 +42,20 @@ from hil import scenarios as scn
 
 SCENARIO_NAMES = tuple(scn.SCENARIOS)
 BAND_FRAC = 0.05            # settling band: +-5 % of f_d (1 N at 20 N)
+#: the thesis's stated figures (8.2.6) read as bands (ours: "approximately" = +-25 % of 60 %
+#: overshoot, +-30 % of 2 s settling to +-5 %; "within +-20 %" during the motion as printed)
+THESIS_BANDS = {"overshoot_pct": (45.0, 75.0), "settling_s": (1.4, 2.6),
+                "motion_max_dev_pct": (0.0, 20.0)}
+
+
+def thesis_bands(force: dict) -> dict:
+    """Each banded figure of a force block: value, band, inside; and ``all`` inside."""
+    out = {}
+    for k, (lo, hi) in THESIS_BANDS.items():
+        v = force.get(k)
+        out[k] = {"value": v, "band": [lo, hi], "inside": v is not None and lo <= v <= hi}
+    out["all"] = all(b["inside"] for b in out.values())
+    return out
 
 
 # -- the wrist sensor, in the base frame ---------------------------------------------------------
@@ -317,6 +331,8 @@ def force_block(t, f, sc, table_T):
     fd = np.full(len(t), float(sc.fd))
     m = force_metrics(t, f, fd, None, band_frac=BAND_FRAC, band_min=0.0, hold=0.5,
                       contact_level=1.0)
+    m10 = force_metrics(t, f, fd, None, band_frac=0.10, band_min=0.0, hold=0.5,
+                        contact_level=1.0)
     mv = _window(t, sc.approach_s, sc.approach_s + sc.move_s)
     hold = _window(t, sc.approach_s - 1.0, sc.approach_s)
     end = t >= sc.approach_s + sc.move_s
@@ -327,6 +343,7 @@ def force_block(t, f, sc, table_T):
         "peak_n": float(np.max(f)) if len(f) else None,
         "settling_s": m["settling_s"],
         "settling_band_pct": 100 * BAND_FRAC,
+        "settling_10pct_s": m10["settling_s"],
         "motion_max_dev_pct": float(100 * np.max(np.abs(dev))) if dev.size else None,
         "motion_min_n": float(np.min(f[mv])) if mv.any() else None,
         "motion_max_n": float(np.max(f[mv])) if mv.any() else None,
@@ -368,6 +385,7 @@ def score_run(setup: ForceSetup, t, f, x, estimator, *, hidden=None, t_true=None
             "y_max_error_mm": float(1e3 * np.max(np.abs(ey[mv]))) if mv.any() else None},
         "thesis": {"overshoot_pct": 60.0, "settling_s": 2.0, "motion_band_pct": 20.0,
                    "note": sc.thesis},
+        "thesis_bands": None,
         "cycles_logged": int(len(t)),
     }
     hk = hs = None
@@ -385,6 +403,7 @@ def score_run(setup: ForceSetup, t, f, x, estimator, *, hidden=None, t_true=None
             hs = float(n @ env.p0 + env.offset(uu))
         out["hidden"] = {"ke_n_per_m": hk, "surface": hidden.get("surface"),
                          "p0": hidden.get("p0"), "ft_noise_pct": hidden.get("ft_noise_pct")}
+    out["thesis_bands"] = thesis_bands(out["force"])
     out["ke_online"] = estimator.report(hk, hs)
     if fe_true is not None and len(fe_true):
         out["force_true"] = force_block(t_true - t_true[0], fe_true, sc, setup.T)

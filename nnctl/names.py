@@ -10,9 +10,9 @@ from __future__ import annotations
 
 # firmware_py.controllers.CONTROLLERS (sorted)
 JOINT_CONTROLLERS = (
-    "craig", "ct", "direct-inverse", "fe-a", "fe-b", "fe-c", "fel1", "fel2", "indirect-inverse",
-    "inv-a", "inv-b", "inv-c", "ishiguro", "nn-fb", "nn-ff", "pd", "pre1", "pre2", "rct1", "rct2",
-    "rct2-pos", "tdc")
+    "craig", "ct", "direct-inverse", "fe-a", "fe-b", "fe-c", "fel1", "fel2", "fel2-fd",
+    "indirect-inverse", "inv-a", "inv-b", "inv-c", "ishiguro", "nn-fb", "nn-ff", "pd", "pre1",
+    "pre2", "rct1", "rct2", "rct2-pos", "tdc")
 # lab.force_simulation.FORCE_CONTROLLERS (sorted)
 FORCE_CONTROLLERS = ("hybrid", "nlimp", "pbic", "pbnnic", "raic", "srnn", "tbic", "tbnnic")
 # firmware_py.trajectories.TRAJECTORIES (in its order)
@@ -40,3 +40,6 @@ SWEEP_PRESETS = {
 # firmware_py.stability.impedance.REALISATIONS / IMPLEMENTED
 IMPEDANCE_REALISATIONS = ("continuous_impedance", "sampled_impedance", "sampled_force")
 IMPEDANCE_IMPLEMENTED = "sampled_impedance"
+# lab.reproduce.conditions.CONDITIONS (sorted) and DEFAULT
+REPRODUCE_CONDITIONS = ("firmware", "thesis")
+REPRODUCE_DEFAULT_CONDITIONS = "thesis"

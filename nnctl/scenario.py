@@ -77,6 +77,12 @@ def summary(r: dict) -> str:
                f"{err['tangent_max_abs_n']:.2f} N along x on the path)" if err else "")
             + "; " + (f"compensated: {comp['mass_kg']:.4g} kg from {comp['source']}"
                       if comp else "not compensated (tare only)"))
+    tb = r.get("thesis_bands")
+    if tb is not None:
+        lines.append("thesis bands (overshoot 45-75 %, settling 1.4-2.6 s, motion <= 20 %): "
+                     + ", ".join(f"{k} {'in' if b['inside'] else 'OUT'}" for k, b in tb.items()
+                                 if k != "all") + ("  -> inside" if tb["all"] else
+                                                   "  -> outside"))
     ft = r.get("force_true")
     if ft is not None:
         lines.append(f"true contact force: overshoot {g(ft['overshoot_pct'])} %, settling "

@@ -20,9 +20,11 @@ from hil.emulator import Emulator, EmulatorThread
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CHANNEL = "test-can-logs"
-MASTER_IDS = {0x000, 0x080, 0x201, 0x202, 0x203}
-# what the drives send: TPDO1 and TPDO2 (drivers/pdo_map.py), SDO responses, heartbeat, EMCY
-DRIVE_IDS = {base + n for base in (0x180, 0x280, 0x580, 0x700, 0x080) for n in (1, 2, 3)}
+# NMT, SYNC, RxPDO1, SDO requests (the start-up configuration) / TPDO1, TPDO2, heartbeat, EMCY,
+# SDO responses of nodes 1-3 (standard mapping, docs/protocols.md)
+NODES = (1, 2, 3)
+MASTER_IDS = {0x000, 0x080} | {b + n for b in (0x200, 0x600) for n in NODES}
+DRIVE_IDS = {b + n for b in (0x180, 0x280, 0x700, 0x080, 0x580) for n in NODES}
 
 
 def _session(listeners, cycles=60, channel=CHANNEL):

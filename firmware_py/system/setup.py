@@ -32,14 +32,16 @@ class RunSetup:
     """
 
     def __init__(self, controller: str, trajectory: str, *, gains=None, cycles: int = 2,
-                 T: float = 0.005, options: dict | None = None, model=None):
+                 T: float = 0.005, options: dict | None = None, model=None,
+                 trajectory_obj=None):
         if controller not in ctl.CONTROLLERS:
             raise ConfigError("controller", controller, "one of " + ", ".join(sorted(ctl.CONTROLLERS)))
         if isinstance(cycles, bool) or not isinstance(cycles, (int, float)) or \
                 not math.isfinite(cycles) or int(cycles) != cycles or cycles < 1:
             raise ConfigError("cycles", cycles, "an integer >= 1")
         T = check_period("T", T)
-        traj = trajectories.make(trajectory, chapter=ctl.CONTROLLERS[controller][1])
+        traj = trajectory_obj or trajectories.make(trajectory,
+                                                   chapter=ctl.CONTROLLERS[controller][1])
         check_steps("cycles", cycles, traj.cycle / T * cycles)   # before anything is allocated
         self.controller_name = controller
         self.trajectory = trajectory
