@@ -164,7 +164,9 @@ def run_faults(args, gains) -> int:
         print(f"crashes {r['crashes']}, hangs {r['hangs']}, telemetry cycles lost "
               f"{r['telemetry_cycles_lost']}, all detected {r['all_detected']}, "
               f"all as documented {r['all_as_documented']}")
-    return 0 if r["crashes"] == 0 and r["hangs"] == 0 else 1
+    if r["crashes"] or r["hangs"]:
+        return 1
+    return EXIT_DATA if r["telemetry_cycles_lost"] else 0   # lost records: 6, as a single run
 
 
 def run(args) -> int:

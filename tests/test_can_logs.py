@@ -210,3 +210,18 @@ def test_bad_log_names_are_config_errors(tmp_path):
     with pytest.raises(ConfigError) as e:
         CanLogWriter(str(tmp_path / "no" / "such" / "x.asc"))
     assert e.value.field == "can-log"
+
+
+@pytest.mark.parametrize("lost, crashes, code", [(0, 0, 0), (3, 0, 6), (3, 1, 1)])
+def test_a_fault_campaign_that_lost_telemetry_exits_6(lost, crashes, code, monkeypatch, capsys):
+    """nnctl hil --faults: crashes/hangs are 1 (as before), telemetry cycles lost 6 (was 0)."""
+    from hil import fault_campaign
+    from nnctl.main import main
+
+    r = {"faults": [], "telemetry_cycles_lost": lost, "crashes": crashes, "hangs": 0,
+         "all_detected": True, "all_as_documented": True}
+    monkeypatch.setattr(fault_campaign, "run_campaign", lambda *a, **k: r)
+    sc = os.path.join(ROOT, "examples", "faults", "all.toml")
+    assert main(["hil", "--controller", "pd", "--trajectory", "circle", "--transport",
+                 "virtual", "--faults", sc]) == code
+    assert f"telemetry cycles lost {lost}" in capsys.readouterr().out
