@@ -12,9 +12,9 @@
 
   A slender rod has no inertia about its own axis, and the thesis's model (and the closed form
   in firmware_py/model) uses exactly that. A URDF link needs a positive-definite inertia, so
-  each rod gets 1e-12 kg m^2 about its own axis (a rod of ~0.4 micrometre radius): that changes
-  D(q) by at most 2e-12 kg m^2, within 1e-12 of the closed form relative to its largest entry
-  (tests/test_urdf_chain.py). The tip frame is the end of link 3; the thesis's 10 kg payload is
+  each rod gets 1e-14 kg m^2 about its own axis (a rod of ~40 nm radius): that changes D(q)
+  by at most 3e-14 kg m^2 and tau = D qdd + h by 1e-13 N m at |qd| = 3 rad/s, within 1e-12 of the
+  closed form relative to its largest entry (tests/test_urdf_chain.py). The tip frame is the end of link 3; the thesis's 10 kg payload is
   not part of this (nominal) model.
 -->
 <robot name="puma3">
@@ -29,7 +29,7 @@
     <inertial>
       <origin xyz="0 0 0.3365" rpy="0 0 0"/>
       <mass value="30.0"/>
-      <inertia ixx="1.1323225" ixy="0" ixz="0" iyy="1.1323225" iyz="0" izz="1e-12"/>
+      <inertia ixx="1.1323225" ixy="0" ixz="0" iyy="1.1323225" iyz="0" izz="1e-14"/>
     </inertial>
   </link>
   <joint name="joint2" type="revolute">
@@ -42,7 +42,7 @@
     <inertial>
       <origin xyz="0.216 0 0" rpy="0 0 0"/>
       <mass value="15.91"/>
-      <inertia ixx="1e-12" ixy="0" ixz="0" iyy="0.24743232" iyz="0" izz="0.24743232"/>
+      <inertia ixx="1e-14" ixy="0" ixz="0" iyy="0.24743232" iyz="0" izz="0.24743232"/>
     </inertial>
   </link>
   <joint name="joint3" type="revolute">
@@ -55,7 +55,7 @@
     <inertial>
       <origin xyz="0.216 0 0" rpy="0 0 0"/>
       <mass value="11.36"/>
-      <inertia ixx="1e-12" ixy="0" ixz="0" iyy="0.17667072" iyz="0" izz="0.17667072"/>
+      <inertia ixx="1e-14" ixy="0" ixz="0" iyy="0.17667072" iyz="0" izz="0.17667072"/>
     </inertial>
   </link>
   <joint name="tip_joint" type="fixed">

@@ -44,8 +44,8 @@
     <origin xyz="0 0 0" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
     <limit lower="-2.792526803" upper="2.792526803" effort="1000" velocity="10"/>
-    <dynamics damping="5.801821768" friction="25.9836065"/>
-    <fp:armature value="0.7840299686"/>
+    <dynamics damping="5.801821767950799" friction="25.983606500000004"/>
+    <fp:armature value="0.784029968642"/>
   </joint>
   <link name="link1"/>
   <joint name="link1_dh_joint" type="fixed">
@@ -64,7 +64,7 @@
     <origin xyz="0 0 0" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
     <limit lower="-0.7853981634" upper="3.926990817" effort="1000" velocity="10"/>
-    <dynamics damping="9.496868642" friction="10.6197775"/>
+    <dynamics damping="9.496868641825" friction="10.6197775"/>
     <fp:armature value="2.324814845"/>
   </joint>
   <link name="link2"/>
@@ -84,8 +84,8 @@
     <origin xyz="0 0 0" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
     <limit lower="-3.926990817" upper="0.7853981634" effort="1000" velocity="10"/>
-    <dynamics damping="3.98042599" friction="6.36419655"/>
-    <fp:armature value="0.5768733319"/>
+    <dynamics damping="3.9804259903721997" friction="6.36419655"/>
+    <fp:armature value="0.5768733319380001"/>
   </joint>
   <link name="link3"/>
   <joint name="link3_dh_joint" type="fixed">
@@ -104,8 +104,8 @@
     <origin xyz="0 0 0" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
     <limit lower="-1.919862177" upper="2.967059728" effort="1000" velocity="10"/>
-    <dynamics damping="0.4116452297" friction="1.06831142"/>
-    <fp:armature value="0.1907906261"/>
+    <dynamics damping="0.411645229697152" friction="1.06831142"/>
+    <fp:armature value="0.19079062612368"/>
   </joint>
   <link name="link4"/>
   <joint name="link4_dh_joint" type="fixed">
@@ -124,8 +124,8 @@
     <origin xyz="0 0 0" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
     <limit lower="-1.745329252" upper="1.745329252" effort="1000" velocity="10"/>
-    <dynamics damping="0.4272830209" friction="0.85444524"/>
-    <fp:armature value="0.1707062917"/>
+    <dynamics damping="0.4272830209354" friction="0.85444524"/>
+    <fp:armature value="0.17070629165700002"/>
   </joint>
   <link name="link5"/>
   <joint name="link5_dh_joint" type="fixed">
@@ -144,8 +144,8 @@
     <origin xyz="0 0 0" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
     <limit lower="-4.64257581" upper="4.64257581" effort="1000" velocity="10"/>
-    <dynamics damping="0.2158232533" friction="0.55443978"/>
-    <fp:armature value="0.1940645057"/>
+    <dynamics damping="0.2158232532732" friction="0.55443978"/>
+    <fp:armature value="0.19406450566800004"/>
   </joint>
   <link name="link6"/>
   <joint name="link6_dh_joint" type="fixed">
