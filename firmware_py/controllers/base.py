@@ -17,22 +17,23 @@ from firmware_py.model import RobotModel
 
 
 class Measurement:
-    """What the drivers read this cycle (preallocated, overwritten in place)."""
+    """What the drivers read this cycle (preallocated, overwritten in place); ``n`` joints."""
 
-    def __init__(self):
-        self.q = np.zeros(3)
-        self.qd = np.zeros(3)
+    def __init__(self, n: int = 3):
+        self.q = np.zeros(n)
+        self.qd = np.zeros(n)
         self.wrench = np.zeros(6)
         self.seq = -1
 
 
 class Reference:
-    """What the trajectory asks for this cycle (joint space; Cartesian and force where used)."""
+    """What the trajectory asks for this cycle (joint space, ``n`` joints; Cartesian and force
+    where used)."""
 
-    def __init__(self):
-        self.q = np.zeros(3)
-        self.qd = np.zeros(3)
-        self.qdd = np.zeros(3)
+    def __init__(self, n: int = 3):
+        self.q = np.zeros(n)
+        self.qd = np.zeros(n)
+        self.qdd = np.zeros(n)
         self.x = np.zeros(3)
         self.xd = np.zeros(3)
         self.xdd = np.zeros(3)
@@ -47,9 +48,9 @@ class Gains:
     kd: np.ndarray
 
     @staticmethod
-    def of(kp, kd) -> "Gains":
-        kp_a = np.broadcast_to(np.asarray(kp, dtype=float), (3,)).copy()
-        kd_a = np.broadcast_to(np.asarray(kd, dtype=float), (3,)).copy()
+    def of(kp, kd, n: int = 3) -> "Gains":
+        kp_a = np.broadcast_to(np.asarray(kp, dtype=float), (n,)).copy()
+        kd_a = np.broadcast_to(np.asarray(kd, dtype=float), (n,)).copy()
         for name, a in (("kp", kp_a), ("kd", kd_a)):
             for v in a:
                 check_positive(name, v)

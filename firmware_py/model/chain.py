@@ -452,3 +452,67 @@ def jacobian_dot(P, q, qd, W, Jd):
         else:
             Jd[0, i], Jd[1, i], Jd[2, i] = dz0, dz1, dz2
             Jd[3, i] = Jd[4, i] = Jd[5, i] = 0.0
+
+
+class ChainModel:
+    """One packed arm ``P`` (from :class:`firmware_py.model.urdf.Arm`, or with a payload added)
+    plus allocating convenience methods for offline code and tests; the n-joint controllers and
+    the plant call the kernels directly. ``arm``: the :class:`Arm` it came from (names, limits),
+    or None."""
+
+    def __init__(self, P, arm=None, name: str | None = None):
+        import numpy as np
+        P = np.array(P, float)
+        P.flags.writeable = False
+        self.P = P
+        self.n = int(P[0])
+        self.arm = arm
+        self.name = name or (arm.name if arm is not None else f"{self.n}-joint arm")
+        self._W = np.zeros((self.n, WCOLS))
+
+    def _z(self, *shape):
+        import numpy as np
+        return np.zeros(shape if shape else (self.n,))
+
+    def inertia(self, q):
+        M = self._z(self.n, self.n)
+        mass_matrix(self.P, _f(q), self._W, M)
+        return M
+
+    def inverse_dynamics(self, q, qd, qdd):
+        out = self._z()
+        rnea(self.P, _f(q), _f(qd), _f(qdd), self._W, out)
+        return out
+
+    def gravity(self, q):
+        z = self._z()
+        return self.inverse_dynamics(q, z, z)
+
+    def forward_dynamics(self, q, qd, tau):
+        out, M, h = self._z(), self._z(self.n, self.n), self._z()
+        forward_dynamics(self.P, _f(q), _f(qd), _f(tau), self._W, M, h, out)
+        return out
+
+    def pose(self, q):
+        """(R, p) of the tip frame."""
+        R, p = self._z(3, 3), self._z(3)
+        forward_kinematics(self.P, _f(q), self._W, R, p)
+        return R, p
+
+    def fk(self, q):
+        return self.pose(q)[1]
+
+    def jacobian(self, q):
+        J = self._z(6, self.n)
+        jacobian(self.P, _f(q), self._W, J)
+        return J
+
+    def jacobian_dot(self, q, qd):
+        J = self._z(6, self.n)
+        jacobian_dot(self.P, _f(q), _f(qd), self._W, J)
+        return J
+
+
+def _f(a):
+    import numpy as np
+    return np.ascontiguousarray(a, dtype=np.float64)
