@@ -31,7 +31,7 @@ from firmware_py.model import chain
 from firmware_py.rt import ptr
 
 DEFAULT_V_EPS = 2e-3
-DEFAULT_MAX_SUBSTEP = 1e-3
+DEFAULT_MAX_SUBSTEP = 2.5e-3   # s; 1 ms and 5 ms give the same E_p to 5 digits (docs)
 STEP_STABILITY, STEP_DTAU, STEP_FAR, STEP_REACH, STEP_MOVE = 2.0, 0.25, 10.0, 1.5, 5e-3
 # step-choice vector: h_min, h_max, stability, dtau, far, reach, move, count
 SP_SIZE = 8

@@ -57,11 +57,11 @@ def p_size(n: int) -> int:
 
 # -- small 3-vector / 3 x 3 helpers over flat slices (inlined by numba) -----------------------
 @jit
-def _rt_mul(W, i, x0, x1, x2, out, o):
-    """out[o:o+3] <- R_i^T x (R_i = W[i, 0:9], row-major)."""
-    out[o] = W[i, 0] * x0 + W[i, 3] * x1 + W[i, 6] * x2
-    out[o + 1] = W[i, 1] * x0 + W[i, 4] * x1 + W[i, 7] * x2
-    out[o + 2] = W[i, 2] * x0 + W[i, 5] * x1 + W[i, 8] * x2
+def _rt_mul(W, i, x0, x1, x2, o):
+    """W[i, o:o+3] <- R_i^T x (R_i = W[i, 0:9], row-major)."""
+    W[i, o] = W[i, 0] * x0 + W[i, 3] * x1 + W[i, 6] * x2
+    W[i, o + 1] = W[i, 1] * x0 + W[i, 4] * x1 + W[i, 7] * x2
+    W[i, o + 2] = W[i, 2] * x0 + W[i, 5] * x1 + W[i, 8] * x2
 
 
 @jit
@@ -139,17 +139,17 @@ def forward_kinematics(P, q, W, out_R, out_p):
 
 
 @jit
-def _body_inertia_times(P, b, wx, wy, wz, vx, vy, vz, out, o):
-    """out[o:o+6] <- I [w; v] = [I_o w + h x v; m v - h x w] for the body whose block is b."""
+def _body_inertia_times(P, b, wx, wy, wz, vx, vy, vz, out, i, o):
+    """out[i, o:o+6] <- I [w; v] = [I_o w + h x v; m v - h x w] for the body whose block is b."""
     m, hx, hy, hz = P[b + 16], P[b + 17], P[b + 18], P[b + 19]
     ixx, ixy, ixz = P[b + 20], P[b + 21], P[b + 22]
     iyy, iyz, izz = P[b + 23], P[b + 24], P[b + 25]
-    out[o] = ixx * wx + ixy * wy + ixz * wz + (hy * vz - hz * vy)
-    out[o + 1] = ixy * wx + iyy * wy + iyz * wz + (hz * vx - hx * vz)
-    out[o + 2] = ixz * wx + iyz * wy + izz * wz + (hx * vy - hy * vx)
-    out[o + 3] = m * vx - (hy * wz - hz * wy)
-    out[o + 4] = m * vy - (hz * wx - hx * wz)
-    out[o + 5] = m * vz - (hx * wy - hy * wx)
+    out[i, o] = ixx * wx + ixy * wy + ixz * wz + (hy * vz - hz * vy)
+    out[i, o + 1] = ixy * wx + iyy * wy + iyz * wz + (hz * vx - hx * vz)
+    out[i, o + 2] = ixz * wx + iyz * wy + izz * wz + (hx * vy - hy * vx)
+    out[i, o + 3] = m * vx - (hy * wz - hz * wy)
+    out[i, o + 4] = m * vy - (hz * wx - hx * wz)
+    out[i, o + 5] = m * vz - (hx * wy - hy * wx)
 
 
 @jit
@@ -171,12 +171,12 @@ def rnea_transformed(P, qd, qdd, gscale, W, tau):
             pl0, pl1, pl2 = W[i - 1, 33], W[i - 1, 34], W[i - 1, 35]
         px, py, pz = W[i, 9], W[i, 10], W[i, 11]
         # velocity: w = R^T w_p + S_w qd, v = R^T (v_p + w_p x p) + S_v qd
-        _rt_mul(W, i, pw0, pw1, pw2, W[i], 24)
+        _rt_mul(W, i, pw0, pw1, pw2, 24)
         _rt_mul(W, i, pv0 + pw1 * pz - pw2 * py, pv1 + pw2 * px - pw0 * pz,
-                pv2 + pw0 * py - pw1 * px, W[i], 27)
-        _rt_mul(W, i, pa0, pa1, pa2, W[i], 30)
+                pv2 + pw0 * py - pw1 * px, 27)
+        _rt_mul(W, i, pa0, pa1, pa2, 30)
         _rt_mul(W, i, pl0 + pa1 * pz - pa2 * py, pl1 + pa2 * px - pa0 * pz,
-                pl2 + pa0 * py - pa1 * px, W[i], 33)
+                pl2 + pa0 * py - pa1 * px, 33)
         sd, sa = qd[i], qdd[i]
         wx, wy, wz = W[i, 24], W[i, 25], W[i, 26]
         if rev:
@@ -202,8 +202,8 @@ def rnea_transformed(P, qd, qdd, gscale, W, tau):
         vx, vy, vz = W[i, 27], W[i, 28], W[i, 29]
         # f = I a + v x* (I v); the momentum I v is kept in W[i, 42:48] for a moment
         _body_inertia_times(P, b, W[i, 30], W[i, 31], W[i, 32], W[i, 33], W[i, 34], W[i, 35],
-                            W[i], 36)
-        _body_inertia_times(P, b, wx, wy, wz, vx, vy, vz, W[i], 42)
+                            W, i, 36)
+        _body_inertia_times(P, b, wx, wy, wz, vx, vy, vz, W, i, 42)
         ha0, ha1, ha2, hl0, hl1, hl2 = W[i, 42], W[i, 43], W[i, 44], W[i, 45], W[i, 46], W[i, 47]
         W[i, 36] += wy * ha2 - wz * ha1 + vy * hl2 - vz * hl1
         W[i, 37] += wz * ha0 - wx * ha2 + vz * hl0 - vx * hl2
