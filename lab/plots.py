@@ -30,7 +30,7 @@ def tracking_figure(log, path, title=""):
     xd = np.array([model.fk(v) for v in q_d])
     fig = plt.figure(figsize=(11, 4.5))
     ax = fig.add_subplot(1, 2, 1)
-    for j in range(3):
+    for j in range(q.shape[1]):
         ax.plot(t, q_ref[:, j] - q[:, j], label=f"joint {j + 1}")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("q_ref - q (rad)")

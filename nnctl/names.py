@@ -13,6 +13,10 @@ JOINT_CONTROLLERS = (
     "craig", "ct", "direct-inverse", "fe-a", "fe-b", "fe-c", "fel1", "fel2", "indirect-inverse",
     "inv-a", "inv-b", "inv-c", "ishiguro", "nn-fb", "nn-ff", "pd", "pre1", "pre2", "rct1", "rct2",
     "rct2-pos", "tdc")
+# firmware_py.model.robots.ROBOTS (in its order)
+ROBOTS = ("puma3", "puma560", "panda")
+# firmware_py.controllers.nlink.NAMES (in its order): the schemes of an n-joint arm
+N_JOINT = ("pd", "ct", "tdc", "rct1", "rct2", "fel1", "nn-fb")
 # lab.force_simulation.FORCE_CONTROLLERS (sorted)
 FORCE_CONTROLLERS = ("hybrid", "nlimp", "pbic", "pbnnic", "raic", "srnn", "tbic", "tbnnic")
 # firmware_py.trajectories.TRAJECTORIES (in its order)

@@ -30,8 +30,17 @@ def register(sub):
                     help="run a robust adaptive impedance eta outside the exact stable interval")
     add_gain_args(p)
     p.add_argument("--cycles", type=int, default=2, help="trajectory cycles to run (default 2)")
-    p.add_argument("--T", "--period", dest="T", type=finite_float, default=0.005,
-                   help="sampling period in s (default 0.005)")
+    p.add_argument("--T", "--period", dest="T", type=finite_float, default=None,
+                   help="sampling period in s (default 0.005; panda 0.001)")
+    arm = p.add_argument_group("arm")
+    arm.add_argument("--robot", choices=names.ROBOTS, default="puma3",
+                     help="puma3: the thesis's 3-link arm (closed form, every scheme); puma560 "
+                          "(6 DoF), panda (7 DoF): the n-joint path on the shipped URDF, tip "
+                          "circle by inverse kinematics; schemes " + ", ".join(names.N_JOINT))
+    arm.add_argument("--urdf", default=None, metavar="ARM.urdf",
+                     help="a serial arm of your own (tip circle around its zero pose)")
+    arm.add_argument("--radius", type=finite_float, default=None,
+                     help="tip-circle radius in m (default 0.2)")
     p.add_argument("--no-uncertainty", action="store_true",
                    help="plant = nominal model (no payload, no friction)")
     p.add_argument("--friction", choices=["thesis", "light"], default="thesis",
@@ -106,6 +115,68 @@ def run_force(args) -> int:
     return 0
 
 
+def _unit_gains(args):
+    """(kp, kd) per unit joint inertia for an n-joint arm: K_P = kp M_ii(q0), K_D = kd M_ii(q0)
+    (controllers/nlink.scaled_gains); from --gains (default high: 625, 50) or one --kp/--kd."""
+    from firmware_py.controllers import GAIN_PRESETS
+
+    kp, kd = GAIN_PRESETS[args.gains or "high"]
+    out = []
+    for field, text, default in (("kp", args.kp, kp), ("kd", args.kd, kd)):
+        if text is None:
+            out.append(default)
+            continue
+        try:
+            v = float(text)
+        except ValueError:
+            v = float("nan")
+        if not (v > 0 and v < float("inf")):
+            raise ConfigError(field, text, "one finite number > 0 (per unit joint inertia, "
+                              "for an n-joint arm)")
+        out.append(v)
+    return tuple(out)
+
+
+def run_arm(args) -> int:
+    """``--robot puma560|panda`` or ``--urdf``: lab.simulate_n (tip circle, n-joint laws)."""
+    from lab.simulate_n import simulate_arm
+
+    if args.trajectory not in (None, "circle"):
+        raise ConfigError("trajectory", args.trajectory, "circle (the tip circle of an n-joint "
+                          "arm)")
+    for flag in ("calibration", "gamma", "beta", "inputs", "signal", "bound", "recurrent"):
+        if getattr(args, flag) not in (None, False):
+            raise ConfigError(flag, getattr(args, flag), "unset for an n-joint arm "
+                              "(a 3-link option)")
+    if args.cycles < 1:
+        raise ConfigError("cycles", args.cycles, "an integer >= 1")
+    kp, kd = _unit_gains(args)
+    options = {k: getattr(args, k) for k in ("eta", "alpha", "hidden", "taps", "init", "seed",
+                                              "ct_eval") if getattr(args, k) is not None}
+    T = None if args.T is None else check_positive("T", args.T)
+    result = simulate_arm(args.robot, args.controller, T=T, cycles=args.cycles,
+                          urdf_path=args.urdf, uncertainty=not args.no_uncertainty,
+                          kp=kp, kd=kd, options=options, radius=args.radius,
+                          keep_log=bool(args.plot))
+    log = result.pop("_log", None)
+    if args.plot:
+        from lab.plots import tracking_figure
+
+        tracking_figure(log, args.plot, title=f"{args.controller} on {result['robot']}")
+    if args.json:
+        emit_json(result)
+    else:
+        print(f"{args.controller} on {result['robot']} ({result['joints']} joints), tip circle  "
+              f"T = {result['T'] * 1000:g} ms  uncertainty: "
+              f"{'on' if result['uncertainty'] else 'off'}  reference: {result['reference']}")
+        print(f"{'cycle':>5}  {'E_p (rad^2)':>14}  {'E_v (rad/s)^2':>14}  {'E_c (m^2)':>14}")
+        for i, c in enumerate(result["cycles"], 1):
+            print(f"{i:>5}  {c['E_p']:>14.6g}  {c['E_v']:>14.6g}  {c['E_c']:>14.6g}")
+        if args.plot:
+            print("plot:", args.plot)
+    return 0
+
+
 def run(args) -> int:
     from firmware_py.controllers import CONTROLLERS
     from firmware_py.system.setup import default_gains
@@ -113,6 +184,10 @@ def run(args) -> int:
     from lab.force_simulation import FORCE_CONTROLLERS
     from lab.simulate import simulate
 
+    if args.robot != "puma3" or args.urdf is not None:
+        return run_arm(args)
+    if args.T is None:
+        args.T = 0.005
     if args.controller in FORCE_CONTROLLERS:
         if args.calibration is not None:
             raise ConfigError("calibration", args.calibration, "joint schemes only (the force "

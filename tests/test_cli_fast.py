@@ -72,7 +72,8 @@ def test_version_matches_the_package():
 
 def test_static_names_match_the_registries():
     """A scheme, trajectory, preset ... added to a registry must be added to nnctl/names.py."""
-    from firmware_py.controllers import CONTROLLERS, GAIN_PRESETS
+    from firmware_py.controllers import CONTROLLERS, GAIN_PRESETS, nlink
+    from firmware_py.model.robots import ROBOTS
     from firmware_py.stability.impedance import IMPLEMENTED, REALISATIONS
     from firmware_py.trajectories import TRAJECTORIES
     from hil import emulator_args
@@ -85,6 +86,8 @@ def test_static_names_match_the_registries():
     assert names.JOINT_CONTROLLERS == tuple(sorted(CONTROLLERS))
     assert names.FORCE_CONTROLLERS == tuple(sorted(FORCE_CONTROLLERS))
     assert names.TRAJECTORIES == tuple(TRAJECTORIES)
+    assert names.ROBOTS == tuple(ROBOTS)
+    assert names.N_JOINT == tuple(nlink.NAMES)
     assert names.ENVIRONMENTS == tuple(ENVIRONMENTS)
     assert names.GAIN_PRESETS == tuple(sorted(GAIN_PRESETS))
     assert names.CALIBRATION_PROCEDURES == tuple(PROCEDURES)

@@ -19,8 +19,9 @@ pytest.importorskip("pinocchio")
 
 from firmware_py import controllers as ctl  # noqa: E402
 from firmware_py import trajectories  # noqa: E402
+from firmware_py.errors import ConfigError  # noqa: E402
 from firmware_py.controllers import Gains, Measurement, Reference, nlink  # noqa: E402
-from firmware_py.model import RobotModel, nominal, robots  # noqa: E402
+from firmware_py.model import RobotModel, nominal, robots, true_robot  # noqa: E402
 from firmware_py.model.chain import ChainModel  # noqa: E402
 from firmware_py.rt import alloccount, ptr  # noqa: E402
 from firmware_py.trajectories_n import CIRCLES, HOME, TipCircle  # noqa: E402
@@ -35,8 +36,7 @@ T = 0.005
 def _three_link_inputs(steps=300):
     """(meas.q, meas.qd, ref rows) of a 3-link closed-loop rct1 run: realistic inputs."""
     tb = trajectories.make("circle", chapter=5).table(T)
-    plant = Plant(ctl.nominal() if False else __import__("firmware_py.model", fromlist=["x"]).true_robot(),
-                  T, q0=tb.q[0], qd0=tb.qd[0])
+    plant = Plant(true_robot(), T, q0=tb.q[0], qd0=tb.qd[0])
     c = ctl.make("pd", RobotModel(nominal()), ctl.gains_preset("high"), T)
     m, r, tau = Measurement(), Reference(), np.zeros(3)
     rows = []
@@ -58,8 +58,10 @@ def test_n_joint_laws_on_puma3_are_the_3_link_laws(name, exact):
     gains = ctl.gains_preset("high")
     opts = {"eta": 1e-3} if name in nlink.NEURAL else {}
     c3 = ctl.make(name, RobotModel(nominal()), gains, T, **opts)
-    cn = nlink.make(name, ChainModel(robots.arm("puma3").P), Gains.of(gains.kp, gains.kd, 3), T,
-                    **opts)
+    # the same registry: a chain model (here puma3.urdf) gets the general n-joint law
+    cn = ctl.make(name, ChainModel(robots.arm("puma3").P), Gains.of(gains.kp, gains.kd, 3), T,
+                  **opts)
+    assert isinstance(cn, nlink.NJoint)
     m3, r3, t3 = Measurement(), Reference(), np.zeros(3)
     mn, rn, tn = Measurement(3), Reference(3), np.zeros(3)
     worst = 0.0
@@ -127,8 +129,14 @@ def test_network_size_follows_the_joint_count():
 
 def test_wrong_gain_count_is_a_config_error():
     model = ChainModel(robots.arm("panda").P)
-    with pytest.raises(ctl.ConfigError if hasattr(ctl, "ConfigError") else Exception):
-        nlink.make("pd", model, Gains.of(1.0, 1.0, 3), T)
+    with pytest.raises(ConfigError, match="gains"):
+        ctl.make("pd", model, Gains.of(1.0, 1.0, 3), T)
+
+
+def test_a_3_link_only_scheme_on_a_chain_model_is_a_config_error():
+    model = ChainModel(robots.arm("panda").P)
+    with pytest.raises(ConfigError, match="n-joint arm"):
+        ctl.make("craig", model, Gains.of(1.0, 1.0, 7), T)
 
 
 @pytest.mark.parametrize("robot", ["puma560", "panda"])

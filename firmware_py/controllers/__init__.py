@@ -34,12 +34,30 @@ def register(name: str, cls: type, chapter: int) -> None:
 
 
 def make(name: str, model, gains, period, **options) -> Controller:
+    """The controller ``name`` for ``model``. A model of the closed-form 3-link arm
+    (:class:`~firmware_py.model.RobotModel`) gets the 3-link classes; any other model (an
+    n-joint :class:`~firmware_py.model.chain.ChainModel` from a URDF, including the 3-link
+    arm's own puma3.urdf) gets the general n-joint law of :mod:`.nlink`, which the 3-link
+    fast paths are checked against (tests/test_nlink.py: equal bit for bit for pd, rct1, rct2,
+    fel1, to 1e-9 for the model-based ct, tdc, nn-fb)."""
     if name not in CONTROLLERS:
         raise ConfigError("controller", name, "one of " + ", ".join(sorted(CONTROLLERS)))
+    if is_chain(model):
+        from firmware_py.controllers import nlink
+
+        return nlink.make(name, model, gains, period, **options)
     cls, _ = CONTROLLERS[name]
     return cls(model, gains, period, **options)
 
 
+def is_chain(model) -> bool:
+    """True for an n-joint :class:`~firmware_py.model.chain.ChainModel`, False for the 3-link
+    closed form."""
+    from firmware_py.model.chain import ChainModel
+
+    return isinstance(model, ChainModel)
+
+
 __all__ = ["Controller", "Gains", "Measurement", "Reference", "GAIN_PRESETS", "gains_preset",
-           "CONTROLLERS", "make", "register", "PD", "ComputedTorque", "TimeDelayControl",
+           "CONTROLLERS", "make", "register", "is_chain", "PD", "ComputedTorque", "TimeDelayControl",
            "CraigAdaptive"]

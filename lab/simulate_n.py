@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 
+from firmware_py import controllers as _controllers
 from firmware_py.controllers import CONTROLLERS, Measurement, Reference, nlink
 from firmware_py.errors import ConfigError
 from firmware_py.metrics import cycle_errors, ideal_response
@@ -26,7 +27,8 @@ class ArmSetup:
 
     def __init__(self, robot: str, controller: str, *, T: float | None = None, cycles: int = 2,
                  urdf_path=None, home=None, uncertainty: bool = True, payload=None,
-                 gains=None, options: dict | None = None, radius: float | None = None):
+                 gains=None, options: dict | None = None, radius: float | None = None,
+                 kp: float = 625.0, kd: float = 50.0):
         if controller not in nlink.NAMES:
             raise ConfigError("controller", controller,
                               "one of " + ", ".join(nlink.NAMES) + " for an n-joint arm")
@@ -59,12 +61,12 @@ class ArmSetup:
         self.payload = unc.payload if payload is None else float(payload)
         self.traj = TipCircle(self.model, home, **circle)
         self.table = self.traj.table(T)
-        g, scale = nlink.scaled_setup(self.model, self.table.q[0])
+        g, scale = nlink.scaled_setup(self.model, self.table.q[0], kp, kd)
         self.gains = gains or g
         options = dict(options or {})
         if controller in nlink.NEURAL and gains is None:
             options.setdefault("signal_scale", scale)
-        self.controller = nlink.make(controller, self.model, self.gains, T, **options)
+        self.controller = _controllers.make(controller, self.model, self.gains, T, **options)
         self.n_steps = self.table.n * self.cycles
 
     def plant(self) -> PlantN:
@@ -128,10 +130,16 @@ def run(setup: ArmSetup, *, keep_log: bool = False) -> dict:
     if diag:
         out["diagnostics"] = diag
     if keep_log:
-        out["_log"] = {"q": log_q, "q_ref": q_ref, "q_d": log_r[0]}
+        out["_log"] = {"t": np.arange(K + 1) * T, "q": log_q, "q_ref": q_ref, "q_d": log_r[0],
+                       "model": setup.model}
     return out
 
 
 def simulate(robot: str, controller: str, **kw) -> dict:
     keep = kw.pop("keep_log", False)
     return run(ArmSetup(robot, controller, **kw), keep_log=keep)
+
+
+def simulate_arm(robot: str, controller: str, *, T=None, urdf_path=None, **kw) -> dict:
+    """``nnctl simulate --robot/--urdf``: :func:`simulate` with the arm's default period."""
+    return simulate(robot, controller, T=T, urdf_path=urdf_path, **kw)
