@@ -239,6 +239,29 @@ def bus_budget(rates=(200.0, 1000.0), *, bitrate: int = 1_000_000, n_nodes: int 
     return out
 
 
+def cycle_load(nodes, rate_hz: float, *, bitrate: int = 1_000_000) -> dict:
+    """The bus load of one deployment: ``nodes`` = per node (tpdo DLCs, rpdo DLCs, heartbeat
+    period in s or None for none), one SYNC and every node's PDOs once per control cycle at
+    ``rate_hz``, plus every node's heartbeat. ``nominal_pct``: the load without stuff bits,
+    the least any data can take (over 100 %: the cycle cannot fit, whatever is sent);
+    ``worst_pct``: with the maximum number of stuff bits (over 100 %: a cycle of unlucky
+    data overruns the period)."""
+    check_bitrate(bitrate)
+    nominal, worst, hb = nominal_bits(0), worst_case_bits(0), 0.0
+    for tx, rx, hb_s in nodes:
+        for d in tuple(tx) + tuple(rx):
+            nominal += nominal_bits(d)
+            worst += worst_case_bits(d)
+        if hb_s:
+            hb += worst_case_bits(1) / hb_s
+    return {"bitrate": bitrate, "nodes": len(nodes), "rate_hz": float(rate_hz),
+            "bits_per_cycle": {"nominal": nominal, "worst": worst},
+            "heartbeat_bits_per_s": hb,
+            "nominal_pct": 100.0 * (nominal * rate_hz + hb) / bitrate,
+            "worst_pct": 100.0 * (worst * rate_hz + hb) / bitrate,
+            "max_rate_hz": {"nominal": (bitrate - hb) / nominal, "worst": (bitrate - hb) / worst}}
+
+
 def main(argv=None) -> int:
     """``python -m drivers.can_timing [--rates 200,1000] [--bitrate 1000000] [--nodes 3]``: the bus
     budget of the standard mapping (JSON)."""

@@ -252,6 +252,41 @@ def default_nodes(node_ids=cp.JOINT_NODE_IDS) -> tuple:
                  for j, n in enumerate(node_ids))
 
 
+def pdo_dlcs(spec: NodeSpec) -> tuple:
+    """(TPDO DLCs, RPDO DLCs) of a node's mapping (from its EDS's object sizes)."""
+    return (tuple(c.size for c in spec.tpdo_codecs()), tuple(c.size for c in spec.rpdo_codecs()))
+
+
+#: the heartbeat period assumed for a node that keeps its drive's 0x1017 (our drive's EDS: 100 ms)
+DEFAULT_HEARTBEAT_S = 0.1
+
+
+def bus_load(specs, rate_hz: float, bitrate: int) -> dict:
+    """:func:`drivers.can_timing.cycle_load` of a bus description (the PDO mappings, node count
+    and heartbeats of ``specs``) at the control rate and bit rate."""
+    from drivers.can_timing import cycle_load
+
+    nodes = []
+    for sp in specs:
+        tx, rx = pdo_dlcs(sp)
+        hb = DEFAULT_HEARTBEAT_S if sp.heartbeat_ms is None else sp.heartbeat_ms / 1000.0
+        nodes.append((tx, rx, hb))
+    return cycle_load(nodes, rate_hz, bitrate=bitrate)
+
+
+def check_bus_load(specs, rate_hz: float, bitrate: int, field_name: str = "drivers.can"):
+    """The load of :func:`bus_load`; a ConfigError if one cycle's frames cannot fit the period
+    (the load without stuff bits over 100 %), naming the highest rate that fits."""
+    r = bus_load(specs, rate_hz, bitrate)
+    if r["nominal_pct"] > 100.0:
+        raise ConfigError(field_name, f"{r['nodes']} nodes at {rate_hz:g} Hz and {bitrate} bit/s "
+                          f"({r['nominal_pct']:.1f} % bus load without stuff bits)",
+                          f"at most 100 %: a rate <= {r['max_rate_hz']['nominal']:.0f} Hz "
+                          f"(<= {r['max_rate_hz']['worst']:.0f} Hz with worst-case stuffing), "
+                          "fewer or smaller PDOs, or a second bus")
+    return r
+
+
 def expected_identity(spec: NodeSpec) -> dict:
     """The identity the node must report: the table's values, else the EDS's defaults (a
     0x1018 sub-index whose EDS default is 0 is not checked, e.g. the serial number)."""

@@ -17,8 +17,11 @@ Security defaults: ``drivers.can.host`` must be a loopback address unless
 Schema (every key optional unless marked; see docs/reliability.md and examples/deploy.toml):
 
     [robot]       id* (str [A-Za-z0-9_.-]{1,64}), payload (kg, 0..50), friction ([visc, coul] >= 0),
-                  uncertainty (bool)
-    [controller]  name* (a scheme), trajectory, gains (preset) | kp + kd (1 or 3 numbers > 0),
+                  uncertainty (bool), urdf (an existing .urdf: a serial arm of n joints, parsed
+                  on load, a bad one refused with the URDF's named error; then controller.name
+                  is an n-joint scheme, trajectory circle, kp/kd 1 or n numbers, node_ids /
+                  [[drivers.can.nodes]] n, and [limits] joint vectors come from the URDF)
+    [controller]  name* (a scheme), trajectory, gains (preset) | kp + kd (1 or n numbers > 0),
                   rate_hz (1..10000), cycles (>= 1), sync_offset (0..0.1 s)
     [nn]          eta (0, 10], alpha [0, 1), n_hidden 1..256, allow_unstable
     [force]       m, b, ke, lam (> 0), eta (> 0), realisation, allow_unstable
@@ -29,14 +32,16 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
                   max_resumes (>= 0): re-arm and resume after a re-armable safe stop
     [faults]      scenario (an existing fault scenario TOML), duration_s (soak, > 0), seed
     [drivers.can] interface (socketcand|slcan|virtual|socketcan), channel, host, port, bitrate,
-                  node_ids (3 distinct 1..127), attach (bool: nnctl hil attaches to the bus
+                  node_ids (n distinct 1..127), attach (bool: nnctl hil attaches to the bus
                   instead of starting the emulator), nodes (the bus description, below)
-    [[drivers.can.nodes]]  one table per joint (3, in joint order): node_id*, eds | dcf (path,
+    [[drivers.can.nodes]]  one table per joint (n, in joint order): node_id*, eds | dcf (path,
                   default our drive's EDS), rpdo / tpdo (lists of PDOs, each a list of objects
                   "0x6040" or "0x6040:0"; default RPDO1 = 0x6040 + 0x6071, TPDO1 = 0x6064 +
                   0x606C, TPDO2 = 0x6041 + 0x6077), mode ("cst" / 10), heartbeat_ms,
                   rpdo_timeout_ms, identity {device_type, vendor_id, product_code, revision}
-                  (drivers/canopen_config.py; checked against the EDS on load)
+                  (drivers/canopen_config.py; checked against the EDS on load). Bus load
+                  (SYNC + every node's PDOs per cycle at controller.rate_hz, heartbeats):
+                  refused over 100 % without stuff bits, a warning over 100 % worst case
     [drivers.ft]  enabled, port, baud, rate_hz
     [calibration] file (an existing JSON drive calibration, or the .toml of nnctl calibrate)
     [telemetry]   path (.csv|.mcap), decimation (>= 1), capacity (>= 16)
@@ -113,12 +118,18 @@ def _choice(choices):
     return check
 
 
+_JOINT_COUNTS = tuple(range(1, 65))   # 1 value, or one a joint (the joint count is checked later)
+
+
 def _vec(n_allowed, elem, what):
     def check(f, v):
         if not isinstance(v, list) or len(v) not in n_allowed:
-            raise ConfigError(f, v, f"an array of {' or '.join(map(str, n_allowed))} {what}")
+            span = (f"{n_allowed[0]}..{n_allowed[-1]}" if len(n_allowed) > 3 else
+                    " or ".join(map(str, n_allowed)))
+            raise ConfigError(f, v, f"an array of {span} {what}")
         out = [elem(f"{f}[{i}]", x) for i, x in enumerate(v)]
-        return tuple(out * 3 if len(out) == 1 and 3 in n_allowed else out)
+        widen = 3 in n_allowed and n_allowed is not _JOINT_COUNTS
+        return tuple(out * 3 if len(out) == 1 and widen else out)
     return check
 
 
@@ -194,13 +205,15 @@ SCHEMA: dict = {
         "payload": (_num(0.0, 50.0, unit="kg"), 10.0, False),
         "friction": (_vec((2,), _nonneg, "numbers >= 0 (viscous, Coulomb)"), (5.0, 8.0), False),
         "uncertainty": (_bool, True, False),
+        # a serial arm of the user's own: parsed and refused with a named error on load
+        "urdf": (_path((".urdf",), must_exist=True), None, False),
     },
     "controller": {
         "name": (_Lazy(_controllers, _choice), None, True),
         "trajectory": (_Lazy(_trajectories, _choice), "circle", False),
         "gains": (_Lazy(_presets, _choice), None, False),
-        "kp": (_vec((1, 3), _pos, "numbers > 0"), None, False),
-        "kd": (_vec((1, 3), _pos, "numbers > 0"), None, False),
+        "kp": (_vec(_JOINT_COUNTS, _pos, "numbers > 0 (one, or one a joint)"), None, False),
+        "kd": (_vec(_JOINT_COUNTS, _pos, "numbers > 0 (one, or one a joint)"), None, False),
         "rate_hz": (_num(1.0, 10_000.0, unit="Hz"), 200.0, False),
         "cycles": (_int(1, 10**7), 2, False),
         # predict each sample this far ahead, to when its torque acts (docs/schemes.md,
@@ -251,7 +264,8 @@ SCHEMA: dict = {
                  "127.0.0.1", False),
         "port": (_int(1, 65535), 29536, False),
         "bitrate": (None, 1_000_000, False),   # set below
-        "node_ids": (_vec((3,), _int(1, 127), "integers 1..127"), (1, 2, 3), False),
+        "node_ids": (_vec(_JOINT_COUNTS[1:], _int(1, 127), "integers 1..127 (one a joint)"),
+                     (1, 2, 3), False),
         "attach": (_bool, False, False),     # nnctl hil: attach to host:port / channel
         "nodes": (None, None, False),        # the bus description: _nodes_check (needs the dir)
     },
@@ -377,6 +391,7 @@ class DeploymentConfig:
         """What ``nnctl hil --config`` takes from the file (CLI flags left at their defaults
         are replaced by these): run_hil keyword arguments plus ``faults`` / ``duration`` /
         ``seed`` of the [faults] section."""
+        self.require_three_joints("nnctl hil")
         s = self.sections
         c, can, ft, tel, fa = (s["controller"], s["drivers.can"], s["drivers.ft"],
                                s["telemetry"], s["faults"])
@@ -406,12 +421,25 @@ class DeploymentConfig:
             out["options"] = {"eta": nn.eta}
         return out
 
+    @property
+    def joints(self) -> int:
+        """The arm's joint count: 3, or that of ``robot.urdf``."""
+        return _joints(self.sections)
+
+    def require_three_joints(self, what: str) -> None:
+        """A ConfigError for an arm from a URDF where only the 3-link wiring exists."""
+        if self.sections["robot"].urdf is not None:
+            raise ConfigError("robot.urdf", self.sections["robot"].urdf,
+                              f"unset for {what}: its wiring (executive, safety, telemetry, "
+                              "drives) is sized for the 3-link arm; an arm from a URDF runs "
+                              "in nnctl simulate --urdf")
+
     def gains(self):
         from firmware_py.controllers import Gains, gains_preset
 
         c = self.sections["controller"]
         if c.kp is not None:
-            return Gains.of(list(c.kp), list(c.kd))
+            return Gains.of(list(c.kp), list(c.kd), self.joints)
         if c.gains is not None:
             return gains_preset(c.gains)
         return None
@@ -511,15 +539,15 @@ def _nodes_check(f, v, source: str):
     from the working directory, else from the configuration file's directory)."""
     from drivers.canopen_config import node_spec
 
-    if not isinstance(v, list) or len(v) != 3:
+    if not isinstance(v, list) or not 1 <= len(v) <= 64:
         raise ConfigError(f, v if not isinstance(v, list) else f"{len(v)} tables",
-                          "three [[drivers.can.nodes]] tables (joints 1, 2, 3 in order)")
+                          "one [[drivers.can.nodes]] table a joint, in joint order")
     path = str(source).split(" (+ ", 1)[0]          # an override's source: "FILE (+ ...)"
     base = os.path.dirname(os.path.abspath(path)) if os.path.isfile(path) else None
     specs = tuple(node_spec(t, f"{f}[{i}]", base) for i, t in enumerate(v))
     ids = [n.node_id for n in specs]
-    if len(set(ids)) != 3:
-        raise ConfigError(f, ids, "three different node ids")
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f, ids, "different node ids")
     return specs
 
 
@@ -574,13 +602,21 @@ def _cross_checks(s: dict) -> list:
             not s["security"].allow_remote:
         raise ConfigError("drivers.can.host", can.host,
                           "a loopback address (127.0.0.0/8, ::1) unless security.allow_remote = true")
-    if len(set(can.node_ids)) != 3:
-        raise ConfigError("drivers.can.node_ids", list(can.node_ids), "three different node ids")
+    n = _joints(s)
+    if len(set(can.node_ids)) != len(can.node_ids):
+        raise ConfigError("drivers.can.node_ids", list(can.node_ids), "different node ids")
+    if "node_ids" in can.given and len(can.node_ids) != n:
+        raise ConfigError("drivers.can.node_ids", list(can.node_ids), f"{n} node ids (one a "
+                          "joint of the arm)")
+    if can.nodes is not None and len(can.nodes) != n:
+        raise ConfigError("drivers.can.nodes", f"{len(can.nodes)} tables",
+                          f"{n} [[drivers.can.nodes]] tables (one a joint of the arm)")
     if can.nodes is not None and "node_ids" in can.given and \
             tuple(can.node_ids) != tuple(n.node_id for n in can.nodes):
         raise ConfigError("drivers.can.node_ids", list(can.node_ids),
                           "the node ids of [[drivers.can.nodes]] "
                           f"({[n.node_id for n in can.nodes]}), or leave node_ids out")
+    warnings += _check_bus(s, n)
     ft = s["drivers.ft"]
     if ft.enabled:
         from drivers import ft_protocol as ftp
@@ -594,6 +630,59 @@ def _cross_checks(s: dict) -> list:
     if cal.file is not None:
         _check_calibration(cal.file)
     return warnings
+
+
+def _joints(s: dict) -> int:
+    """The arm's joint count (3, or the URDF's); checks what must match it."""
+    rob, c, lim = s["robot"], s["controller"], s["limits"]
+    if rob.urdf is None:
+        n = 3
+    else:
+        from firmware_py.model import urdf
+
+        try:
+            n = urdf.from_file(rob.urdf).n
+        except ConfigError as exc:     # the same named error, under the config's field
+            err = type(exc).__new__(type(exc))
+            ConfigError.__init__(err, "robot.urdf", rob.urdf,
+                                 f"a serial arm ({exc.field}: {exc.value!r} -> {exc.allowed})")
+            raise err from None
+        from firmware_py.controllers.nlink import NAMES
+
+        if c.name not in NAMES:
+            raise ConfigError("controller.name", c.name, "one of " + ", ".join(NAMES)
+                              + " (the schemes of an arm from a URDF)")
+        if c.trajectory != "circle":
+            raise ConfigError("controller.trajectory", c.trajectory,
+                              "circle (the tip circle of an arm from a URDF)")
+        for k in ("q_min", "q_max", "qd_max", "tau_max", "tau_rate_max"):
+            if k in lim.given:
+                raise ConfigError(f"limits.{k}", list(getattr(lim, k)), "unset with robot.urdf "
+                                  "(the URDF's joint limits apply)")
+    for k in ("kp", "kd"):
+        v = getattr(c, k)
+        if v is not None and len(v) not in (1, n):
+            raise ConfigError(f"controller.{k}", list(v), f"1 or {n} numbers (one a joint)")
+    return n
+
+
+def _check_bus(s: dict, n: int) -> list:
+    """Bus load of the bus description (PDO mappings, node count, bit rate, control rate):
+    refused over 100 % without stuff bits, a warning over 100 % with worst-case stuffing."""
+    from drivers.canopen_config import check_bus_load, default_nodes
+
+    can, rate = s["drivers.can"], s["controller"].rate_hz
+    if can.nodes is not None:
+        specs = can.nodes
+    else:
+        specs = default_nodes(can.node_ids if "node_ids" in can.given else range(1, n + 1))
+    r = check_bus_load(specs, rate, can.bitrate, "drivers.can")
+    if r["worst_pct"] > 100.0:
+        return [f"drivers.can: {r['nodes']} nodes at {rate:g} Hz use {r['nominal_pct']:.1f} % of "
+                f"{can.bitrate} bit/s without stuff bits and up to {r['worst_pct']:.1f} % with "
+                f"worst-case stuffing (a cycle of unlucky data overruns the period; "
+                f"<= {r['max_rate_hz']['worst']:.0f} Hz never does)"]
+    return []
 
 
 def _check_calibration(path: str) -> None:

@@ -14,7 +14,9 @@ import numpy as np
 
 from firmware_py import controllers as _controllers
 from firmware_py.controllers import CONTROLLERS, Measurement, Reference, nlink
+from firmware_py.controllers.base import GAIN_PRESETS
 from firmware_py.errors import ConfigError
+from firmware_py.system.setup import default_gains
 from firmware_py.metrics import cycle_errors, ideal_response
 from firmware_py.model import robots, urdf
 from firmware_py.model.chain import ChainModel
@@ -28,7 +30,7 @@ class ArmSetup:
     def __init__(self, robot: str, controller: str, *, T: float | None = None, cycles: int = 2,
                  urdf_path=None, home=None, uncertainty: bool = True, payload=None,
                  gains=None, options: dict | None = None, radius: float | None = None,
-                 kp: float = 625.0, kd: float = 50.0):
+                 kp: float | None = None, kd: float | None = None):
         if controller not in nlink.NAMES:
             raise ConfigError("controller", controller,
                               "one of " + ", ".join(nlink.NAMES) + " for an n-joint arm")
@@ -61,7 +63,10 @@ class ArmSetup:
         self.payload = unc.payload if payload is None else float(payload)
         self.traj = TipCircle(self.model, home, **circle)
         self.table = self.traj.table(T)
-        g, scale = nlink.scaled_setup(self.model, self.table.q[0], kp, kd)
+        if kp is None or kd is None:       # the 3-link defaults: ch4 (Ch. 4 schemes), high (Ch. 5)
+            dkp, dkd = GAIN_PRESETS[default_gains(self.chapter)]
+            kp, kd = dkp if kp is None else kp, dkd if kd is None else kd
+        g, scale = nlink.scaled_setup(self.model, self.table.q[0], kp, kd, controller)
         self.gains = gains or g
         options = dict(options or {})
         if controller in nlink.NEURAL and gains is None:

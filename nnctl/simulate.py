@@ -117,10 +117,12 @@ def run_force(args) -> int:
 
 def _unit_gains(args):
     """(kp, kd) per unit joint inertia for an n-joint arm: K_P = kp M_ii(q0), K_D = kd M_ii(q0)
-    (controllers/nlink.scaled_gains); from --gains (default high: 625, 50) or one --kp/--kd."""
+    for pd, rct1, rct2, fel1 (controllers/nlink.scaled_setup), K_P = kp, K_D = kd for the
+    acceleration-level ct, tdc, nn-fb; from --gains or one --kp/--kd (default: the scheme's
+    chapter, as for 3 links: ch4 for ct, tdc, nn-fb, high otherwise); None: that default."""
     from firmware_py.controllers import GAIN_PRESETS
 
-    kp, kd = GAIN_PRESETS[args.gains or "high"]
+    kp, kd = GAIN_PRESETS[args.gains] if args.gains else (None, None)
     out = []
     for field, text, default in (("kp", args.kp, kp), ("kd", args.kd, kd)):
         if text is None:

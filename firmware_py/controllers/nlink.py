@@ -386,8 +386,18 @@ def make(name: str, model, gains, period, **options) -> Controller:
     return classes[name](model, gains, period, **options)
 
 
-def scaled_setup(model, q0, kp: float = 625.0, kd: float = 50.0):
-    """(gains, signal_scale) of :func:`scaled_gains` and the matching ``signal_scale`` 1 / m_i."""
+#: the schemes whose gains act on an acceleration (U = qdd_d + K_D E' + K_P E through the model)
+ACCELERATION_GAINS = ("ct", "tdc", "nn-fb")
+
+
+def scaled_setup(model, q0, kp: float = 625.0, kd: float = 50.0, name: str = "pd"):
+    """(gains, signal_scale) for scheme ``name`` with ``kp``, ``kd`` per unit joint inertia.
+    Torque-level schemes (pd, rct1, rct2, fel1): :func:`scaled_gains` (K = k m_i) and
+    ``signal_scale`` 1 / m_i. Schemes of :data:`ACCELERATION_GAINS`: their gains multiply an
+    acceleration that the model turns into torque, so K = k already is per unit inertia (and
+    their training signal v is an acceleration: scale 1)."""
+    if name in ACCELERATION_GAINS:
+        return Gains.of(kp, kd, model.n), np.ones(model.n)
     g = scaled_gains(model, q0, kp, kd)
     return g, 1.0 / np.diag(model.inertia(q0))
 

@@ -230,6 +230,7 @@ def build(cfg, *, clock, setup=None, model=None, gains=None, options=None, n_ste
     from firmware_py.executive import Executive, Recorder
     from firmware_py.system.hardware import OffsetAmplifier
 
+    cfg.require_three_joints("the deployed system (nnctl run / nnctl hil)")
     cal_file = load_calibration(cfg)
     if setup is None:
         setup = plan(cfg, model=model, gains=gains, options=options, cal_file=cal_file)
