@@ -48,6 +48,11 @@ CIRCLES = {
     # (largest eigenvalue of diag(M(q0)) M(q)^-1 along the path: 24 tilted, 6.1 vertical)
     "panda": {"radius": 0.2, "T": 0.001, "u": (0.0, 0.0, 1.0), "v": (0.0, 1.0, 0.0)},
 }
+# default learning rate of the neural schemes as a fraction of the thesis's (SchemeSpec.eta,
+# chosen at T = 5 ms): at the Panda's 1 ms the finite-difference velocity (phi - phi') / T of
+# RCT I has 5x the thesis's gain, and the thesis's eta 8e-4 diverges within 8 cycles;
+# 1/8 (1e-4) converges (nnctl simulate --robot panda --controller rct1 --eta 8e-4 / 1e-4)
+ETA_FACTOR = {"puma560": 1.0, "panda": 0.125}
 
 
 def _pose_error(R, p, Rd, pd, e):

@@ -20,7 +20,7 @@ from firmware_py.system.setup import default_gains
 from firmware_py.metrics import cycle_errors, ideal_response
 from firmware_py.model import robots, urdf
 from firmware_py.model.chain import ChainModel
-from firmware_py.trajectories_n import CIRCLES, HOME, TipCircle
+from firmware_py.trajectories_n import CIRCLES, ETA_FACTOR, HOME, TipCircle
 from hil.plant_n import PlantN, friction_table, with_payload
 
 
@@ -71,6 +71,8 @@ class ArmSetup:
         options = dict(options or {})
         if controller in nlink.NEURAL and gains is None:
             options.setdefault("signal_scale", scale)
+        if controller in nlink.NEURAL and "eta" not in options:
+            options["eta"] = nlink.SCHEMES[controller].eta * ETA_FACTOR.get(robot, 1.0)
         self.controller = _controllers.make(controller, self.model, self.gains, T, **options)
         self.n_steps = self.table.n * self.cycles
 
