@@ -6,12 +6,8 @@
    forward dynamics (Cholesky vs ABA), FK (position, rotation), Jacobian and J-dot
    (LOCAL_WORLD_ALIGNED, tip frame) over random states q in [-pi, pi], qd in [-3, 3],
    qdd in [-10, 10], tau in [-50, 50] (seed 19).
-2. Allocator calls per cycle (firmware_py/rt/alloccount.py: the CPython allocator hooked) of
-   one controller cycle (controllers.make on the ChainModel: the n-joint law, one compiled call
-   on its address table) for every n-joint scheme, and of one plant period (hil/plant_n.py,
-   adaptive RK4), at the arm's home pose.
-3. Median and p99 wall time of the controller cycle and the plant period (shared machine:
-   compare within one run).
+2. Allocator calls per cycle, median / p99 step time of every n-joint scheme and of the plant:
+   lab/bench_arm.py (also ``nnctl bench --robot NAME``).
 
 Needs pinocchio and numba. Prints one JSON object.
 """
@@ -23,6 +19,8 @@ import math
 import time
 
 import numpy as np
+
+from lab.bench_arm import bench_arm
 
 
 def model_check(name, states):
@@ -70,58 +68,6 @@ def model_check(name, states):
     return {"states": states, "worst_relative": worst, "max": max(worst.values())}
 
 
-def home(name, n):
-    from firmware_py.trajectories_n import HOME
-
-    return np.array(HOME.get(name, (0.3,) * n), float)
-
-
-def cycles(name, steps):
-    from firmware_py import controllers as ctl
-    from firmware_py.controllers import Measurement, Reference, nlink
-    from firmware_py.model import robots
-    from firmware_py.model.chain import ChainModel
-    from firmware_py.rt import alloccount
-    from hil.plant_n import PlantN, friction_table
-
-    arm = robots.arm(name)
-    n, T = arm.n, 0.001
-    model = ChainModel(arm.P, arm)
-    q0 = home(name, n)
-    res = {}
-    for scheme in nlink.NAMES:
-        gains, scale = nlink.scaled_setup(model, q0, name=scheme)
-        opts = {"signal_scale": scale, "eta": 1e-4} if scheme in nlink.NEURAL else {}
-        c = ctl.make(scheme, model, gains, T, **opts)
-        m, r, tau = Measurement(n), Reference(n), np.zeros(n)
-        m.q[:], r.q[:] = q0, q0 + 0.01
-        c.reset(m, r)
-
-        def step(c=c, m=m, r=r, tau=tau):
-            c.update(0.0, T, m, r, tau)
-        a = alloccount.measure(step, steps) if alloccount.available() else None
-        ns = np.empty(steps, np.int64)
-        for k in range(steps):
-            t0 = time.perf_counter_ns()
-            step()
-            ns[k] = time.perf_counter_ns() - t0
-        res[scheme] = {"allocator_calls_per_cycle": None if a is None else a["per_call"],
-                       "median_us": float(np.median(ns)) / 1e3,
-                       "p99_us": float(np.percentile(ns, 99)) / 1e3}
-    plant = PlantN(arm.P, friction_table(n), T, q0=q0)
-    plant.tau_cmd[:] = 0.0
-    a = alloccount.measure(plant.advance, min(steps, 2000)) if alloccount.available() else None
-    ns = np.empty(min(steps, 2000), np.int64)
-    for k in range(len(ns)):
-        t0 = time.perf_counter_ns()
-        plant.advance()
-        ns[k] = time.perf_counter_ns() - t0
-    res["plant_period"] = {"allocator_calls_per_cycle": None if a is None else a["per_call"],
-                           "median_us": float(np.median(ns)) / 1e3,
-                           "real_time_factor": T / (float(np.median(ns)) / 1e9)}
-    return res
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--states", type=int, default=200)
@@ -130,7 +76,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     out = {}
     for name in a.robots.split(","):
-        out[name] = {"model_check": model_check(name, a.states), "cycles": cycles(name, a.steps)}
+        out[name] = {"model_check": model_check(name, a.states),
+                     "cycles": bench_arm(name, a.steps, min(a.steps, 2000))}
     print(json.dumps(out, indent=1))
     return 0
 

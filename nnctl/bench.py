@@ -34,6 +34,7 @@ import time
 import numpy as np
 
 from firmware_py.errors import ConfigError
+from nnctl import names
 
 log = logging.getLogger("firmware_py.bench")
 
@@ -68,6 +69,9 @@ def register(sub):
     p.add_argument("--telemetry", choices=["csv", "ring", "none"], default="csv",
                    help="loop telemetry: CSV via the writer thread (default), ring only, none")
     p.add_argument("--log", default=None, help="keep the loop's telemetry log here (.csv/.mcap)")
+    p.add_argument("--robot", choices=names.ROBOTS, default="puma3",
+                   help="puma560 / panda: the n-joint schemes and plant of that arm "
+                        "(lab/bench_arm.py) instead of the parts above")
     p.set_defaults(func=run)
 
 
@@ -380,7 +384,36 @@ def _parse_rates(text: str):
     return rates
 
 
+def run_arm(args) -> int:
+    """``nnctl bench --robot puma560|panda``: lab.bench_arm."""
+    from lab.bench_arm import bench_arm
+
+    if args.steps < 100:
+        raise ConfigError("steps", args.steps, "an integer >= 100")
+    if args.alloc_steps < 10:
+        raise ConfigError("alloc_steps", args.alloc_steps, "an integer >= 10")
+    r = bench_arm(args.robot, args.steps, args.alloc_steps)
+    if args.json:
+        from nnctl.common import emit_json
+
+        emit_json(_jsonable(r))
+        return 0
+    print(f"{args.robot} ({r['joints']} joints), T = {r['T'] * 1000:g} ms")
+    print(f"{'controller':<12}{'median us':>10}{'p99 us':>9}{'allocs/step':>13}")
+    for name, c in r["controllers"].items():
+        a = c["allocs_per_step"]
+        print(f"{name:<12}{c['median_us']:>10.2f}{c['p99_us']:>9.2f}"
+              f"{a if a is not None else float('nan'):>13.1f}")
+    p = r["plant"]
+    print(f"plant period (adaptive RK4, PD holding home): median {p['median_us']:.2f} us = "
+          f"{p['realtime_factor']:.0f}x real time; allocs/period with PD "
+          f"{p['allocs_per_period_with_pd']}")
+    return 0
+
+
 def run(args) -> int:
+    if args.robot != "puma3":
+        return run_arm(args)
     from firmware_py import controllers as ctl
     from firmware_py.rt.realtime import RealtimeConfig, machine_load, parse_cpus
 
