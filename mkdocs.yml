@@ -61,6 +61,7 @@ nav:
   - Architecture: architecture.md
   - Model and trajectories:
       - Robot model: model.md
+      - Any serial arm (URDF): arms.md
       - Trajectories and metrics: trajectories.md
   - Controllers:
       - Baseline controllers: controllers.md

@@ -68,6 +68,34 @@ def model_check(name, states):
     return {"states": states, "worst_relative": worst, "max": max(worst.values())}
 
 
+def python_calls(name, n=2000):
+    """Allocator calls and median us of one inverse-dynamics call made from Python: Pinocchio's
+    ``pin.rnea`` (returns a new array) and our kernel through numba's dispatcher (one MemInfo
+    per array argument); the controllers call the kernel inside one compiled step instead."""
+    import pinocchio as pin
+
+    from firmware_py.model import chain, robots, urdf
+    from firmware_py.rt import alloccount
+
+    arm = robots.arm(name)
+    model = urdf.pinocchio_model(arm)
+    data = model.createData()
+    q, qd, qdd = np.full(arm.n, 0.3), np.full(arm.n, 0.2), np.full(arm.n, 0.1)
+    W, out = np.zeros((arm.n, chain.WCOLS)), np.zeros(arm.n)
+    res = {}
+    for key, f in (("pinocchio_rnea", lambda: pin.rnea(model, data, q, qd, qdd)),
+                   ("chain_rnea_from_python", lambda: chain.rnea(arm.P, q, qd, qdd, W, out))):
+        a = alloccount.measure(f, n) if alloccount.available() else None
+        ns = np.empty(n, np.int64)
+        for k in range(n):
+            t0 = time.perf_counter_ns()
+            f()
+            ns[k] = time.perf_counter_ns() - t0
+        res[key] = {"allocs_per_call": None if a is None else a["per_call"],
+                    "median_us": float(np.median(ns)) / 1e3}
+    return res
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--states", type=int, default=200)
@@ -77,6 +105,7 @@ def main(argv=None) -> int:
     out = {}
     for name in a.robots.split(","):
         out[name] = {"model_check": model_check(name, a.states),
+                     "python_calls": python_calls(name),
                      "cycles": bench_arm(name, a.steps, min(a.steps, 2000))}
     print(json.dumps(out, indent=1))
     return 0

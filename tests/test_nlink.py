@@ -83,7 +83,7 @@ def _panda_loop(name):
     arm = robots.arm("panda")
     model = ChainModel(arm.P, arm)
     q0 = np.array(HOME["panda"])
-    gains, scale = nlink.scaled_setup(model, q0)
+    gains, scale = nlink.scaled_setup(model, q0, name=name)
     opts = {"signal_scale": scale, "eta": 1e-4} if name in nlink.NEURAL else {}
     c = nlink.make(name, model, gains, 0.001, **opts)
     plant = PlantN(arm.P, friction_table(7), 0.001, q0=q0)
@@ -200,3 +200,43 @@ def test_adaptive_plant_matches_a_fine_fixed_step_reference():
             p.command(tau * math.cos(0.02 * k))
             p.advance()
     assert np.abs(ad.q - ref.q).max() < 1e-4, (ad.q - ref.q)
+
+
+def test_rct1_beats_pd_by_three_orders_on_the_puma560_tip_circle():
+    """Issue 19's criterion on the 6-DoF arm: RCT I with the payload and friction uncertainty,
+    second-cycle E_p at least 1000x below PD with the same gains (lab/simulate_n.py)."""
+    from lab.simulate_n import ArmSetup, run
+
+    pd = ArmSetup("puma560", "pd")
+    rct = copy.copy(pd)
+    rct.controller_name, rct.chapter = "rct1", 5
+    rct.controller = ctl.make("rct1", pd.model, pd.gains, pd.T,
+                              signal_scale=1.0 / np.diag(pd.model.inertia(pd.table.q[0])))
+    e_pd = run(pd)["cycles"][1]["E_p"]
+    e_rct = run(rct)["cycles"][1]["E_p"]
+    assert e_rct * 1000 <= e_pd, (e_rct, e_pd)
+
+
+def test_nnctl_simulate_robot_runs_the_n_joint_path(capsys):
+    import json
+
+    from nnctl.main import main
+
+    assert main(["simulate", "--robot", "puma560", "--controller", "pd", "--cycles", "1",
+                 "--T", "0.02", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["joints"] == 6 and r["robot"] == "puma560" and len(r["cycles"]) == 1
+    assert len(r["gains"]["kp"]) == 6
+
+
+@pytest.mark.parametrize("argv, field", [
+    (["--robot", "panda", "--controller", "craig"], "controller"),
+    (["--robot", "panda", "--controller", "pd", "--trajectory", "rectangular"], "trajectory"),
+    (["--robot", "panda", "--controller", "pd", "--kp", "1,2,3"], "kp"),
+    (["--robot", "panda", "--controller", "rct1", "--signal", "v"], "signal"),
+])
+def test_nnctl_simulate_robot_refuses_what_an_n_joint_arm_cannot_take(argv, field, capsys):
+    from nnctl.main import main
+
+    assert main(["simulate"] + argv) == 2
+    assert f"{field}:" in capsys.readouterr().err

@@ -285,7 +285,8 @@ class NeuralN(NJoint):
 
     ``signal_scale`` (n values, default 1): the training signal of joint i is
     ``signal_scale[i] * v_i``. With the inertia-scaled gains of :func:`scaled_gains`
-    (K = k m_i) pass 1 / m_i (:func:`scaled_setup` does): v_i / m_i is the thesis's v of a joint
+    (K = k m_i) pass 1 / m_i to rct1 and rct2 (:func:`scaled_setup` does; fel1 and nn-fb
+    take 1, see there): v_i / m_i is the thesis's v of a joint
     of unit inertia under the thesis's own gains, so the learning loop of every joint has the
     gain the thesis's eta was chosen for, whatever the joint's inertia (without it the learning
     gain of joint i grows with m_i: 150x apart between the Panda's shoulder and wrist)."""
@@ -392,14 +393,23 @@ ACCELERATION_GAINS = ("ct", "tdc", "nn-fb")
 
 def scaled_setup(model, q0, kp: float = 625.0, kd: float = 50.0, name: str = "pd"):
     """(gains, signal_scale) for scheme ``name`` with ``kp``, ``kd`` per unit joint inertia.
-    Torque-level schemes (pd, rct1, rct2, fel1): :func:`scaled_gains` (K = k m_i) and
-    ``signal_scale`` 1 / m_i. Schemes of :data:`ACCELERATION_GAINS`: their gains multiply an
-    acceleration that the model turns into torque, so K = k already is per unit inertia (and
-    their training signal v is an acceleration: scale 1)."""
+
+    Gains: torque-level schemes (pd, rct1, rct2, fel1) :func:`scaled_gains` (K = k m_i);
+    :data:`ACCELERATION_GAINS` K = k (their gains multiply an acceleration the model turns into
+    torque: already per unit inertia).
+
+    ``signal_scale`` makes every joint's learning loop have the same gain: the training signal
+    is v_PD,i ~ m_i (torque) and what the network's output does to joint i's acceleration is
+    kp phi_i for a reference offset (rct1, rct2: PD gain k m_i over inertia m_i), phi_i / m_i
+    for a torque (fel1) and phi_i for an acceleration (nn-fb, with v an acceleration). So
+    1 / m_i for rct1 and rct2, 1 otherwise (fel1 with 1 / m_i diverges on the Panda, whose
+    wrist is 150x lighter than its shoulder)."""
     if name in ACCELERATION_GAINS:
         return Gains.of(kp, kd, model.n), np.ones(model.n)
     g = scaled_gains(model, q0, kp, kd)
-    return g, 1.0 / np.diag(model.inertia(q0))
+    if name in ("rct1", "rct2"):
+        return g, 1.0 / np.diag(model.inertia(q0))
+    return g, np.ones(model.n)
 
 
 def scaled_gains(model, q0, kp: float = 625.0, kd: float = 50.0) -> Gains:
