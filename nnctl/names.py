@@ -10,9 +10,9 @@ from __future__ import annotations
 
 # firmware_py.controllers.CONTROLLERS (sorted)
 JOINT_CONTROLLERS = (
-    "craig", "ct", "direct-inverse", "fe-a", "fe-b", "fe-c", "fel1", "fel2", "indirect-inverse",
-    "inv-a", "inv-b", "inv-c", "ishiguro", "nn-fb", "nn-ff", "pd", "pre1", "pre2", "rct1", "rct2",
-    "rct2-pos", "tdc")
+    "craig", "ct", "direct-inverse", "fe-a", "fe-b", "fe-c", "fel1", "fel2", "fel2-fd",
+    "indirect-inverse", "inv-a", "inv-b", "inv-c", "ishiguro", "nn-fb", "nn-ff", "pd", "pre1",
+    "pre2", "rct1", "rct2", "rct2-pos", "tdc")
 # firmware_py.model.robots.ROBOTS (in its order)
 ROBOTS = ("puma3", "puma560", "panda")
 # firmware_py.controllers.nlink.NAMES (in its order): the schemes of an n-joint arm
@@ -44,3 +44,6 @@ SWEEP_PRESETS = {
 # firmware_py.stability.impedance.REALISATIONS / IMPLEMENTED
 IMPEDANCE_REALISATIONS = ("continuous_impedance", "sampled_impedance", "sampled_force")
 IMPEDANCE_IMPLEMENTED = "sampled_impedance"
+# lab.reproduce.conditions.CONDITIONS (sorted) and DEFAULT
+REPRODUCE_CONDITIONS = ("firmware", "thesis")
+REPRODUCE_DEFAULT_CONDITIONS = "thesis"
