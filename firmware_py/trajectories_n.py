@@ -114,8 +114,14 @@ class TipCircle(Trajectory):
                  cycle: float = 4.0, u=None, v=None):
         self.model = model
         self.home = np.array(home, float)
-        if self.home.shape != (model.n,):
-            raise ConfigError("home", list(self.home), f"{model.n} joint values")
+        if self.home.shape != (model.n,) or not np.all(np.isfinite(self.home)):
+            raise ConfigError("home", self.home.tolist(), f"{model.n} finite joint values (rad)")
+        arm = getattr(model, "arm", None)
+        if arm is not None and (np.any(self.home < arm.lower) or np.any(self.home > arm.upper)):
+            i = int(np.argmax((self.home < arm.lower) | (self.home > arm.upper)))
+            raise ConfigError(f"home[{i}]", float(self.home[i]),
+                              f"within joint {arm.joints[i]}'s limits "
+                              f"[{arm.lower[i]:.3f}, {arm.upper[i]:.3f}]")
         self.radius = check_positive("radius", radius)
         self.cycle = check_positive("cycle", cycle)
         R0, p0 = model.pose(self.home)

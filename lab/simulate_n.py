@@ -39,8 +39,9 @@ class ArmSetup:
         if urdf_path is not None:
             self.arm = urdf.from_file(urdf_path)
             unc = robots.default_uncertainty(self.arm)
-            if home is None:
-                home = np.clip(np.zeros(self.arm.n), self.arm.lower, self.arm.upper)
+            if home is None:     # the middle of the joint ranges (0 for an unbounded joint)
+                lo, hi = self.arm.lower, self.arm.upper
+                home = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
         else:
             self.arm = robots.arm(robot)
             unc = robots.uncertainty(robot, self.arm)
@@ -61,8 +62,14 @@ class ArmSetup:
         self.uncertainty = bool(uncertainty)
         self.unc = unc
         self.payload = unc.payload if payload is None else float(payload)
-        self.traj = TipCircle(self.model, home, **circle)
-        self.table = self.traj.table(T)
+        try:
+            self.traj = TipCircle(self.model, home, **circle)
+            self.table = self.traj.table(T)
+        except ConfigError as exc:
+            if urdf_path is None:
+                raise
+            raise ConfigError(exc.field, exc.value, exc.allowed + " (choose the circle with "
+                              "--home q1,...,qn and --radius)") from None
         if kp is None or kd is None:       # the 3-link defaults: ch4 (Ch. 4 schemes), high (Ch. 5)
             dkp, dkd = GAIN_PRESETS[default_gains(self.chapter)]
             kp, kd = dkp if kp is None else kp, dkd if kd is None else kd

@@ -41,6 +41,9 @@ def register(sub):
                      help="a serial arm of your own (tip circle around its zero pose)")
     arm.add_argument("--radius", type=finite_float, default=None,
                      help="tip-circle radius in m (default 0.2)")
+    arm.add_argument("--home", default=None, metavar="Q1,...,QN",
+                     help="the circle's centre pose in rad (default: the arm's home pose; "
+                          "--urdf: the middle of the joint ranges)")
     p.add_argument("--no-uncertainty", action="store_true",
                    help="plant = nominal model (no payload, no friction)")
     p.add_argument("--friction", choices=["thesis", "light"], default="thesis",
@@ -157,9 +160,15 @@ def run_arm(args) -> int:
     options = {k: getattr(args, k) for k in ("eta", "alpha", "hidden", "taps", "init", "seed",
                                               "ct_eval") if getattr(args, k) is not None}
     T = None if args.T is None else check_positive("T", args.T)
+    home = None
+    if args.home is not None:
+        try:
+            home = [float(x) for x in args.home.split(",")]
+        except ValueError:
+            raise ConfigError("home", args.home, "comma-separated joint values in rad") from None
     result = simulate_arm(args.robot, args.controller, T=T, cycles=args.cycles,
                           urdf_path=args.urdf, uncertainty=not args.no_uncertainty,
-                          kp=kp, kd=kd, options=options, radius=args.radius,
+                          kp=kp, kd=kd, options=options, radius=args.radius, home=home,
                           keep_log=bool(args.plot))
     log = result.pop("_log", None)
     if args.plot:

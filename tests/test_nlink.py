@@ -234,6 +234,8 @@ def test_nnctl_simulate_robot_runs_the_n_joint_path(capsys):
     (["--robot", "panda", "--controller", "pd", "--trajectory", "rectangular"], "trajectory"),
     (["--robot", "panda", "--controller", "pd", "--kp", "1,2,3"], "kp"),
     (["--robot", "panda", "--controller", "rct1", "--signal", "v"], "signal"),
+    (["--robot", "panda", "--controller", "pd", "--home", "9,0,0,0,0,0,0"], "home[0]"),
+    (["--robot", "panda", "--controller", "pd", "--home", "0,0,0"], "home"),
 ])
 def test_nnctl_simulate_robot_refuses_what_an_n_joint_arm_cannot_take(argv, field, capsys):
     from nnctl.main import main
