@@ -18,7 +18,7 @@ file is written atomically from all rows and the journal removed.
 **Uncertainty seeds.** Seed 0 is the thesis's plant: 10 kg tip payload, friction
 5 sgn(qdot) + 8 qdot on every joint. Seed s > 0 multiplies each of the three (payload,
 Coulomb, viscous) by its own factor drawn uniformly from [0.8, 1.2] (+-20 %), the draw being
-``u = int(sha256("lab.sweep/uncertainty/v1/<s>/<name>")[:8]) / 2**64``: the same on
+``u = int(sha256("firmware_py.sweep/uncertainty/v1/<s>/<name>")[:8]) / 2**64``: the same on
 every engine, machine and numpy version. The friction factors apply to all joints alike.
 
 **Stable.** A row is stable if the run finished without a safe stop, every cycle's E_p is
@@ -110,7 +110,8 @@ class Point:
 
 
 def _unit(seed: int, name: str) -> float:
-    h = hashlib.sha256(f"lab.sweep/uncertainty/v1/{seed}/{name}".encode()).digest()
+    # the key keeps the module's old name: the draws (and every published sweep) stay the same
+    h = hashlib.sha256(f"firmware_py.sweep/uncertainty/v1/{seed}/{name}".encode()).digest()
     return int.from_bytes(h[:8], "big") / 2.0 ** 64
 
 

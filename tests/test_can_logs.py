@@ -20,8 +20,11 @@ from hil.emulator import Emulator, EmulatorThread
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CHANNEL = "test-can-logs"
-MASTER_IDS = {0x000, 0x080, 0x201, 0x202, 0x203}
-DRIVE_IDS = {0x181, 0x182, 0x183, 0x701, 0x702, 0x703, 0x081, 0x082, 0x083}
+# NMT, SYNC, RxPDO1, SDO requests (the start-up configuration) / TPDO1, TPDO2, heartbeat, EMCY,
+# SDO responses of nodes 1-3 (standard mapping, docs/protocols.md)
+NODES = (1, 2, 3)
+MASTER_IDS = {0x000, 0x080} | {b + n for b in (0x200, 0x600) for n in NODES}
+DRIVE_IDS = {b + n for b in (0x180, 0x280, 0x700, 0x080, 0x580) for n in NODES}
 
 
 def _session(listeners, cycles=60, channel=CHANNEL):
