@@ -260,6 +260,8 @@ HOSTILE = [
     ("bench duration", lambda t: ["bench", "--only", "loop", "--duration", "inf"], "duration"),
     ("bench steps", lambda t: ["bench", "--only", "controllers", "--steps", "10000000000"],
      "steps"),
+    ("bench arm steps", lambda t: ["bench", "--robot", "panda", "--steps", "10000000000"],
+     "steps"),
 ]
 
 
