@@ -118,6 +118,7 @@ class Emulator:
         self._rx: dict = {}                  # RPDO COB-ID -> (node, RxPdo) of operational nodes
         self.tpdo_ids: set = set()
         self._cpr = np.array(self.imp.counts_per_rad)
+        self._vel_step = int(self.imp.velocity_step_counts_s)   # the drive's velocity resolution
         self._zero = np.array(self.imp.zero_offset_counts, dtype=np.int64)
         self._gear = np.array(self.imp.gear_ratio)
         self._gain = np.array(self.imp.amp_gain)
@@ -437,9 +438,10 @@ class Emulator:
             if self.faults is not None:
                 pos += self.faults.pos_offset[j]
             node.position = clamp32(pos)
-            vel = p.qd[j] * self._cpr[j]
-            node.velocity = clamp32(int(round(vel)))
-            if node.position != pos or node.velocity != round(vel):
+            step = self._vel_step
+            vel = int(round(p.qd[j] * self._cpr[j] / step)) * step
+            node.velocity = clamp32(vel)
+            if node.position != pos or node.velocity != vel:
                 self.tpdo_saturated += 1
             sw = node.drive.statusword()
             if int(math.floor(p.q[j] * self._gear[j] / math.pi)) % 2 == 0:

@@ -60,6 +60,10 @@ class Imperfections:
     gear_ratio: tuple = GEAR_RATIO
     tool_mass: float = 0.0                        # kg on the F/T sensor (0: no tool)
     tool_cog: tuple = (0.0, 0.0, 0.0)             # m, in the sensor frame
+    # The emulated drive's velocity estimate moves in steps of this many counts/s (0x606C is an
+    # i32 in counts/s on the wire). 100 counts/s is the resolution the emulated drives have
+    # always had, so every lockstep HIL figure kept its digits when the standard mapping came.
+    velocity_step_counts_s: int = 100
 
     def __post_init__(self):
         for name, n in (("counts_per_rad", 3), ("rated_torque", 3), ("amp_gain", 3),
@@ -67,6 +71,9 @@ class Imperfections:
                         ("gear_ratio", 3), ("tool_cog", 3)):
             object.__setattr__(self, name, _vec(name, getattr(self, name), n))
         object.__setattr__(self, "zero_offset_counts", tuple(int(x) for x in self.zero_offset_counts))
+        step = self.velocity_step_counts_s
+        if isinstance(step, bool) or not isinstance(step, int) or not 1 <= step <= 10_000:
+            raise ConfigError("velocity_step_counts_s", step, "an integer in 1..10000 counts/s")
 
     @classmethod
     def ideal(cls, **overrides) -> "Imperfections":

@@ -497,3 +497,28 @@ def test_contact_hook_feeds_the_force_sensor():
         assert ft.frames_sent == n + 1                  # one F/T frame per SYNC in lockstep
     finally:
         ft.close()
+
+
+@pytest.mark.parametrize("step", [1, 100, 250])
+def test_velocity_actual_moves_in_the_drive_resolution(step):
+    """0x606C is an i32 in counts/s on the wire; the emulated drive's estimate moves in steps of
+    ``velocity_step_counts_s`` (default 100 counts/s, the resolution lockstep figures rely on)."""
+    emu = Emulator(q0=(0.1, 0.5, -0.5), qd0=(0.3, -0.7, 1.1),
+                   imperfections=Imperfections.ideal(velocity_step_counts_s=step))
+    bus = Bus(emu)
+    bus.take()
+    bus.nmt_start()
+    st = tpdos(bus.sync())
+    cpr = emu.imp.counts_per_rad
+    for node, qd in zip((1, 2, 3), (0.3, -0.7, 1.1)):
+        v = st[node].velocity
+        assert v % step == 0
+        assert abs(v - qd * cpr[node - 1]) <= step / 2
+
+
+def test_velocity_resolution_default_and_range():
+    assert Imperfections.ideal().velocity_step_counts_s == 100
+    assert Imperfections.seeded(3).velocity_step_counts_s == 100
+    for bad in (0, -5, 1.5, 20_000, True):
+        with pytest.raises(ConfigError, match="velocity_step_counts_s"):
+            Imperfections.ideal(velocity_step_counts_s=bad)
