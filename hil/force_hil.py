@@ -21,8 +21,8 @@ calibration file with the tool's mass and CoG (``calibration``, from ``nnctl cal
 puts a :class:`firmware_py.tool_compensation.ToolCompensation` *inside* the WristForceSensor: it
 subtracts the change of the tool's weight in the sensor frame, before the rotation.
 
-:func:`simulate_scenario` runs the same scenario offline (plant + memory drivers), for quick
-checks and the estimator's unit test.
+:func:`lab.force_scenarios.simulate_scenario` runs the same scenario offline (plant + memory
+drivers), for quick checks.
 """
 from __future__ import annotations
 

@@ -14,7 +14,7 @@ What it does not see: memory obtained from libc ``malloc`` directly, i.e. numpy'
 object header through the OBJ domain, which is counted) and numba's runtime, which allocates a
 small ``MemInfo`` (one libc ``malloc``/``free`` pair) for every array argument of every compiled
 call made from Python. The latter is counted by numba itself when ``NUMBA_NRT_STATS=1`` is set
-before numba is imported: see :func:`nrt_stats`.
+before numba is imported (``numba.core.runtime.rtsys.get_allocation_stats()``).
 
 Usage::
 
@@ -123,7 +123,7 @@ class AllocCounter:
     """Context manager: while active, every CPython allocator call bumps a counter.
 
     ``calls()`` = malloc + calloc + realloc calls over all three domains since construction
-    (frees are counted separately, ``frees()``). Reading the counters allocates nothing.
+    (frees are counted separately). Reading the counters allocates nothing.
     """
 
     def __init__(self):
@@ -153,10 +153,6 @@ class AllocCounter:
     def calls(self) -> int:
         c = self.counters
         return int(c[0] + c[1] + c[2] + c[4] + c[5] + c[6] + c[8] + c[9] + c[10])
-
-    def frees(self) -> int:
-        c = self.counters
-        return int(c[3] + c[7] + c[11])
 
     def by_domain(self) -> dict:
         c = self.counters.reshape(len(DOMAINS), 4)
@@ -210,15 +206,3 @@ def measure(fn, n: int = 10_000, warmup: int = 200) -> dict:
             "blocks": int(min(grow[1], grow[3]) - min(grow[0], grow[2])), "n": int(n)}
 
 
-def nrt_stats():
-    """numba runtime allocation counters (alloc, free, mi_alloc, mi_free) or None when numba's
-    statistics are off (they need NUMBA_NRT_STATS=1 in the environment before numba loads)."""
-    try:
-        from numba.core import config
-        from numba.core.runtime import rtsys
-    except ImportError:
-        return None
-    if not config.NRT_STATS:
-        return None
-    s = rtsys.get_allocation_stats()
-    return {"alloc": s.alloc, "free": s.free, "mi_alloc": s.mi_alloc, "mi_free": s.mi_free}

@@ -52,7 +52,7 @@ def schur_stable(coeffs) -> bool:
     the reversed polynomial. When |a_n| > |a_0|, Rouche's theorem on |z| = 1 (where |p*| = |p|)
     shows a_n p - a_0 p* has as many roots inside the circle as p, one of them z = 0, so p is
     Schur stable exactly when the reduced polynomial (degree n-1) is. Real coefficients; any
-    degree. For degree 3 it agrees with :func:`jury_cubic_conditions`.
+    degree. For degree 3 it agrees with :func:`jury_cubic_conditions_shifted`.
     """
     a = np.trim_zeros(np.asarray(coeffs, dtype=float), "f")
     while len(a) > 1:
@@ -63,29 +63,9 @@ def schur_stable(coeffs) -> bool:
     return True
 
 
-def jury_cubic_conditions(a2, a1, a0):
-    """The Jury conditions of the monic cubic z^3 + a2 z^2 + a1 z + a0, each as a value that must
-    be > 0 for all roots to be strictly inside the unit circle:
-
-    P(1) > 0, -P(-1) > 0, 1 - a0 > 0, 1 + a0 > 0,
-    (1 - a0^2) - (a1 - a0 a2) > 0, (1 - a0^2) + (a1 - a0 a2) > 0.
-
-    (The last two are |b0| > |b2| of the Jury table, b0 = a0^2 - 1, b2 = a0 a2 - a1, given
-    |a0| < 1.) Arguments may be numbers or :class:`Quad` (affine in a parameter); the
-    conditions are then polynomials in that parameter.
-    """
-    return [
-        1 + a2 + a1 + a0,
-        1 - a2 + a1 - a0,
-        1 - a0,
-        1 + a0,
-        (1 - a0 * a0) - (a1 - a0 * a2),
-        (1 - a0 * a0) + (a1 - a0 * a2),
-    ]
-
-
 def jury_cubic_conditions_shifted(d2, d1, d0):
-    """The same Jury conditions for the cubic written about z = 1,
+    """The Jury conditions of a monic cubic, each a value that must be > 0 for all roots to be
+    strictly inside the unit circle, for the cubic written about z = 1,
     P(z) = (z-1)^3 + d2 (z-1)^2 + d1 (z-1) + d0, i.e. d = coefficients of the characteristic
     polynomial of M = P - I. When the roots cluster near z = 1 (slow loops: small b lambda/m)
     the d's are small and these forms avoid the cancellation of 1 + a2 + a1 + a0 etc.
