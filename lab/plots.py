@@ -1,22 +1,16 @@
 """Figures like the thesis's: joint errors over time and tip path against the desired one."""
 from __future__ import annotations
 
-import os
-import tempfile
-
 import numpy as np
 
 
-def _atomic_savefig(fig, path):
-    d = os.path.dirname(os.path.abspath(path)) or "."
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=d)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+def _atomic_savefig(fig, path, field: str = "plot"):
+    """A PNG written atomically (firmware_py.files: O_EXCL temp, fsync, rename); a path that
+    cannot be written is ConfigError(field)."""
+    from firmware_py import files
+
+    with files.atomic_writer(path, field, what="PNG file") as f:
+        fig.savefig(f, dpi=110, format="png")
 
 
 def num(v, digits: int = 3) -> str:
@@ -55,10 +49,10 @@ def tracking_figure(log, path, title="", cycle_s=None):
     x = np.array([model.fk(v) for v in q])
     xd = np.array([model.fk(v) for v in q_d])
     fig = plt.figure(figsize=(12, 5.5))
-    colors = ("C0", "C1", "C2")
+    nj = q.shape[1]
     ax = fig.add_subplot(2, 2, 1)
-    for j in range(3):
-        ax.plot(t, q[:, j], color=colors[j], lw=1.4, label=f"q_{j + 1}")
+    for j in range(nj):
+        ax.plot(t, q[:, j], color=f"C{j}", lw=1.4, label=f"q_{j + 1}")
         ax.plot(t, q_ref[:, j], color="k", lw=0.9, ls="--", zorder=3,
                 label="reference (dashed)" if j == 0 else None)
     mark_cycles(ax, t, cycle_s)
@@ -67,8 +61,8 @@ def tracking_figure(log, path, title="", cycle_s=None):
     ax.legend(fontsize=7, ncol=4)
     ax.grid(True, alpha=0.3)
     ae = fig.add_subplot(2, 2, 3, sharex=ax)
-    for j in range(3):
-        ae.plot(t, q_ref[:, j] - q[:, j], color=colors[j], lw=1.0, label=f"joint {j + 1}")
+    for j in range(nj):
+        ae.plot(t, q_ref[:, j] - q[:, j], color=f"C{j}", lw=1.0, label=f"joint {j + 1}")
     mark_cycles(ae, t, cycle_s)
     ae.set_xlabel("t (s)" + ("; dotted: cycle boundaries" if cycle_s else ""))
     ae.set_ylabel("q_ref - q (rad)")

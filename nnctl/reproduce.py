@@ -97,6 +97,7 @@ def run(args) -> int:
 
 
 def run_one(args, ids) -> int:
+    _check_outputs(args, [args.id])
     prog = _bar(args, args.id)
     t0 = time.monotonic()
     try:
@@ -181,7 +182,28 @@ def _g(v) -> str:
     return v if isinstance(v, str) or v is None else f"{v:.3g}"
 
 
+def _check_outputs(args, tids) -> None:
+    """The figure directory and the results pages can be written: checked before the (long)
+    runs, not after them (firmware_py.files.check_output)."""
+    from firmware_py import files
+
+    if not args.no_write or args.plot_dir:
+        plot_dir = args.plot_dir or os.path.join(_out(args), "img")
+        try:
+            os.makedirs(plot_dir, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError("plot-dir", plot_dir, f"a directory we may create files in "
+                              f"({exc.strerror})") from None
+        for tid in tids:
+            files.check_output(os.path.join(plot_dir, f"{tid}.png"), "plot-dir", what="figure")
+    if not args.no_write:
+        for tid in tids:
+            files.check_output(os.path.join(_out(args), f"{tid}.md"), "out",
+                               what="results page")
+
+
 def _run_all(args, ids) -> int:
+    _check_outputs(args, given_ids())
     prog = _bar(args, "all")
     tables = {}
     try:
@@ -219,7 +241,6 @@ def _write_md(rep, cmd, images, out):
     if rep.summary:
         body += ["", _summary_line(rep.summary)]
     body += ["", *[f"![{os.path.basename(r)}]({r})" for r in rel], ""]
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write("\n".join(body))
-    os.replace(tmp, path)
+    from firmware_py import files
+
+    files.atomic_write(path, "\n".join(body), "results", what="results page")

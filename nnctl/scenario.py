@@ -17,13 +17,10 @@ def run_cli(args) -> int:
     if args.controller not in (None, "raic"):
         raise ConfigError("controller", args.controller, "raic (or none) with --scenario")
     if args.plot is not None:
-        import os
-
         import lab.plots  # noqa: F401 - matplotlib present: fail before the run
+        from firmware_py import files
 
-        if os.path.splitext(args.plot)[1].lower() != ".png" or \
-                not os.path.isdir(os.path.dirname(os.path.abspath(args.plot))):
-            raise ConfigError("plot", args.plot, "FILE.png in an existing directory")
+        files.check_output(args.plot, "plot", suffixes=(".png",), what="figure")
     from nnctl.progress import Bar, enabled
 
     bar = Bar(args.scenario, unit="cycle", on=enabled(getattr(args, "quiet", False) or args.json))
@@ -47,14 +44,15 @@ def run_cli(args) -> int:
         from lab.force_scenarios import figure
 
         figure(setup, r, args.plot)
+    code = 4 if "safe_stop" in r else 0       # a safe stop is exit 4 (docs/reliability.md)
     if args.json:
         emit_json(r)
-        return 0
+        return code
     print(summary(r))
     from firmware_py.system.verdict import force_verdict
 
     print("\n".join(force_verdict(r)))
-    return 0
+    return code
 
 
 def summary(r: dict) -> str:

@@ -115,8 +115,16 @@ def drive_calibration_json(path):
 
     from drivers.can_drives import DriveCalibration
 
-    with open(path, "rb") as f:
-        d = json.loads(f.read(1 << 20).decode("utf-8"))
+    from firmware_py import files
+
+    try:
+        d = json.loads(files.read_text(path, "calibration.file", what="JSON drive calibration"))
+    except (ValueError, RecursionError) as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError("calibration.file", path, f"JSON ({exc.__class__.__name__})") from None
+    if not isinstance(d, dict):
+        raise ConfigError("calibration.file", path, "a JSON object")
     return DriveCalibration.from_dict(d.get("drives", d))
 
 
@@ -249,6 +257,7 @@ def build(cfg, *, clock, setup=None, model=None, gains=None, options=None, n_ste
     from firmware_py.executive import Executive, Recorder
     from firmware_py.system.hardware import OffsetAmplifier
 
+    cfg.require_three_joints("the deployed system (nnctl run / nnctl hil)")
     cal_file = load_calibration(cfg)
     if setup is None:
         setup = plan(cfg, model=model, gains=gains, options=options, cal_file=cal_file)
