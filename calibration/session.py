@@ -113,12 +113,6 @@ class Session:
             self.servo(self._qr)
 
     # ------------------------------------------------------------------------------ SDO
-    def sdo_upload(self, joint: int, index: int, sub: int = 0) -> int:
-        """SDO upload from the drive of ``joint`` (between cycles) with the canopen library's
-        client (expedited or segmented; the value decoded per the drive's EDS). An abort or no
-        answer: ConfigError('sdo 0xIIII:S', ...)."""
-        return self.ds.sdo_read(joint, index, sub)
-
     def torque_actual_permille(self, joint: int) -> int:
         """0x6077 torque actual value of the last sample (TPDO2), per mille of rated torque."""
         return self.ds.torque_actual_permille[joint]

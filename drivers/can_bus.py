@@ -323,11 +323,6 @@ class SocketcandBus(can.BusABC):
         super().shutdown()
         self._close_socket()
 
-    def transport_stats(self) -> dict:
-        return {"errors": self.errors, "last_error": self.last_error, "wedged": self.wedged,
-                "frames_rx": self.frames_rx, "frames_tx": self.frames_tx,
-                "reconnects": self.reconnects}
-
 
 # =========================================================================== opening a bus
 def _probe_serial(channel) -> None:

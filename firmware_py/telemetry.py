@@ -179,21 +179,6 @@ class Telemetry:
                 "rows_lost": int(self.rows_lost),
                 "paths": [getattr(s, "path", None) for s in self.sinks]}
 
-    def drain_to(self, sinks, chunk: int = 4096) -> int:
-        """Drain everything pending into ``sinks`` from the calling thread (no writer thread)."""
-        buf = np.zeros((chunk, self.width))
-        total = 0
-        while True:
-            n = self.ring.drain(buf)
-            if n:
-                for s in sinks:
-                    s.write(buf[:n])
-            total += n
-            if n < chunk:
-                for s in sinks:
-                    getattr(s, "flush", lambda: None)()
-                return total
-
     def sink_failed(self, sink, exc: BaseException, rows: int) -> None:
         """Writer side: ``sink`` raised; it is closed and dropped, the reason kept."""
         why = exc.strerror if isinstance(exc, OSError) and exc.strerror else repr(exc)
