@@ -270,6 +270,9 @@ SCHEMA: dict = {
         "node_ids": (_vec(_JOINT_COUNTS[1:], _int(1, 127), "integers 1..127 (one a joint)"),
                      (1, 2, 3), False),
         "attach": (_bool, False, False),     # nnctl hil: attach to host:port / channel
+        # socketcand: the token a server started with --token-file requires (else the
+        # environment's NNCTL_SOCKETCAND_TOKEN, else none)
+        "token_file": (_path(must_exist=True), None, False),
         "nodes": (None, None, False),        # the bus description: _nodes_check (needs the dir)
     },
     "drivers.ft": {

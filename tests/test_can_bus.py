@@ -105,3 +105,31 @@ def test_open_bus_from_config_dict_socketcand_and_virtual():
         cb.open_bus_from_config({"interface": "socketcand", "channel": "can0",
                                  "host": "127.0.0.1", "port": 1})
     assert e.value.field == "channel" and "127.0.0.1:1" in str(e.value)
+
+
+def test_token_file_of_the_deployment_toml_reaches_the_socketcand_client(tmp_path, monkeypatch):
+    """[drivers.can] token_file: the builder's open_drives hands the file's token to the bus."""
+    import drivers.can_drives as cd
+    from firmware_py.system.builder import open_drives
+
+    tok = tmp_path / "token"
+    tok.write_text("deploy-token-1234\n")
+    tok.chmod(0o600)
+    monkeypatch.delenv("NNCTL_SOCKETCAND_TOKEN", raising=False)
+    seen = {}
+
+    class Spy:
+        def __init__(self, **kw):
+            seen.update(kw)
+
+    monkeypatch.setattr(cd, "CanDriveSet", Spy)
+    for token_line, want in (("", None), (f'token_file = "{tok}"\n', "deploy-token-1234")):
+        with open(os.path.join(ROOT, "examples", "deploy.toml")) as f:
+            text = f.read().replace("[drivers.can]\n", "[drivers.can]\n" + token_line, 1)
+        cfg = parse_config(text, "deploy-test.toml")
+        open_drives(cfg, None, None)
+        assert seen["bus_kwargs"]["token"] == want
+    bad = text.replace(str(tok), str(tmp_path / "missing"))
+    with pytest.raises(ConfigError) as e:
+        parse_config(bad, "deploy-test.toml")
+    assert e.value.field == "drivers.can.token_file"

@@ -153,8 +153,10 @@ def open_drives(cfg, time_fn, calibration, *, listeners=(), read_timeout=None,
               enable_timeout=5.0, probe_timeout=0.2, time_fn=time_fn, listeners=list(listeners),
               busy_wait=busy_wait)
     if can.interface == "socketcand":
-        return CanDriveSet(interface="socketcand", channel=can.channel,
-                           bus_kwargs={"host": can.host, "port": can.port}, **kw)
+        from drivers.can_bus import socketcand_token
+
+        bus = {"host": can.host, "port": can.port, "token": socketcand_token(can.token_file)}
+        return CanDriveSet(interface="socketcand", channel=can.channel, bus_kwargs=bus, **kw)
     if can.interface == "virtual":
         return CanDriveSet(interface="virtual", channel=can.channel, **kw)
     return CanDriveSet(interface=can.interface, channel=can.channel, bitrate=can.bitrate, **kw)
