@@ -212,9 +212,7 @@ def _die_with_parent() -> None:
 
 
 def run(args) -> int:
-    if os.environ.get(ANNOUNCE_ENV):       # tell the parent (one JSON line) if we compile
-        announce_compile(lambda line: (sys.stdout.write(json.dumps({"event": "compiling"})
-                                                        + "\n"), sys.stdout.flush()))
+    _announce_to_parent()
     emu, server, slcan, ft = build(args)
     stop = threading.Event()
 
@@ -264,9 +262,59 @@ def run(args) -> int:
     return 0
 
 
+#: the only argument: the real ones come as one JSON line (a list of strings) on stdin, once the
+#: kernels are loaded. A parent (hil.emulator_process) starts the process before it knows the
+#: start state and overlaps the child's imports and kernel loading with its own set-up.
+ARGV_STDIN = "--argv-stdin"
+
+
+def preload() -> None:
+    """Load (or compile) the kernels of every emulator: those of a throwaway one, with the
+    defaults (kernels are global to the process; the real emulator is built afresh)."""
+    emu, _ = make_emulator(truth_capacity=1)
+    emu.warmup()
+
+
+def argv_from_stdin() -> list[str] | None:
+    """One JSON line from fd 0, read unbuffered (stdin stays the parent's EOF watch); None if
+    stdin closes first (the parent gave up)."""
+    buf = b""
+    while not buf.endswith(b"\n"):
+        chunk = os.read(0, 1)
+        if not chunk:
+            return None
+        buf += chunk
+    try:
+        argv = json.loads(buf)
+    except ValueError:
+        argv = None
+    if not isinstance(argv, list) or not all(isinstance(a, str) for a in argv):
+        raise ConfigError("argv-stdin", buf.decode("utf-8", "replace").strip(),
+                          "one JSON list of argument strings")
+    return argv
+
+
+def _announce_to_parent() -> None:
+    if os.environ.get(ANNOUNCE_ENV):       # tell the parent (one JSON line) if we compile
+        announce_compile(lambda line: (sys.stdout.write(json.dumps({"event": "compiling"})
+                                                        + "\n"), sys.stdout.flush()))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m hil.emulator", description=__doc__.split("\n")[0])
     add_arguments(p)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        if argv == [ARGV_STDIN]:
+            _die_with_parent()
+            _announce_to_parent()
+            preload()
+            argv = argv_from_stdin()
+            if argv is None:
+                return 0
+    except ConfigError as exc:
+        print(f"emulate: error: {exc}", file=sys.stderr)
+        return 2
     args = p.parse_args(argv)
     try:
         return run(args)

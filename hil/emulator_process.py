@@ -39,23 +39,44 @@ atexit.register(_kill_all_at_exit)
 class EmulatorProcess:
     """``python -m hil.emulator`` as a child in its own process group, never left behind."""
 
-    def __init__(self, argv: list[str], ready_timeout: float = 60.0):
+    def __init__(self, argv: list[str] | None, ready_timeout: float = 60.0):
+        """Start ``python -m hil.emulator ARGV`` and wait until it is ready. ``argv`` None:
+        start it now with its arguments to come (``--argv-stdin``: it imports and loads its
+        kernels meanwhile); :meth:`send_argv` then hands them over and waits."""
+        self.argv = argv
+        self.ready_timeout = ready_timeout
         self.stderr = tempfile.TemporaryFile()
         env = dict(os.environ)
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         env[ANNOUNCE_ENV] = "1"      # it reports its first compile: {"event": "compiling"}
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        self.proc = subprocess.Popen([sys.executable, "-m", "hil.emulator", *argv],
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil.emulator",
+                                      *(["--argv-stdin"] if argv is None else argv)],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=self.stderr, start_new_session=True, env=env,
                                      close_fds=True)
         _LIVE.add(self)
         self.info = None
+        if argv is not None:
+            self._wait_ready()
+
+    def send_argv(self, argv: list[str]) -> dict:
+        """The arguments of a process started without them; waits until it is ready."""
+        self.argv = list(argv)
         try:
-            self.info = self._ready(ready_timeout)
+            self.proc.stdin.write((json.dumps(self.argv) + "\n").encode())
+            self.proc.stdin.flush()
+        except OSError:
+            pass                     # it exited: _ready says how
+        return self._wait_ready()
+
+    def _wait_ready(self) -> dict:
+        try:
+            self.info = self._ready(self.ready_timeout)
         except BaseException:
             self.kill()
             raise
+        return self.info
 
     @property
     def pid(self) -> int:
@@ -76,7 +97,7 @@ class EmulatorProcess:
                     code = self.proc.wait(timeout=5)
                     err = self._tail()
                     if code == 2:
-                        raise ConfigError("emulator", " ".join(self.proc.args[3:]), err.strip() or
+                        raise ConfigError("emulator", " ".join(self.argv or ()), err.strip() or
                                           "valid emulator options")
                     raise HilError(f"emulator exited with code {code} before it was ready{err}")
                 buf += chunk

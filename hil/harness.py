@@ -167,7 +167,10 @@ class HilRun:
             if o.faults is not None:
                 argv += ["--faults-json", o.faults.to_json()]
             argv += list(emulator_argv)       # e.g. a contact environment
-            self.proc = EmulatorProcess(argv)
+            # started early by run() (its imports and kernels load while we plan), or now
+            proc, self.proc = self.proc or EmulatorProcess(None), None
+            proc.send_argv(argv)              # ready, or killed and raised
+            self.proc = proc
             self.endpoints = self.proc.info["endpoints"]
             self.proc_info = self.proc.info
 
@@ -543,13 +546,6 @@ def run(cfg, opts: HilOptions, *, setup=None, **overrides) -> dict:
     score it against the emulator's truth. Always tears everything down."""
     from firmware_py.system import builder
 
-    if setup is None:         # the controller, its reference and the start pose of the emulator
-        setup = builder.plan(cfg, cal_file=builder.load_calibration(cfg),
-                             **{k: overrides.pop(k) for k in ("model", "gains", "options")
-                                if k in overrides})
-    q0 = getattr(setup, "q0", setup.table.q[0])
-    qd0 = getattr(setup, "qd0", setup.table.qd[0])
-    h = HilRun(cfg, opts, setup=setup)
     old_term = signal.getsignal(signal.SIGTERM)
     in_main = _in_main_thread()
 
@@ -558,7 +554,18 @@ def run(cfg, opts: HilOptions, *, setup=None, **overrides) -> dict:
 
     if in_main:
         signal.signal(signal.SIGTERM, on_term)
+    h = None
+    # the emulator process first: its imports and kernel loading overlap with planning here
+    early = EmulatorProcess(None) if opts.attach is None and opts.transport != "virtual" else None
     try:
+        if setup is None:     # the controller, its reference and the start pose of the emulator
+            setup = builder.plan(cfg, cal_file=builder.load_calibration(cfg),
+                                 **{k: overrides.pop(k) for k in ("model", "gains", "options")
+                                    if k in overrides})
+        q0 = getattr(setup, "q0", setup.table.q[0])
+        qd0 = getattr(setup, "qd0", setup.table.qd[0])
+        h = HilRun(cfg, opts, setup=setup)
+        h.proc, early = early, None
         h.start_emulator(q0, qd0, getattr(setup, "emulator_argv", list)())
         h.point_bus()
         h.build(**overrides)
@@ -567,7 +574,7 @@ def run(cfg, opts: HilOptions, *, setup=None, **overrides) -> dict:
     except (DriveError, ConfigError) as exc:
         # a drive that does not answer because the emulator died is the emulator's failure,
         # not a configuration error: say so (exit 1), with the emulator's last output
-        if h.proc is not None and _exited(h.proc.proc, 0.5) and h.proc.proc.returncode != 0:
+        if h is not None and h.proc is not None and _exited(h.proc.proc, 0.5) and h.proc.proc.returncode != 0:
             raise HilError(f"emulator exited with code {h.proc.proc.returncode} during start-up "
                            f"({exc}){h.proc._tail()}") from None
         if isinstance(exc, ConfigError):
@@ -579,7 +586,11 @@ def run(cfg, opts: HilOptions, *, setup=None, **overrides) -> dict:
         gc.unfreeze()
         if in_main:
             signal.signal(signal.SIGTERM, old_term)
-        h.close()
+        if early is not None:        # planning failed before the emulator got its arguments
+            early.stop(timeout=2.0)
+            early.close()
+        if h is not None:
+            h.close()
 
 
 def _progress_thread(progress, ex, total: int, interval: float = 0.25):
