@@ -16,8 +16,11 @@ import sys
 import tempfile
 import time
 
-from firmware_py._jit import ANNOUNCE_ENV, compiling
 from firmware_py.errors import ConfigError
+
+#: firmware_py._jit.ANNOUNCE_ENV, spelled out: importing _jit loads numba, and :func:`prestart`
+#: runs before anything heavy is imported (tests/test_hil.py checks the two agree)
+ANNOUNCE_ENV = "FIRMWARE_PY_ANNOUNCE_COMPILE"
 
 
 class HilError(RuntimeError):
@@ -34,6 +37,28 @@ def _kill_all_at_exit():
 
 
 atexit.register(_kill_all_at_exit)
+
+
+_SPARE: list = []
+
+
+def prestart() -> None:
+    """Start an emulator process now, its arguments to come: :func:`take_started` hands it to
+    the run (hil.harness.run), whose imports and planning then overlap with its start-up.
+    Unclaimed, it is killed at exit like every other."""
+    if not _SPARE:
+        _SPARE.append(EmulatorProcess(None))
+
+
+def take_started() -> "EmulatorProcess":
+    """The process :func:`prestart` started (if it is still alive), else a new one; either
+    way still waiting for its arguments (:meth:`EmulatorProcess.send_argv`)."""
+    while _SPARE:
+        p = _SPARE.pop()
+        if p.alive():
+            return p
+        p.kill()
+    return EmulatorProcess(None)
 
 
 class EmulatorProcess:
@@ -58,19 +83,21 @@ class EmulatorProcess:
         _LIVE.add(self)
         self.info = None
         if argv is not None:
-            self._wait_ready()
+            self.wait_ready()
 
-    def send_argv(self, argv: list[str]) -> dict:
-        """The arguments of a process started without them; waits until it is ready."""
+    def send_argv(self, argv: list[str], wait: bool = True) -> dict | None:
+        """The arguments of a process started without them; waits until it is ready (unless
+        ``wait`` is false: then :meth:`wait_ready` does)."""
         self.argv = list(argv)
         try:
             self.proc.stdin.write((json.dumps(self.argv) + "\n").encode())
             self.proc.stdin.flush()
         except OSError:
             pass                     # it exited: _ready says how
-        return self._wait_ready()
+        return self.wait_ready() if wait else None
 
-    def _wait_ready(self) -> dict:
+    def wait_ready(self) -> dict:
+        """Wait for its ready line (its endpoints); on any failure it is killed and raises."""
         try:
             self.info = self._ready(self.ready_timeout)
         except BaseException:
@@ -102,6 +129,8 @@ class EmulatorProcess:
                     raise HilError(f"emulator exited with code {code} before it was ready{err}")
                 buf += chunk
                 while buf.startswith(b'{"event": "compiling"}\n'):
+                    from firmware_py._jit import compiling
+
                     compiling()         # the emulator compiles its kernels: say so, once,
                     t_end = max(t_end, time.monotonic() + COMPILE_GRACE_S)   # and wait for it
                     buf = buf.split(b"\n", 1)[1]

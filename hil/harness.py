@@ -32,7 +32,7 @@ from drivers.can_drives import DriveError
 from firmware_py.errors import ConfigError
 from firmware_py.executive import Recorder
 from hil.clocks import HilLockstepClock, realtime_clock
-from hil.emulator_process import EmulatorProcess, HilError, _exited
+from hil.emulator_process import HilError, _exited, take_started
 from firmware_py.rt.realtime import fifo_or_other, get_scheduler, restore_scheduler
 from hil.host import _cpu_times, _loadavg, _rt_competitors
 
@@ -168,8 +168,14 @@ class HilRun:
                 argv += ["--faults-json", o.faults.to_json()]
             argv += list(emulator_argv)       # e.g. a contact environment
             # started early by run() (its imports and kernels load while we plan), or now
-            proc, self.proc = self.proc or EmulatorProcess(None), None
-            proc.send_argv(argv)              # ready, or killed and raised
+            proc, self.proc = self.proc or take_started(), None
+            try:
+                proc.send_argv(argv, wait=False)
+                load_controller_kernels(self.setup)   # while the emulator gets ready
+            except BaseException:
+                proc.kill()
+                raise
+            proc.wait_ready()                 # ready, or killed and raised
             self.proc = proc
             self.endpoints = self.proc.info["endpoints"]
             self.proc_info = self.proc.info
@@ -556,7 +562,7 @@ def run(cfg, opts: HilOptions, *, setup=None, **overrides) -> dict:
         signal.signal(signal.SIGTERM, on_term)
     h = None
     # the emulator process first: its imports and kernel loading overlap with planning here
-    early = EmulatorProcess(None) if opts.attach is None and opts.transport != "virtual" else None
+    early = take_started() if opts.attach is None and opts.transport != "virtual" else None
     try:
         if setup is None:     # the controller, its reference and the start pose of the emulator
             setup = builder.plan(cfg, cal_file=builder.load_calibration(cfg),
@@ -591,6 +597,21 @@ def run(cfg, opts: HilOptions, *, setup=None, **overrides) -> dict:
             early.close()
         if h is not None:
             h.close()
+
+
+def load_controller_kernels(setup) -> None:
+    """Compile (or load from the cache) the kernel of the run's fused controller step now, on a
+    copy (the step binds its own arrays), so that the executive's warm-up finds it loaded: the
+    same kernel and signature, earlier, overlapped with the emulator's start-up."""
+    c = getattr(setup, "controller", None)
+    if getattr(c, "_fast", None) is None or not hasattr(c._fast, "prepare"):
+        return
+    import copy
+
+    from firmware_py.controllers.base import Measurement, Reference
+
+    cc = copy.deepcopy(c)
+    cc._fast.prepare(Measurement(), Reference(), np.zeros(3))
 
 
 def _progress_thread(progress, ex, total: int, interval: float = 0.25):

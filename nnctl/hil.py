@@ -182,10 +182,10 @@ def run_faults(args, gains) -> int:
 def run(args) -> int:
     from nnctl.common import announce_compile
 
-    announce_compile(getattr(args, "quiet", False))
     if args.scenario is not None:
         from nnctl.scenario import run_cli
 
+        announce_compile(getattr(args, "quiet", False))
         return run_cli(args)
     if getattr(args, "tool", None) is not None:
         raise ConfigError("tool", args.tool, "a tool only with --scenario (the force runs)")
@@ -193,6 +193,12 @@ def run(args) -> int:
     args._config = apply_config(args) if getattr(args, "config", None) else {}
     if args._config and args.clock == "lockstep":     # simulated time: no wall-clock watchdog
         args._config["safety"] = args._config["safety"].with_(watchdog_timeout=None)
+    if args.faults is None and args.duration is None and args.channel is None and \
+            args.transport in ("socketcand", "slcan"):
+        from hil.emulator_process import prestart
+
+        prestart()      # the emulator starts up while we import and plan (hil.harness.run)
+    announce_compile(getattr(args, "quiet", False))
     from firmware_py.controllers import CONTROLLERS
     from firmware_py.system.setup import default_gains
     from firmware_py.trajectories import TRAJECTORIES
