@@ -61,6 +61,12 @@ def take_started() -> "EmulatorProcess":
     return EmulatorProcess(None)
 
 
+def discard_started() -> None:
+    """Stop the process :func:`prestart` started if no run took it (a run that failed first)."""
+    while _SPARE:
+        _SPARE.pop().kill()
+
+
 class EmulatorProcess:
     """``python -m hil.emulator`` as a child in its own process group, never left behind."""
 

@@ -180,6 +180,15 @@ def run_faults(args, gains) -> int:
 
 
 def run(args) -> int:
+    try:
+        return _run(args)
+    finally:
+        from hil.emulator_process import discard_started
+
+        discard_started()       # the emulator prestarted below, if the run never took it
+
+
+def _run(args) -> int:
     from nnctl.common import announce_compile
 
     if args.scenario is not None:

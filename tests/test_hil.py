@@ -240,3 +240,36 @@ def test_attach_to_a_running_emulator():
         p.wait(10)
         p.stdout.close(), p.stdin.close()
     assert children() == []
+
+
+def test_announce_env_spelled_out_matches_jit():
+    from firmware_py import _jit
+    from hil import emulator_process
+
+    assert emulator_process.ANNOUNCE_ENV == _jit.ANNOUNCE_ENV
+
+
+def test_emulator_started_before_its_arguments():
+    """--argv-stdin: the process loads its kernels, then takes its arguments from stdin; a bad
+    line is a named error (exit 2); stdin closed before any line: a clean exit."""
+    from firmware_py.errors import ConfigError
+    from hil.emulator_process import EmulatorProcess, prestart, take_started
+
+    p = EmulatorProcess(None)
+    info = p.send_argv(["--port", "0", "--no-ft", "--exit-on-stdin-eof"])
+    assert info["event"] == "ready" and info["endpoints"]["socketcand"]["port"] > 0
+    assert p.stop(timeout=10.0) == 0
+    p.close()
+    p = EmulatorProcess(None)
+    with pytest.raises(ConfigError, match="emulator"):
+        p.send_argv(["--imperfections", "bogus", "--no-ft"])
+    assert not p.alive()
+    p = EmulatorProcess(None)
+    assert p.stop(timeout=10.0) == 0                  # no arguments ever came
+    p.close()
+    prestart()
+    p = take_started()
+    q = take_started()                               # handed out once: a new one
+    assert q is not p and p.alive() and q.alive()
+    p.kill(), q.kill()
+    assert children() == []
