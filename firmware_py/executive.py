@@ -47,7 +47,7 @@ from firmware_py.rt.cycle import load_reference, recorder_push
 from firmware_py.rt.ring import RingBuffer
 from firmware_py.safety import (_FCODE, HOLD, REARMABLE, STOP, DriveMonitor, Reason,
                                 SafetyConfig, SafetyLayer, end_cycle_kernel, fallback_for,
-                                mark_kernel, sent_kernel)
+                                force_status_source, mark_kernel, sent_kernel)
 from firmware_py.trajectories import TrajectoryTable
 
 log = logging.getLogger("firmware_py.executive")
@@ -267,6 +267,7 @@ class Executive:
         self._now = clock.now               # bound once
         self._timer = time.perf_counter
         self._fs = getattr(hardware, "force_sensor", None)
+        self._fstat_src = force_status_source(self._fs)     # F/T frame status (or None)
         self._stamped = cfg.max_sample_age is not None
         self.stopped_reason: str | None = None
         self.rt_report: dict | None = None
@@ -354,7 +355,7 @@ class Executive:
             t.put_int(C.P_THN, self._net.state.theta.shape[0])
         self._addr = a0 = t.address
         # compiled entry points for exactly these argument types (ints and floats)
-        self._k_pre = ptr.entry(C.pre, a0, 1, 1, 1.0, 1.0)
+        self._k_pre = ptr.entry(C.pre, a0, 1, 1, 1.0, 1.0, 1)
         self._k_nn = ptr.entry(C.nn, a0)
         self._k_filt = ptr.entry(C.filt, a0)
         self._k_post = ptr.entry(C.post, a0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1)
@@ -496,16 +497,19 @@ class Executive:
         seq = hw.encoder.read(meas.q, meas.qd)
         meas.seq = seq
         fseq = -2
+        fstat = 0
         if self._fs is not None:
             fseq = self._fs.read(meas.wrench)
+            if self._fstat_src is not None:
+                fstat = self._fstat_src.status
         age = -1.0
         if self._stamped:
             stamp = getattr(hw.encoder, "stamp", None)
             if stamp is not None:
                 age = now - stamp
-        action = self._pre(seq, fseq, age, now)
+        action = self._pre(seq, fseq, age, now, fstat)
         w1 = self._timer()
-        ok = action != HOLD and action != STOP
+        ok = action != HOLD and action != STOP     # fresh (never seen before) and plausible
         self._rec_fresh = self._rec_fresh + 1 if ok else 0
         self._rec_wait += 1
         self.tau[:] = 0.0
@@ -639,14 +643,17 @@ class Executive:
         seq = hw.encoder.read(meas.q, meas.qd)
         meas.seq = seq
         fseq = -2
+        fstat = 0
         if self._fs is not None:
             fseq = self._fs.read(meas.wrench)
+            if self._fstat_src is not None:
+                fstat = self._fstat_src.status
         age = -1.0
         if self._stamped:
             stamp = getattr(hw.encoder, "stamp", None)
             if stamp is not None:
                 age = now - stamp
-        action = self._k_pre(addr, seq, fseq, age, now)      # reference row, input checks
+        action = self._k_pre(addr, seq, fseq, age, now, fstat)   # reference row, input checks
         if self._blending and not self._k_blend(self._baddr, self.ls.item(C.L_K)):
             self._blending = False
         if self._mon is not None:
@@ -681,11 +688,11 @@ class Executive:
         self.clock.sleep_until(self.ls.item(C.L_DL))
         return True
 
-    def _pre(self, seq, fseq, age, now) -> int:
+    def _pre(self, seq, fseq, age, now, fstat=0) -> int:
         """Reference row, latency, input checks (either path)."""
         if self.fast:
-            return self._k_pre(self._addr, seq, fseq, age, now)
-        return self._pre_ref(seq, fseq, age, now)
+            return self._k_pre(self._addr, seq, fseq, age, now, fstat)
+        return self._pre_ref(seq, fseq, age, now, fstat)
 
     def _post(self, now, w0, w1, w2, w3, seq) -> bool:
         """Last command, skip-ahead, watchdog, counts, timing, telemetry, recorder, next
@@ -694,7 +701,7 @@ class Executive:
             return bool(self._k_post(self._addr, now, self._now(), w0, w1, w2, w3, seq))
         return self._post_ref(now, w0, w1, w2, w3, seq)
 
-    def _pre_ref(self, seq, fseq, age, now) -> int:
+    def _pre_ref(self, seq, fseq, age, now, fstat=0) -> int:
         ls = self.ls
         kf = ls.item(C.L_K)
         ls[C.L_TNOW] = kf * self.period
@@ -703,7 +710,7 @@ class Executive:
         if lat > ls.item(C.L_LATMAX):
             ls[C.L_LATMAX] = lat
         load_reference(self._tab, kf, self.ref.q, self.ref.qd, self.ref.qdd)
-        return self.safety.check_inputs(kf, seq, self.meas, age, fseq)
+        return self.safety.check_inputs(kf, seq, self.meas, age, fseq, fstat)
 
     def _step_ref(self) -> bool:
         """The same cycle with the array kernels called from Python (reference path)."""
@@ -715,14 +722,17 @@ class Executive:
         seq = hw.encoder.read(meas.q, meas.qd)
         meas.seq = seq
         fseq = -2
+        fstat = 0
         if self._fs is not None:
             fseq = self._fs.read(meas.wrench)
+            if self._fstat_src is not None:
+                fstat = self._fstat_src.status
         age = -1.0
         if self._stamped:
             stamp = getattr(hw.encoder, "stamp", None)
             if stamp is not None:
                 age = now - stamp
-        action = self._pre_ref(seq, fseq, age, now)
+        action = self._pre_ref(seq, fseq, age, now, fstat)
         kf = ls.item(C.L_K)
         if self._blending and not blend_reference(self._tab, kf, self._bs, ref.q, ref.qd,
                                                   ref.qdd):
@@ -738,7 +748,7 @@ class Executive:
             self.active.update(ls.item(C.L_TNOW), ls.item(C.L_DT), meas, ref, self.tau_raw)
             if self._nn_armed and safety.check_nn(kf, self._net):
                 self._fall_back()
-            if not safety.filter(self.tau_raw, self.tau):
+            if not safety.filter(self.tau_raw, self.tau, meas.q, ref.q):
                 self._stop_from_safety()
                 return self._stopped_cycle(now, w0, w1, seq)
         elif action == 2:
@@ -852,10 +862,10 @@ class Executive:
         s.end_cycle(0.0)
         if not self.fast:
             s = SafetyLayer(self.safety.config, T, 4)
-            s.check_inputs(0.0, 1, m, -1.0, -2 if self._fs is None else 1)
+            s.check_inputs(0.0, 1, m, -1.0, -2 if self._fs is None else 1, 0)
             if self._net is not None:
                 s.check_nn(0.0, self._net)
-            s.filter(tau, out)
+            s.filter(tau, out, m.q, r.q)
             s.sent(out)
             s.mark(0.0, 11, 0.0, 0.0)
             s.end_cycle(0.0)

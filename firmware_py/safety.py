@@ -2,19 +2,28 @@
 
 Every cycle the executive asks it three things, in this order:
 
-1. ``check_inputs``: is this cycle's sensor data fresh and sane? Stale or missing samples
-   (sequence number unchanged or negative, or older than ``max_sample_age`` when the encoder
-   exposes a ``stamp``) make the cycle *hold* the last command without running the controller
-   (the learned state is not fed stale data), for at most ``stale_hold`` consecutive cycles;
-   then a safe stop. A NaN/Inf sample (invalid, not late) and joint position or velocity
-   outside the limits are a safe stop at once.
+1. ``check_inputs``: is this cycle's sensor data fresh and plausible? Stale or missing samples
+   (sequence number negative, or one already seen among the last ``SEQ_HISTORY`` samples, or
+   older than ``max_sample_age`` when the encoder exposes a ``stamp``) make the cycle *hold*
+   the last command without running the controller (the learned state is not fed stale data),
+   for at most ``stale_hold`` consecutive cycles; then a safe stop. A NaN/Inf sample (invalid,
+   not late) and joint position or velocity outside the limits are a safe stop at once. So is
+   feedback that cannot be the arm's (from the data alone, so it holds on the robot): a fresh
+   sample that jumped further than the speed limit allows (ENCODER_JUMP), a position change
+   that does not match the reported velocity over successive cycles (ENCODER_INCONSISTENT: a
+   replayed or re-ordered old sample), a joint whose position and velocity repeat bit for bit
+   while it reports motion (ENCODER_FROZEN: a drive repeating its last TPDO set). Force data
+   stale, NaN, frozen or flagged invalid by the sensor (status bits, magnitude bound:
+   FORCE_INVALID) is held, degraded to position hold or stopped on.
 2. ``check_nn``: for a controller with an on-line network (``controller.net``), are its
    output and weights finite and within ``nn_output_bound`` / ``nn_weight_bound``? If not, the
    executive drops to the scheme's base controller (PD or computed torque, built here in
    advance) for the rest of the run.
-3. ``filter``: the command. Non-finite -> safe stop. Otherwise clamped to +-``tau_max`` and
-   rate limited to ``tau_rate_max`` N m/s against the last command sent, like libfranka's
-   ``limitRate``: tau = tau_prev + clip(tau - tau_prev, -r T, r T).
+3. ``filter``: the command. Non-finite -> safe stop; a following error |q_ref - q| beyond
+   ``following_error_max`` -> safe stop. Otherwise clamped to +-``tau_max`` and rate limited to
+   ``tau_rate_max`` N m/s against the last command sent, like libfranka's ``limitRate``:
+   tau = tau_prev + clip(tau - tau_prev, -r T, r T). This is before the drivers: the CAN
+   codec's own int16 clipping is never relied on.
 
 Safe stop = zero torque written, then the amplifier's brake request, through the drivers.
 
@@ -24,8 +33,15 @@ non-real-time side (telemetry thread, or the executive after the loop) drains th
 the ``firmware_py.safety`` logger with :meth:`SafetyLayer.log_events`. Each cycle's reactions
 also form a bit set (``1 << reason``) recorded in the telemetry ``safety_flags`` column.
 
+Limits in every run: :func:`robot_limits` is the one table of the arm's physical limits (joint
+range, speed, the drives' max torque 0x6072 x rated torque 0x6076), :func:`run_safety` the one
+function that turns it into the :class:`SafetyConfig` every ``nnctl simulate`` / ``hil`` /
+``run`` uses (``SafetyConfig()`` itself stays the unlimited configuration of the offline thesis
+reproductions).
+
 Per cycle this allocates no Python object: the checks are compiled kernels over preallocated
-arrays and all counters live in numpy arrays.
+arrays and all counters live in numpy arrays. The kernels' state is one float64 vector whose
+named slots are generated from one table (:data:`STATE_LAYOUT`, built by :func:`_slot`).
 """
 from __future__ import annotations
 
@@ -52,7 +68,7 @@ class Reason(enum.IntEnum):
     TORQUE_RATE = 3          # clamp: |d tau / dt| > tau_rate_max
     POSITION_LIMIT = 4       # stop: q outside [q_min, q_max]
     VELOCITY_LIMIT = 5       # stop: |qd| > qd_max
-    SENSOR_STALE = 6         # hold, then stop: encoder sequence unchanged / sample too old
+    SENSOR_STALE = 6         # hold, then stop: encoder sequence already seen / sample too old
     SENSOR_MISSING = 7       # hold, then stop: encoder has no sample (sequence < 0)
     SENSOR_NONFINITE = 8     # stop: q or qd NaN/Inf (invalid, not late)
     FORCE_STALE = 9          # hold, then stop: force-sensor sequence unchanged, < 0 or NaN
@@ -68,6 +84,13 @@ class Reason(enum.IntEnum):
     EMULATOR_LOST = 18       # stop: the link is lost (drives / emulator stopped answering)
     POSITION_HOLD = 19       # degrade: force control dropped to position hold (bad force data)
     RESUMED = 20             # count: the loop resumed after a re-armed safe stop
+    FOLLOWING_ERROR = 21     # stop: |q_ref - q| > following_error_max
+    ENCODER_FROZEN = 22      # stop: a joint's (q, qd) bit-identical for encoder_frozen_frames
+    #                          fresh reads while it reports |qd| >= encoder_frozen_speed
+    ENCODER_INCONSISTENT = 23  # stop: position change does not match the reported velocity
+    #                            (leaky sum of q_k - q_k-1 - T (qd_k + qd_k-1) / 2 beyond margin)
+    FORCE_INVALID = 24       # hold / position hold, then stop: the F/T sensor flags its frame
+    #                          (saturated, supply fault, overtemperature) or |F| / |M| too large
 
 
 N_REASONS = len(Reason)
@@ -83,15 +106,38 @@ ACTIONS = {
     Reason.DRIVE_FAULT: "safe stop", Reason.EMULATOR_LOST: "safe stop",
     Reason.POSITION_HOLD: "force control degraded to position hold",
     Reason.RESUMED: "re-armed, resumed (blend back onto the trajectory)",
+    Reason.FOLLOWING_ERROR: "safe stop", Reason.ENCODER_FROZEN: "safe stop",
+    Reason.ENCODER_INCONSISTENT: "safe stop", Reason.FORCE_INVALID: "hold last command",
 }
 
 #: Safe stops the executive may recover from by itself (``SafetyConfig.resume``): the drives
-#: are re-armed once the data is fresh again. Not here: a jumped encoder (must be
-#: re-referenced), a lost link, limits (operator), a NaN command, the watchdog thread, an
-#: operator stop.
+#: are re-armed once the data is fresh again. Not here: a jumped, frozen or inconsistent encoder
+#: (the feedback itself is in doubt: re-reference / inspect), a lost link, limits and the
+#: following error (operator), a NaN command, the watchdog thread, an operator stop.
 REARMABLE = frozenset({Reason.SENSOR_STALE, Reason.SENSOR_MISSING, Reason.SENSOR_NONFINITE,
                        Reason.FORCE_STALE, Reason.FORCE_FROZEN, Reason.DRIVE_FAULT,
-                       Reason.WATCHDOG_CYCLE})
+                       Reason.WATCHDOG_CYCLE, Reason.FORCE_INVALID})
+
+# Reason codes as plain ints for the kernels (numba types IntEnum members apart from ints;
+# a test checks each against Reason)
+_R_NONFINITE_TORQUE = int(Reason.NONFINITE_TORQUE)
+_R_TORQUE_LIMIT = int(Reason.TORQUE_LIMIT)
+_R_TORQUE_RATE = int(Reason.TORQUE_RATE)
+_R_POSITION_LIMIT = int(Reason.POSITION_LIMIT)
+_R_VELOCITY_LIMIT = int(Reason.VELOCITY_LIMIT)
+_R_SENSOR_STALE = int(Reason.SENSOR_STALE)
+_R_SENSOR_MISSING = int(Reason.SENSOR_MISSING)
+_R_SENSOR_NONFINITE = int(Reason.SENSOR_NONFINITE)
+_R_FORCE_STALE = int(Reason.FORCE_STALE)
+_R_NN_DIVERGED = int(Reason.NN_DIVERGED)
+_R_DEADLINE_MISSED = int(Reason.DEADLINE_MISSED)
+_R_ENCODER_JUMP = int(Reason.ENCODER_JUMP)
+_R_FORCE_FROZEN = int(Reason.FORCE_FROZEN)
+_R_POSITION_HOLD = int(Reason.POSITION_HOLD)
+_R_FOLLOWING_ERROR = int(Reason.FOLLOWING_ERROR)
+_R_ENCODER_FROZEN = int(Reason.ENCODER_FROZEN)
+_R_ENCODER_INCONSISTENT = int(Reason.ENCODER_INCONSISTENT)
+_R_FORCE_INVALID = int(Reason.FORCE_INVALID)
 
 # NN divergence kinds (event aux value)
 NN_OK, NN_OUTPUT_NONFINITE, NN_OUTPUT_BOUND, NN_WEIGHTS_NONFINITE, NN_WEIGHT_BOUND = 0, 1, 2, 3, 4
@@ -100,8 +146,16 @@ _NN_KIND = {NN_OUTPUT_NONFINITE: "network output is NaN/Inf",
             NN_WEIGHTS_NONFINITE: "network weights are NaN/Inf",
             NN_WEIGHT_BOUND: "weight norm beyond nn_weight_bound"}
 
-# rows of the limit table (the kernels index them; keep in this file, see _jit's cache note)
+# rows of the limit table (the kernels index them)
 _QMIN, _QMAX, _QDMAX, _TAUMAX, _DTAUMAX = 0, 1, 2, 3, 4
+
+#: F/T status bits that make a frame invalid by default (drivers/ft_protocol.py: STATUS_SATURATED
+#: 0x01, STATUS_OVERTEMPERATURE 0x02, STATUS_SUPPLY_FAULT 0x20); a test checks the values
+FT_STATUS_INVALID = 0x01 | 0x02 | 0x20
+#: encoder samples remembered for the "already seen" freshness test
+SEQ_HISTORY = 8
+#: fresh samples further apart than this many cycles restart the velocity-consistency sum
+CONSISTENCY_MAX_GAP = 8
 
 
 def _vec3(name, v, lo_ok=None):
@@ -113,11 +167,61 @@ def _vec3(name, v, lo_ok=None):
     return a
 
 
+# -- the robot's limits (one table) ----------------------------------------------------------------
+@dataclass(frozen=True)
+class RobotLimits:
+    """Physical limits of one arm, per joint: range (rad), speed (rad/s), actuator max torque
+    (N m) and the largest deviation from the reference any controller of this package shows
+    on the thesis trajectories (rad). ``rated_torque`` (0x6076) and ``max_torque_permille``
+    (0x6072) of the drives give ``tau_max``."""
+
+    name: str
+    q_min: tuple
+    q_max: tuple
+    qd_max: tuple
+    rated_torque: tuple            # N m (0x6076)
+    max_torque_permille: tuple     # per mille of rated (0x6072)
+    tau_rate_max: tuple            # N m/s
+    following_error_max: tuple     # rad
+
+    @property
+    def tau_max(self) -> tuple:
+        return tuple(r * p / 1000.0 for r, p in zip(self.rated_torque, self.max_torque_permille))
+
+
+#: The 3-link PUMA 560-like arm (docs/model.md): the thesis trajectories' envelope with margin
+#: (measured on every scheme: q1 -0.8..1.43, q2 -0.18..0.93, q3 -2.18..0.49 rad), 4 rad/s, the
+#: drives' rated torques 100 / 200 / 100 N m (drivers.can_drives.DEFAULT_RATED_TORQUE) with a
+#: 3x peak (0x6072 = 3000 per mille; the emulator's amplifiers saturate there too): 300 / 600 /
+#: 300 N m, enough for every working scheme (the largest command, TDC on the rectangular steps
+#: with the 10 kg payload, is 264 / 541 / 218 N m). Following error 1 rad: the rectangular
+#: trajectory's 0.3 rad steps and the Ch. 4 schemes' lag behind q_d (up to 0.94 rad, Ishiguro
+#: on the composite path) pass; an arm that falls or runs away does not.
+PUMA560 = RobotLimits(name="puma560-3", q_min=(-2.8, -1.0, -3.0), q_max=(2.8, 2.5, 0.5),
+                      qd_max=(4.0,) * 3, rated_torque=(100.0, 200.0, 100.0),
+                      max_torque_permille=(3000.0,) * 3, tau_rate_max=(1e5,) * 3,
+                      following_error_max=(1.0,) * 3)
+
+
+def robot_limits(params=None) -> RobotLimits:
+    """The limits of the arm ``params`` (a :class:`firmware_py.model.RobotParams`) describes:
+    its own ``limits`` attribute when it has one (an arm from a URDF), else the PUMA 560 table
+    (the one arm of the thesis; payload and friction do not change its limits)."""
+    lim = getattr(params, "limits", None)
+    return lim if isinstance(lim, RobotLimits) else PUMA560
+
+
+def _pos_or_inf(name, v, unit):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or v <= 0:
+        raise ConfigError(name, v, f"a number > 0 ({unit}; inf: no check)")
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
-    """Limits and reactions. Defaults (simulation): no limits, NaN guard, stale hold 3 cycles,
-    NN guard off (an offline reproduction wants to see a diverging network, not mask it).
-    :meth:`deployment` gives the HIL/robot defaults."""
+    """Limits and reactions. Defaults: no limits, NaN guard, stale hold 3 cycles, NN guard off
+    (the offline thesis reproductions want to see a diverging network, not mask it).
+    :func:`run_safety` gives the defaults of every simulate / HIL / robot run,
+    :meth:`deployment` the same for the PUMA 560 in real time."""
 
     q_min: tuple = (-math.inf,) * 3          # rad
     q_max: tuple = (math.inf,) * 3           # rad
@@ -141,11 +245,20 @@ class SafetyConfig:
     resume_wait_cycles: int = 400            # give up (stay stopped) after this many
     resume_blend_s: float = 1.0              # s of quintic blend back onto the trajectory
     max_resumes: int = 3                     # per run
+    following_error_max: tuple = (math.inf,) * 3   # rad, |q_ref - q| -> FOLLOWING_ERROR
+    encoder_consistency_margin: float = math.inf   # rad -> ENCODER_INCONSISTENT (inf: off)
+    encoder_consistency_window_s: float = 0.05     # s, time constant of the leaky sum
+    encoder_frozen_frames: int = 0           # identical (q, qd) reads -> ENCODER_FROZEN (0: off)
+    encoder_frozen_speed: float = 0.05       # rad/s: ... while the joint reports at least this
+    force_max: float = math.inf              # N, per axis -> FORCE_INVALID
+    moment_max: float = math.inf             # N m, per axis -> FORCE_INVALID
+    force_status_mask: int = 0               # F/T status bits -> FORCE_INVALID (0: ignored)
 
     def __post_init__(self):
-        for name in ("q_min", "q_max", "qd_max", "tau_max", "tau_rate_max"):
+        for name in ("q_min", "q_max", "qd_max", "tau_max", "tau_rate_max",
+                     "following_error_max"):
             object.__setattr__(self, name, tuple(float(x) for x in _vec3(name, getattr(self, name))))
-        for name in ("qd_max", "tau_max", "tau_rate_max"):
+        for name in ("qd_max", "tau_max", "tau_rate_max", "following_error_max"):
             if min(getattr(self, name)) <= 0:
                 raise ConfigError(name, getattr(self, name), "values > 0 (inf: no limit)")
         if any(lo >= hi for lo, hi in zip(self.q_min, self.q_max)):
@@ -169,10 +282,24 @@ class SafetyConfig:
             raise ConfigError("encoder_jump_margin", m, "a number >= 0 (rad; inf: no check)")
         for name, lo in (("force_frozen_frames", 0), ("force_hold_max", 0),
                          ("force_fresh_cycles", 1), ("resume_fresh_cycles", 1),
-                         ("resume_wait_cycles", 1), ("max_resumes", 0)):
+                         ("resume_wait_cycles", 1), ("max_resumes", 0),
+                         ("encoder_frozen_frames", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ConfigError(name, v, f"an integer >= {lo}")
+        if self.encoder_frozen_frames == 1:
+            raise ConfigError("encoder_frozen_frames", 1, "0 (off) or an integer >= 2")
+        for name, unit in (("encoder_consistency_margin", "rad"), ("force_max", "N"),
+                           ("moment_max", "N m")):
+            _pos_or_inf(name, getattr(self, name), unit)
+        for name in ("encoder_consistency_window_s", "encoder_frozen_speed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v)
+                                                                             and v > 0):
+                raise ConfigError(name, v, "a finite number > 0")
+        s = self.force_status_mask
+        if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= 0xFF:
+            raise ConfigError("force_status_mask", s, "an integer 0..255 (F/T status bits)")
         if not isinstance(self.resume, bool):
             raise ConfigError("resume", self.resume, "true or false")
         b = self.resume_blend_s
@@ -182,23 +309,9 @@ class SafetyConfig:
 
     @staticmethod
     def deployment(**overrides) -> "SafetyConfig":
-        """HIL / robot defaults for the 3-link PUMA-560-like arm (our joint convention,
-        docs/model.md): the thesis trajectories' envelope with margin, 4 rad/s, 600 N m (the
-        10 kg payload needs ~540 N m on joint 2 in the rectangular steps), 1e5 N m/s (500 N m
-        per cycle at 200 Hz: 1e4 rate-limits the high-gain Ch. 5 loops into a VELOCITY_LIMIT
-        stop), stale samples bridged
-        for 2 cycles, the NN guard on (|phi| <= 1e3, ||w|| <= 1e3), a watchdog stop after 3
-        consecutive over-budget cycles and after 50 ms without a cycle; encoder jumps beyond
-        qd_max * elapsed + 0.05 rad stop; 10 bit-identical force reads are a frozen sensor (a
-        real sensor's noise never repeats exactly); re-arm and resume after a REARMABLE stop
-        (5 fresh samples, then a 1 s blend back onto the trajectory, at most 3 per run)."""
-        base = dict(q_min=(-2.8, -1.0, -3.0), q_max=(2.8, 2.5, 0.5), qd_max=(4.0,) * 3,
-                    tau_max=(600.0,) * 3, tau_rate_max=(1e5,) * 3, stale_hold=2,
-                    nn_guard=True, nn_output_bound=1e3, nn_weight_bound=1e3,
-                    watchdog_cycles=3, watchdog_timeout=0.05, force_frozen_frames=10,
-                    resume=True)
-        base.update(overrides)
-        return SafetyConfig(**base)
+        """HIL / robot defaults for the 3-link PUMA-560-like arm (:data:`PUMA560`, real time):
+        :func:`run_safety` with the wall-clock watchdog on. Overrides win."""
+        return run_safety(PUMA560, realtime=True, **overrides)
 
     def with_(self, **changes) -> "SafetyConfig":
         return replace(self, **changes)
@@ -206,34 +319,201 @@ class SafetyConfig:
     def as_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
+    @property
+    def limited(self) -> bool:
+        """Every joint has a finite range, speed, torque and following-error bound."""
+        return all(math.isfinite(v) for name in ("q_min", "q_max", "qd_max", "tau_max",
+                                                 "following_error_max")
+                   for v in getattr(self, name))
 
-# -- kernels ---------------------------------------------------------------------------------------
-# State vector ``st`` (float64; integers up to 2^53 are exact) shared by the kernels:
-_FLAGS, _PREV, _HOLD, _FHOLD, _STALE_HOLD, _STOP, _LAST_SEQ, _LAST_FSEQ, _MAX_AGE = range(9)
-_SELF_POSTED, _TAU_PREV, _STOP_VALUE = 9, 10, 13
-# encoder plausibility: baseline sample q_last (23..25) taken _ENC_N cycles ago (missed
-# deadlines included: mark_kernel accumulates them in _MISSED_ACC); allowance per cycle
-# qd_max T (20..22) plus _JUMP_MARGIN
-_ENC_HAVE, _ENC_N, _MISSED_ACC, _JUMP_MARGIN, _JUMP_RATE, _Q_LAST = 16, 17, 18, 19, 20, 23
-# force: frozen-value detector (N, repeats so far, last wrench 28..33), position-hold degrade
-_FFROZEN_N, _FSAME, _W_LAST = 26, 27, 28
-_FDEG_ON, _FDEG, _FHOLD_MAX, _FFRESH, _FFRESH_NEED, _FCODE = 34, 35, 36, 37, 38, 39
-_JUMP_VALUE, _JUMP_JOINT, _ST_SIZE = 40, 41, 42
-# Bit numbers below are the Reason codes; they are literals inside the kernels because numba
-# freezes module globals at compile time (a test checks each against Reason).
+
+#: Plausibility and reaction settings of every limited run (values: docs/reliability.md)
+PLAUSIBILITY = dict(stale_hold=2, nn_guard=True, nn_output_bound=1e3, nn_weight_bound=1e3,
+                    encoder_jump_margin=0.05, encoder_consistency_margin=0.02,
+                    encoder_consistency_window_s=0.05, encoder_frozen_frames=5,
+                    encoder_frozen_speed=0.05, force_frozen_frames=10, force_max=1000.0,
+                    moment_max=100.0, force_status_mask=FT_STATUS_INVALID, resume=True)
+
+
+def run_safety(limits: RobotLimits | None = None, *, realtime: bool = False,
+               relaxed: bool = False, tau_max=None, **overrides) -> SafetyConfig:
+    """The one source of the limits every run applies (``nnctl simulate``, ``hil``, ``run``).
+
+    ``limits``: the arm's :class:`RobotLimits` (None: :data:`PUMA560`). ``realtime``: a wall
+    clock drives the loop (watchdog: stop after 3 consecutive over-budget cycles and after 50 ms
+    without a cycle); lockstep / offline runs keep only the per-cycle budget count. ``tau_max``:
+    the drives' own max torque (0x6072 x 0x6076, N m per joint, e.g. read over SDO at boot):
+    the smaller of it and the table's is used. ``relaxed`` (``--no-limits``): no joint, speed,
+    following-error or plausibility limits (the thesis's unlimited simulation), but the torque
+    is still clamped to ``tau_max`` when given (the codec's range is never relied on).
+    ``overrides`` win (e.g. the deployment TOML's [limits])."""
+    lim = limits or PUMA560
+    drive = None if tau_max is None else tuple(float(x) for x in _vec3("tau_max", tau_max, 0.0))
+    if relaxed:
+        base = {} if drive is None else {"tau_max": drive}
+    else:
+        t = lim.tau_max if drive is None else tuple(min(a, b) for a, b in zip(lim.tau_max, drive))
+        base = dict(PLAUSIBILITY, q_min=lim.q_min, q_max=lim.q_max, qd_max=lim.qd_max,
+                    tau_max=t, tau_rate_max=lim.tau_rate_max,
+                    following_error_max=lim.following_error_max)
+        if realtime:
+            base.update(watchdog_cycles=3, watchdog_timeout=0.05)
+    base.update(overrides)
+    return SafetyConfig(**base)
+
+
+def with_drive_limits(cfg: SafetyConfig, drives) -> SafetyConfig:
+    """``cfg`` with ``tau_max`` lowered to what the drive set reports (``drives.max_torque``, N m
+    per joint, from 0x6072 x 0x6076 read at boot) and, failing that, to its codec's range
+    (int16 per mille of ``rated_torque``: 32.767 x rated), so the clamp is always before the
+    codec. Drivers that report neither leave ``cfg`` as it is."""
+    caps = []
+    mt = getattr(drives, "max_torque", None)
+    if mt is not None:
+        caps.append([float(x) for x in mt])
+    for rated in (getattr(getattr(drives, "calibration", None), "rated_torque", None),
+                  getattr(drives, "rated_torque", None)):
+        if rated is not None:
+            caps.append([32767.0 * float(r) / 1000.0 for r in rated])
+    caps = [c for c in caps if len(c) == 3 and all(math.isfinite(x) and x > 0 for x in c)]
+    if not caps:
+        return cfg
+    cap = [min(c[j] for c in caps) for j in range(3)]
+    t = tuple(min(a, b) for a, b in zip(cfg.tau_max, cap))
+    return cfg if t == cfg.tau_max else cfg.with_(tau_max=t)
+
+
+# -- kernel state: one table -------------------------------------------------------------------------
+#: The kernels' state vector ``st`` (float64; integers up to 2^53 are exact), one row per slot:
+#: (name, length, meaning). The offsets below are computed from it by :func:`_slot`, in order;
+#: nothing else numbers the slots (:meth:`SafetyLayer.state` names them for a report).
+STATE_LAYOUT: list = []
+
+
+def _slot(name: str, n: int = 1, doc: str = "") -> int:
+    """Append a slot of ``n`` floats to :data:`STATE_LAYOUT`; returns its offset."""
+    off = sum(k for _, k, _ in STATE_LAYOUT)
+    STATE_LAYOUT.append((name, n, doc))
+    return off
+
+
+_FLAGS = _slot("flags", 1, "reason bits raised this cycle")
+_PREV = _slot("prev_flags", 1, "reason bits of the previous cycle (episode starts)")
+_HOLD = _slot("hold", 1, "consecutive stale / missing encoder cycles")
+_FHOLD = _slot("force_hold", 1, "consecutive bad force cycles")
+_STALE_HOLD = _slot("stale_hold", 1, "config: cycles a stale sample may be bridged")
+_STOP = _slot("stop", 1, "reason code of the safe stop (0: none)")
+_LAST_SEQ = _slot("last_seq", 1, "encoder sequence of this cycle")
+_LAST_FSEQ = _slot("last_fseq", 1, "force-sensor sequence of the previous cycle")
+_MAX_AGE = _slot("max_age", 1, "config: max sample age, s (inf: unchecked)")
+_SELF_POSTED = _slot("self_posted", 1, "reason bits whose event mark() already queued")
+_TAU_PREV = _slot("tau_prev", 3, "last command sent (rate-limit reference)")
+_STOP_VALUE = _slot("stop_value", 1, "cycles / count behind the stop")
+_ENC_HAVE = _slot("enc_have", 1, "an accepted encoder baseline exists")
+_ENC_N = _slot("enc_n", 1, "cycles since the baseline sample (missed deadlines included)")
+_MISSED_ACC = _slot("missed_acc", 1, "deadlines missed this cycle (mark_kernel adds them)")
+_JUMP_MARGIN = _slot("jump_margin", 1, "config: encoder_jump_margin, rad")
+_JUMP_RATE = _slot("jump_rate", 3, "config: qd_max T per joint, rad per cycle")
+_Q_LAST = _slot("q_last", 3, "baseline q: the last accepted fresh sample")
+_FFROZEN_N = _slot("force_frozen_n", 1, "config: force_frozen_frames")
+_FSAME = _slot("force_same", 1, "force reads bit-identical to the previous one, in a row")
+_W_LAST = _slot("w_last", 6, "previous wrench (frozen-force detector)")
+_FDEG_ON = _slot("force_degrade_on", 1, "the controller can hold position without force data")
+_FDEG = _slot("force_degraded", 1, "in position hold")
+_FHOLD_MAX = _slot("force_hold_max", 1, "config: bad force cycles allowed in position hold")
+_FFRESH = _slot("force_fresh", 1, "consecutive good force cycles")
+_FFRESH_NEED = _slot("force_fresh_need", 1, "config: good force cycles to leave position hold")
+_FCODE = _slot("force_code", 1, "reason of the last bad force cycle")
+_JUMP_VALUE = _slot("jump_value", 1, "largest encoder jump seen, rad")
+_JUMP_JOINT = _slot("jump_joint", 1, "joint of that jump")
+_PERIOD = _slot("period", 1, "config: T, s")
+_SEQ_HIST = _slot("seq_hist", SEQ_HISTORY, "encoder sequences seen (ring; -1: empty)")
+_SEQ_HIST_I = _slot("seq_hist_i", 1, "next write index of seq_hist")
+_QD_LAST = _slot("qd_last", 3, "baseline qd")
+_CONS_MARGIN = _slot("consistency_margin", 1, "config: encoder_consistency_margin, rad")
+_CONS_LEAK = _slot("consistency_leak", 1, "config: exp(-T / encoder_consistency_window_s)")
+_CONS_ACC = _slot("consistency_sum", 3, "leaky sum of q_k - q_k-1 - T (qd_k + qd_k-1)/2, rad")
+_CONS_PEAK = _slot("consistency_peak", 3, "largest |consistency_sum| seen, rad")
+_ENC_SAME = _slot("enc_same", 3, "fresh reads of (q_j, qd_j) bit-identical in a row")
+_EFROZEN_N = _slot("enc_frozen_n", 1, "config: encoder_frozen_frames (0: off)")
+_EFROZEN_SPEED = _slot("enc_frozen_speed", 1, "config: encoder_frozen_speed, rad/s")
+_FE_MAX = _slot("following_error_max", 3, "config: |q_ref - q| bound per joint, rad")
+_FE_PEAK = _slot("following_error_peak", 3, "largest |q_ref - q| seen, rad")
+_DET_VALUE = _slot("detail_value", 1, "value behind a plausibility / following-error stop")
+_DET_JOINT = _slot("detail_joint", 1, "joint of that stop")
+_F_MAX = _slot("force_max", 1, "config: |F| bound per axis, N")
+_M_MAX = _slot("moment_max", 1, "config: |M| bound per axis, N m")
+_F_MASK = _slot("force_status_mask", 1, "config: F/T status bits that invalidate a frame")
+_FSTATUS = _slot("force_status", 1, "status of the last invalid F/T frame")
+_TAU_PEAK = _slot("tau_peak", 3, "largest |command sent| (after the filter), N m")
+_RAW_PEAK = _slot("raw_peak", 3, "largest |controller output| (before the filter), N m")
+_ST_SIZE = sum(k for _, k, _ in STATE_LAYOUT)
 
 # check_inputs actions
 RUN, HOLD, STOP, ENTER_POSITION_HOLD, LEAVE_POSITION_HOLD = 0, 1, 2, 3, 4
 
 
 @jit
-def check_inputs_kernel(q, qd, wrench, lim, st, seq, fseq, age):
-    """0: run the controller, 1: hold the last command, 2: safe stop (st[_STOP] = reason),
-    3: enter position hold, then run, 4: leave position hold, then run (force degrade, only
-    with st[_FDEG_ON] set: the controller can hold position without the force sensor).
+def _or_flags(st, bits):
+    st[_FLAGS] = float(np.int64(st[_FLAGS]) | bits)
 
-    seq: encoder sequence (< 0: no sample); fseq: force-sensor sequence, -2 if there is none;
-    age: now - sample stamp in s, or -1 when unknown."""
+
+@jit
+def _seen(st, seq):
+    """The encoder sequence was already delivered among the last SEQ_HISTORY samples."""
+    for i in range(SEQ_HISTORY):
+        if st[_SEQ_HIST + i] == seq:
+            return True
+    return False
+
+
+@jit
+def _remember(st, seq):
+    i = np.int64(st[_SEQ_HIST_I])
+    st[_SEQ_HIST + i] = seq
+    st[_SEQ_HIST_I] = float((i + 1) % SEQ_HISTORY)
+
+
+@jit
+def _motion_kernel(q, qd, st):
+    """Velocity consistency and frozen-joint checks of a fresh, finite sample against the
+    baseline (the previous accepted sample, st[_ENC_N] cycles ago); returns reason bits."""
+    flags = 0
+    n = st[_ENC_N]
+    if n > CONSISTENCY_MAX_GAP:       # too long since the last fresh sample: restart
+        for i in range(3):
+            st[_CONS_ACC + i] = 0.0
+            st[_ENC_SAME + i] = 0.0
+        return 0
+    leak = st[_CONS_LEAK] ** n
+    h = 0.5 * n * st[_PERIOD]
+    for i in range(3):
+        r = (q[i] - st[_Q_LAST + i]) - h * (qd[i] + st[_QD_LAST + i])
+        a = st[_CONS_ACC + i] * leak + r
+        st[_CONS_ACC + i] = a
+        a = abs(a)
+        if a > st[_CONS_PEAK + i]:
+            st[_CONS_PEAK + i] = a
+        if a > st[_CONS_MARGIN]:
+            flags |= 1 << _R_ENCODER_INCONSISTENT
+            if a > st[_DET_VALUE]:
+                st[_DET_VALUE] = a
+                st[_DET_JOINT] = i
+        if q[i] == st[_Q_LAST + i] and qd[i] == st[_QD_LAST + i]:
+            st[_ENC_SAME + i] += 1.0
+            if st[_EFROZEN_N] > 0.0 and st[_ENC_SAME + i] + 1.0 >= st[_EFROZEN_N] and \
+                    abs(qd[i]) >= st[_EFROZEN_SPEED]:
+                flags |= 1 << _R_ENCODER_FROZEN
+                st[_DET_JOINT] = i
+        else:
+            st[_ENC_SAME + i] = 0.0
+    return flags
+
+
+@jit
+def _encoder_kernel(q, qd, lim, st, seq, age):
+    """Limits, freshness ("already seen", age) and plausibility of the encoder sample; returns
+    the reason bits."""
     flags = 0
     bad_meas = False
     for i in range(3):
@@ -242,144 +522,209 @@ def check_inputs_kernel(q, qd, wrench, lim, st, seq, fseq, age):
         if not (math.isfinite(a) and math.isfinite(b)):
             bad_meas = True
         else:
-            if a < lim[0, i] or a > lim[1, i]:
-                flags |= 1 << 4
-            if abs(b) > lim[2, i]:
-                flags |= 1 << 5
+            if a < lim[_QMIN, i] or a > lim[_QMAX, i]:
+                flags |= 1 << _R_POSITION_LIMIT
+            if abs(b) > lim[_QDMAX, i]:
+                flags |= 1 << _R_VELOCITY_LIMIT
     if bad_meas:
-        flags = 1 << 8          # limits of a NaN sample mean nothing
+        flags = 1 << _R_SENSOR_NONFINITE          # limits of a NaN sample mean nothing
     fresh = False
     if seq < 0:
-        flags |= 1 << 7
-    elif seq == st[6]:
-        flags |= 1 << 6
-    elif age > st[8]:
-        flags |= 1 << 6
+        flags |= 1 << _R_SENSOR_MISSING
+    elif _seen(st, seq):
+        flags |= 1 << _R_SENSOR_STALE
     else:
-        fresh = True
-    st[6] = seq
+        _remember(st, seq)
+        if age > st[_MAX_AGE]:
+            flags |= 1 << _R_SENSOR_STALE
+        else:
+            fresh = True
+    st[_LAST_SEQ] = seq
     # encoder plausibility: a fresh sample may not move further than qd_max over the time
     # since the baseline sample (+ margin); a jump is not taken as the new baseline
-    st[17] += 1.0 + st[18]
-    st[18] = 0.0
+    st[_ENC_N] += 1.0 + st[_MISSED_ACC]
+    st[_MISSED_ACC] = 0.0
     if fresh and not bad_meas:
         jump = False
-        if st[16] > 0.0:
-            n = st[17]
+        if st[_ENC_HAVE] > 0.0:
+            n = st[_ENC_N]
             for i in range(3):
-                d = abs(q[i] - st[23 + i])
-                if d > st[20 + i] * n + st[19]:
+                d = abs(q[i] - st[_Q_LAST + i])
+                if d > st[_JUMP_RATE + i] * n + st[_JUMP_MARGIN]:
                     jump = True
-                    if d > st[40]:
-                        st[40] = d
-                        st[41] = i
+                    if d > st[_JUMP_VALUE]:
+                        st[_JUMP_VALUE] = d
+                        st[_JUMP_JOINT] = i
         if jump:
-            flags |= 1 << 15
+            flags |= 1 << _R_ENCODER_JUMP
         else:
+            if st[_ENC_HAVE] > 0.0:
+                flags |= _motion_kernel(q, qd, st)
             for i in range(3):
-                st[23 + i] = q[i]
-            st[16] = 1.0
-            st[17] = 0.0
-    fcode = 0
-    if fseq != -2:
-        if fseq < 0 or fseq == st[7]:
-            fcode = 9
-        for i in range(wrench.shape[0]):
-            if not math.isfinite(wrench[i]):
-                fcode = 9
-        if fcode == 0 and st[26] > 0.0:     # counter advances: do the values?
-            same = True
-            for i in range(wrench.shape[0]):
-                if wrench[i] != st[28 + i]:
-                    same = False
-                st[28 + i] = wrench[i]
-            st[27] = st[27] + 1.0 if same else 0.0
-            if st[27] >= st[26]:
-                fcode = 16
-        st[7] = fseq
-        if fcode:
-            flags |= 1 << fcode
-            st[3] += 1.0
-            st[39] = fcode
-            st[37] = 0.0
-        else:
-            st[3] = 0.0
-            st[37] += 1.0
-    st[0] = float(np.int64(st[0]) | flags)
-    if flags & ((1 << 4) | (1 << 5)):
-        st[5] = 4.0 if flags & (1 << 4) else 5.0
-        return 2
-    if flags & (1 << 8):            # a NaN/Inf sample is invalid, not late: stop now
-        st[5] = 8.0
-        st[13] = 1.0
-        return 2
-    if flags & (1 << 15):
-        st[5] = 15.0
-        st[13] = st[17]
-        return 2
-    if flags & ((1 << 6) | (1 << 7)):
-        st[2] += 1.0
-        if st[2] > st[4]:
-            st[5] = 7.0 if flags & (1 << 7) else 6.0
-            st[13] = st[2]
-            return 2
-        return 1
-    st[2] = 0.0
-    if fcode:
-        if st[35] > 0.0:                    # in position hold: bounded
-            if st[3] > st[36]:
-                st[5] = st[39]
-                st[13] = st[3]
-                return 2
-            st[0] = float(np.int64(st[0]) | (1 << 19))
-            return 0
-        if st[3] > st[4]:
-            if st[34] > 0.0:                # degrade instead of a stop
-                st[35] = 1.0
-                st[0] = float(np.int64(st[0]) | (1 << 19))
-                return 3
-            st[5] = st[39]
-            st[13] = st[3]
-            return 2
-        return 1
-    if st[35] > 0.0:                        # in position hold, force fresh again
-        if st[37] >= st[38]:
-            st[35] = 0.0
-            return 4
-        st[0] = float(np.int64(st[0]) | (1 << 19))
-    return 0
+                st[_Q_LAST + i] = q[i]
+                st[_QD_LAST + i] = qd[i]
+            st[_ENC_HAVE] = 1.0
+            st[_ENC_N] = 0.0
+    return flags
 
 
 @jit
-def filter_kernel(tau_raw, lim, st, tau_out):
+def _force_kernel(wrench, st, fseq, fstat):
+    """0, or the reason of a bad force cycle: FORCE_STALE (sequence unchanged or < 0, NaN),
+    FORCE_INVALID (status bits, magnitude bound), FORCE_FROZEN (values bit-identical while the
+    counter advances)."""
+    fcode = 0
+    if fseq < 0 or fseq == st[_LAST_FSEQ]:
+        fcode = _R_FORCE_STALE
+    for i in range(wrench.shape[0]):
+        if not math.isfinite(wrench[i]):
+            fcode = _R_FORCE_STALE
+    if fcode == 0:
+        if np.int64(fstat) & np.int64(st[_F_MASK]):
+            fcode = _R_FORCE_INVALID
+            st[_FSTATUS] = fstat
+        else:
+            for i in range(wrench.shape[0]):
+                if abs(wrench[i]) > (st[_F_MAX] if i < 3 else st[_M_MAX]):
+                    fcode = _R_FORCE_INVALID
+                    st[_FSTATUS] = -1.0 - i          # -1 - axis: the magnitude bound
+    if fcode == 0 and st[_FFROZEN_N] > 0.0:     # counter advances: do the values?
+        same = True
+        for i in range(wrench.shape[0]):
+            if wrench[i] != st[_W_LAST + i]:
+                same = False
+            st[_W_LAST + i] = wrench[i]
+        st[_FSAME] = st[_FSAME] + 1.0 if same else 0.0
+        if st[_FSAME] >= st[_FFROZEN_N]:
+            fcode = _R_FORCE_FROZEN
+    st[_LAST_FSEQ] = fseq
+    return fcode
+
+
+@jit
+def check_inputs_kernel(q, qd, wrench, lim, st, seq, fseq, age, fstat):
+    """0: run the controller, 1: hold the last command, 2: safe stop (st[_STOP] = reason),
+    3: enter position hold, then run, 4: leave position hold, then run (force degrade, only
+    with st[_FDEG_ON] set: the controller can hold position without the force sensor).
+
+    seq: encoder sequence (< 0: no sample); fseq: force-sensor sequence, -2 if there is none;
+    age: now - sample stamp in s, or -1 when unknown; fstat: the F/T frame's status bits."""
+    flags = _encoder_kernel(q, qd, lim, st, seq, age)
+    fcode = 0
+    if fseq != -2:
+        fcode = _force_kernel(wrench, st, fseq, fstat)
+        if fcode:
+            flags |= 1 << fcode
+            st[_FHOLD] += 1.0
+            st[_FCODE] = fcode
+            st[_FFRESH] = 0.0
+        else:
+            st[_FHOLD] = 0.0
+            st[_FFRESH] += 1.0
+    _or_flags(st, flags)
+    if flags & ((1 << _R_POSITION_LIMIT) | (1 << _R_VELOCITY_LIMIT)):
+        st[_STOP] = _R_POSITION_LIMIT if flags & (1 << _R_POSITION_LIMIT) else _R_VELOCITY_LIMIT
+        return STOP
+    if flags & (1 << _R_SENSOR_NONFINITE):    # a NaN/Inf sample is invalid, not late: stop now
+        st[_STOP] = _R_SENSOR_NONFINITE
+        st[_STOP_VALUE] = 1.0
+        return STOP
+    if flags & (1 << _R_ENCODER_JUMP):
+        st[_STOP] = _R_ENCODER_JUMP
+        st[_STOP_VALUE] = st[_ENC_N]
+        return STOP
+    if flags & ((1 << _R_ENCODER_FROZEN) | (1 << _R_ENCODER_INCONSISTENT)):
+        st[_STOP] = _R_ENCODER_FROZEN if flags & (1 << _R_ENCODER_FROZEN) \
+            else _R_ENCODER_INCONSISTENT
+        return STOP
+    if flags & ((1 << _R_SENSOR_STALE) | (1 << _R_SENSOR_MISSING)):
+        st[_HOLD] += 1.0
+        if st[_HOLD] > st[_STALE_HOLD]:
+            st[_STOP] = _R_SENSOR_MISSING if flags & (1 << _R_SENSOR_MISSING) else _R_SENSOR_STALE
+            st[_STOP_VALUE] = st[_HOLD]
+            return STOP
+        return HOLD
+    st[_HOLD] = 0.0
+    return _force_action(st, fcode)
+
+
+@jit
+def _force_action(st, fcode):
+    """What a cycle with fresh encoder data does about the force sensor."""
+    if fcode:
+        if st[_FDEG] > 0.0:                    # in position hold: bounded
+            if st[_FHOLD] > st[_FHOLD_MAX]:
+                st[_STOP] = st[_FCODE]
+                st[_STOP_VALUE] = st[_FHOLD]
+                return STOP
+            _or_flags(st, 1 << _R_POSITION_HOLD)
+            return RUN
+        if st[_FHOLD] > st[_STALE_HOLD]:
+            if st[_FDEG_ON] > 0.0:             # degrade instead of a stop
+                st[_FDEG] = 1.0
+                _or_flags(st, 1 << _R_POSITION_HOLD)
+                return ENTER_POSITION_HOLD
+            st[_STOP] = st[_FCODE]
+            st[_STOP_VALUE] = st[_FHOLD]
+            return STOP
+        return HOLD
+    if st[_FDEG] > 0.0:                        # in position hold, force fresh again
+        if st[_FFRESH] >= st[_FFRESH_NEED]:
+            st[_FDEG] = 0.0
+            return LEAVE_POSITION_HOLD
+        _or_flags(st, 1 << _R_POSITION_HOLD)
+    return RUN
+
+
+@jit
+def filter_kernel(tau_raw, lim, st, tau_out, q, q_ref):
     """tau_out <- clamp(tau_raw, +-tau_max), then rate-limited against the last command
-    (st[10:13]); returns 1 (tau_out untouched, st[_STOP] = 1) if tau_raw is not finite."""
+    (st[_TAU_PREV]); returns 1 (tau_out untouched, st[_STOP] = the reason) if tau_raw is not
+    finite or a joint is further than following_error_max from its reference q_ref."""
     for i in range(3):
         if not math.isfinite(tau_raw[i]):
-            st[0] = float(np.int64(st[0]) | (1 << 1))
-            st[5] = 1.0
+            _or_flags(st, 1 << _R_NONFINITE_TORQUE)
+            st[_STOP] = _R_NONFINITE_TORQUE
             return 1
+    fe = False
+    for i in range(3):
+        d = abs(q_ref[i] - q[i])
+        if d > st[_FE_PEAK + i]:
+            st[_FE_PEAK + i] = d
+        if d > st[_FE_MAX + i]:
+            fe = True
+            if d > st[_DET_VALUE]:
+                st[_DET_VALUE] = d
+                st[_DET_JOINT] = i
+    if fe:
+        _or_flags(st, 1 << _R_FOLLOWING_ERROR)
+        st[_STOP] = _R_FOLLOWING_ERROR
+        return 1
     flags = 0
     for i in range(3):
         v = tau_raw[i]
-        m = lim[3, i]
+        if abs(v) > st[_RAW_PEAK + i]:
+            st[_RAW_PEAK + i] = abs(v)
+        m = lim[_TAUMAX, i]
         if v > m:
             v = m
-            flags |= 1 << 2
+            flags |= 1 << _R_TORQUE_LIMIT
         elif v < -m:
             v = -m
-            flags |= 1 << 2
-        p = st[10 + i]
-        r = lim[4, i]
+            flags |= 1 << _R_TORQUE_LIMIT
+        p = st[_TAU_PREV + i]
+        r = lim[_DTAUMAX, i]
         d = v - p
         if d > r:
             v = p + r
-            flags |= 1 << 3
+            flags |= 1 << _R_TORQUE_RATE
         elif d < -r:
             v = p - r
-            flags |= 1 << 3
+            flags |= 1 << _R_TORQUE_RATE
         tau_out[i] = v
-    st[0] = float(np.int64(st[0]) | flags)
+        if abs(v) > st[_TAU_PEAK + i]:
+            st[_TAU_PEAK + i] = abs(v)
+    _or_flags(st, flags)
     return 0
 
 
@@ -387,7 +732,7 @@ def filter_kernel(tau_raw, lim, st, tau_out):
 def sent_kernel(st, tau):
     """The command that went out: the rate limit's reference."""
     for i in range(3):
-        st[10 + i] = tau[i]
+        st[_TAU_PREV + i] = tau[i]
 
 
 @jit
@@ -415,10 +760,10 @@ def nn_check(phi, theta, out_bound, w_bound):
 def mark_kernel(st, evbuf, evctr, k, code, value, aux):
     """Set reason ``code`` in this cycle's flags and queue its event (the reasons that carry
     a value: deadline misses, watchdog, NN divergence, stops)."""
-    st[0] = float(np.int64(st[0]) | (1 << code))
-    st[9] = float(np.int64(st[9]) | (1 << code))
-    if code == 11:                  # skipped cycles: the encoder-jump allowance grows with them
-        st[18] += value
+    st[_FLAGS] = float(np.int64(st[_FLAGS]) | (1 << code))
+    st[_SELF_POSTED] = float(np.int64(st[_SELF_POSTED]) | (1 << code))
+    if code == _R_DEADLINE_MISSED:  # skipped cycles: the encoder-jump allowance grows with them
+        st[_MISSED_ACC] += value
     _push_event(evbuf, evctr, k, code, value, aux)
 
 
@@ -442,8 +787,8 @@ def end_cycle_kernel(st, counts, evbuf, evctr, k):
     """counts[r] += 1 for every reason r raised this cycle; an event for each reason that was
     not raised the cycle before (episode start) unless mark_kernel already posted it. Returns
     this cycle's flags (float) and clears them."""
-    flags = np.int64(st[0])
-    new = flags & ~np.int64(st[1]) & ~np.int64(st[9])
+    flags = np.int64(st[_FLAGS])
+    new = flags & ~np.int64(st[_PREV]) & ~np.int64(st[_SELF_POSTED])
     r = 0
     f = flags
     while f:
@@ -453,10 +798,10 @@ def end_cycle_kernel(st, counts, evbuf, evctr, k):
                 _push_event(evbuf, evctr, k, r, 0.0, 0.0)
         f >>= 1
         r += 1
-    st[1] = st[0]
-    out = st[0]
-    st[0] = 0.0
-    st[9] = 0.0
+    st[_PREV] = st[_FLAGS]
+    out = st[_FLAGS]
+    st[_FLAGS] = 0.0
+    st[_SELF_POSTED] = 0.0
     return out
 
 
@@ -519,6 +864,16 @@ class SafetyLayer:
         st[_FHOLD_MAX] = c.force_hold_max
         st[_FFRESH_NEED] = c.force_fresh_cycles
         st[_FDEG_ON] = 1.0 if self.position_hold_capable else 0.0
+        st[_PERIOD] = self.period
+        st[_SEQ_HIST:_SEQ_HIST + SEQ_HISTORY] = -1.0
+        st[_CONS_MARGIN] = c.encoder_consistency_margin
+        st[_CONS_LEAK] = math.exp(-self.period / c.encoder_consistency_window_s)
+        st[_EFROZEN_N] = c.encoder_frozen_frames
+        st[_EFROZEN_SPEED] = c.encoder_frozen_speed
+        st[_FE_MAX:_FE_MAX + 3] = c.following_error_max
+        st[_F_MAX] = c.force_max
+        st[_M_MAX] = c.moment_max
+        st[_F_MASK] = c.force_status_mask
         self.counts[:] = 0
         self.events.clear()
         self.fallback_reason = None
@@ -539,25 +894,28 @@ class SafetyLayer:
         """After a re-arm: forget the stop and the hold / degrade counters (counts, events,
         the encoder baseline and the rate limiter's reference stay)."""
         st = self.st
-        for i in (_HOLD, _FHOLD, _STOP, _STOP_VALUE, _FDEG, _FFRESH, _JUMP_VALUE, _JUMP_JOINT):
+        for i in (_HOLD, _FHOLD, _STOP, _STOP_VALUE, _FDEG, _FFRESH, _JUMP_VALUE, _JUMP_JOINT,
+                  _DET_VALUE, _DET_JOINT, _FSTATUS):
             st[i] = 0.0
 
     # -- per cycle (allocation-free) -------------------------------------------------------------
-    def check_inputs(self, k, seq, meas, age, fseq) -> int:
-        """0: run the controller; 1: hold the last command; 2: safe stop."""
+    def check_inputs(self, k, seq, meas, age, fseq, fstat=0) -> int:
+        """0: run the controller; 1: hold the last command; 2: safe stop (3 / 4: enter / leave
+        position hold, then run). ``fstat``: the F/T frame's status bits."""
         return check_inputs_kernel(meas.q, meas.qd, meas.wrench, self.lim, self.st, seq, fseq,
-                                   age)
+                                   age, fstat)
 
     def check_nn(self, k, net) -> int:
         """0, or the divergence kind (then NN_DIVERGED is raised and posted)."""
         kind = nn_check(net.ws.phi, net.state.theta, self.nn_out_bound, self.nn_w_bound)
         if kind:
-            mark_kernel(self.st, self._evbuf, self._evctr, k, 10, 0.0, kind)
+            mark_kernel(self.st, self._evbuf, self._evctr, k, _R_NN_DIVERGED, 0.0, kind)
         return kind
 
-    def filter(self, tau_raw, tau_out) -> bool:
-        """tau_out <- the command to send; False if it must not be sent (NONFINITE_TORQUE)."""
-        return filter_kernel(tau_raw, self.lim, self.st, tau_out) == 0
+    def filter(self, tau_raw, tau_out, q, q_ref) -> bool:
+        """tau_out <- the command to send; False if it must not be sent (NONFINITE_TORQUE,
+        FOLLOWING_ERROR: ``q`` measured, ``q_ref`` this cycle's reference)."""
+        return filter_kernel(tau_raw, self.lim, self.st, tau_out, q, q_ref) == 0
 
     def sent(self, tau) -> None:
         sent_kernel(self.st, tau)
@@ -581,8 +939,9 @@ class SafetyLayer:
         if code == Reason.NONFINITE_TORQUE:
             detail = "controller output is NaN/Inf"
         elif code == Reason.SENSOR_STALE:
-            detail = (f"no new encoder sample for {n} cycles (stale_hold = {c.stale_hold}, "
-                      f"last sequence {int(self.st[_LAST_SEQ])})")
+            detail = (f"no new encoder sample for {n} cycles (sequence unchanged or already "
+                      f"seen, or too old; stale_hold = {c.stale_hold}, last sequence "
+                      f"{int(self.st[_LAST_SEQ])})")
         elif code == Reason.SENSOR_MISSING:
             detail = f"encoder reports no sample (sequence < 0) for {n} cycles"
         elif code == Reason.SENSOR_NONFINITE:
@@ -600,6 +959,9 @@ class SafetyLayer:
             detail = (f"joint {j + 1} moved {self.st[_JUMP_VALUE]:.4f} rad in {n} cycle(s), "
                       f"more than qd_max T n + margin = {allow:.4f} rad: re-reference the "
                       f"encoder")
+        elif code in (Reason.ENCODER_FROZEN, Reason.ENCODER_INCONSISTENT,
+                      Reason.FOLLOWING_ERROR, Reason.FORCE_INVALID):
+            detail = self._plausibility_detail(code, meas)
         elif code == Reason.POSITION_LIMIT:
             q = "" if meas is None else f"q = {np.round(meas.q, 4).tolist()} "
             detail = f"{q}outside [{list(c.q_min)}, {list(c.q_max)}]"
@@ -609,6 +971,34 @@ class SafetyLayer:
         else:
             detail = ACTIONS.get(code, "")
         return f"{code.name}: {detail}"
+
+    def _plausibility_detail(self, code, meas) -> str:
+        st, c = self.st, self.config
+        j = int(st[_DET_JOINT])
+        if code == Reason.ENCODER_FROZEN:
+            qd = "" if meas is None else f" (qd = {meas.qd[j]:.4f} rad/s)"
+            return (f"joint {j + 1}: position and velocity bit-identical for "
+                    f"{int(st[_ENC_SAME + j]) + 1} fresh samples while it reports motion{qd} "
+                    f"(encoder_frozen_frames = {c.encoder_frozen_frames}, encoder_frozen_speed = "
+                    f"{c.encoder_frozen_speed:g} rad/s): a drive repeating its last sample")
+        if code == Reason.ENCODER_INCONSISTENT:
+            return (f"joint {j + 1}: position change and reported velocity disagree by "
+                    f"{st[_DET_VALUE]:.4f} rad (leaky sum over "
+                    f"{c.encoder_consistency_window_s:g} s > encoder_consistency_margin = "
+                    f"{c.encoder_consistency_margin:g} rad): a replayed or re-ordered sample")
+        if code == Reason.FOLLOWING_ERROR:
+            return (f"joint {j + 1} is {st[_DET_VALUE]:.4f} rad from its reference "
+                    f"(following_error_max = {c.following_error_max[j]:g} rad)")
+        n = int(st[_STOP_VALUE])
+        s = int(st[_FSTATUS])
+        if s >= 0:
+            what = f"F/T frame status 0x{s:02X} (mask 0x{c.force_status_mask:02X}: " + \
+                ", ".join(_FT_STATUS_NAMES[b] for b in sorted(_FT_STATUS_NAMES) if s & b) + ")"
+        else:
+            axis = -1 - s
+            what = (f"|{_AXES[axis]}| beyond " + (f"force_max = {c.force_max:g} N" if axis < 3
+                                                 else f"moment_max = {c.moment_max:g} N m"))
+        return f"{what} for {n} cycles" + self._hold_note()
 
     def _hold_note(self) -> str:
         if self.position_hold_capable:
@@ -620,10 +1010,36 @@ class SafetyLayer:
         f = int(flags)
         return [r.name for r in Reason if r and f >> int(r) & 1]
 
+    def peak_torque(self) -> dict:
+        """Largest |command| sent per joint (after the filter: what reached the drivers),
+        the largest controller output, and the limit: the ``peak_torque`` JSON entry."""
+        st = self.st
+        return {"value": [float(x) for x in st[_TAU_PEAK:_TAU_PEAK + 3]],
+                "controller": [float(x) for x in st[_RAW_PEAK:_RAW_PEAK + 3]],
+                "max": [None if math.isinf(x) else float(x) for x in self.config.tau_max]}
+
+    def margins(self) -> dict:
+        """How close the run came to the plausibility bounds (rad): largest following error
+        and largest velocity-consistency sum per joint."""
+        st = self.st
+        return {"following_error": [float(x) for x in st[_FE_PEAK:_FE_PEAK + 3]],
+                "consistency": [float(x) for x in st[_CONS_PEAK:_CONS_PEAK + 3]]}
+
+    def state(self) -> dict:
+        """The kernel state by slot name (:data:`STATE_LAYOUT`), for a report or a debugger."""
+        out, off = {}, 0
+        for name, n, _ in STATE_LAYOUT:
+            v = self.st[off:off + n]
+            out[name] = float(v[0]) if n == 1 else [float(x) for x in v]
+            off += n
+        return out
+
     def summary(self) -> dict:
         return {"counts": {r.name: int(self.counts[r]) for r in Reason if self.counts[r]},
                 "events_dropped": self.events.dropped,
-                "fallback": self.fallback_reason}
+                "fallback": self.fallback_reason,
+                "peak_torque": self.peak_torque(),
+                "margins": self.margins()}
 
     def log_events(self, buf: np.ndarray | None = None) -> int:
         """Drain queued events into the ``firmware_py.safety`` logger (non-real-time side).
@@ -657,6 +1073,28 @@ def describe_event(k, code, value, aux) -> str:
         return (f"cycle {k}: RESUMED: drives re-armed after {value:.0f} cycle(s) stopped, "
                 f"blending back onto the trajectory over {aux:.0f} cycles")
     return f"cycle {k}: {code.name}: {act}"
+
+
+_AXES = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
+_FT_STATUS_NAMES = {0x01: "saturated", 0x02: "overtemperature", 0x04: "tare in progress",
+                    0x08: "tare active", 0x10: "overrun", 0x20: "supply fault",
+                    0x40: "command error", 0x80: "sync sample"}
+
+
+def force_status_source(sensor):
+    """The driver object whose own ``status`` attribute is the F/T frame status behind
+    ``sensor`` (through wrappers that keep the real sensor as ``inner`` or ``_sensor``), or None
+    if it reports none. The executive reads ``.status`` of it each cycle (a plain attribute)."""
+    s = sensor
+    for _ in range(8):
+        d = getattr(s, "__dict__", None)
+        if d is None:
+            return None
+        st = d.get("status")
+        if isinstance(st, int) and not isinstance(st, bool):
+            return s
+        s = d.get("inner", d.get("_sensor"))
+    return None
 
 
 class DriveMonitor:

@@ -18,8 +18,8 @@ from firmware_py.controllers.base import Controller
 from firmware_py.errors import ConfigError
 from firmware_py.executive import Clock, Executive
 from firmware_py.model import RobotModel, nominal, true_robot
-from firmware_py.safety import (_ENC_HAVE, _FFROZEN_N, _JUMP_RATE, _Q_LAST, _ST_SIZE, _W_LAST,
-                                N_REASONS, Reason, SafetyConfig, SafetyLayer,
+from firmware_py import safety as S
+from firmware_py.safety import (N_REASONS, Reason, SafetyConfig, SafetyLayer,
                                 check_inputs_kernel, end_cycle_kernel, filter_kernel,
                                 mark_kernel, nn_check)
 from firmware_py.telemetry import Telemetry
@@ -331,23 +331,33 @@ def test_nn_guard_is_armed_for_generic_schemes_and_ct_base():
 # -- bookkeeping -----------------------------------------------------------------------------------
 
 def test_reason_codes_in_kernels_match_the_enum():
-    """The kernels use literal bit numbers (numba freezes globals): check each against Reason."""
+    """The kernels use plain-int copies of the reason codes (numba types IntEnum members apart):
+    check each against Reason, and each kernel's reaction."""
+    for r in Reason:
+        name = "_R_" + r.name
+        if hasattr(S, name):
+            assert getattr(S, name) == int(r), name
     lim = np.array([[-1.0] * 3, [1.0] * 3, [2.0] * 3, [10.0] * 3, [1.0] * 3])
+    layer = SafetyLayer(SafetyConfig(stale_hold=0, max_sample_age=0.001, force_frozen_frames=1,
+                                     encoder_jump_margin=0.0,
+                                     force_status_mask=S.FT_STATUS_INVALID, force_max=100.0),
+                        T)
 
     def inputs(q=(0, 0, 0), qd=(0, 0, 0), seq=5, last=4, fseq=-2, age=-1.0, q_last=None,
-               w=None, frozen_n=0.0):
-        st = np.zeros(_ST_SIZE)
-        st[4], st[6], st[7], st[8] = 0.0, last, 3, 0.001
-        st[_JUMP_RATE:_JUMP_RATE + 3] = 0.01
-        st[_FFROZEN_N] = frozen_n
+               w=None, fstat=0):
+        layer.reset()
+        st = layer.st
+        S._remember(st, last)
+        st[S._LAST_FSEQ] = 3
+        st[S._JUMP_RATE:S._JUMP_RATE + 3] = 0.01
         if q_last is not None:
-            st[_ENC_HAVE], st[_Q_LAST:_Q_LAST + 3] = 1.0, q_last
+            st[S._ENC_HAVE], st[S._Q_LAST:S._Q_LAST + 3] = 1.0, q_last
         if w is not None:
-            st[_W_LAST:_W_LAST + 6] = w
+            st[S._W_LAST:S._W_LAST + 6] = w
         a = check_inputs_kernel(np.array(q, float), np.array(qd, float),
                                 np.zeros(6) if w is None else np.array(w, float), lim, st,
-                                seq, fseq, age)
-        return a, int(st[0]), int(st[5])
+                                seq, fseq, age, fstat)
+        return a, int(st[S._FLAGS]), int(st[S._STOP])
 
     assert inputs() == (0, 0, 0)
     assert inputs(q=(0, 2, 0))[1:] == (1 << Reason.POSITION_LIMIT, Reason.POSITION_LIMIT)
@@ -360,15 +370,22 @@ def test_reason_codes_in_kernels_match_the_enum():
     assert inputs(q=(0.05, 0, 0), q_last=(0, 0, 0))[1:] == (1 << Reason.ENCODER_JUMP,
                                                              Reason.ENCODER_JUMP)
     assert inputs(q=(0.005, 0, 0), q_last=(0, 0, 0)) == (0, 0, 0)
-    assert inputs(fseq=4, w=[1.0] * 6, frozen_n=1.0)[1:] == (1 << Reason.FORCE_FROZEN,
-                                                              Reason.FORCE_FROZEN)
-    st = np.zeros(_ST_SIZE)
-    out = np.zeros(3)
-    assert filter_kernel(np.array([np.nan, 0, 0]), lim, st, out) == 1
-    assert int(st[0]) == 1 << Reason.NONFINITE_TORQUE and int(st[5]) == Reason.NONFINITE_TORQUE
-    st[:] = 0
-    filter_kernel(np.array([20.0, 0, 0]), lim, st, out)
-    assert int(st[0]) == (1 << Reason.TORQUE_LIMIT) | (1 << Reason.TORQUE_RATE)
+    assert inputs(fseq=4, w=[1.0] * 6)[1:] == (1 << Reason.FORCE_FROZEN, Reason.FORCE_FROZEN)
+    assert inputs(fseq=4, fstat=0x20)[1:] == (1 << Reason.FORCE_INVALID, Reason.FORCE_INVALID)
+    assert inputs(fseq=4, w=[0, 0, 150.0, 0, 0, 0])[1] == 1 << Reason.FORCE_INVALID
+    st = np.zeros(S._ST_SIZE)
+    st[S._FE_MAX:S._FE_MAX + 3] = np.inf
+    out, z = np.zeros(3), np.zeros(3)
+    assert filter_kernel(np.array([np.nan, 0, 0]), lim, st, out, z, z) == 1
+    assert int(st[S._FLAGS]) == 1 << Reason.NONFINITE_TORQUE
+    assert int(st[S._STOP]) == Reason.NONFINITE_TORQUE
+    st[S._FLAGS] = 0
+    filter_kernel(np.array([20.0, 0, 0]), lim, st, out, z, z)
+    assert int(st[S._FLAGS]) == (1 << Reason.TORQUE_LIMIT) | (1 << Reason.TORQUE_RATE)
+    st[S._FLAGS] = 0
+    st[S._FE_MAX:S._FE_MAX + 3] = 0.5
+    assert filter_kernel(np.zeros(3), lim, st, out, z, np.array([0.0, 0.6, 0.0])) == 1
+    assert int(st[S._STOP]) == Reason.FOLLOWING_ERROR and int(st[S._DET_JOINT]) == 1
     phi, th = np.zeros(3, np.float32), np.zeros(5, np.float32)
     assert nn_check(phi, th, 1.0, 1.0) == 0
     phi[0] = np.nan
@@ -380,6 +397,28 @@ def test_reason_codes_in_kernels_match_the_enum():
     flags = end_cycle_kernel(st, counts, ev, evc, 7.0)
     assert int(flags) == 1 << Reason.NN_DIVERGED and counts[Reason.NN_DIVERGED] == 1
     assert evc[0] == 1 and list(ev[0]) == [7.0, Reason.NN_DIVERGED, 0.0, 2.0]
+
+
+def test_state_layout_is_one_table():
+    """Every slot constant is the offset the table gives; the slots tile the vector exactly."""
+    off = 0
+    names = set()
+    for name, n, doc in S.STATE_LAYOUT:
+        assert n >= 1 and doc and name not in names
+        names.add(name)
+        off += n
+    assert off == S._ST_SIZE
+    layer = SafetyLayer(SafetyConfig(), T)
+    st = layer.state()
+    assert list(st) == [n for n, _, _ in S.STATE_LAYOUT]
+    assert st["period"] == T and st["seq_hist"] == [-1.0] * S.SEQ_HISTORY
+
+
+def test_ft_status_mask_matches_the_protocol():
+    from drivers import ft_protocol as ftp
+
+    assert S.FT_STATUS_INVALID == (ftp.STATUS_SATURATED | ftp.STATUS_OVERTEMPERATURE
+                                   | ftp.STATUS_SUPPLY_FAULT)
 
 
 def test_flags_go_into_telemetry_and_events_are_queued_not_logged_in_the_loop(caplog):

@@ -2,10 +2,10 @@
 
 :class:`firmware_py.executive.Executive` calls, per cycle:
 
-    action = pre(table, seq, fseq, age, now)    # reference row k, latency, safety input checks
+    action = pre(table, seq, fseq, age, now, fstat)  # reference row k, latency, input checks
     ... controller.update(...) ...
     kind   = nn(table)                          # NN divergence guard (when armed)
-    bad    = filt(table)                        # NaN/Inf guard, torque clamp, rate limit
+    bad    = filt(table)                        # NaN/Inf, following error, clamp, rate limit
     ... amplifier.write(tau) ...
     stop   = post(table, now, end, w0, w1, w2, w3, seq)
              # last command, overrun skip-ahead, watchdog, reaction counts and events,
@@ -82,12 +82,13 @@ def overrun(end, nd, T):
 
 
 _DEPS = (_safety, _telemetry, _ring)
+_R_WATCHDOG_CYCLE = int(_safety.Reason.WATCHDOG_CYCLE)
 
 if AVAILABLE:
     from numba import carray as numba_carray
 
     @gil_jit(deps=_DEPS)
-    def pre(addr, seq, fseq, age, now):
+    def pre(addr, seq, fseq, age, now, fstat):
         P = numba_carray(i64p(addr), P_SIZE)
         ls = numba_carray(f64p(P[P_LS]), L_SIZE)
         kf = ls[L_K]
@@ -106,7 +107,7 @@ if AVAILABLE:
         mw = numba_carray(f64p(P[P_MW]), 6)
         lim = numba_carray(f64p(P[P_LIM]), (5, 3))
         st = numba_carray(f64p(P[P_ST]), _safety._ST_SIZE)
-        return _safety.check_inputs_kernel(mq, mqd, mw, lim, st, seq, fseq, age)
+        return _safety.check_inputs_kernel(mq, mqd, mw, lim, st, seq, fseq, age, fstat)
 
     @gil_jit(deps=_DEPS)
     def nn(addr):
@@ -119,7 +120,7 @@ if AVAILABLE:
             st = numba_carray(f64p(P[P_ST]), _safety._ST_SIZE)
             evb = numba_carray(f64p(P[P_EVB]), (P[P_EVCAP], 4))
             evc = numba_carray(i64p(P[P_EVC]), 3)
-            _safety.mark_kernel(st, evb, evc, ls[L_K], 10, 0.0, kind)
+            _safety.mark_kernel(st, evb, evc, ls[L_K], _safety._R_NN_DIVERGED, 0.0, kind)
         return kind
 
     @gil_jit(deps=_DEPS)
@@ -129,7 +130,9 @@ if AVAILABLE:
         tau = numba_carray(f64p(P[P_TAU]), 3)
         lim = numba_carray(f64p(P[P_LIM]), (5, 3))
         st = numba_carray(f64p(P[P_ST]), _safety._ST_SIZE)
-        return _safety.filter_kernel(raw, lim, st, tau)
+        mq = numba_carray(f64p(P[P_MQ]), 3)
+        rq = numba_carray(f64p(P[P_RQ]), 3)
+        return _safety.filter_kernel(raw, lim, st, tau, mq, rq)
 
     @gil_jit(deps=_DEPS)
     def post(addr, now, end, w0, w1, w2, w3, seq):
@@ -151,10 +154,11 @@ if AVAILABLE:
             nd = ls[L_T0] + nk * T
             ls[L_MISSED] += missed
             ls[L_OVR] += 1.0
-            _safety.mark_kernel(st, evb, evc, kf, 11, missed, work * 1e6)
+            _safety.mark_kernel(st, evb, evc, kf, _safety._R_DEADLINE_MISSED, missed, work * 1e6)
         if work > ls[L_BUDGET]:
             ls[L_WDC] += 1.0
-            _safety.mark_kernel(st, evb, evc, kf, 12, work * 1e6, ls[L_BUDGET] * 1e6)
+            _safety.mark_kernel(st, evb, evc, kf, _R_WATCHDOG_CYCLE, work * 1e6,
+                                ls[L_BUDGET] * 1e6)
         else:
             ls[L_WDC] = 0.0
         cnt = numba_carray(i64p(P[P_CNT]), P[P_NCNT])
