@@ -29,7 +29,10 @@ one, never a mixture. Reading (:func:`load`) refuses, with a named error (all ar
 * :class:`CalibrationCorrupt` - not UTF-8 / not TOML / a value of the wrong type or shape;
 * :class:`CalibrationTruncated` - the checksum line is missing or does not match the content
   (a file cut short or edited by hand: the checksum covers every byte);
-* :class:`CalibrationVersionError` - another schema or schema version.
+* :class:`CalibrationVersionError` - another schema or schema version;
+* :class:`CalibrationImplausible` - a value outside its physical range (:data:`RANGES`: every
+  value the procedures write has one; a name without a range is refused too), or a file of
+  another robot (``load(path, robot_id=...)``, checked wherever a file is loaded).
 """
 from __future__ import annotations
 
@@ -37,6 +40,7 @@ import datetime as _dt
 import hashlib
 import math
 import os
+import re
 import tomllib
 from dataclasses import dataclass, field
 
@@ -64,6 +68,71 @@ class CalibrationTruncated(CalibrationError):
 
 class CalibrationVersionError(CalibrationError):
     pass
+
+
+class CalibrationImplausible(CalibrationError):
+    """A value outside its physical range, or a file of another robot."""
+
+
+#: The physical range of every value (section, name) -> (count, low, high, unit, why). The
+#: estimate must lie in [low, high] element by element and its uncertainty in [0, high - low].
+#: Defaults of the arm (drivers.can_drives, hil.imperfections): 2^18 counts per revolution,
+#: rated torques 100 / 200 / 100 N m, an F/T sensor of +-1000 N / +-100 N m (the run limits).
+RANGES = {
+    ("encoders", "zero_offset_counts"): (3, -131072.0, 131072.0, "counts",
+                                         "half a revolution of the 2^18-count encoder"),
+    ("encoders", "counts_per_rad_check"): (3, 1e3, 1e7, "counts/rad", "encoder resolution"),
+    ("encoders", "direction"): (3, -1.0, 1.0, "", "+1 or -1 per joint"),
+    ("amplifiers", "gain"): (3, 0.5, 2.0, "", "torque constant within a factor 2 of rated"),
+    ("amplifiers", "offset"): (3, -10.0, 10.0, "N m", "10 % of the smallest rated torque"),
+    ("force_sensor", "bias"): (6, -1000.0, 1000.0, "N, N m", "the F/T sensor's range"),
+    ("force_sensor", "noise"): (6, 0.0, 100.0, "N, N m (1 sigma)", "10 % of the range"),
+    ("tool", "mass"): (1, 0.0, 20.0, "kg", "a tool the wrist can carry"),
+    ("tool", "cog"): (3, -0.5, 0.5, "m", "within 0.5 m of the sensor"),
+    ("payload", "mass"): (1, 0.0, 50.0, "kg", "the deployment's payload range"),
+    ("payload", "link_masses"): (2, 0.1, 100.0, "kg", "links M2, M3 (nominal 15.9, 11.4 kg)"),
+    ("friction", "coulomb"): (3, 0.0, 100.0, "N m", "Coulomb friction per joint"),
+    ("friction", "viscous"): (3, 0.0, 100.0, "N m s/rad", "viscous friction per joint"),
+    ("environment", "ke"): (1, 10.0, 1e8, "N/m", "contact stiffness"),
+}
+#: the robot ids ``nnctl simulate --calibration`` accepts: files of the emulated arm (the offline
+#: plant has its dynamics; the seed only changes the drives' imperfections)
+SIMULATED_ROBOT = re.compile(r"^emulator-(default|none)-seed-\d+$")
+
+
+def check_value(section: str, name: str, estimate, uncertainty, path="calibration") -> None:
+    """Raise :class:`CalibrationImplausible` unless (section, name) has a range in
+    :data:`RANGES` and the estimate and uncertainty lie in it."""
+    rule = RANGES.get((section, name))
+    where = f"{section}.{name}"
+    if rule is None:
+        raise CalibrationImplausible(path, f"{where}: a known calibration value ("
+                                     + ", ".join(f"{a}.{b}" for a, b in RANGES) + ")")
+    n, lo, hi, unit, why = rule
+    est = estimate if isinstance(estimate, list) else [estimate]
+    unc = uncertainty if isinstance(uncertainty, list) else [uncertainty]
+    u = f" {unit}" if unit else ""
+    if len(est) != n or len(unc) != n:
+        raise CalibrationImplausible(path, f"{where}: {n} value(s)")
+    for x in est:
+        if not (lo <= x <= hi):
+            raise CalibrationImplausible(path, f"{where}: values in [{lo:g}, {hi:g}]{u} ({why}); "
+                                         f"the file has {x!r}")
+    for x in unc:
+        if not (0.0 <= x <= hi - lo):
+            raise CalibrationImplausible(path, f"{where}.uncertainty: values in [0, {hi - lo:g}]"
+                                         f"{u}; the file has {x!r}")
+
+
+def check_robot(cal, expected, path="calibration") -> None:
+    """The file must belong to the robot ``expected`` (a robot id, or a compiled pattern)."""
+    if expected is None:
+        return
+    ok = expected.match(cal.robot_id) if hasattr(expected, "match") else cal.robot_id == expected
+    if not ok:
+        want = expected.pattern if hasattr(expected, "pattern") else repr(expected)
+        raise CalibrationImplausible(path, f"a calibration of robot {want} (this file is for "
+                                     f"{cal.robot_id!r})")
 
 
 def now_utc() -> str:
@@ -98,6 +167,7 @@ class CalibrationFile:
         if isinstance(est, list) != isinstance(unc, list) or (
                 isinstance(est, list) and len(est) != len(unc)):
             raise ConfigError(f"{section}.{name}.uncertainty", uncertainty, "the estimate's shape")
+        check_value(section, name, est, unc)      # an implausible result is never written
         self.sections.setdefault(section, {})[name] = Value(est, unc, unit, procedure,
                                                             date or now_utc())
 
@@ -302,27 +372,34 @@ def _valid_number(v) -> bool:
 
 
 def _check_consumers(cal: CalibrationFile, path) -> None:
-    """The values the drivers and controllers consume must have their shape and range."""
-    rules = {("encoders", "zero_offset_counts"): (3, None), ("encoders", "counts_per_rad_check"): (3, 0),
-             ("encoders", "direction"): (3, None), ("amplifiers", "gain"): (3, 0),
-             ("amplifiers", "offset"): (3, None), ("payload", "mass"): (1, -1e-12),
-             ("friction", "coulomb"): (3, -1e-12), ("friction", "viscous"): (3, -1e-12),
-             ("tool", "mass"): (1, 0), ("tool", "cog"): (3, None),
-             ("force_sensor", "bias"): (6, None)}
-    for (sec, name), (n, lo) in rules.items():
-        v = cal.get(sec, name)
-        if v is None:
-            continue
-        vals = v.as_list()
-        if len(vals) != n or (lo is not None and not all(x > lo for x in vals)):
-            bound = "" if lo is None else (" > 0" if lo >= 0 else " >= 0")
-            raise CalibrationCorrupt(path, f"{sec}.{name}: {n} value(s){bound}")
+    """Every value must have its shape and physical range (:data:`RANGES`)."""
+    for sec, names in cal.sections.items():
+        for name, v in names.items():
+            check_value(sec, name, v.estimate, v.uncertainty, path)
     d = cal.get("encoders", "direction")
     if d is not None and not all(x in (-1.0, 1.0) for x in d.as_list()):
-        raise CalibrationCorrupt(path, "encoders.direction: +1 or -1 per joint")
+        raise CalibrationImplausible(path, "encoders.direction: +1 or -1 per joint")
 
 
-def load(path) -> CalibrationFile:
+def check_drive_calibration(dc, path="calibration") -> None:
+    """Physical ranges of a (JSON) drive calibration: counts per rad in [1e3, 1e7], zero offsets
+    within half a revolution, rated torques in (0, 10000] N m."""
+    for j in range(3):
+        c, z, r = dc.counts_per_rad[j], dc.zero_offset_counts[j], dc.rated_torque[j]
+        if not 1e3 <= c <= 1e7:
+            raise CalibrationImplausible(path, f"counts_per_rad[{j}]: in [1000, 1e7] counts/rad "
+                                         f"(the file has {c!r})")
+        if abs(z) > math.pi * c:
+            raise CalibrationImplausible(path, f"zero_offset_counts[{j}]: within half a revolution "
+                                         f"(+-{math.pi * c:.0f} counts; the file has {z!r})")
+        if not 0 < r <= 1e4:
+            raise CalibrationImplausible(path, f"rated_torque[{j}]: in (0, 10000] N m (the file "
+                                         f"has {r!r})")
+
+
+def load(path, robot_id=None) -> CalibrationFile:
+    """Read and validate a calibration file; with ``robot_id`` (an id or a compiled pattern) it
+    must belong to that robot (:class:`CalibrationImplausible` otherwise)."""
     path = os.fspath(path)
     try:
         with open(path, "rb") as f:
@@ -331,7 +408,9 @@ def load(path) -> CalibrationFile:
         raise ConfigError("calibration", path, "an existing calibration file") from None
     except OSError as exc:
         raise ConfigError("calibration", path, f"a readable calibration file ({exc})") from None
-    return loads(data, path)
+    cal = loads(data, path)
+    check_robot(cal, robot_id, path)
+    return cal
 
 
 def load_or_new(path, robot_id: str) -> CalibrationFile:

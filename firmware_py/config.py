@@ -22,9 +22,12 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
                   rate_hz (1..10000), cycles (>= 1)
     [nn]          eta (0, 10], alpha [0, 1), n_hidden 1..256, allow_unstable
     [force]       m, b, ke, lam (> 0), eta (> 0), realisation, allow_unstable
-    [limits]      q_min, q_max (3 rad), qd_max, tau_max, tau_rate_max (3 > 0), stale_hold (>= 0),
-                  encoder_jump_margin (rad >= 0), force_frozen_frames (>= 0, 0: off),
-                  force_hold_max (>= 0), force_fresh_cycles (>= 1)
+    [limits]      q_min, q_max (3 rad), qd_max, tau_max, tau_rate_max, following_error_max
+                  (3 > 0), stale_hold (>= 0), encoder_jump_margin (rad >= 0),
+                  encoder_consistency_margin (rad > 0), encoder_frozen_frames (>= 0, 0: off),
+                  force_frozen_frames (>= 0, 0: off), force_hold_max (>= 0), force_fresh_cycles
+                  (>= 1), force_max (N), moment_max (N m): defaults firmware_py.safety.PUMA560
+                  and PLAUSIBILITY
     [recovery]    resume (bool), fresh_cycles (>= 1), wait_cycles (>= 1), blend_s (>= 0),
                   max_resumes (>= 0): re-arm and resume after a re-armable safe stop
     [faults]      scenario (an existing fault scenario TOML), duration_s (soak, > 0), seed
@@ -179,6 +182,8 @@ def _baud_check(f, v):
 _pos = _num(0.0, math.inf, lo_open=True)
 _nonneg = _num(0.0, math.inf)
 _finite = _num()
+from firmware_py.limits import PLAUSIBILITY as _PL  # noqa: E402  (the one table of defaults)
+from firmware_py.limits import PUMA560 as _LIM  # noqa: E402
 
 # section -> key -> (checker, default, required)
 SCHEMA: dict = {
@@ -192,8 +197,8 @@ SCHEMA: dict = {
         "name": (_Lazy(_controllers, _choice), None, True),
         "trajectory": (_Lazy(_trajectories, _choice), "circle", False),
         "gains": (_Lazy(_presets, _choice), None, False),
-        "kp": (_vec((1, 3), _pos, "numbers > 0"), None, False),
-        "kd": (_vec((1, 3), _pos, "numbers > 0"), None, False),
+        "kp": (_vec((1, 3), _num(0.0, 1e6, lo_open=True), "numbers in (0, 1e6]"), None, False),
+        "kd": (_vec((1, 3), _num(0.0, 1e5, lo_open=True), "numbers in (0, 1e5]"), None, False),
         "rate_hz": (_num(1.0, 10_000.0, unit="Hz"), 200.0, False),
         "cycles": (_int(1, 10**7), 2, False),
     },
@@ -209,17 +214,27 @@ SCHEMA: dict = {
         "realisation": (_Lazy(_realisations, _choice), "sampled_impedance", False),
         "allow_unstable": (_bool, False, False),
     },
+    # defaults: the robot's limits and the plausibility settings of firmware_py.safety (one table)
     "limits": {
-        "q_min": (_vec((3,), _finite, "finite numbers (rad)"), (-2.8, -1.0, -3.0), False),
-        "q_max": (_vec((3,), _finite, "finite numbers (rad)"), (2.8, 2.5, 0.5), False),
-        "qd_max": (_vec((1, 3), _pos, "numbers > 0 (rad/s)"), (4.0,) * 3, False),
-        "tau_max": (_vec((1, 3), _pos, "numbers > 0 (N m)"), (600.0,) * 3, False),
-        "tau_rate_max": (_vec((1, 3), _pos, "numbers > 0 (N m/s)"), (1e5,) * 3, False),
-        "stale_hold": (_int(0, 1000), 2, False),
-        "encoder_jump_margin": (_num(0.0, 10.0, unit="rad"), 0.05, False),
-        "force_frozen_frames": (_int(0, 100_000), 10, False),
+        "q_min": (_vec((3,), _finite, "finite numbers (rad)"), _LIM.q_min, False),
+        "q_max": (_vec((3,), _finite, "finite numbers (rad)"), _LIM.q_max, False),
+        "qd_max": (_vec((1, 3), _num(0.0, 100.0, lo_open=True), "numbers in (0, 100] (rad/s)"),
+                   _LIM.qd_max, False),
+        "tau_max": (_vec((1, 3), _num(0.0, 1e5, lo_open=True), "numbers in (0, 1e5] (N m)"),
+                    _LIM.tau_max, False),
+        "tau_rate_max": (_vec((1, 3), _pos, "numbers > 0 (N m/s)"), _LIM.tau_rate_max, False),
+        "following_error_max": (_vec((1, 3), _num(0.0, 10.0, lo_open=True),
+                                     "numbers in (0, 10] (rad)"), _LIM.following_error_max, False),
+        "stale_hold": (_int(0, 1000), _PL["stale_hold"], False),
+        "encoder_jump_margin": (_num(0.0, 10.0, unit="rad"), _PL["encoder_jump_margin"], False),
+        "encoder_consistency_margin": (_num(0.0, 10.0, lo_open=True, unit="rad"),
+                                       _PL["encoder_consistency_margin"], False),
+        "encoder_frozen_frames": (_int(0, 100_000), _PL["encoder_frozen_frames"], False),
+        "force_frozen_frames": (_int(0, 100_000), _PL["force_frozen_frames"], False),
         "force_hold_max": (_int(0, 1_000_000), 200, False),
         "force_fresh_cycles": (_int(1, 100_000), 10, False),
+        "force_max": (_num(0.0, 1e6, lo_open=True, unit="N"), _PL["force_max"], False),
+        "moment_max": (_num(0.0, 1e5, lo_open=True, unit="N m"), _PL["moment_max"], False),
     },
     "recovery": {
         "resume": (_bool, True, False),
@@ -342,13 +357,11 @@ class DeploymentConfig:
         from firmware_py.safety import SafetyConfig
 
         lim, rec = self.sections["limits"], self.sections["recovery"]
-        return SafetyConfig.deployment(q_min=lim.q_min, q_max=lim.q_max, qd_max=lim.qd_max,
-                                       tau_max=lim.tau_max, tau_rate_max=lim.tau_rate_max,
-                                       stale_hold=lim.stale_hold,
-                                       encoder_jump_margin=lim.encoder_jump_margin,
-                                       force_frozen_frames=lim.force_frozen_frames,
-                                       force_hold_max=lim.force_hold_max,
-                                       force_fresh_cycles=lim.force_fresh_cycles,
+        keys = ("q_min", "q_max", "qd_max", "tau_max", "tau_rate_max", "following_error_max",
+                "stale_hold", "encoder_jump_margin", "encoder_consistency_margin",
+                "encoder_frozen_frames", "force_frozen_frames", "force_hold_max",
+                "force_fresh_cycles", "force_max", "moment_max")
+        return SafetyConfig.deployment(**{k: getattr(lim, k) for k in keys},
                                        resume=rec.resume, resume_fresh_cycles=rec.fresh_cycles,
                                        resume_wait_cycles=rec.wait_cycles,
                                        resume_blend_s=rec.blend_s, max_resumes=rec.max_resumes)
@@ -569,7 +582,10 @@ def _check_calibration(path: str) -> None:
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise ConfigError("calibration.file", path, f"a readable JSON file ({exc.__class__.__name__})") from None
     try:
-        DriveCalibration.from_dict(d.get("drives", d) if isinstance(d, dict) else d)
+        from calibration.file import check_drive_calibration
+
+        check_drive_calibration(DriveCalibration.from_dict(d.get("drives", d) if isinstance(d, dict)
+                                                           else d), path)
     except ConfigError as exc:
         raise ConfigError(f"calibration.{exc.field}", exc.value, exc.allowed) from None
     except (TypeError, KeyError, ValueError, AttributeError) as exc:

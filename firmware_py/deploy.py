@@ -170,6 +170,9 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
         options = {k: getattr(nn, a) for k, a in (("eta", "eta"), ("alpha", "alpha"),
                                                   ("hidden", "n_hidden"))
                    if getattr(nn, a, None) is not None}
+    from firmware_py.controllers.neural import safe_start
+
+    options = safe_start(c.name, options)       # the NN schemes' safe start (docs/schemes.md)
     cal_file = load_calibration(cfg)
     # the model-based schemes know the identified payload and friction (nominal without a file)
     setup = RunSetup(c.name, c.trajectory or "circle", gains=cfg.gains(), cycles=c.cycles or 1,
@@ -225,8 +228,11 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
             amp = ds
         hw = Hardware(encoder, amp, sensor)
         rec = Recorder(n_steps + 1)
-        ex = Executive(setup.controller, hw, setup.table, clock, rec,
-                       safety=cfg.safety_config())
+        from firmware_py.safety import limits_line, peak_line, with_drive_limits
+
+        safety = with_drive_limits(cfg.safety_config(), ds)   # never above the drives' range
+        out(limits_line(safety, source="config"))
+        ex = Executive(setup.controller, hw, setup.table, clock, rec, safety=safety)
         ex.warmup()             # compile every kernel now: the first armed cycle runs at speed
         for s in old:
             signal.signal(s, on_signal)
@@ -246,6 +252,7 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print) -> int:
             status["stopped"] = f"DRIVE_OR_BUS: {exc}"
             code = EXIT_DRIVE
         out(f"stopped: {status['stopped']} after {ex.k} cycles")
+        out(peak_line(ex.safety.peak_torque()))
         _tracking(rec, setup.table.n, out)
         _checkpoint(cfg, setup.controller, out)
         return code

@@ -54,6 +54,8 @@ import numpy as np
 
 from firmware_py._jit import jit
 from firmware_py.errors import ConfigError
+from firmware_py.limits import (FT_STATUS_INVALID, PLAUSIBILITY, PUMA560, RobotLimits,  # noqa: F401
+                                robot_limits)
 from firmware_py.rt.ring import RingBuffer
 
 log = logging.getLogger("firmware_py.safety")
@@ -149,9 +151,6 @@ _NN_KIND = {NN_OUTPUT_NONFINITE: "network output is NaN/Inf",
 # rows of the limit table (the kernels index them)
 _QMIN, _QMAX, _QDMAX, _TAUMAX, _DTAUMAX = 0, 1, 2, 3, 4
 
-#: F/T status bits that make a frame invalid by default (drivers/ft_protocol.py: STATUS_SATURATED
-#: 0x01, STATUS_OVERTEMPERATURE 0x02, STATUS_SUPPLY_FAULT 0x20); a test checks the values
-FT_STATUS_INVALID = 0x01 | 0x02 | 0x20
 #: encoder samples remembered for the "already seen" freshness test
 SEQ_HISTORY = 8
 #: fresh samples further apart than this many cycles restart the velocity-consistency sum
@@ -167,48 +166,6 @@ def _vec3(name, v, lo_ok=None):
     return a
 
 
-# -- the robot's limits (one table) ----------------------------------------------------------------
-@dataclass(frozen=True)
-class RobotLimits:
-    """Physical limits of one arm, per joint: range (rad), speed (rad/s), actuator max torque
-    (N m) and the largest deviation from the reference any controller of this package shows
-    on the thesis trajectories (rad). ``rated_torque`` (0x6076) and ``max_torque_permille``
-    (0x6072) of the drives give ``tau_max``."""
-
-    name: str
-    q_min: tuple
-    q_max: tuple
-    qd_max: tuple
-    rated_torque: tuple            # N m (0x6076)
-    max_torque_permille: tuple     # per mille of rated (0x6072)
-    tau_rate_max: tuple            # N m/s
-    following_error_max: tuple     # rad
-
-    @property
-    def tau_max(self) -> tuple:
-        return tuple(r * p / 1000.0 for r, p in zip(self.rated_torque, self.max_torque_permille))
-
-
-#: The 3-link PUMA 560-like arm (docs/model.md): the thesis trajectories' envelope with margin
-#: (measured on every scheme: q1 -0.8..1.43, q2 -0.18..0.93, q3 -2.18..0.49 rad), 4 rad/s, the
-#: drives' rated torques 100 / 200 / 100 N m (drivers.can_drives.DEFAULT_RATED_TORQUE) with a
-#: 3x peak (0x6072 = 3000 per mille; the emulator's amplifiers saturate there too): 300 / 600 /
-#: 300 N m, enough for every working scheme (the largest command, TDC on the rectangular steps
-#: with the 10 kg payload, is 264 / 541 / 218 N m). Following error 1 rad: the rectangular
-#: trajectory's 0.3 rad steps and the Ch. 4 schemes' lag behind q_d (up to 0.94 rad, Ishiguro
-#: on the composite path) pass; an arm that falls or runs away does not.
-PUMA560 = RobotLimits(name="puma560-3", q_min=(-2.8, -1.0, -3.0), q_max=(2.8, 2.5, 0.5),
-                      qd_max=(4.0,) * 3, rated_torque=(100.0, 200.0, 100.0),
-                      max_torque_permille=(3000.0,) * 3, tau_rate_max=(1e5,) * 3,
-                      following_error_max=(1.0,) * 3)
-
-
-def robot_limits(params=None) -> RobotLimits:
-    """The limits of the arm ``params`` (a :class:`firmware_py.model.RobotParams`) describes:
-    its own ``limits`` attribute when it has one (an arm from a URDF), else the PUMA 560 table
-    (the one arm of the thesis; payload and friction do not change its limits)."""
-    lim = getattr(params, "limits", None)
-    return lim if isinstance(lim, RobotLimits) else PUMA560
 
 
 def _pos_or_inf(name, v, unit):
@@ -327,12 +284,6 @@ class SafetyConfig:
                    for v in getattr(self, name))
 
 
-#: Plausibility and reaction settings of every limited run (values: docs/reliability.md)
-PLAUSIBILITY = dict(stale_hold=2, nn_guard=True, nn_output_bound=1e3, nn_weight_bound=1e3,
-                    encoder_jump_margin=0.05, encoder_consistency_margin=0.02,
-                    encoder_consistency_window_s=0.05, encoder_frozen_frames=5,
-                    encoder_frozen_speed=0.05, force_frozen_frames=10, force_max=1000.0,
-                    moment_max=100.0, force_status_mask=FT_STATUS_INVALID, resume=True)
 
 
 def run_safety(limits: RobotLimits | None = None, *, realtime: bool = False,
@@ -382,6 +333,47 @@ def with_drive_limits(cfg: SafetyConfig, drives) -> SafetyConfig:
     t = tuple(min(a, b) for a, b in zip(cfg.tau_max, cap))
     return cfg if t == cfg.tau_max else cfg.with_(tau_max=t)
 
+
+
+def _fin(v):
+    return [None if math.isinf(x) else float(x) for x in v]
+
+
+def limits_report(cfg: SafetyConfig, relaxed: bool = False, source: str = "robot") -> dict:
+    """The ``limits`` JSON entry of a run: what was enforced (None: no limit)."""
+    return {"relaxed": bool(relaxed), "source": source, "q_min": _fin(cfg.q_min),
+            "q_max": _fin(cfg.q_max), "qd_max": _fin(cfg.qd_max), "tau_max": _fin(cfg.tau_max),
+            "tau_rate_max": _fin(cfg.tau_rate_max),
+            "following_error_max": _fin(cfg.following_error_max),
+            "plausibility": bool(math.isfinite(cfg.encoder_consistency_margin)
+                                 or cfg.encoder_frozen_frames > 0)}
+
+
+def limits_line(cfg, relaxed: bool = False, source: str = "robot") -> str:
+    """One line of text for a run's output (says so when a flag relaxed the limits); ``cfg``:
+    a SafetyConfig or its :func:`limits_report`."""
+    rep = cfg if isinstance(cfg, dict) else limits_report(cfg, relaxed, source)
+
+    def j(v):
+        return "[" + ", ".join("inf" if x is None else f"{x:g}" for x in v) + "]"
+    t = f"tau_max {j(rep['tau_max'])} N m"
+    if relaxed:
+        clamp = (f"torque clamped before the drivers to {t}"
+                 if any(x is not None for x in rep["tau_max"])
+                 else "no torque limit (offline: no drive)")
+        return (f"limits: RELAXED by --no-limits: no joint, speed, following-error or "
+                f"plausibility limits; {clamp}")
+    return (f"limits ({source}): q [{j(rep['q_min'])}, {j(rep['q_max'])}] rad, qd_max "
+            f"{j(rep['qd_max'])} rad/s, {t}, following error {j(rep['following_error_max'])} "
+            f"rad, plausibility checks {'on' if rep['plausibility'] else 'off'}")
+
+
+def peak_line(peak: dict) -> str:
+    """The peak commanded torque for a run's text output."""
+    v = ", ".join(f"{x:.1f}" for x in peak["value"])
+    m = ", ".join("inf" if x is None else f"{x:g}" for x in peak["max"])
+    c = ", ".join(f"{x:.1f}" for x in peak["controller"])
+    return f"peak torque: [{v}] N m sent (max [{m}]); controller asked [{c}]"
 
 # -- kernel state: one table -------------------------------------------------------------------------
 #: The kernels' state vector ``st`` (float64; integers up to 2^53 are exact), one row per slot:

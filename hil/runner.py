@@ -528,6 +528,10 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
 
             tel = Telemetry.for_controller(setup.controller, capacity=1 << 16)
             tel.sinks = sinks_for(telemetry_path, tel.columns)
+        from firmware_py.safety import SafetyConfig, with_drive_limits
+
+        # the clamp is before the codec: never above the drives' max torque / codec range
+        safety = with_drive_limits(safety if safety is not None else SafetyConfig(), ds)
         ex = Executive(setup.controller, hw, table, loop_clock, rec, safety=safety, telemetry=tel)
         if master_faults is not None:
             master_faults.ex = ex
@@ -696,6 +700,10 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
             else loop["overruns"]
         skipped = int(ex_missed) if ex_missed is not None else loop["overruns"]
         missed = skipped + d["stale_reads"]
+        from firmware_py.safety import limits_report
+
+        result["peak_torque"] = ex.safety.peak_torque()
+        result["limits"] = limits_report(ex.safety.config)
         result["hil"] = {"transport": transport, "clock": clock, "rate_hz": rate,
                          "bitrate": bitrate, "seed": seed, "imperfections": imperfections,
                          "sync_offset_s": float(sync_offset),

@@ -126,9 +126,12 @@ def tracking_result(setup: RunSetup, rec: Recorder, *, uncertainty: bool,
 
 def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T: float = 0.005,
              uncertainty: bool = True, friction=(5.0, 8.0), payload: float = 10.0,
-             options: dict | None = None, keep_log: bool = False, model=None) -> dict:
+             options: dict | None = None, keep_log: bool = False, model=None,
+             safety=None) -> dict:
     """Run one scheme on one trajectory; return the JSON-ready result of ``nnctl simulate``.
-    ``model``: the controllers' model (:class:`RunSetup`); the plant is ``true_robot`` as ever."""
+    ``model``: the controllers' model (:class:`RunSetup`); the plant is ``true_robot`` as ever.
+    ``safety``: the executive's SafetyConfig (None: unlimited, the thesis's simulation; the
+    result then has no ``peak_torque``); ``nnctl simulate`` passes the robot's limits."""
     setup = RunSetup(controller, trajectory, gains=gains, cycles=cycles, T=T, options=options,
                      model=model)
     table, n_steps = setup.table, setup.n_steps
@@ -136,12 +139,18 @@ def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T
     plant = Plant(true_params, T, q0=table.q[0], qd0=table.qd[0])
     hw = Hardware(MemoryEncoder(plant), MemoryAmplifier(plant))
     rec = Recorder(n_steps + 1)
-    ex = Executive(setup.controller, hw, table, LockstepClock(plant), rec)
+    ex = Executive(setup.controller, hw, table, LockstepClock(plant), rec, safety=safety)
     ex.run(n_steps)
     # The state after the last cycle closes the last cycle's sum (sample k = cycles * N).
     rec.push(n_steps * T, _final_meas(plant), _ref_at(table, n_steps), np.zeros(3))
-    return tracking_result(setup, rec, uncertainty=uncertainty, stopped_reason=ex.stopped_reason,
-                           keep_log=keep_log)
+    out = tracking_result(setup, rec, uncertainty=uncertainty, stopped_reason=ex.stopped_reason,
+                          keep_log=keep_log)
+    if safety is not None:
+        s = ex.safety.summary()
+        out["peak_torque"] = s["peak_torque"]
+        out["safety"] = {"counts": s["counts"], "margins": s["margins"],
+                         "fallback": s["fallback"]}
+    return out
 
 
 def _final_meas(plant):

@@ -13,6 +13,8 @@ calls are exactly the plant's own.
 """
 from __future__ import annotations
 
+import math
+
 import gc
 import itertools
 import logging
@@ -156,7 +158,10 @@ def test_executive_telemetry_safety_recorder_make_no_call_at_all():
     assert c._fast is not None
     ex = Executive(c, loopback_hardware(plant), tb, StepClock(), Recorder(3 * N),
                    telemetry=Telemetry.for_controller(c, 64),
-                   safety=SafetyConfig.deployment(watchdog_timeout=None))
+                   # the plant is not stepped: the encoder repeats one moving sample, which the
+                   # plausibility checks rightly call frozen; they run, but may not stop the loop
+                   safety=SafetyConfig.deployment(watchdog_timeout=None, encoder_frozen_frames=0,
+                                                  encoder_consistency_margin=math.inf))
     ex.start()
     r = alloccount.measure(ex.step, N)
     assert ex.stopped_reason is None

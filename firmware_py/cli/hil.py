@@ -8,6 +8,9 @@ from firmware_py.controllers import CONTROLLERS
 from firmware_py.errors import ConfigError
 from firmware_py.trajectories import TRAJECTORIES
 
+#: exit status of a run that ended in a safe stop (as nnctl run)
+EXIT_SAFE_STOP = 4
+
 
 def register(sub):
     p = sub.add_parser("hil", help="hardware-in-the-loop run against the emulator",
@@ -50,6 +53,10 @@ def register(sub):
                    help="NN schemes: update rate (scheme default; overrides --config's nn.eta)")
     p.add_argument("--alpha", type=finite_float, default=None,
                    help="NN schemes: momentum (overrides --config's nn.alpha)")
+    p.add_argument("--no-limits", action="store_true",
+                   help="run without the robot's joint, speed, following-error and "
+                        "plausibility limits and with the thesis's zero NN start; the torque "
+                        "stays clamped to the drives' range before the codec (said in the output)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--faults", default=None, metavar="SCENARIO.toml",
                    help="fault campaign: one episode per [[fault]] of the scenario "
@@ -97,7 +104,7 @@ def apply_config(args) -> dict:
     if opts["uncertainty"] is False:
         args.no_uncertainty = True
     extra = {"safety": opts["safety"], "telemetry_path": opts["telemetry_path"],
-             "options": opts.get("options")}
+             "options": opts.get("options"), "robot_id": cfg.robot.id}
     if args.gains is None and args.kp is None and args.kd is None and opts["gains"] is not None:
         extra["gains"] = opts["gains"]
     cal = opts["calibration"]
@@ -183,9 +190,16 @@ def run(args) -> int:
     if args.calibration is not None:
         from calibration import file as cf
 
-        cal = cf.load(args.calibration)       # a bad file: named error, exit 2
+        # a bad file, or one of another robot: named error, exit 2
+        cal = cf.load(args.calibration, robot_id=_robot_id(args))
         calibration, torque_offset = cal.drive_calibration(), cal.torque_offset()
         model = cal.robot_params()            # identified payload/friction (nominal if none)
+    safety, relaxed, source = _limits(args, model)
+    options = _nn_options(args)
+    if not relaxed:
+        from firmware_py.controllers.neural import safe_start
+
+        options = safe_start(args.controller, options)
     try:
         r = run_hil(args.controller, args.trajectory, cycles=args.cycles, rate=args.rate,
                     transport=args.transport, clock=args.clock, can_log=args.can_log,
@@ -194,9 +208,9 @@ def run(args) -> int:
                     node_ids=node_ids, channel=args.channel, ft_port=args.ft_port,
                     ft_baud=args.ft_baud, calibration=calibration,
                     torque_offset=torque_offset, model=model, sync_offset=args.sync_offset,
-                    safety=args._config.get("safety"),
+                    safety=safety,
                     telemetry_path=args._config.get("telemetry_path"),
-                    options=_nn_options(args))
+                    options=options)
     except HilError as exc:
         print(f"nnctl hil: error: {exc}", file=sys.stderr)
         return 1
@@ -206,9 +220,11 @@ def run(args) -> int:
         name = str(exc).split("got an unexpected keyword argument ")[-1].strip("'\"")
         raise ConfigError("option", "--" + name.replace("_", "-"),
                           f"an option that '{args.controller}' takes") from None
+    r["limits"].update(relaxed=relaxed, source=source)
+    code = EXIT_SAFE_STOP if "safe_stop" in r else 0
     if args.json:
         emit_json(r)
-        return 0
+        return code
     h, loop, bus = r["hil"], r["loop"], r["bus"]
     print(f"{r['controller']} on {r['trajectory']}  HIL {h['transport']} {h['clock']}  "
           f"{h['rate_hz']:g} Hz  CAN {h['bitrate'] / 1e6:g} Mbit/s  reference: {r['reference']}")
@@ -225,6 +241,36 @@ def run(args) -> int:
     load = bus["load_pct"]
     print(f"bus: load {load if load is None else round(load, 1)} %, frames lost {bus['frames_lost']}, "
           f"{bus['frames_tx']} sent, {bus['frames_rx']} received")
+    from firmware_py.safety import limits_line, peak_line
+
+    print(limits_line(r["limits"], relaxed, source))
+    print(peak_line(r["peak_torque"]))
     if "safe_stop" in r:
         print("SAFE STOP:", r["safe_stop"])
-    return 0
+    return code
+
+
+def _robot_id(args):
+    """The robot a calibration file must belong to: the config's robot.id, else the emulator
+    this run starts (calibration.procedures.robot_id of --seed / --imperfections)."""
+    cfg_id = args._config.get("robot_id")
+    if cfg_id is not None:
+        return cfg_id
+    if args.channel is not None:
+        raise ConfigError("calibration", args.calibration, "a --config whose robot.id names the "
+                          "attached robot (the file's robot_id cannot be checked otherwise)")
+    from calibration.procedures import robot_id
+
+    return robot_id(args.seed, args.imperfections)
+
+
+def _limits(args, model):
+    """(SafetyConfig, relaxed, source) of this run: the config's [limits], else the robot's
+    defaults (firmware_py.safety.run_safety); --no-limits relaxes either."""
+    from firmware_py.safety import robot_limits, run_safety
+
+    if args.no_limits:
+        return run_safety(robot_limits(model), relaxed=True), True, "robot"
+    if args._config.get("safety") is not None:
+        return args._config["safety"], False, "config"
+    return run_safety(robot_limits(model), realtime=args.clock == "realtime"), False, "robot"

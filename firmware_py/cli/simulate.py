@@ -6,6 +6,9 @@ from firmware_py.controllers import CONTROLLERS
 from firmware_py.errors import ConfigError, check_positive
 from firmware_py.trajectories import TRAJECTORIES
 
+#: exit status of a run that ended in a safe stop (as nnctl run and nnctl hil)
+EXIT_SAFE_STOP = 4
+
 
 def register(sub):
     p = sub.add_parser("simulate", help="simulate one controller on one trajectory",
@@ -48,8 +51,9 @@ def register(sub):
     nn.add_argument("--inputs", default=None,
                     help="network inputs: qd_hist, q_hist, qd_derivs, q_derivs, q_vel")
     nn.add_argument("--taps", type=int, default=None, help="history length of *_hist inputs (3)")
-    nn.add_argument("--init", choices=["zero", "uniform"], default=None,
-                    help="initial weights: zero (thesis) or uniform +-0.5")
+    nn.add_argument("--init", choices=["zero", "uniform", "quiet"], default=None,
+                    help="initial weights: zero (thesis), uniform +-0.5, or quiet (hidden layer "
+                         "off; the safe start of the Ch. 5 schemes in a limited run)")
     nn.add_argument("--seed", type=int, default=None, help="seed of the uniform initial weights")
     nn.add_argument("--signal", default=None, help="training signal: v, v_pd, v_p, jacobian, ishiguro")
     nn.add_argument("--bound", type=finite_float, default=None, help="Ishiguro's output bound BR")
@@ -62,6 +66,10 @@ def register(sub):
                    help="joint schemes: the model-based controllers use the payload and friction "
                         "identified in this calibration file (nnctl calibrate payload) instead of "
                         "the nominal model; the plant is unchanged")
+    p.add_argument("--no-limits", action="store_true",
+                   help="joint schemes: run without the robot's joint, speed, torque, "
+                        "following-error and plausibility limits and with the thesis's zero "
+                        "start (the unlimited simulation of nnctl reproduce; said in the output)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", metavar="FILE.png", default=None,
                    help="joint errors over time and tip path vs desired")
@@ -142,16 +150,26 @@ def run(args) -> int:
     if args.calibration is not None:
         from calibration import file as cf
 
-        model = cf.load(args.calibration).robot_params()   # a bad file: named error, exit 2
+        # a bad file, or one of another robot: named error, exit 2
+        model = cf.load(args.calibration, robot_id=cf.SIMULATED_ROBOT).robot_params()
+    from firmware_py.controllers.neural import safe_start
+    from firmware_py.safety import limits_report, robot_limits, run_safety
+
+    relaxed = bool(args.no_limits)
+    safety = run_safety(robot_limits(model), relaxed=relaxed)
+    if not relaxed:
+        options = safe_start(args.controller, options)
     try:
         result = simulate(args.controller, args.trajectory, gains=gains, cycles=args.cycles, T=T,
                           uncertainty=not args.no_uncertainty, friction=friction,
-                          options=options, keep_log=bool(args.plot), model=model)
+                          options=options or None, keep_log=bool(args.plot), model=model,
+                          safety=safety)
     except TypeError as exc:  # an option the scheme does not take
         name = str(exc).split("got an unexpected keyword argument ")[-1].strip("'\"")
         raise ConfigError("option", "--" + name.replace("_", "-"),
                           f"an option that '{args.controller}' takes") from None
     log = result.pop("_log", None)
+    result["limits"] = limits_report(safety, relaxed)
     if args.plot:
         from firmware_py.plots import tracking_figure
 
@@ -165,8 +183,12 @@ def run(args) -> int:
         print(f"{'cycle':>5}  {'E_p (rad^2)':>14}  {'E_v (rad/s)^2':>14}  {'E_c (m^2)':>14}")
         for i, c in enumerate(result["cycles"], 1):
             print(f"{i:>5}  {c['E_p']:>14.6g}  {c['E_v']:>14.6g}  {c['E_c']:>14.6g}")
+        from firmware_py.safety import limits_line, peak_line
+
+        print(limits_line(safety, relaxed))
+        print(peak_line(result["peak_torque"]))
         if "safe_stop" in result:
             print("SAFE STOP:", result["safe_stop"])
         if args.plot:
             print("plot:", args.plot)
-    return 0
+    return EXIT_SAFE_STOP if "safe_stop" in result else 0

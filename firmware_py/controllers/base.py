@@ -39,6 +39,11 @@ class Reference:
         self.f = np.zeros(3)
 
 
+#: gain sanity bounds (:meth:`Gains.of`): the largest gains in use are K_P = 1e4, K_D = 500
+KP_MAX = 1e6
+KD_MAX = 1e5
+
+
 @dataclass(frozen=True)
 class Gains:
     """Diagonal PD gains K_P, K_D (one value per joint)."""
@@ -48,11 +53,15 @@ class Gains:
 
     @staticmethod
     def of(kp, kd) -> "Gains":
+        """Sanity range: 0 < K_P <= KP_MAX, 0 < K_D <= KD_MAX (every gain set of the thesis and
+        of the Cartesian schemes lies far inside; 1e300 is a typo, not a gain)."""
         kp_a = np.broadcast_to(np.asarray(kp, dtype=float), (3,)).copy()
         kd_a = np.broadcast_to(np.asarray(kd, dtype=float), (3,)).copy()
-        for name, a in (("kp", kp_a), ("kd", kd_a)):
+        for name, a, hi in (("kp", kp_a, KP_MAX), ("kd", kd_a, KD_MAX)):
             for v in a:
                 check_positive(name, v)
+                if v > hi:
+                    raise ConfigError(name, float(v), f"a finite number in (0, {hi:g}]")
         kp_a.flags.writeable = False
         kd_a.flags.writeable = False
         return Gains(kp_a, kd_a)

@@ -20,7 +20,7 @@ from firmware_py.controllers.base import ModelBased
 from firmware_py.controllers import fast_rct
 from firmware_py.controllers.kernels import (ct_torque_at, delayed_model_torque, pd_torque)
 from firmware_py.errors import ConfigError, check_range
-from firmware_py.nn.network import Network
+from firmware_py.nn.network import INITS, Network
 from firmware_py.rt.ring import RingBuffer
 
 INPUTS = ("qd_hist", "q_hist", "qd_derivs", "q_derivs", "q_vel", "qd_vel")
@@ -125,8 +125,8 @@ class NeuralScheme(ModelBased):
             raise ConfigError("hidden", hidden, "an integer in [1, 256]")
         if int(taps) != taps or not 1 <= taps <= 16:
             raise ConfigError("taps", taps, "an integer in [1, 16]")
-        if init not in ("zero", "uniform"):
-            raise ConfigError("init", init, "zero or uniform")
+        if init not in INITS:
+            raise ConfigError("init", init, "one of " + ", ".join(INITS))
         self.taps = int(taps) if spec.inputs in ("qd_hist", "q_hist") else 1
         n_in = {"qd_hist": 3 * self.taps, "q_hist": 3 * self.taps, "qd_derivs": 9,
                 "q_derivs": 9, "q_vel": 6, "qd_vel": 6}[spec.inputs]
@@ -341,3 +341,24 @@ def scheme_factory(spec: SchemeSpec):
 
     make.spec = spec
     return make
+
+
+#: the schemes that start with the hidden layer off in every limited run (``safe_start``)
+SAFE_START_QUIET = frozenset(s.name for s in SCHEMES.values() if s.base == "pd")
+
+
+def safe_start(name: str, options: dict | None = None) -> dict | None:
+    """Controller options with the safe start of scheme ``name`` filled in (what the user gave
+    wins): the Ch. 5 model-free schemes (PD base: fel1, fel2, rct1, rct2, rct2-pos, pre1, pre2)
+    start with the hidden layer off (``init="quiet"``): at w(0) = 0 every hidden output is 0.5,
+    the learning loop's output-space gain is 2.5 I and RCT I's loop is linearly unstable at the
+    thesis settings (docs/schemes.md, 'Actuation latency'): its start commands 54 685 N m. The
+    quiet start is where the zero start ends up once its hidden layer has saturated (K ~ I). The
+    model-based Ch. 4 schemes keep the thesis's zero start (their computed-torque base carries
+    the start within the limits; the hidden layer is what they learn with). docs/schemes.md,
+    'Safe start', has the measured table."""
+    if name not in SAFE_START_QUIET:
+        return options
+    out = dict(options or {})
+    out.setdefault("init", "quiet")
+    return out

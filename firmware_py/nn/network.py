@@ -13,7 +13,10 @@ call each on (buffer, dims), write into it and into caller buffers, and allocate
 * ``recurrent=True``: diagonal recurrent network (2.2.2, Fig. 2.3b): each hidden unit feeds its
   own previous output back through w_j^D; trained by dynamic back-propagation (2.3.2.2).
 * ``init="zero"`` (thesis default, w(0) = 0: all hidden units stay identical forever, see SPEC
-  section 2) or ``init="uniform"`` (uniform in [-scale, scale], scale 0.5, numpy Generator seeded).
+  section 2) or ``init="uniform"`` (uniform in [-scale, scale], scale 0.5, numpy Generator seeded)
+  or ``init="quiet"`` (the safe start of the model-free schemes, docs/schemes.md: zero weights
+  but hidden biases -QUIET_BIAS, so every hidden output is ~3e-4 and only the output biases learn
+  at first: the output-space tangent kernel is ~I instead of the zero start's 2.5 I).
 """
 from __future__ import annotations
 
@@ -26,6 +29,12 @@ from firmware_py.errors import ConfigError, check_choice, check_positive
 from firmware_py.nn import kernels as K
 
 _F32 = np.float32
+
+
+#: weight initialisations (module docstring)
+INITS = ("zero", "uniform", "quiet")
+#: hidden-layer bias of init="quiet": sigmoid(-8) = 3.4e-4
+QUIET_BIAS = 8.0
 
 
 @dataclass(frozen=True)
@@ -45,7 +54,7 @@ class NetworkModel:
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < 1:
                 raise ConfigError(name, val, "an integer >= 1")
-        check_choice("init", self.init, {"zero", "uniform"})
+        check_choice("init", self.init, set(INITS))
         if self.init == "uniform":
             if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
                 raise ConfigError("seed", self.seed, "an integer >= 0 (required by init='uniform')")
@@ -244,8 +253,10 @@ class Network:
         """Back to the construction state: initial weights (same seed -> same weights), zero
         momentum, zero recurrent memory and sensitivities, cleared workspace."""
         m, s = self.model, self.state
-        if m.init == "zero":
+        if m.init in ("zero", "quiet"):
             s.theta[:] = 0.0
+            if m.init == "quiet":
+                s.b1[:] = -QUIET_BIAS
         else:
             # one draw of the whole flat vector in its fixed order (W1 row-major, b1, W2, b2, Wd):
             # the seed alone defines every initial weight
