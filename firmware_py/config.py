@@ -8,8 +8,11 @@ sections or keys, a file that is not UTF-8 all become a ConfigError (exit 2 in t
 Stability: the NN learning rate ``nn.eta`` must be below the frozen-regressor bound of
 :func:`firmware_py.stability.nn_update.output_layer_eta_max` (``2 (1 + alpha) / (n_H + 1)``)
 and the force-law gain ``force.eta`` inside the exact stable region of
-:func:`firmware_py.stability.impedance.require_impedance_eta`, unless the section sets
-``allow_unstable = true`` (then the verdict is kept in ``DeploymentConfig.warnings``).
+:func:`firmware_py.stability.impedance.require_impedance_eta` and inside that of the loop that
+runs (:func:`firmware_py.stability.loop.require_loop_eta`: law, time-delay inner loop and the arm
+with the configured payload at the control period; ``force.lam`` a whole multiple of it), unless
+the section sets ``allow_unstable = true`` (then the verdict is kept in
+``DeploymentConfig.warnings``).
 
 Security defaults: ``drivers.can.host`` must be a loopback address unless
 ``security.allow_remote = true``; the calibration file is read as JSON (no pickle, no eval).
@@ -528,10 +531,8 @@ def _cross_checks(s: dict) -> list:
             warnings.append(f"nn.eta = {nn.eta:g} forced outside {msg}")
     fo = s["force"]
     if fo.eta is not None:
-        from firmware_py.stability.impedance import require_impedance_eta
-
         try:
-            require_impedance_eta(fo.m, fo.b, fo.ke, fo.lam, fo.eta, fo.realisation)
+            _force_gate(fo, c, s["robot"])
         except ConfigError as exc:
             if not fo.allow_unstable:
                 raise ConfigError(f"force.{exc.field}", exc.value,
@@ -560,6 +561,22 @@ def _cross_checks(s: dict) -> list:
     if cal.file is not None:
         _check_calibration(cal.file)
     return warnings
+
+
+def _force_gate(fo, c, robot) -> None:
+    """force.eta against the ideal sampled impedance loop (force.realisation) and against the
+    loop that runs: law + time-delay inner loop + the arm with [robot] payload and friction
+    (the nominal model in the controller) at the control period, along the 8.2.6 wall path
+    (firmware_py.stability.loop). ConfigError naming the field otherwise."""
+    from firmware_py.model import nominal, true_robot
+    from firmware_py.stability.impedance import require_impedance_eta
+    from firmware_py.stability.loop import default_contact_points, require_loop_eta
+
+    require_impedance_eta(fo.m, fo.b, fo.ke, fo.lam, fo.eta, fo.realisation)
+    visc, coul = robot.friction            # [robot] friction = [viscous, Coulomb]
+    plant = true_robot(robot.payload, coulomb=coul, viscous=visc)
+    require_loop_eta(fo.m, fo.b, fo.ke, fo.lam, fo.eta, 1.0 / c.rate_hz, nominal(), plant,
+                     default_contact_points(), (1.0, 0.0, 0.0))
 
 
 def _check_calibration(path: str) -> None:

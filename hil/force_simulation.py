@@ -154,6 +154,8 @@ def simulate_force(controller: str, environment: str = "flat", ke=1000.0, xe_err
     hw = Hardware(MemoryEncoder(plant), MemoryAmplifier(plant), fs)
     if gains is not None and not isinstance(gains, Gains):
         gains = Gains.of(*gains)
+    if controller == "raic":        # its stability gate checks the loop with this arm in it
+        options.setdefault("plant", true_params)
     ctl = force_pkg.make(controller, nominal_model, T, table, gains, **options)
     clock = ContactClock(plant, sensor_model, fs.source)
     clock.sample()

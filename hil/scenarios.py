@@ -184,16 +184,20 @@ def task_table(sc: Scenario, T: float):
 
 
 def make_controller(sc: Scenario, model, T: float, table, *, eta: float | None = None,
-                    force_unstable: bool = False):
+                    force_unstable: bool = False, plant=None):
     """raic with the 8.2.6 impedance; eta checked against ``ke_design`` (raic refuses it outside
-    the exact stable interval unless ``force_unstable``)."""
+    the exact stable interval, and outside the stable interval of the loop that runs with the
+    arm ``plant`` in it (default: the emulator's, firmware_py.model.true_robot), unless
+    ``force_unstable``)."""
     from firmware_py import force as force_pkg
     from firmware_py.controllers.base import Gains
+    from firmware_py.model import true_robot
 
     kp, kd = gains()
     e = sc.eta if eta is None else eta
     return force_pkg.make("raic", model, T, table, Gains.of(kp, kd), m=IMPEDANCE_M, eta=e,
-                          ke_estimate=sc.ke_design, force_unstable=force_unstable)
+                          ke_estimate=sc.ke_design, force_unstable=force_unstable,
+                          plant=true_robot() if plant is None else plant)
 
 
 def stability_report(sc: Scenario, T: float = 0.005, eta: float | None = None) -> dict:

@@ -642,7 +642,7 @@ class RobustAdaptiveImpedance(ForceController):
     name = "raic"
 
     def __init__(self, model, gains, period, *, eta=0.0, omega_sign=1.0, ke_estimate=None,
-                 force_unstable=False, **kw):
+                 force_unstable=False, plant=None, **kw):
         kw.setdefault("inner", "tdc")
         kw.setdefault("feedforward", False)
         super().__init__(model, gains, period, **kw)
@@ -654,20 +654,31 @@ class RobustAdaptiveImpedance(ForceController):
         self.k = self.m * self.kp
         self.stability = None
         if ke_estimate is not None and self.eta > 0.0:
-            # The sampled closed loop this controller runs (firmware_py.stability, realisation
-            # "sampled_impedance"): refuse an eta outside its exact stable interval unless forced.
-            from firmware_py.stability.impedance import check_impedance_eta, require_impedance_eta
-
-            args = (float(self.m[0]), float(self.b[0]), float(ke_estimate),
-                    self.delay * self.period, self.eta)
-            self.stability = (check_impedance_eta(*args) if force_unstable
-                              else require_impedance_eta(*args))
+            self.stability = self._gate(float(ke_estimate), plant, force_unstable)
         self._omega = RingBuffer(self.delay, 1)
         self._ferr = RingBuffer(self.delay, 1)
         self._o = np.zeros(1)
         self._e = np.zeros(1)
         self.omega = 0.0
         self._attach_fast()
+
+    def _gate(self, ke, plant, forced):
+        """Refuse (unless ``forced``) an eta the loop does not keep stable: first the impedance
+        law on an ideal inner loop (firmware_py.stability.impedance, "sampled_impedance"), then,
+        with the time-delay inner loop, the loop that runs (firmware_py.stability.loop: law +
+        TDC + the arm ``plant`` along the contact normal at every pose of the task, at this
+        period; ``plant``: the arm's true parameters, default the controller's own model)."""
+        from firmware_py.stability.impedance import check_impedance_eta, require_impedance_eta
+
+        args = (float(self.m[0]), float(self.b[0]), ke, self.delay * self.period, self.eta)
+        v = check_impedance_eta(*args) if forced else require_impedance_eta(*args)
+        if self.inner != "tdc" or not v.stable:
+            return v
+        from firmware_py.stability.loop import check_loop_eta, require_loop_eta
+
+        fn = check_loop_eta if forced else require_loop_eta
+        return fn(*args, self.period, self.model.params,
+                  self.model.params if plant is None else plant, self.task.x, self.R[0])
 
     def _restart_law(self):
         super()._restart_law()

@@ -249,10 +249,20 @@ def _eta_checks(b, ke, lam, eta, m=1.0):
     from firmware_py.stability.impedance import (exact_eta_star, taylor_bound,
                                                  thesis_simulation_expression)
 
+    from firmware_py.force.tasks import make_task
+    from firmware_py.model import nominal, true_robot
+    from firmware_py.stability.loop import check_loop_eta
+
     star = exact_eta_star("sampled_impedance", m, b, ke, lam)
+    # the loop that runs (law + time-delay inner loop + the 10 kg arm along the wall, T = lam):
+    # firmware_py.stability.loop, the bound raic's gate applies
+    table, _ = make_task("slide", lam, 6.0, 20.0, 0.03, standoff=0.05)
+    v = check_loop_eta(m, b, ke, lam, max(eta, 1e-9), lam, nominal(), true_robot(), table.x,
+                       table.frame[0])
     return {"eta": eta, "eta_star_exact": star, "taylor_bound_8_32": taylor_bound(m, b, lam),
             "thesis_expression": thesis_simulation_expression(b, ke, lam),
-            "eta_within_exact": bool(eta < star)}
+            "eta_within_exact": bool(eta < star), "eta_star_loop": v.eta_star,
+            "eta_within_loop": bool(eta < v.eta_star)}
 
 
 def fig_8_9(search=False, progress=None):
