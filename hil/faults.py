@@ -96,6 +96,18 @@ KINDS: dict[str, Kind] = {
                          "(safety layer, from the data alone)", "safe stop", "ENCODER_JUMP",
                          "not re-armed: the encoder must be re-referenced (calibration)", False,
                          {"joint": (1, 0, 2), "rad": (0.2, -10.0, 10.0)}),
+    "can_frozen": Kind("emulator", "the drives repeat their last TPDO set, on time: each "
+                       "joint's (q, qd) bit-identical for encoder_frozen_frames (5) fresh "
+                       "samples while it reports motion (safety layer, from the data alone)",
+                       "safe stop", "ENCODER_FROZEN",
+                       "not re-armed: the feedback is in doubt (inspect the drive)", False,
+                       {"joint": (-1, -1, 2)}),
+    "can_replay": Kind("emulator", "TPDO sets age_cycles old sent as this cycle's: the position "
+                       "steps back against the reported velocity (leaky sum of q_k - q_k-1 - "
+                       "T (qd_k + qd_k-1) / 2 beyond encoder_consistency_margin, 0.02 rad)",
+                       "safe stop", "ENCODER_INCONSISTENT",
+                       "not re-armed: the feedback is in doubt (inspect the bus)", False,
+                       {"age_cycles": (10, 1, 200)}),
     "amp_fault": Kind("emulator", "statusword fault bit + EMCY (0x2310 overcurrent): the "
                       "drive set's fault, polled by the executive each cycle", "safe stop",
                       "DRIVE_FAULT", "fault reset by enable(): " + _RESUMED, True,
@@ -256,6 +268,7 @@ class EmulatorFaults:
         self._amp_done = set()
         self._tpdo_ids = None
         self._stuck = None              # counts held by ft_stuck
+        self._tpdo_hist: dict = {}      # arb_id -> {cycle: data} of the TPDOs sent (replay)
 
     def _active(self, kind):
         for i, f in enumerate(self.faults):
@@ -325,6 +338,34 @@ class EmulatorFaults:
             self._emit(emu, arb_id, data, now)
             self._emit(emu, arb_id, data, now)
             return True
+        return self._frozen_or_replayed(emu, arb_id, data, now)
+
+    def _frozen_or_replayed(self, emu, arb_id, data, now) -> bool:
+        """can_frozen: the last set before the fault again; can_replay: the set of age_cycles
+        ago, each sent in place of this cycle's (the master sees a complete, on-time set)."""
+        hist = self._tpdo_hist.setdefault(arb_id, {})
+        for kind in ("can_frozen", "can_replay"):
+            i, f = self._active(kind)
+            if i is None:
+                continue
+            if kind == "can_frozen":
+                j = int(f.params["joint"])
+                if j >= 0:
+                    from drivers import can_protocol as cp
+
+                    if cp.tpdo1_cob_id(emu.node_ids[j]) != arb_id:
+                        continue
+                old = hist.get(f.at - 1)
+            else:
+                old = hist.get(self.cycle - int(f.params["age_cycles"]))
+            if old is None:
+                continue
+            self.injected[i] += 1
+            self._emit(emu, arb_id, old, now)
+            return True
+        hist[self.cycle] = bytes(data)
+        if len(hist) > 256:
+            del hist[min(hist)]
         return False
 
     def after_tpdos(self, emu, now):
