@@ -429,6 +429,7 @@ _CONS_PEAK = _slot("consistency_peak", 3, "largest |consistency_sum| seen, rad")
 _ENC_SAME = _slot("enc_same", 3, "fresh reads of (q_j, qd_j) bit-identical in a row")
 _EFROZEN_N = _slot("enc_frozen_n", 1, "config: encoder_frozen_frames (0: off)")
 _EFROZEN_SPEED = _slot("enc_frozen_speed", 1, "config: encoder_frozen_speed, rad/s")
+_EFROZEN_JOINT = _slot("enc_frozen_joint", 1, "first joint of an ENCODER_FROZEN stop")
 _FE_MAX = _slot("following_error_max", 3, "config: |q_ref - q| bound per joint, rad")
 _FE_PEAK = _slot("following_error_peak", 3, "largest |q_ref - q| seen, rad")
 _DET_VALUE = _slot("detail_value", 1, "value behind a plausibility / following-error stop")
@@ -495,8 +496,9 @@ def _motion_kernel(q, qd, st):
             st[_ENC_SAME + i] += 1.0
             if st[_EFROZEN_N] > 0.0 and st[_ENC_SAME + i] + 1.0 >= st[_EFROZEN_N] and \
                     abs(qd[i]) >= st[_EFROZEN_SPEED]:
+                if not flags & (1 << _R_ENCODER_FROZEN):
+                    st[_EFROZEN_JOINT] = i          # the first frozen joint
                 flags |= 1 << _R_ENCODER_FROZEN
-                st[_DET_JOINT] = i
         else:
             st[_ENC_SAME + i] = 0.0
     return flags
@@ -887,7 +889,7 @@ class SafetyLayer:
         the encoder baseline and the rate limiter's reference stay)."""
         st = self.st
         for i in (_HOLD, _FHOLD, _STOP, _STOP_VALUE, _FDEG, _FFRESH, _JUMP_VALUE, _JUMP_JOINT,
-                  _DET_VALUE, _DET_JOINT, _FSTATUS):
+                  _DET_VALUE, _DET_JOINT, _FSTATUS, _EFROZEN_JOINT):
             st[i] = 0.0
 
     # -- per cycle (allocation-free) -------------------------------------------------------------
@@ -968,6 +970,7 @@ class SafetyLayer:
         st, c = self.st, self.config
         j = int(st[_DET_JOINT])
         if code == Reason.ENCODER_FROZEN:
+            j = int(st[_EFROZEN_JOINT])
             qd = "" if meas is None else f" (qd = {meas.qd[j]:.4f} rad/s)"
             return (f"joint {j + 1}: position and velocity bit-identical for "
                     f"{int(st[_ENC_SAME + j]) + 1} fresh samples while it reports motion{qd} "
