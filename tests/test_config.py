@@ -28,7 +28,8 @@ def test_example_loads():
 
 def test_minimal_defaults():
     c = parse_config(MIN)
-    assert c.controller.rate_hz == 200.0 and c.limits.tau_max == (600.0,) * 3
+    assert c.controller.rate_hz == 200.0 and c.limits.tau_max == (300.0, 600.0, 300.0)
+    assert c.limits.following_error_max == (1.0,) * 3    # firmware_py.limits: one table
 
 
 @pytest.mark.parametrize("extra, field", [
@@ -86,10 +87,13 @@ def test_nn_stability_gate():
 
 
 def test_force_stability_gate():
-    base = "[force]\nm = 1.0\nb = 200.0\nke = 20000.0\nlam = 0.005\n"
+    base = "[force]\nm = 1.0\nb = 200.0\nke = 10000.0\nlam = 0.005\n"
     assert parse_config(MIN + base + "eta = 0.3\n").force.eta == 0.3
     e = err(MIN + base + "eta = 0.9\n")
     assert e.field == "force.eta" and "allow_unstable" in e.allowed
+    # inside the ideal sampled loop's interval (0.62) but not the loop that runs (0.46)
+    e = err(MIN + base + "eta = 0.5\n")
+    assert e.field == "force.eta" and "the loop that runs" in e.allowed
     e = err(MIN + base.replace("200.0", "440.0") + "eta = 0.3\n")
     assert e.field == "force.m"
     assert parse_config(MIN + base + "eta = 0.9\nallow_unstable = true\n").warnings
