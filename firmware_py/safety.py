@@ -872,6 +872,18 @@ class SafetyLayer:
         self.events.clear()
         self.fallback_reason = None
 
+    def apply_drive_limits(self, drives) -> bool:
+        """Lower ``tau_max`` to what ``drives`` report (:func:`with_drive_limits`: the drives' own
+        0x6072 x 0x6076, read at start-up, else the codec's range), in place: the executive's
+        kernels keep pointing at :attr:`lim`. Call between runs (not per cycle). True if it
+        lowered a limit."""
+        cfg = with_drive_limits(self.config, drives)
+        if cfg is self.config:
+            return False
+        self.config = cfg
+        self.lim[_TAUMAX] = cfg.tau_max
+        return True
+
     def set_position_hold_capable(self, on: bool) -> None:
         """The active controller can (or can no longer) hold position without the force
         sensor: bad force data then degrades to position hold instead of stopping."""

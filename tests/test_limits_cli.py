@@ -9,8 +9,8 @@ import json
 
 import pytest
 
-from calibration import file as cf
-from firmware_py.cli.main import main
+from firmware_py import calibration_file as cf
+from nnctl.main import main
 
 
 def run(capsys, *argv):

@@ -67,7 +67,7 @@ def test_fig_8_11_eta_is_refused_and_its_bound_holds_on_the_full_robot():
     loop that runs (0.252: the nominal model knows 0.34 of the arm's inertia along the wall with
     the 10 kg payload); on the full robot simulation 0.9 x that bound settles after the crack
     and 1.1 x grows."""
-    from hil.force_simulation import simulate_force
+    from lab.force_simulation import simulate_force
 
     base = dict(environment="crack", ke=8e4, xe_error=0.03, fd=20.0, task="slide", T=0.001,
                 gains=((300, 100, 300), (440, 40, 440)))

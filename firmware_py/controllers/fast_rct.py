@@ -44,7 +44,7 @@ INPUT_CODES = {"qd_hist": 0, "q_hist": 1, "qd_derivs": 2, "q_derivs": 3, "qd_vel
  S_TAUP, S_PHIP, S_EPS, S_V, S_C, S_QR, S_QDR, S_QDDR, S_QRP, S_W3, S_PMIN, S_PMAX, S_KP, S_KD,
  S_GRAD, S_SIG, S_PUSHQ, S_FDV, S_FDR, S_MQ, S_MQD, S_RQ, S_RQD, S_RQDD, S_TAU,
  S_TH, S_JP, S_TNP, S_TM, S_QM, S_VM, S_U, S_BASE, S_PLACE, S_INP, S_NG, S_ADD, S_HASD,
- S_HASA, S_FDA, S_SIZE) = range(55)
+ S_HASA, S_FDA, S_HOT, S_PRIMED, S_CONST, S_SIZE) = range(58)
 
 
 def unsupported(spec, controller=None) -> str | None:
@@ -89,59 +89,25 @@ def detach(controller) -> None:
 if ptr.AVAILABLE:
     from numba import carray
 
-    @ptr.gil_jit(deps=(_nk, _ring, _ck))
-    def nn_step(addr, have, primed, eta, alpha, T, half_t, bound):
-        """One NeuralScheme.update, fused (see the module docstring); every branch below mirrors
-        the generic code's, operation by operation, so the results are bit-identical."""
-        P = carray(ptr.i64p(addr), S_SIZE)
-        n_in, n_h, n_out, n_r = P[S_NIN], P[S_NH], P[S_NOUT], P[S_NR]
-        m = carray(ptr.f32p(P[S_MEM]), _nk.layout(n_in, n_h, n_out, n_r)[15])
-        q = carray(ptr.f64p(P[S_MQ]), 3)
-        qd = carray(ptr.f64p(P[S_MQD]), 3)
-        rq = carray(ptr.f64p(P[S_RQ]), 3)
-        rqd = carray(ptr.f64p(P[S_RQD]), 3)
-        rqdd = carray(ptr.f64p(P[S_RQDD]), 3)
-        tau = carray(ptr.f64p(P[S_TAU]), 3)
-        a = carray(ptr.f64p(P[S_A]), 3)
-        qd_prev = carray(ptr.f64p(P[S_QDP]), 3)
-        q_prev = carray(ptr.f64p(P[S_QP]), 3)
-        tau_prev = carray(ptr.f64p(P[S_TAUP]), 3)
-        phi_prev = carray(ptr.f64p(P[S_PHIP]), n_out)
+    import numba
+
+    # the stages are inlined into nn_step at numba's IR level: one compiled function, as fast as
+    # a single body (a plain call cost ~0.1 us per cycle), split only for the reader
+    _stage = numba.njit(inline="always")
+
+    @_stage
+    def _signal(P, sig, q, qd, rq, rqd, rqdd, a, e, n_out):
+        """The training signal e (NeuralScheme._signal) from the errors [e; e'; e'']."""
         eps = carray(ptr.f64p(P[S_EPS]), (3, 3))
         v = carray(ptr.f64p(P[S_V]), 3)
-        c = carray(ptr.f64p(P[S_C]), 3)
-        qr = carray(ptr.f64p(P[S_QR]), 3)
-        qdr = carray(ptr.f64p(P[S_QDR]), 3)
-        qddr = carray(ptr.f64p(P[S_QDDR]), 3)
-        qr_prev = carray(ptr.f64p(P[S_QRP]), 3)
         w3 = carray(ptr.f64p(P[S_W3]), 3)
-        pmin = carray(ptr.f64p(P[S_PMIN]), n_out)
-        pmax = carray(ptr.f64p(P[S_PMAX]), n_out)
+        tau_prev = carray(ptr.f64p(P[S_TAUP]), 3)
+        tm = carray(ptr.f64p(P[S_TM]), 3)
+        tn_prev = carray(ptr.f64p(P[S_TNP]), 3)
+        jp = carray(ptr.f64p(P[S_JP]), (3, 3, 3))
         kp = carray(ptr.f64p(P[S_KP]), 3)
         kd = carray(ptr.f64p(P[S_KD]), 3)
         grad = carray(ptr.f64p(P[S_GRAD]), 3)
-        th = carray(ptr.f64p(P[S_TH]), 6)
-        jp = carray(ptr.f64p(P[S_JP]), (3, 3, 3))
-        tn_prev = carray(ptr.f64p(P[S_TNP]), 3)
-        tm = carray(ptr.f64p(P[S_TM]), 3)
-        qm = carray(ptr.f64p(P[S_QM]), 3)
-        vm = carray(ptr.f64p(P[S_VM]), 3)
-        u = carray(ptr.f64p(P[S_U]), 3)
-        x = carray(ptr.f32p(P[S_X]), n_in)
-        e = carray(ptr.f32p(P[S_E]), n_out)
-        phi = carray(ptr.f32p(P[S_PHI]), n_out)
-        sig, base, place, inp = P[S_SIG], P[S_BASE], P[S_PLACE], P[S_INP]
-        # -- measured mean acceleration; Ishiguro's delayed model torque
-        if have:
-            for i in range(3):
-                a[i] = qd[i] - qd_prev[i]
-                a[i] = a[i] / T
-            if sig == 4:
-                _ck.delayed_model_torque(th, q, qd, q_prev, qd_prev, T, half_t, qm, vm, w3, tm)
-        else:
-            for i in range(3):
-                a[i] = rqdd[i]
-        # -- training signal (NeuralScheme._signal)
         for i in range(3):
             eps[0, i] = rq[i] - q[i]
             eps[1, i] = rqd[i] - qd[i]
@@ -174,36 +140,25 @@ if ptr.AVAILABLE:
                 v[i] = v[i] * grad[i]
             for k in range(3 * (n_out // 3)):
                 e[k] = v[k % 3]
-        # -- network inputs (NeuralScheme._inputs)
-        if inp <= 1:
-            hbuf = carray(ptr.f64p(P[S_HBUF]), (P[S_TAPS], 3))
-            hidx = carray(ptr.i64p(P[S_HIDX]), 3)
-            if inp == 1:
-                ring_push(hbuf, hidx, q)
-            else:
-                ring_push(hbuf, hidx, rq)
-            ring_history(hbuf, hidx, x)
-        else:
-            for i in range(3):
-                if inp == 2:
-                    x[i], x[3 + i], x[6 + i] = rq[i], rqd[i], rqdd[i]
-                elif inp == 3:
-                    x[i], x[3 + i], x[6 + i] = q[i], qd[i], a[i]
-                elif inp == 4:
-                    x[i], x[3 + i] = rq[i], rqd[i]
-                else:
-                    x[i], x[3 + i] = q[i], qd[i]
-        # -- weights at the previous activations, then the forward pass
-        if primed:
-            _nk.update(e, eta, alpha, m, n_in, n_h, n_out, n_r)
-        _nk.forward(x, phi, m, n_in, n_h, n_out, n_r)
-        for k in range(n_out):
-            p = np.float64(phi[k])
-            if p < pmin[k] or p != p:
-                pmin[k] = p
-            if p > pmax[k] or p != p:
-                pmax[k] = p
-        # -- where the output enters
+        return 0
+
+    @_stage
+    def _output(P, place, base, have, T, half_t, bound, q, qd, rq, rqd, rqdd, tau, phi):
+        """Where the network output enters (reference, servo input, torque) and the base law."""
+        phi_prev = carray(ptr.f64p(P[S_PHIP]), P[S_NOUT])
+        c = carray(ptr.f64p(P[S_C]), 3)
+        qr = carray(ptr.f64p(P[S_QR]), 3)
+        qdr = carray(ptr.f64p(P[S_QDR]), 3)
+        qddr = carray(ptr.f64p(P[S_QDDR]), 3)
+        qr_prev = carray(ptr.f64p(P[S_QRP]), 3)
+        w3 = carray(ptr.f64p(P[S_W3]), 3)
+        kp = carray(ptr.f64p(P[S_KP]), 3)
+        kd = carray(ptr.f64p(P[S_KD]), 3)
+        th = carray(ptr.f64p(P[S_TH]), 6)
+        tn_prev = carray(ptr.f64p(P[S_TNP]), 3)
+        qm = carray(ptr.f64p(P[S_QM]), 3)
+        vm = carray(ptr.f64p(P[S_VM]), 3)
+        u = carray(ptr.f64p(P[S_U]), 3)
         if place == 0:                                # reference (NeuralScheme._reference)
             add = P[S_ADD]
             hasd, hasa = P[S_HASD], P[S_HASA]
@@ -277,12 +232,101 @@ if ptr.AVAILABLE:
                     c[i] = c[i] + w3[i]
             for i in range(3):
                 tau[i] = tau[i] + c[i]
+        return 0
+
+    @ptr.gil_jit(deps=(_nk, _ring, _ck))
+    def nn_step(addr):
+        """One NeuralScheme.update, fused (see the module docstring); every branch below mirrors
+        the generic code's, operation by operation, so the results are bit-identical. The
+        per-cycle scalars are read from memory, not passed (each argument a call passes from
+        Python costs its unboxing): the controller's [have_prev, eta, alpha], the network's
+        primed flag, and the fixed [T, T/2 or 0, bound]; have_prev and primed are set here."""
+        P = carray(ptr.i64p(addr), S_SIZE)
+        hot = carray(ptr.f64p(P[S_HOT]), 3)
+        pflag = carray(ptr.f64p(P[S_PRIMED]), 1)
+        const = carray(ptr.f64p(P[S_CONST]), 3)
+        have = hot[0] != 0.0
+        primed = pflag[0] != 0.0
+        eta = hot[1] if have else 0.0
+        alpha = hot[2]
+        T = const[0]
+        half_t = const[1]
+        bound = const[2]
+        n_in, n_h, n_out, n_r = P[S_NIN], P[S_NH], P[S_NOUT], P[S_NR]
+        m = carray(ptr.f32p(P[S_MEM]), _nk.layout(n_in, n_h, n_out, n_r)[15])
+        q = carray(ptr.f64p(P[S_MQ]), 3)
+        qd = carray(ptr.f64p(P[S_MQD]), 3)
+        rq = carray(ptr.f64p(P[S_RQ]), 3)
+        rqd = carray(ptr.f64p(P[S_RQD]), 3)
+        rqdd = carray(ptr.f64p(P[S_RQDD]), 3)
+        tau = carray(ptr.f64p(P[S_TAU]), 3)
+        a = carray(ptr.f64p(P[S_A]), 3)
+        qd_prev = carray(ptr.f64p(P[S_QDP]), 3)
+        q_prev = carray(ptr.f64p(P[S_QP]), 3)
+        tau_prev = carray(ptr.f64p(P[S_TAUP]), 3)
+        phi_prev = carray(ptr.f64p(P[S_PHIP]), n_out)
+        w3 = carray(ptr.f64p(P[S_W3]), 3)
+        pmin = carray(ptr.f64p(P[S_PMIN]), n_out)
+        pmax = carray(ptr.f64p(P[S_PMAX]), n_out)
+        th = carray(ptr.f64p(P[S_TH]), 6)
+        tm = carray(ptr.f64p(P[S_TM]), 3)
+        qm = carray(ptr.f64p(P[S_QM]), 3)
+        vm = carray(ptr.f64p(P[S_VM]), 3)
+        x = carray(ptr.f32p(P[S_X]), n_in)
+        e = carray(ptr.f32p(P[S_E]), n_out)
+        phi = carray(ptr.f32p(P[S_PHI]), n_out)
+        sig, base, place, inp = P[S_SIG], P[S_BASE], P[S_PLACE], P[S_INP]
+        # -- measured mean acceleration; Ishiguro's delayed model torque
+        if have:
+            for i in range(3):
+                a[i] = qd[i] - qd_prev[i]
+                a[i] = a[i] / T
+            if sig == 4:
+                _ck.delayed_model_torque(th, q, qd, q_prev, qd_prev, T, half_t, qm, vm, w3, tm)
+        else:
+            for i in range(3):
+                a[i] = rqdd[i]
+        # -- training signal (NeuralScheme._signal)
+        _signal(P, sig, q, qd, rq, rqd, rqdd, a, e, n_out)
+        # -- network inputs (NeuralScheme._inputs)
+        if inp <= 1:
+            hbuf = carray(ptr.f64p(P[S_HBUF]), (P[S_TAPS], 3))
+            hidx = carray(ptr.i64p(P[S_HIDX]), 3)
+            if inp == 1:
+                ring_push(hbuf, hidx, q)
+            else:
+                ring_push(hbuf, hidx, rq)
+            ring_history(hbuf, hidx, x)
+        else:
+            for i in range(3):
+                if inp == 2:
+                    x[i], x[3 + i], x[6 + i] = rq[i], rqd[i], rqdd[i]
+                elif inp == 3:
+                    x[i], x[3 + i], x[6 + i] = q[i], qd[i], a[i]
+                elif inp == 4:
+                    x[i], x[3 + i] = rq[i], rqd[i]
+                else:
+                    x[i], x[3 + i] = q[i], qd[i]
+        # -- weights at the previous activations, then the forward pass
+        if primed:
+            _nk.update(e, eta, alpha, m, n_in, n_h, n_out, n_r)
+        _nk.forward(x, phi, m, n_in, n_h, n_out, n_r)
+        for k in range(n_out):
+            p = np.float64(phi[k])
+            if p < pmin[k] or p != p:
+                pmin[k] = p
+            if p > pmax[k] or p != p:
+                pmax[k] = p
+        # -- where the output enters, and the base law
+        _output(P, place, base, have, T, half_t, bound, q, qd, rq, rqd, rqdd, tau, phi)
         for k in range(n_out):
             phi_prev[k] = phi[k]
         for i in range(3):
             tau_prev[i] = tau[i]
             q_prev[i] = q[i]
             qd_prev[i] = qd[i]
+        pflag[0] = 1.0          # net._primed = True
+        hot[0] = 1.0            # controller._have_prev = True
         return 0
 else:
     nn_step = None
@@ -343,18 +387,31 @@ class FusedScheme(ptr.FusedStep):
         t.put_int(S_ADD, 1 if spec.ref_mode == "add" else 0)
         t.put_int(S_HASD, 1 if "d" in spec.groups else 0)
         t.put_int(S_HASA, 1 if "a" in spec.groups else 0)
-        self._bound_val = float(spec.bound)
-        return ptr.entry(nn_step, t.address, True, True, 0.1, 0.1, 0.1, 0.1, 0.1)
+        t.put(S_HOT, c._hot, np.float64, (3,))
+        t.put(S_PRIMED, net._pflag, np.float64, (1,))
+        self._const = np.array([c.period, c.half_t, float(spec.bound)], float)
+        t.put(S_CONST, self._const, np.float64, (3,))
+        return ptr.entry(nn_step, t.address)
+
+    def _stale(self) -> bool:
+        c = self.c
+        return not (self._t.same(S_HOT, c._hot) and self._t.same(S_PRIMED, c.net._pflag)
+                    and self._t.same(S_MEM, c.net._packed[0]))
 
     def __call__(self, meas, ref, tau_out):
-        self.ready(meas, ref, tau_out)
-        c = self.c
-        have = c._have_prev
-        net = c.net
-        self._k(self._addr, have, net._primed, c.eta if have else 0.0, c.alpha, c.period,
-                c.half_t, self._bound_val)
-        net._primed = True
-        c._have_prev = True
+        io = self._io       # the I/O check inline (no call): rebinding is off the hot path
+        if not (self._bound and meas.q is io[0] and meas.qd is io[1] and ref.q is io[2]
+                and ref.qd is io[3] and ref.qdd is io[4] and tau_out is io[5]):
+            self.prepare(meas, ref, tau_out)
+        self._k(self._addr)
+
+    def update(self, t, period, meas, ref, tau_out):
+        """The controller's ``update`` while this step is attached (Controller._fast)."""
+        io = self._io
+        if not (self._bound and meas.q is io[0] and meas.qd is io[1] and ref.q is io[2]
+                and ref.qd is io[3] and ref.qdd is io[4] and tau_out is io[5]):
+            self.prepare(meas, ref, tau_out)
+        self._k(self._addr)
 
 
 FastRCT = FusedScheme   # the name the first version had

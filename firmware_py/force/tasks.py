@@ -21,8 +21,9 @@ import numpy as np
 from firmware_py.cartesian.table import make_table
 from firmware_py.errors import ConfigError, check_positive
 from firmware_py.trajectories import Circle
-from hil.environment import WALL_X, WALL_Z
 
+WALL_X = 0.55                       # m: the flat wall / crack wall / sine wall plane x = WALL_X
+WALL_Z = 0.50                       # m: height of the tool path along the wall
 TASKS = ("polish", "circle", "slide")
 
 
@@ -103,3 +104,10 @@ def make_task(task: str, T: float, duration: float, fd, xe_error: float = 0.0, *
     table = make_table(task, T, x, xd, xdd, f, R, xe_hat, field="environment")
     start = x[0] - standoff * R[0]
     return table, start
+
+
+def default_contact_points() -> np.ndarray:
+    """The 8.2.6 wall experiment's contact path ('slide', at the wall): the points the
+    deployment config's [force] section is checked on (firmware_py.stability.loop)."""
+    y = np.linspace(-0.325, 0.275, 13)
+    return np.column_stack([np.full_like(y, WALL_X), y, np.full_like(y, WALL_Z)])

@@ -252,15 +252,6 @@ def path_poses(model_params, points, n_max: int = 24) -> list:
     return [mdl.ik(pts[i]) for i in idx]
 
 
-def default_contact_points() -> np.ndarray:
-    """The 8.2.6 wall experiment's contact path (firmware_py.force.tasks 'slide', at the wall):
-    what the deployment config's [force] section is checked on."""
-    from firmware_py.force.tasks import WALL_X, WALL_Z
-
-    y = np.linspace(-0.325, 0.275, 13)
-    return np.column_stack([np.full_like(y, WALL_X), y, np.full_like(y, WALL_Z)])
-
-
 @dataclass
 class LoopVerdict:
     stable: bool
