@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import math
 import os
 import tempfile
 import time
@@ -272,8 +273,13 @@ def bench_cycle(controller: str, steps: int, alloc_steps: int, T: float = 0.005)
     if hasattr(c, "eta"):
         c.eta = min(c.eta, 1e-6)     # the measurement stands still: keep the learning finite
     tel = Telemetry.for_controller(c, capacity=4096)        # ring only: the full-ring drop path
-    ex = Executive(c, hw, tb, JumpClock(), safety=SafetyConfig.deployment(watchdog_timeout=None),
-                   telemetry=tel)
+    # the memory arm stands still while the reference moves (and reports the start velocity):
+    # the checks that exist to catch exactly that (frozen encoder, position vs velocity,
+    # following error) still run every cycle, at thresholds the bench never reaches
+    safety = SafetyConfig.deployment(watchdog_timeout=None, encoder_frozen_frames=1 << 40,
+                                     encoder_consistency_margin=math.inf,
+                                     following_error_max=(math.inf,) * 3)
+    ex = Executive(c, hw, tb, JumpClock(), safety=safety, telemetry=tel)
     ex.warmup()
     ex.start()
     step = ex.step

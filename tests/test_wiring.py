@@ -67,5 +67,5 @@ def test_run_and_hil_with_the_same_config_go_through_the_builder(tmp_path, spy, 
     # the file's settings reached both: controller, rate, limits
     for c in spy:
         assert c.controller.name == "rct1" and c.controller.rate_hz == 200.0
-        assert tuple(c.limits.tau_max) == (600.0, 600.0, 600.0)
+        assert tuple(c.limits.tau_max) == (300.0, 600.0, 300.0)    # the drives: 3x rated
     assert spy[1].drivers_can.port != 29536          # the HIL pointed the bus at its emulator
