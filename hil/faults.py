@@ -94,6 +94,11 @@ KINDS: dict[str, Kind] = {
     "ft_stuck": Kind("emulator", "frame counter advances but the values repeat bit-identically "
                      "(stuck ADC): force_frozen_frames (10) identical reads", "safe stop",
                      "FORCE_FROZEN", "values move again: " + _RESUMED, True, {}, "ft"),
+    "ft_status": Kind("emulator", "the sensor flags its frames (status bits, default supply "
+                      "fault 0x20; saturated 0x01 and overtemperature 0x02 likewise): any bit "
+                      "of force_status_mask (0x23) makes the frame invalid (safety layer)",
+                      "safe stop", "FORCE_INVALID",
+                      "valid frames again: " + _RESUMED, True, {"bits": (0x20, 1, 0xFF)}, "ft"),
     "encoder_jump": Kind("emulator", "fresh sample moved more than qd_max x elapsed time + "
                          "encoder_jump_margin (0.05 rad) since the last accepted sample "
                          "(safety layer, from the data alone)", "safe stop", "ENCODER_JUMP",
@@ -395,6 +400,12 @@ class EmulatorFaults:
             fr = ftp.decode_frame(bytes(data))
             return ftp.frame_bytes(fr.seq, self._stuck, fr.status)
         self._stuck = None
+        i, f = self._active("ft_status")
+        if i is not None and len(data) == ftp.FRAME_LEN:
+            # this frame, flagged by the sensor (the counts unchanged, a valid CRC)
+            self.injected[i] += 1
+            fr = ftp.decode_frame(bytes(data))
+            data = ftp.frame_bytes(fr.seq, fr.counts, fr.status | int(f.params["bits"]))
         i, f = self._active("serial_truncate")
         if i is not None:
             self.injected[i] += 1
@@ -498,7 +509,7 @@ def try_rearm(ds, max_cycles: int = 400, fresh_needed: int = 5) -> tuple[bool, i
 
 # ===================================================================== report
 STALE_KINDS = ("can_drop", "can_delay", "can_reorder", "can_bus_off", "serial_corrupt",
-               "serial_truncate", "serial_disconnect", "serial_frozen", "ft_stuck")
+               "serial_truncate", "serial_disconnect", "serial_frozen", "ft_stuck", "ft_status")
 
 
 def expected_reaction(fault: Fault, stale_hold: int = 2, frozen_frames: int = 10) -> str:
