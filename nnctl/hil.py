@@ -102,6 +102,8 @@ def apply_config(args) -> dict:
         args.node_ids = ",".join(map(str, opts["node_ids"]))
     if opts["uncertainty"] is False:
         args.no_uncertainty = True
+    if not args.sync_offset and cfg.controller.sync_offset:   # the file's, unless the flag is given
+        args.sync_offset = cfg.controller.sync_offset
     extra = {"safety": opts["safety"], "telemetry_path": opts["telemetry_path"],
              "options": opts.get("options"), "robot_id": cfg.robot.id, "config": cfg}
     if args.gains is None and args.kp is None and args.kd is None and opts["gains"] is not None:
