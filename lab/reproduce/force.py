@@ -331,12 +331,23 @@ def _crack(adapt: bool, position=False, fid="fig-8.10"):
                          f"{r1['eta_star_exact']:.3f}, Taylor (8.32) {r1['taylor_bound_8_32']:.3f}, "
                          f"thesis's b/(k_e lambda) = {r1['thesis_expression']:.2f}. At the "
                          "thesis's lambda = 5 ms the sampled loop is unstable for every eta "
-                         "(inner loop already unstable: eta* = 0), which is why the runs use 1 ms.")
-            notes.append("eta = 0.3 taken literally at 1 ms is 5x the thesis's adaptation per "
-                         "second and sits near the exact bound; on the full plant it "
-                         + ("diverges." if rows[2]["safe_stop"] or
-                            (rows[2]["rms_force_error_contact"] or 0) > 10 * (r1["rms_force_error_contact"] or 1)
-                            else "is still stable here."))
+                         "(inner loop already unstable: eta* = 0), which is why the runs use 1 ms. "
+                         "These are bounds of the ideal impedance loop; the loop that runs (law + "
+                         "time-delay inner loop + the 10 kg arm, firmware_py.stability.loop, the "
+                         f"bound raic and config validation apply) keeps eta* = "
+                         f"{r1['eta_star_loop']:.3f}.")
+            r2 = rows[2]
+            diverged = bool(r2["safe_stop"] or (r2["rms_force_error_contact"] or 0)
+                            > 10 * (r1["rms_force_error_contact"] or 1))
+            notes.append(f"eta = 0.3 taken literally at 1 ms is 5x the thesis's adaptation per "
+                         f"second: inside the ideal loop's eta* ({r2['eta_star_exact']:.3f}) but "
+                         f"{'inside' if r2['eta_within_loop'] else 'OUTSIDE'} the running loop's "
+                         f"({r2['eta_star_loop']:.3f}): the gate "
+                         f"{'passes' if r2['eta_within_loop'] else 'refuses'} it (run here without "
+                         f"the gate, no ke_estimate, to show why); on the full plant it "
+                         + ("diverges." if diverged else "is still stable here."))
+            r2["diverged"] = diverged
+            r2["stable"] = bool(r2["eta_within_loop"] and not diverged)
         show = runs[:2]
         cols = ("case", "scheme", "eta", "T", "contact_s", "overshoot_pct", "settling_s", "f_ss",
                 "slope_deviation", "rms_force_error", "rms_force_error_contact",
