@@ -440,6 +440,7 @@ _F_MASK = _slot("force_status_mask", 1, "config: F/T status bits that invalidate
 _FSTATUS = _slot("force_status", 1, "status of the last invalid F/T frame")
 _TAU_PEAK = _slot("tau_peak", 3, "largest |command sent| (after the filter), N m")
 _RAW_PEAK = _slot("raw_peak", 3, "largest |controller output| (before the filter), N m")
+_LAST_K = _slot("last_cycle", N_REASONS, "per reason: the last cycle it was raised (-1: never)")
 _ST_SIZE = sum(k for _, k, _ in STATE_LAYOUT)
 
 # check_inputs actions
@@ -788,6 +789,7 @@ def end_cycle_kernel(st, counts, evbuf, evctr, k):
     while f:
         if f & 1:
             counts[r] += 1
+            st[_LAST_K + r] = k
             if (new >> r) & 1:
                 _push_event(evbuf, evctr, k, r, 0.0, 0.0)
         f >>= 1
@@ -860,6 +862,7 @@ class SafetyLayer:
         st[_FDEG_ON] = 1.0 if self.position_hold_capable else 0.0
         st[_PERIOD] = self.period
         st[_SEQ_HIST:_SEQ_HIST + SEQ_HISTORY] = -1.0
+        st[_LAST_K:_LAST_K + N_REASONS] = -1.0
         st[_CONS_MARGIN] = c.encoder_consistency_margin
         st[_CONS_LEAK] = math.exp(-self.period / c.encoder_consistency_window_s)
         st[_EFROZEN_N] = c.encoder_frozen_frames
@@ -1042,7 +1045,10 @@ class SafetyLayer:
         return out
 
     def summary(self) -> dict:
+        st = self.st
         return {"counts": {r.name: int(self.counts[r]) for r in Reason if self.counts[r]},
+                "last_cycle": {r.name: int(st[_LAST_K + int(r)]) for r in Reason
+                               if self.counts[r]},
                 "events_dropped": self.events.dropped,
                 "fallback": self.fallback_reason,
                 "peak_torque": self.peak_torque(),

@@ -524,6 +524,11 @@ def expected_reaction(fault: Fault, stale_hold: int = 2, frozen_frames: int = 10
     return "hold" if bad <= stale_hold else "safe stop"
 
 
+#: cycles by which the emulator's fault schedule (its SYNC count) may lead the executive's
+#: cycle index: a reason raised this early is still "after the injection"
+DETECT_SLACK = 1
+
+
 def episode_report(fault: Fault, result: dict, injected: int, *, rearmed=None,
                    max_error=None, stale_hold: int = 2, frozen_frames: int = 10) -> dict:
     """One line of the --faults report from a run's result."""
@@ -550,17 +555,23 @@ def episode_report(fault: Fault, result: dict, injected: int, *, rearmed=None,
         observed_reason = "SENSOR_STALE" if counts.get("SENSOR_STALE") else "FORCE_STALE"
     else:
         reaction = "ignore"
+    last = exs.get("safety", {}).get("last_cycle", {})
     if fault.kind == "can_duplicate":
         detected = late > 0
     else:
-        detected = observed_reason != "NONE"
+        # detected: the reason fired at or after the injection (DETECT_SLACK cycles for the
+        # emulator's SYNC count against the executive's cycle index), not only before it
+        detected = observed_reason != "NONE" and \
+            last.get(observed_reason, -1) >= fault.at - DETECT_SLACK
     resume_cycle = None
+    finished = result.get("completed", result.get("safe_stop") is None)
     if reaction == "safe stop":
-        recovered = bool(rearmed) or bool(recs and recs[0].get("recovered"))
+        # recovered: re-armed, resumed and the run finished its cycles (a re-arm alone is not)
+        recovered = bool(recs) and all(r.get("recovered") for r in recs) and bool(finished)
         if recs and recs[0].get("recovered"):
             resume_cycle = recs[0]["resume_cycle"]
     else:
-        recovered = result.get("completed", True)
+        recovered = bool(finished)
     expected_reason = spec.reason if expected != "ignore" else "NONE"
     return {"kind": fault.kind, "at": fault.at, "duration": fault.duration,
             "injected": int(injected), "detected": bool(detected), "reaction": reaction,
@@ -568,7 +579,8 @@ def episode_report(fault: Fault, result: dict, injected: int, *, rearmed=None,
             "expected_reason": expected_reason,
             "as_documented": reaction == expected and observed_reason == expected_reason,
             "recovered": bool(recovered), "resume_cycle": resume_cycle,
-            "resumes": len(recs), "max_error": max_error, "stop": stop or None}
+            "resumes": len(recs), "rearmed": rearmed, "max_error": max_error,
+            "stop": stop or None}
 
 
 def reaction_table_md() -> str:
