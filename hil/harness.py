@@ -247,6 +247,8 @@ class HilRun:
         ds, ex = s.drives, s.executive
         ds.configure()   # SDO start-up now: the drives' own max torque (0x6072 x 0x6076) ...
         ex.safety.apply_drive_limits(ds)        # ... and the clamp never above it
+        if o.attach is not None:      # a bus we did not start (the robot): the start pose first
+            self._check_start_pose(ds, s.setup.table.q[0])
         ex.warmup()      # every kernel now, before enable(): the drives time out without set-points
         gc.collect()
         gc.freeze()           # the loop's collections then only scan what it allocates itself
@@ -303,6 +305,24 @@ class HilRun:
             self.logger.stop()
             self.can_log_status = self.logger.status()
         self._stop_emulator()
+
+    def _check_start_pose(self, ds, q_start):
+        """As nnctl run's pre-flight: the arm must rest near the trajectory's first sample
+        before the drives are enabled (named error, exit 2; nothing armed)."""
+        from firmware_py.system.deploy import START_TOLERANCE
+
+        answered = ds.probe(attempts=10)      # SYNCs until every drive has sent its TPDOs
+        if not all(answered):
+            silent = [n for n, a in zip(ds.node_ids, answered) if not a]
+            raise ConfigError("channel", self.opts.attach, f"a bus whose drives answer (silent: "
+                              f"{', '.join(map(str, silent))})")
+        q, qd = np.zeros(3), np.zeros(3)
+        ds.read(q, qd)
+        dev = float(np.max(np.abs(q - np.asarray(q_start, float))))
+        if not dev <= START_TOLERANCE:
+            raise ConfigError("channel", self.opts.attach,
+                              f"an arm resting within {START_TOLERANCE} rad of the trajectory's "
+                              f"start (max |q - q_d(0)| = {dev:.4f} rad: move it there first)")
 
     def _health_hook(self, ds, ex):
         """Per-cycle check between the executive's cycles: a dead emulator ends the run."""

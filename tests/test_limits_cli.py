@@ -137,3 +137,28 @@ def test_robot_id_is_checked_wherever_a_file_is_loaded(tmp_path, capsys):
     assert code == 2 and "emulator-default-seed-0" in err and "puma560-lab1" in err
     cf.save(_cal("emulator-default-seed-0"), p)
     assert cf.load(p, robot_id=cf.SIMULATED_ROBOT).robot_id == "emulator-default-seed-0"
+
+
+def test_attached_arm_away_from_the_start_is_refused_before_enable(capsys):
+    """nnctl hil --channel to a bus we did not start (the robot): the start pose is checked as
+    in nnctl run's pre-flight, before the drives are enabled (named error, exit 2)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    p = subprocess.Popen([sys.executable, "-m", "hil.emulator", "--port", "0", "--period", "0.005",
+                          "--q0", "0.0,0.3,-0.5", "--no-ft"], stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                         env=dict(os.environ, PYTHONPATH=root), start_new_session=True)
+    try:
+        info = json.loads(p.stdout.readline())
+        port = info["endpoints"]["socketcand"]["port"]
+        code, _, err = run(capsys, "hil", "--controller", "pd", "--trajectory", "circle",
+                           "--cycles", "1", "--channel", f"127.0.0.1:{port}")
+        assert code == 2 and "channel" in err and "start" in err and "rad" in err, err
+    finally:
+        p.send_signal(signal.SIGTERM)
+        p.wait(10)
+        p.stdout.close(), p.stdin.close()
