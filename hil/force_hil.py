@@ -422,7 +422,10 @@ def run_scenario_hil(scenario: str, *, clock: str = "realtime", transport: str =
     if calibration is not None:
         from firmware_py import calibration_file as cf
 
-        cal = cf.load(calibration)           # a bad file: ConfigError naming the field
+        from hil.calibration_campaign import robot_id
+
+        # a bad file, or one of another robot than this emulator: ConfigError naming the field
+        cal = cf.load(calibration, robot_id=robot_id(seed, kw.get("imperfections", "default")))
         kw.setdefault("calibration", cal.drive_calibration())
         kw.setdefault("torque_offset", cal.torque_offset())
     setup = ForceSetup(scenario, T=1.0 / rate, eta=eta, noise_pct=noise_pct, tool=tool,

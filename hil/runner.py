@@ -92,7 +92,8 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
     The run's deployment config is ``config`` (a DeploymentConfig, e.g. ``--config``; None: the
     defaults) with the keyword settings laid over it (:func:`hil_config`); it goes through the
     same builder as ``nnctl run`` (:mod:`hil.harness`). ``safety`` (default: the config's
-    [limits] and [recovery], the watchdog off in lockstep), ``gains``, ``options``, ``model``,
+    [limits] and [recovery]; without a config the arm's limits of
+    firmware_py.limits as nnctl simulate uses them; the watchdog off in lockstep), ``gains``, ``options``, ``model``,
     ``calibration``/``torque_offset`` and a prepared ``setup`` (e.g. a force scenario's) override
     the config's values.
 
@@ -107,7 +108,6 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
     falls back to normal scheduling, and the result says which was in effect. ``busy_poll``:
     master and emulator poll without sleeping (only sensible on otherwise idle CPUs).
     """
-    from firmware_py.safety import SafetyConfig
     from hil import harness
 
     check_options(transport=transport, clock=clock, rate=rate, can_log=can_log, cycles=cycles)
@@ -126,9 +126,12 @@ def run_hil(controller: str, trajectory: str, *, cycles: int = 2, rate: float = 
     except ConfigError as exc:      # name the flag, not the config key
         raise ConfigError(_FLAG_OF.get(exc.field, exc.field), exc.value, exc.allowed) from None
     if safety is None:
-        # only a --config brings its [limits] for now; without one the HIL keeps the offline
-        # defaults (the zero-weight NN start transient of rct1 trips the deployment limits)
-        safety = cfg.safety_config() if config is not None else SafetyConfig()
+        # limits in every run: the config's [limits], else the arm's table (firmware_py.limits
+        # via run_safety, as nnctl simulate and nnctl hil); SafetyConfig() only if passed
+        from firmware_py.safety import robot_limits, run_safety
+
+        safety = cfg.safety_config() if config is not None else \
+            run_safety(robot_limits(model), realtime=clock == "realtime")
     if clock == "lockstep":         # simulated time: no wall-clock watchdog
         safety = safety.with_(watchdog_timeout=None)
     overrides = {"safety": safety}

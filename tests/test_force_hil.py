@@ -266,7 +266,7 @@ DEMO_TOOL = (1.5, (0.0, 0.0, 0.05))          # 1.5 kg, CoG 5 cm out along the se
 def _tool_file(path, mass, cog, bias=None):
     from firmware_py import calibration_file as cf
 
-    cal = cf.CalibrationFile(robot_id="t")
+    cal = cf.CalibrationFile(robot_id="emulator-default-seed-0")   # the emulator of seed 0
     cal.set("tool", "mass", mass, 1e-4, "kg", "tool")
     cal.set("tool", "cog", list(cog), [1e-5] * 3, "m (sensor frame)", "tool")
     if bias is not None:

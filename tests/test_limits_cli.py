@@ -135,6 +135,8 @@ def test_robot_id_is_checked_wherever_a_file_is_loaded(tmp_path, capsys):
     code, _, err = run(capsys, "hil", "--controller", "pd", "--trajectory", "circle",
                        "--calibration", str(p))
     assert code == 2 and "emulator-default-seed-0" in err and "puma560-lab1" in err
+    code, _, err = run(capsys, "hil", "--scenario", "fig-8.16", "--calibration", str(p))
+    assert code == 2 and "emulator-default-seed-0" in err and "puma560-lab1" in err
     cf.save(_cal("emulator-default-seed-0"), p)
     assert cf.load(p, robot_id=cf.SIMULATED_ROBOT).robot_id == "emulator-default-seed-0"
 
