@@ -92,5 +92,9 @@ def test_static_names_match_the_registries():
     assert names.SWEEP_PRESETS == {k: v["about"] for k, v in PRESETS.items()}
     assert names.IMPEDANCE_REALISATIONS == tuple(REALISATIONS)
     assert names.IMPEDANCE_IMPLEMENTED == IMPLEMENTED
+    from lab.reproduce.conditions import CONDITIONS, DEFAULT
+
+    assert names.REPRODUCE_CONDITIONS == tuple(sorted(CONDITIONS))
+    assert names.REPRODUCE_DEFAULT_CONDITIONS == DEFAULT
     assert emulator_args.ALL_SURFACES == tuple(ALL_SURFACES)
     assert emulator_args.PROFILES == tuple(PROFILES)

@@ -30,7 +30,8 @@ class RunSetup:
     """
 
     def __init__(self, controller: str, trajectory: str, *, gains=None, cycles: int = 2,
-                 T: float = 0.005, options: dict | None = None, model=None):
+                 T: float = 0.005, options: dict | None = None, model=None,
+                 trajectory_obj=None):
         if controller not in ctl.CONTROLLERS:
             raise ConfigError("controller", controller, "one of " + ", ".join(sorted(ctl.CONTROLLERS)))
         if int(cycles) != cycles or cycles < 1:
@@ -40,7 +41,8 @@ class RunSetup:
         self.chapter = ctl.CONTROLLERS[controller][1]
         self.gains = gains or ctl.gains_preset(default_gains(self.chapter))
         self.T = T
-        self.table = trajectories.make(trajectory, chapter=self.chapter).table(T)
+        traj = trajectory_obj or trajectories.make(trajectory, chapter=self.chapter)
+        self.table = traj.table(T)
         self.model = _controller_model(model)
         self.controller = ctl.make(controller, self.model, self.gains, T, **(options or {}))
         self.n_steps = self.table.n * int(cycles)
