@@ -159,9 +159,11 @@ def test_executive_telemetry_safety_recorder_make_no_call_at_all():
     ex = Executive(c, loopback_hardware(plant), tb, StepClock(), Recorder(3 * N),
                    telemetry=Telemetry.for_controller(c, 64),
                    # the plant is not stepped: the encoder repeats one moving sample, which the
-                   # plausibility checks rightly call frozen; they run, but may not stop the loop
+                   # plausibility checks rightly call frozen (and the reference runs away from
+                   # it); they run, but may not stop the loop
                    safety=SafetyConfig.deployment(watchdog_timeout=None, encoder_frozen_frames=0,
-                                                  encoder_consistency_margin=math.inf))
+                                                  encoder_consistency_margin=math.inf,
+                                                  following_error_max=(math.inf,) * 3))
     ex.start()
     r = alloccount.measure(ex.step, N)
     assert ex.stopped_reason is None
