@@ -63,7 +63,7 @@ def test_corrupt_truncated_wrong_version(tmp_path):
     body = text.partition("\n")[2].replace("estimate = [12.0, -40.0, 7.0]", "estimate = [12.0, -40.0]")
     body = body.replace("uncertainty = [0.5, 0.5, 0.5]", "uncertainty = [0.5, 0.5]")
     p.write_text(f'checksum = "sha256:{hashlib.sha256(body.encode()).hexdigest()}"\n' + body)
-    with pytest.raises(cf.CalibrationCorrupt):
+    with pytest.raises(cf.CalibrationImplausible, match="3 value"):     # the shape of RANGES
         cf.load(p)
 
 
@@ -72,7 +72,7 @@ def test_interrupted_write_keeps_previous(tmp_path):
     cf.save(_cal(), p)
     before = p.read_bytes()
     c = _cal()
-    c.set("payload", "mass", 99.0, 1.0, "kg")
+    c.set("payload", "mass", 49.0, 1.0, "kg")         # (inside the physical range 0..50 kg)
 
     def boom(tmp):
         raise KeyboardInterrupt

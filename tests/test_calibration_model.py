@@ -49,10 +49,17 @@ def test_a_file_without_payload_values_leaves_the_model_nominal(tmp_path):
 
 def test_negative_friction_in_a_file_is_refused(tmp_path):
     c = _identified()
-    c.set("friction", "viscous", [7.9, -0.5, 8.2], [0.1] * 3, "N m s/rad", "payload")
+    with pytest.raises(cf.CalibrationImplausible, match="friction.viscous"):   # never written
+        c.set("friction", "viscous", [7.9, -0.5, 8.2], [0.1] * 3, "N m s/rad", "payload")
+    # nor read: the same value in a file with a valid checksum
+    c.set("friction", "viscous", [7.9, 0.5, 8.2], [0.1] * 3, "N m s/rad", "payload")
     p = tmp_path / "c.toml"
     cf.save(c, p)
-    with pytest.raises(cf.CalibrationCorrupt, match="friction.viscous"):
+    import hashlib
+
+    body = p.read_text().partition("\n")[2].replace("[7.9, 0.5, 8.2]", "[7.9, -0.5, 8.2]")
+    p.write_text(f'checksum = "sha256:{hashlib.sha256(body.encode()).hexdigest()}"\n' + body)
+    with pytest.raises(cf.CalibrationImplausible, match="friction.viscous"):
         cf.load(p)
 
 
