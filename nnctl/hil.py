@@ -7,8 +7,18 @@ from nnctl import names
 from nnctl.common import add_gain_args, emit_json, finite_float, gains_from_args
 from firmware_py.errors import ConfigError
 
-#: exit status of a run that ended in a safe stop (as nnctl run)
-EXIT_SAFE_STOP = 4
+EXIT_SAFE_STOP = 4      # the safety layer stopped the run (nnctl run, hil and bench alike)
+EXIT_DATA = 6           # the run ended, but its telemetry or CAN log is incomplete (as nnctl run)
+
+
+def exit_code(r: dict) -> int:
+    """4 after a safe stop; else 6 if the telemetry or the CAN log lost records (the reason is
+    in telemetry_error / can_log_error); else 0 (docs/reliability.md)."""
+    if "safe_stop" in r:
+        return EXIT_SAFE_STOP
+    if r.get("telemetry_complete") is False or r.get("can_log_complete") is False:
+        return EXIT_DATA
+    return 0
 
 
 def register(sub):
@@ -145,8 +155,9 @@ def run_faults(args, gains) -> int:
         f"{ln['kind']:<18} injected {ln.get('injected')!s:>5}  detected {ln['detected']!s:<5} "
         f"{ln['reaction']:<10} {ln['reason']:<17} recovered {ln['recovered']}", flush=True))
     if args.duration is not None:
-        if not (args.duration > 0):
-            raise ConfigError("duration", args.duration, "a number of seconds > 0")
+        from nnctl.common import check_seconds
+
+        check_seconds("duration", args.duration, 0.0, 86_400.0)   # a soak of at most a day
         r = campaign.run_soak(args.duration, seed=args.seed, progress=progress, **kw)
     else:
         if args.faults is None or args.faults == "random":
@@ -159,7 +170,9 @@ def run_faults(args, gains) -> int:
         print(f"crashes {r['crashes']}, hangs {r['hangs']}, telemetry cycles lost "
               f"{r['telemetry_cycles_lost']}, all detected {r['all_detected']}, "
               f"all as documented {r['all_as_documented']}")
-    return 0 if r["crashes"] == 0 and r["hangs"] == 0 else 1
+    if r["crashes"] or r["hangs"]:
+        return 1
+    return EXIT_DATA if r["telemetry_cycles_lost"] else 0   # lost records: 6, as a single run
 
 
 def run(args) -> int:
@@ -228,7 +241,7 @@ def run(args) -> int:
         raise ConfigError("option", "--" + name.replace("_", "-"),
                           f"an option that '{args.controller}' takes") from None
     r["limits"].update(relaxed=relaxed, source=source)
-    code = EXIT_SAFE_STOP if "safe_stop" in r else 0
+    code = exit_code(r)                                   # as nnctl run (docs/reliability.md)
     if args.json:
         emit_json(r)
         return code
@@ -252,6 +265,11 @@ def run(args) -> int:
 
     print(limits_line(r["limits"], relaxed, source))
     print(peak_line(r["peak_torque"]))
+    if r.get("telemetry_complete") is False:
+        print("telemetry: INCOMPLETE:", r.get("telemetry_error"))
+    if r.get("can_log_complete") is False:
+        print(f"can log: INCOMPLETE ({r.get('can_log')}): {r.get('can_log_error')}; "
+              f"{r.get('can_log_frames_dropped')} frames not logged")
     if "safe_stop" in r:
         print("SAFE STOP:", r["safe_stop"])
     return code

@@ -72,6 +72,7 @@ def run(args) -> int:
         return _run_all(args, ids)
     if args.id not in ids:
         raise ConfigError("id", args.id, "one of all, list, " + ", ".join(sorted(ids)))
+    _check_outputs(args, [args.id])
     prog = Progress(not args.json, args.id)
     t0 = time.monotonic()
     rep = run_id(ids[args.id], args.search, prog, args.conditions)
@@ -134,7 +135,28 @@ def _g(v) -> str:
     return v if isinstance(v, str) or v is None else f"{v:.3g}"
 
 
+def _check_outputs(args, tids) -> None:
+    """The figure directory and the results pages can be written: checked before the (long)
+    runs, not after them (firmware_py.files.check_output)."""
+    from firmware_py import files
+
+    if not args.no_write or args.plot_dir:
+        plot_dir = args.plot_dir or os.path.join(DOCS_RESULTS, "img")
+        try:
+            os.makedirs(plot_dir, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError("plot-dir", plot_dir, f"a directory we may create files in "
+                              f"({exc.strerror})") from None
+        for tid in tids:
+            files.check_output(os.path.join(plot_dir, f"{tid}.png"), "plot-dir", what="figure")
+    if not args.no_write:
+        for tid in tids:
+            files.check_output(os.path.join(DOCS_RESULTS, f"{tid}.md"), "results",
+                               what="results page")
+
+
 def _run_all(args, ids) -> int:
+    _check_outputs(args, given_ids())
     prog = Progress(not args.json, "all")
     tables = {}
     for tid in given_ids():
@@ -168,7 +190,6 @@ def _write_md(rep, cmd, images):
     if rep.summary:
         body += ["", _summary_line(rep.summary)]
     body += ["", *[f"![{os.path.basename(r)}]({r})" for r in rel], ""]
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write("\n".join(body))
-    os.replace(tmp, path)
+    from firmware_py import files
+
+    files.atomic_write(path, "\n".join(body), "results", what="results page")

@@ -89,6 +89,8 @@ def _pos_float(s):
 
 
 def _seeds(text):
+    from lab.sweep import MAX_POINTS
+
     out = []
     for part in [s.strip() for s in text.split(",") if s.strip()]:
         try:
@@ -96,11 +98,17 @@ def _seeds(text):
                 a, b = (int(x) for x in part.split(".."))
                 if b < a:
                     raise ValueError
+                if b - a + 1 + len(out) > MAX_POINTS:      # checked before it is expanded
+                    raise ConfigError("seeds", text, f"at most {MAX_POINTS} seeds")
                 out += list(range(a, b + 1))
             else:
                 out.append(int(part))
-        except ValueError:
+        except ValueError as exc:
+            if isinstance(exc, ConfigError):
+                raise
             raise ConfigError("seeds", text, "integers >= 0, comma-separated, or A..B") from None
+    if len(out) > MAX_POINTS:
+        raise ConfigError("seeds", text, f"at most {MAX_POINTS} seeds")
     if not out or any(s < 0 for s in out):
         raise ConfigError("seeds", text, "integers >= 0, comma-separated, or A..B")
     return list(dict.fromkeys(out))
@@ -208,6 +216,14 @@ def run(args) -> int:
 
     spec = spec_from_args(args)
     spec.validate()
+    if args.workers is not None:                 # processes (local) or CPUs (ray): bounded
+        from nnctl.common import check_int
+
+        check_int("workers", args.workers, 1, 1024)
+    if args.plot:                                # checked before the sweep, not after it
+        from firmware_py import files
+
+        files.check_output(args.plot, "plot", suffixes=(".png",), what="figure")
     points = spec.points()
     if args.dry_run:
         done = set()
@@ -220,8 +236,6 @@ def run(args) -> int:
             print(f"{len(points)} points, {todo} to run, {len(points) - todo} already in "
                   f"{args.out}")
         return 0
-    if args.plot and not args.plot.endswith(".png"):
-        raise ConfigError("plot", args.plot, "a file name ending in .png")
     prog = Progress(enabled=None if not args.json else False)
     try:
         res = run_sweep(points, args.out, engine=args.engine, workers=args.workers,

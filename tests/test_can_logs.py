@@ -146,7 +146,55 @@ def test_any_listener_is_guarded_in_the_drive_set(tmp_path):
     assert stats["syncs"] >= 23 and stats["tpdo_missing"] == 0
     g = GuardedListener(broken)
     g.on_message_received(can.Message())
+    g.on_message_received(can.Message())
     assert not g.complete and "No space left" in g.error
+    assert g.frames_dropped == 2                 # counted, also after it was switched off
+
+
+def test_hil_with_a_failing_can_log_runs_every_cycle_and_exits_6(tmp_path, monkeypatch, capsys):
+    """The CAN log's writer fails (ENOSPC) mid-run: nnctl hil runs all its cycles, says the log
+    is incomplete and why, in the text and the JSON, and exits 6 (it used to exit 0)."""
+    import errno
+    import json
+
+    from nnctl.main import main
+
+    real_logger = can.Logger
+
+    class FullAfter:                   # a python-can writer whose disk fills after 200 frames
+        def __init__(self, path):
+            self.inner, self.n = real_logger(path), 0
+
+        def on_message_received(self, msg):
+            self.n += 1
+            if self.n > 200:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            self.inner.on_message_received(msg)
+
+        def stop(self):
+            self.inner.stop()
+
+    monkeypatch.setattr(can, "Logger", FullAfter)
+    argv = ["hil", "--controller", "pd", "--trajectory", "circle", "--transport", "virtual",
+            "--cycles", "1", "--can-log", str(tmp_path / "run.asc")]
+    assert main(argv + ["--json"]) == 6
+    r = json.loads(capsys.readouterr().out)
+    assert r["hil"]["cycles_run"] == 800 and "safe_stop" not in r
+    assert r["can_log_complete"] is False and "No space left" in r["can_log_error"]
+    assert r["can_log_frames_dropped"] > 0
+    assert main(argv) == 6
+    assert "can log: INCOMPLETE" in capsys.readouterr().out
+
+
+def test_hil_exit_codes_are_the_documented_ones():
+    from nnctl.hil import exit_code
+
+    assert exit_code({}) == 0
+    assert exit_code({"telemetry_complete": True, "can_log_complete": True}) == 0
+    assert exit_code({"telemetry_complete": None}) == 0            # no telemetry configured
+    assert exit_code({"telemetry_complete": False, "telemetry_error": "ENOSPC"}) == 6
+    assert exit_code({"can_log_complete": False}) == 6
+    assert exit_code({"safe_stop": "VELOCITY_LIMIT: x", "telemetry_complete": False}) == 4
 
 
 def test_the_hil_accepts_exactly_the_formats_the_writer_writes():
@@ -162,3 +210,18 @@ def test_bad_log_names_are_config_errors(tmp_path):
     with pytest.raises(ConfigError) as e:
         CanLogWriter(str(tmp_path / "no" / "such" / "x.asc"))
     assert e.value.field == "can-log"
+
+
+@pytest.mark.parametrize("lost, crashes, code", [(0, 0, 0), (3, 0, 6), (3, 1, 1)])
+def test_a_fault_campaign_that_lost_telemetry_exits_6(lost, crashes, code, monkeypatch, capsys):
+    """nnctl hil --faults: crashes/hangs are 1 (as before), telemetry cycles lost 6 (was 0)."""
+    from hil import fault_campaign
+    from nnctl.main import main
+
+    r = {"faults": [], "telemetry_cycles_lost": lost, "crashes": crashes, "hangs": 0,
+         "all_detected": True, "all_as_documented": True}
+    monkeypatch.setattr(fault_campaign, "run_campaign", lambda *a, **k: r)
+    sc = os.path.join(ROOT, "examples", "faults", "all.toml")
+    assert main(["hil", "--controller", "pd", "--trajectory", "circle", "--transport",
+                 "virtual", "--faults", sc]) == code
+    assert f"telemetry cycles lost {lost}" in capsys.readouterr().out
