@@ -50,7 +50,8 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
                   refused over 100 % without stuff bits, a warning over 100 % worst case
     [drivers.ft]  enabled, port, baud, rate_hz
     [calibration] file (an existing JSON drive calibration, or the .toml of nnctl calibrate)
-    [telemetry]   path (.csv|.mcap), decimation (>= 1), capacity (16..2^20 records)
+    [telemetry]   path (.csv|.mcap), decimation (>= 1), capacity (16..2^20 records), live_port
+                  (0..65535: stream live to Foxglove on 127.0.0.1)
     [checkpoint]  path, period_s (> 0), keep (1..100), fallback_path (used when path fails)
     [security]    allow_remote (bool)
     [realtime]    priority (SCHED_FIFO 1..99, default 20), cpus (1-8 CPU numbers: the loop's
@@ -304,6 +305,8 @@ SCHEMA: dict = {
         "path": (_path((".csv", ".mcap")), None, False),
         "decimation": (_int(1, 10_000), 1, False),
         "capacity": (_int(16, 1 << 20), 8192, False),     # records (~330 B each): <= 350 MB
+        # stream the records live to Foxglove on 127.0.0.1:PORT (0: any free port; extra live)
+        "live_port": (_int(0, 65535), None, False),
     },
     "checkpoint": {
         "path": (_path((".npz",)), None, False),

@@ -18,6 +18,7 @@ a force scenario brings its own prepared setup, force-sensor wrapper and scoring
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -52,6 +53,7 @@ class HilOptions:
     spin_s: float = 0.0002
     rt_priority: int = 0
     busy_poll: bool = False
+    progress: object = None          # progress(done, total), from a thread of its own, or None
 
 
 class StopRun(Exception):
@@ -264,6 +266,7 @@ class HilRun:
         self.stats0 = ds.stats.as_dict()
         self.clock.hook = self._health_hook(ds, ex)
         t_wall = time.perf_counter()
+        stop_progress = _progress_thread(o.progress, ex, s.n_steps)
         self.clock.begin()
         try:
             ex.run(s.n_steps)
@@ -280,6 +283,7 @@ class HilRun:
             except Exception:  # noqa: BLE001 - the bus is gone
                 pass
         finally:
+            stop_progress()
             gc.unfreeze()
             restore_scheduler(before)
         self.wall = time.perf_counter() - t_wall
@@ -497,6 +501,9 @@ class HilRun:
                          "bitrate": can.bitrate, "enforce_timing": bus_emu.get("enforce_timing"),
                          "bits": bus_emu.get("bits_running"),
                          "max_queue_delay_us": bus_emu.get("max_queue_delay_us")}
+        over = self.clock.resp[:self.clock.n] > self.T
+        result["loop"]["over_period"] = int(np.count_nonzero(over))
+        result["torque"] = self._torque(rec)
         di = self.drive_info
         result["drives"] = {"faults": di["faults"], "emcy": di["emcy"],
                             "emulator_faults": emu.get("faults"),
@@ -516,6 +523,20 @@ class HilRun:
             self.fault_run["emulator"] = emu.get("fault_injection")
             result["fault_run"] = self.fault_run
         return result
+
+    def _torque(self, rec) -> dict:
+        """Peak |tau| commanded against the lower of the drives' max torque (0x6072) and the
+        safety layer's tau_max."""
+        from firmware_py.system.verdict import torque_summary
+
+        drive = [math.inf if v is None else float(v) for v in self.drive_info["max_torque"]]
+        safety = getattr(getattr(self.system, "executive", None), "safety", None)
+        tmax = safety.config.tau_max if safety is not None else (math.inf,) * 3
+        lim = [min(a, b) for a, b in zip(drive, tmax)]
+        src = "drive 0x6072" if all(a <= b for a, b in zip(drive, tmax)) else \
+            "min of drive 0x6072 and [limits] tau_max"
+        return torque_summary(rec.tau[:rec.n], lim, src,
+                              saturated=self.emu_report.get("torque_saturated"))
 
     # -- teardown -------------------------------------------------------------------------------
     def close(self):
@@ -585,6 +606,36 @@ def run(cfg, opts: HilOptions, *, setup=None, **overrides) -> dict:
         if in_main:
             signal.signal(signal.SIGTERM, old_term)
         h.close()
+
+
+def _progress_thread(progress, ex, total: int, interval: float = 0.25):
+    """Call ``progress(ex.k, total)`` every ``interval`` s from a daemon thread while the loop
+    runs (the loop itself never calls it); returns the function that stops it."""
+    if progress is None:
+        return lambda: None
+    import threading
+
+    stop = threading.Event()
+
+    def run():
+        while not stop.wait(interval):
+            try:
+                progress(int(ex.k), total)
+            except Exception:  # noqa: BLE001 - a progress display never stops the run
+                return
+
+    t = threading.Thread(target=run, name="hil-progress", daemon=True)
+    t.start()
+
+    def halt():
+        stop.set()
+        t.join(timeout=1.0)
+        try:
+            progress(int(ex.k), total)
+        except Exception:  # noqa: BLE001
+            pass
+
+    return halt
 
 
 def _in_main_thread() -> bool:

@@ -167,21 +167,35 @@ def force_figure(runs, path, title="", position="normal"):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from lab.plots import _atomic_savefig
+    from lab.plots import _atomic_savefig, zoom_inset
 
     fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
     ax = axes[0]
     first = True
+    zoom = []
     for label, r in runs:
         log = r["_log"]
         ax.plot(log["t"], log["fe"], label=f"f_e {label}", lw=1.2)
+        zoom.append((log["t"], log["fe"], {"lw": 1.0}))
         if first:
-            ax.plot(log["t"], log["fd"], "k--", lw=1.0, label="f_d")
+            ax.plot(log["t"], log["fd"], "k--", lw=1.0, zorder=3, label="f_d (dashed)")
             first = False
     ax.set_ylabel("contact force (N)")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     ax.set_title(title)
+    touches, span = [], 0.0        # the contact transients: from the first touch of any run
+    for _, r in runs:
+        t_r, fe_r = np.asarray(r["_log"]["t"]), np.asarray(r["_log"]["fe"])
+        hit = np.nonzero(np.abs(fe_r) > 1e-6)[0]
+        if len(hit):
+            touches.append(float(t_r[hit[0]]))
+        span = max(span, float(t_r[-1] - t_r[0]) if len(t_r) else 0.0)
+    if touches and span > 3.0:
+        log0 = runs[0][1]["_log"]
+        zoom.append((log0["t"], log0["fd"], {"color": "k", "ls": "--", "lw": 0.8}))
+        width = min(0.6, max(0.3, max(touches) - min(touches) + 0.25), 0.1 * span)
+        zoom_inset(ax, zoom, max(0.0, min(touches) - 0.05), width)
     ax = axes[1]
     first = True
     for label, r in runs:

@@ -67,6 +67,16 @@ def register(sub):
                         "plausibility limits and with the thesis's zero NN start; the torque "
                         "stays clamped to the drives' range before the codec (said in the output)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--telemetry", default=None, metavar="FILE.mcap|FILE.csv",
+                   help="per-cycle telemetry log (docs/deploy.md columns; overrides --config's "
+                        "[telemetry] path)")
+    p.add_argument("--live", action="store_true",
+                   help="stream the telemetry live to Foxglove through a WebSocket server on "
+                        "127.0.0.1 (extra live: foxglove-sdk)")
+    p.add_argument("--live-port", type=int, default=8765,
+                   help="port of the --live server (default 8765; 0: any free port)")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress bar (there is none either when stdout is not a terminal)")
     p.add_argument("--faults", default=None, metavar="SCENARIO.toml",
                    help="fault campaign: one episode per [[fault]] of the scenario "
                         "(docs/reliability.md); 'random' with --duration: soak")
@@ -176,6 +186,9 @@ def run_faults(args, gains) -> int:
 
 
 def run(args) -> int:
+    from nnctl.common import announce_compile
+
+    announce_compile(getattr(args, "quiet", False))
     if args.scenario is not None:
         from nnctl.scenario import run_cli
 
@@ -220,6 +233,12 @@ def run(args) -> int:
         options = safe_start(args.controller, options)
     elif options is None:
         options = {}            # the thesis's zero start (not the builder's safe start)
+    if args.live and not args.json and args.live_port:
+        print(f"live: ws://127.0.0.1:{args.live_port} (Foxglove: Open connection)", flush=True)
+    from nnctl.progress import Bar, enabled
+
+    bar = Bar(f"{args.controller} on {args.trajectory}", unit="cycle",
+              on=enabled(args.quiet or args.json))
     try:
         r = run_hil(args.controller, args.trajectory, cycles=args.cycles, rate=args.rate,
                     transport=args.transport, clock=args.clock, can_log=args.can_log,
@@ -229,8 +248,10 @@ def run(args) -> int:
                     ft_baud=args.ft_baud, calibration=calibration,
                     torque_offset=torque_offset, model=model, sync_offset=args.sync_offset,
                     safety=safety,
-                    telemetry_path=args._config.get("telemetry_path"),
-                    options=options, config=args._config.get("config"))
+                    telemetry_path=args.telemetry or args._config.get("telemetry_path"),
+                    live_port=args.live_port if args.live else None,
+                    options=options, config=args._config.get("config"),
+                    progress=bar.set)
     except HilError as exc:
         print(f"nnctl hil: error: {exc}", file=sys.stderr)
         return 1
@@ -240,6 +261,8 @@ def run(args) -> int:
         name = str(exc).split("got an unexpected keyword argument ")[-1].strip("'\"")
         raise ConfigError("option", "--" + name.replace("_", "-"),
                           f"an option that '{args.controller}' takes") from None
+    finally:
+        bar.close()
     r["limits"].update(relaxed=relaxed, source=source)
     code = exit_code(r)                                   # as nnctl run (docs/reliability.md)
     if args.json:
@@ -272,6 +295,9 @@ def run(args) -> int:
               f"{r.get('can_log_frames_dropped')} frames not logged")
     if "safe_stop" in r:
         print("SAFE STOP:", r["safe_stop"])
+    from nnctl.common import print_verdict
+
+    print_verdict(r, f"HIL {h['transport']} {h['clock']} {h['rate_hz']:g} Hz")
     return code
 
 

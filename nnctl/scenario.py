@@ -21,6 +21,9 @@ def run_cli(args) -> int:
         from firmware_py import files
 
         files.check_output(args.plot, "plot", suffixes=(".png",), what="figure")
+    from nnctl.progress import Bar, enabled
+
+    bar = Bar(args.scenario, unit="cycle", on=enabled(getattr(args, "quiet", False) or args.json))
     try:
         r = run_scenario_hil(args.scenario, clock=args.clock or "realtime",
                              transport=args.transport, rate=args.rate, seed=args.seed,
@@ -28,10 +31,14 @@ def run_cli(args) -> int:
                              bitrate=args.bitrate, can_log=args.can_log,
                              uncertainty=not args.no_uncertainty,
                              tool=getattr(args, "tool", None),
-                             calibration=getattr(args, "calibration", None))
+                             calibration=getattr(args, "calibration", None),
+                             progress=bar.set, telemetry_path=getattr(args, "telemetry", None),
+                             live_port=args.live_port if getattr(args, "live", False) else None)
     except HilError as exc:
         print(f"nnctl hil: error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        bar.close()
     setup = r.pop("_setup")
     if args.plot is not None:
         from lab.force_scenarios import figure
@@ -42,6 +49,9 @@ def run_cli(args) -> int:
         emit_json(r)
         return code
     print(summary(r))
+    from firmware_py.system.verdict import force_verdict
+
+    print("\n".join(force_verdict(r)))
     return code
 
 

@@ -135,6 +135,10 @@ def run_force(args) -> int:
             print(f"  {k:<22} {v}")
         if args.plot:
             print("plot:", args.plot)
+        from firmware_py.system.verdict import force_sim_verdict
+
+        print("\n".join(force_sim_verdict(r, (r.get("diagnostics") or {}).get("eta",
+                                                                             args.eta))))
     return 0
 
 
@@ -209,6 +213,9 @@ def run_arm(args) -> int:
 
 
 def run(args) -> int:
+    from nnctl.common import announce_compile
+
+    announce_compile(getattr(args, "quiet", False))
     from firmware_py.controllers import CONTROLLERS
     from firmware_py.system.setup import default_gains
     from firmware_py.trajectories import TRAJECTORIES
@@ -275,7 +282,10 @@ def run(args) -> int:
     if args.plot:
         from lab.plots import tracking_figure
 
-        tracking_figure(log, args.plot, title=f"{args.controller} on {args.trajectory}")
+        from firmware_py.trajectories import make
+
+        tracking_figure(log, args.plot, title=f"{args.controller} on {args.trajectory}",
+                        cycle_s=make(args.trajectory, chapter).cycle)
     if args.json:
         emit_json(result)
     else:
@@ -293,4 +303,7 @@ def run(args) -> int:
             print("SAFE STOP:", result["safe_stop"])
         if args.plot:
             print("plot:", args.plot)
+        from nnctl.common import print_verdict
+
+        print_verdict(result, f"offline simulation T = {T * 1000:g} ms")
     return EXIT_SAFE_STOP if "safe_stop" in result else 0
