@@ -143,3 +143,19 @@ def test_without_pinocchio_the_error_says_what_to_install(monkeypatch):
     with pytest.raises(ConfigError) as e:
         urdf.from_xml(robot(*GOOD))
     assert "firmware_py[urdf]" in str(e.value)
+
+
+def test_shipped_urdfs_are_package_data():
+    """A non-editable install (the robot PC) must carry the shipped robots."""
+    import fnmatch
+    import os
+    import tomllib
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with open(os.path.join(root, "pyproject.toml"), "rb") as f:
+        data = tomllib.load(f)["tool"]["setuptools"].get("package-data", {})
+    robots = os.path.join(root, "firmware_py", "model", "robots")
+    for name in os.listdir(robots):
+        if name.endswith(".urdf"):
+            rel = "model/robots/" + name
+            assert any(fnmatch.fnmatch(rel, p) for p in data.get("firmware_py", [])), rel
