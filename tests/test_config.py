@@ -190,7 +190,9 @@ def test_fuzz_each_key(sk, v):
     try:
         parse_config(text)
     except ConfigError as e:
-        assert e.field.startswith(sec) or e.field == "config", (e.field, text)
+        # a rate the bus cannot carry is the bus-load cross check's (it names the bus and the rate)
+        cross = sec == "controller" and k == "rate_hz" and e.field == "drivers.can"
+        assert e.field.startswith(sec) or e.field == "config" or cross, (e.field, text)
 
 
 MIN_PD = '[robot]\nid = "r1"\n[controller]\nname = "pd"\n'
