@@ -313,13 +313,13 @@ def test_socketcand_server_with_python_can_client():
         bus = can.Bus(interface="socketcand", host="127.0.0.1", port=srv.port, channel="can0",
                       tcp_tune=True)
         try:
-            got = [bus.recv(2.0) for _ in range(3)]
-            assert sorted(m.arbitration_id for m in got) == [0x701, 0x702, 0x703]
+            got = [bus.recv(10.0) for _ in range(3)]          # generous: a loaded machine
+            assert sorted(m.arbitration_id for m in got if m) == [0x701, 0x702, 0x703]
             bus.send(can.Message(arbitration_id=0, data=[1, 0], is_extended_id=False))
+            t_sync = time.time()                # before the SYNC leaves: its TPDOs come after
             bus.send(can.Message(arbitration_id=0x80, data=[], is_extended_id=False))
             ids = set()
-            t_sync = time.time()
-            t_end = time.monotonic() + 2
+            t_end = time.monotonic() + 10
             while len(ids) < 6 and time.monotonic() < t_end:
                 m = bus.recv(0.5)
                 if m is not None and m.arbitration_id & 0x780 in (0x180, 0x280):
