@@ -1016,10 +1016,6 @@ class SafetyLayer:
                     f"{self.config.force_hold_max} cycles")
         return f" (stale_hold = {self.config.stale_hold})"
 
-    def flags_names(self, flags) -> list:
-        f = int(flags)
-        return [r.name for r in Reason if r and f >> int(r) & 1]
-
     def peak_torque(self) -> dict:
         """Largest |command| sent per joint (after the filter: what reached the drivers),
         the largest controller output, and the limit: the ``peak_torque`` JSON entry."""

@@ -360,6 +360,9 @@ def test_our_master_arms_drives_simulated_by_canopen_localnodes():
             # the standard mapping was written over SDO into the LocalNodes' data stores
             assert drives.nodes[2].sdo[0x1A00][2].raw == 0x606C0020
             assert drives.nodes[2].sdo[0x6060].raw == 10
+            # an SDO upload between cycles with the canopen library's client (calibration's)
+            assert ds.sdo_read(0, 0x1018, 1) == 0x4E4E4354
+            assert ds.sdo_read(1, 0x6060) == 10
             q, qd = np.zeros(3), np.zeros(3)
             for k in range(5):
                 ds.write(np.array([1.0, -2.5, 30.0]))

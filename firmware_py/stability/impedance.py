@@ -254,10 +254,6 @@ class ImpedanceLoop:
     def inner_growth(self) -> float:
         return float(np.max(self._log_modulus(np.linalg.eigvals(self._M0[:2, :2]))))
 
-    def inner_rho(self) -> float:
-        """Spectral radius of the impedance loop alone (Omega frozen, eta = 0)."""
-        return math.exp(self.inner_growth())
-
     def inner_stable(self) -> bool:
         return self.inner_growth() < 0.0
 
@@ -312,10 +308,6 @@ class ImpedanceLoop:
 
 def loop(realisation, m, b, ke, lam, **kw) -> ImpedanceLoop:
     return ImpedanceLoop(realisation, m, b, ke, lam, **kw)
-
-
-def spectral_radius(realisation, m, b, ke, lam, eta, **kw) -> float:
-    return ImpedanceLoop(realisation, m, b, ke, lam, **kw).rho(eta)
 
 
 def exact_eta_star(realisation, m, b, ke, lam, **kw) -> float:
