@@ -8,8 +8,11 @@ sections or keys, a file that is not UTF-8 all become a ConfigError (exit 2 in t
 Stability: the NN learning rate ``nn.eta`` must be below the frozen-regressor bound of
 :func:`firmware_py.stability.nn_update.output_layer_eta_max` (``2 (1 + alpha) / (n_H + 1)``)
 and the force-law gain ``force.eta`` inside the exact stable region of
-:func:`firmware_py.stability.impedance.require_impedance_eta`, unless the section sets
-``allow_unstable = true`` (then the verdict is kept in ``DeploymentConfig.warnings``).
+:func:`firmware_py.stability.impedance.require_impedance_eta` and inside that of the loop that
+runs (:func:`firmware_py.stability.loop.require_loop_eta`: law, time-delay inner loop and the arm
+with the configured payload at the control period; ``force.lam`` a whole multiple of it), unless
+the section sets ``allow_unstable = true`` (then the verdict is kept in
+``DeploymentConfig.warnings``).
 
 Security defaults: ``drivers.can.host`` must be a loopback address unless
 ``security.allow_remote = true``; the calibration file is read as JSON (no pickle, no eval).
@@ -25,9 +28,12 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
                   rate_hz (1..10000), cycles (>= 1), sync_offset (0..0.1 s)
     [nn]          eta (0, 10], alpha [0, 1), n_hidden 1..256, allow_unstable
     [force]       m, b, ke, lam (> 0), eta (> 0), realisation, allow_unstable
-    [limits]      q_min, q_max (3 rad), qd_max, tau_max, tau_rate_max (3 > 0), stale_hold (>= 0),
-                  encoder_jump_margin (rad >= 0), force_frozen_frames (>= 0, 0: off),
-                  force_hold_max (>= 0), force_fresh_cycles (>= 1)
+    [limits]      q_min, q_max (3 rad), qd_max, tau_max, tau_rate_max, following_error_max
+                  (3 > 0), stale_hold (>= 0), encoder_jump_margin (rad >= 0),
+                  encoder_consistency_margin (rad > 0), encoder_frozen_frames (>= 0, 0: off),
+                  force_frozen_frames (>= 0, 0: off), force_hold_max (>= 0), force_fresh_cycles
+                  (>= 1), force_max (N), moment_max (N m): defaults firmware_py.safety.PUMA560
+                  and PLAUSIBILITY
     [recovery]    resume (bool), fresh_cycles (>= 1), wait_cycles (>= 1), blend_s (>= 0),
                   max_resumes (>= 0): re-arm and resume after a re-armable safe stop
     [faults]      scenario (an existing fault scenario TOML), duration_s (soak, > 0), seed
@@ -200,6 +206,8 @@ def _baud_check(f, v):
 _pos = _num(0.0, math.inf, lo_open=True)
 _nonneg = _num(0.0, math.inf)
 _finite = _num()
+from firmware_py.limits import PLAUSIBILITY as _PL  # noqa: E402  (the one table of defaults)
+from firmware_py.limits import PUMA560 as _LIM  # noqa: E402
 
 # section -> key -> (checker, default, required)
 SCHEMA: dict = {
@@ -215,8 +223,10 @@ SCHEMA: dict = {
         "name": (_Lazy(_controllers, _choice), None, True),
         "trajectory": (_Lazy(_trajectories, _choice), "circle", False),
         "gains": (_Lazy(_presets, _choice), None, False),
-        "kp": (_vec(_JOINT_COUNTS, _pos, "numbers > 0 (one, or one a joint)"), None, False),
-        "kd": (_vec(_JOINT_COUNTS, _pos, "numbers > 0 (one, or one a joint)"), None, False),
+        "kp": (_vec(_JOINT_COUNTS, _num(0.0, 1e6, lo_open=True),
+                    "numbers in (0, 1e6] (one, or one a joint)"), None, False),
+        "kd": (_vec(_JOINT_COUNTS, _num(0.0, 1e5, lo_open=True),
+                    "numbers in (0, 1e5] (one, or one a joint)"), None, False),
         "rate_hz": (_num(1.0, 10_000.0, unit="Hz"), 200.0, False),
         "cycles": (_int(1, 10**7), 2, False),
         # predict each sample this far ahead, to when its torque acts (docs/schemes.md,
@@ -235,17 +245,27 @@ SCHEMA: dict = {
         "realisation": (_Lazy(_realisations, _choice), "sampled_impedance", False),
         "allow_unstable": (_bool, False, False),
     },
+    # defaults: the robot's limits and the plausibility settings of firmware_py.safety (one table)
     "limits": {
-        "q_min": (_vec((3,), _finite, "finite numbers (rad)"), (-2.8, -1.0, -3.0), False),
-        "q_max": (_vec((3,), _finite, "finite numbers (rad)"), (2.8, 2.5, 0.5), False),
-        "qd_max": (_vec((1, 3), _pos, "numbers > 0 (rad/s)"), (4.0,) * 3, False),
-        "tau_max": (_vec((1, 3), _pos, "numbers > 0 (N m)"), (600.0,) * 3, False),
-        "tau_rate_max": (_vec((1, 3), _pos, "numbers > 0 (N m/s)"), (1e5,) * 3, False),
-        "stale_hold": (_int(0, 1000), 2, False),
-        "encoder_jump_margin": (_num(0.0, 10.0, unit="rad"), 0.05, False),
-        "force_frozen_frames": (_int(0, 100_000), 10, False),
+        "q_min": (_vec((3,), _finite, "finite numbers (rad)"), _LIM.q_min, False),
+        "q_max": (_vec((3,), _finite, "finite numbers (rad)"), _LIM.q_max, False),
+        "qd_max": (_vec((1, 3), _num(0.0, 100.0, lo_open=True), "numbers in (0, 100] (rad/s)"),
+                   _LIM.qd_max, False),
+        "tau_max": (_vec((1, 3), _num(0.0, 1e5, lo_open=True), "numbers in (0, 1e5] (N m)"),
+                    _LIM.tau_max, False),
+        "tau_rate_max": (_vec((1, 3), _pos, "numbers > 0 (N m/s)"), _LIM.tau_rate_max, False),
+        "following_error_max": (_vec((1, 3), _num(0.0, 10.0, lo_open=True),
+                                     "numbers in (0, 10] (rad)"), _LIM.following_error_max, False),
+        "stale_hold": (_int(0, 1000), _PL["stale_hold"], False),
+        "encoder_jump_margin": (_num(0.0, 10.0, unit="rad"), _PL["encoder_jump_margin"], False),
+        "encoder_consistency_margin": (_num(0.0, 10.0, lo_open=True, unit="rad"),
+                                       _PL["encoder_consistency_margin"], False),
+        "encoder_frozen_frames": (_int(0, 100_000), _PL["encoder_frozen_frames"], False),
+        "force_frozen_frames": (_int(0, 100_000), _PL["force_frozen_frames"], False),
         "force_hold_max": (_int(0, 1_000_000), 200, False),
         "force_fresh_cycles": (_int(1, 100_000), 10, False),
+        "force_max": (_num(0.0, 1e6, lo_open=True, unit="N"), _PL["force_max"], False),
+        "moment_max": (_num(0.0, 1e5, lo_open=True, unit="N m"), _PL["moment_max"], False),
     },
     "recovery": {
         "resume": (_bool, True, False),
@@ -387,13 +407,11 @@ class DeploymentConfig:
         from firmware_py.safety import SafetyConfig
 
         lim, rec = self.sections["limits"], self.sections["recovery"]
-        return SafetyConfig.deployment(q_min=lim.q_min, q_max=lim.q_max, qd_max=lim.qd_max,
-                                       tau_max=lim.tau_max, tau_rate_max=lim.tau_rate_max,
-                                       stale_hold=lim.stale_hold,
-                                       encoder_jump_margin=lim.encoder_jump_margin,
-                                       force_frozen_frames=lim.force_frozen_frames,
-                                       force_hold_max=lim.force_hold_max,
-                                       force_fresh_cycles=lim.force_fresh_cycles,
+        keys = ("q_min", "q_max", "qd_max", "tau_max", "tau_rate_max", "following_error_max",
+                "stale_hold", "encoder_jump_margin", "encoder_consistency_margin",
+                "encoder_frozen_frames", "force_frozen_frames", "force_hold_max",
+                "force_fresh_cycles", "force_max", "moment_max")
+        return SafetyConfig.deployment(**{k: getattr(lim, k) for k in keys},
                                        resume=rec.resume, resume_fresh_cycles=rec.fresh_cycles,
                                        resume_wait_cycles=rec.wait_cycles,
                                        resume_blend_s=rec.blend_s, max_resumes=rec.max_resumes)
@@ -586,10 +604,8 @@ def _cross_checks(s: dict) -> list:
             warnings.append(f"nn.eta = {nn.eta:g} forced outside {msg}")
     fo = s["force"]
     if fo.eta is not None:
-        from firmware_py.stability.impedance import require_impedance_eta
-
         try:
-            require_impedance_eta(fo.m, fo.b, fo.ke, fo.lam, fo.eta, fo.realisation)
+            _force_gate(fo, c, s["robot"])
         except ConfigError as exc:
             if not fo.allow_unstable:
                 raise ConfigError(f"force.{exc.field}", exc.value,
@@ -636,6 +652,23 @@ def _cross_checks(s: dict) -> list:
     if cal.file is not None:
         _check_calibration(cal.file)
     return warnings
+
+
+def _force_gate(fo, c, robot) -> None:
+    """force.eta against the ideal sampled impedance loop (force.realisation) and against the
+    loop that runs: law + time-delay inner loop + the arm with [robot] payload and friction
+    (the nominal model in the controller) at the control period, along the 8.2.6 wall path
+    (firmware_py.stability.loop). ConfigError naming the field otherwise."""
+    from firmware_py.model import nominal, true_robot
+    from firmware_py.stability.impedance import require_impedance_eta
+    from firmware_py.force.tasks import default_contact_points
+    from firmware_py.stability.loop import require_loop_eta
+
+    require_impedance_eta(fo.m, fo.b, fo.ke, fo.lam, fo.eta, fo.realisation)
+    visc, coul = robot.friction            # [robot] friction = [viscous, Coulomb]
+    plant = true_robot(robot.payload, coulomb=coul, viscous=visc)
+    require_loop_eta(fo.m, fo.b, fo.ke, fo.lam, fo.eta, 1.0 / c.rate_hz, nominal(), plant,
+                     default_contact_points(), (1.0, 0.0, 0.0))
 
 
 def _joints(s: dict) -> int:
@@ -711,7 +744,10 @@ def _check_calibration(path: str) -> None:
     except (ValueError, RecursionError) as exc:
         raise ConfigError("calibration.file", path, f"a readable JSON file ({exc.__class__.__name__})") from None
     try:
-        DriveCalibration.from_dict(d.get("drives", d) if isinstance(d, dict) else d)
+        from firmware_py.calibration_file import check_drive_calibration
+
+        check_drive_calibration(DriveCalibration.from_dict(d.get("drives", d) if isinstance(d, dict)
+                                                           else d), path)
     except ConfigError as exc:
         raise ConfigError(f"calibration.{exc.field}", exc.value, exc.allowed) from None
     except (TypeError, KeyError, ValueError, AttributeError) as exc:

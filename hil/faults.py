@@ -94,11 +94,28 @@ KINDS: dict[str, Kind] = {
     "ft_stuck": Kind("emulator", "frame counter advances but the values repeat bit-identically "
                      "(stuck ADC): force_frozen_frames (10) identical reads", "safe stop",
                      "FORCE_FROZEN", "values move again: " + _RESUMED, True, {}, "ft"),
+    "ft_status": Kind("emulator", "the sensor flags its frames (status bits, default supply "
+                      "fault 0x20; saturated 0x01 and overtemperature 0x02 likewise): any bit "
+                      "of force_status_mask (0x23) makes the frame invalid (safety layer)",
+                      "safe stop", "FORCE_INVALID",
+                      "valid frames again: " + _RESUMED, True, {"bits": (0x20, 1, 0xFF)}, "ft"),
     "encoder_jump": Kind("emulator", "fresh sample moved more than qd_max x elapsed time + "
                          "encoder_jump_margin (0.05 rad) since the last accepted sample "
                          "(safety layer, from the data alone)", "safe stop", "ENCODER_JUMP",
                          "not re-armed: the encoder must be re-referenced (calibration)", False,
                          {"joint": (1, 0, 2), "rad": (0.2, -10.0, 10.0)}),
+    "can_frozen": Kind("emulator", "the drives repeat their last TPDO set, on time: each "
+                       "joint's (q, qd) bit-identical for encoder_frozen_frames (5) fresh "
+                       "samples while it reports motion (safety layer, from the data alone)",
+                       "safe stop", "ENCODER_FROZEN",
+                       "not re-armed: the feedback is in doubt (inspect the drive)", False,
+                       {"joint": (-1, -1, 2)}),
+    "can_replay": Kind("emulator", "TPDO sets age_cycles old sent as this cycle's: the position "
+                       "steps back against the reported velocity (leaky sum of q_k - q_k-1 - "
+                       "T (qd_k + qd_k-1) / 2 beyond encoder_consistency_margin, 0.02 rad)",
+                       "safe stop", "ENCODER_INCONSISTENT",
+                       "not re-armed: the feedback is in doubt (inspect the bus)", False,
+                       {"age_cycles": (10, 1, 200)}),
     "amp_fault": Kind("emulator", "statusword fault bit + EMCY (0x2310 overcurrent): the "
                       "drive set's fault, polled by the executive each cycle", "safe stop",
                       "DRIVE_FAULT", "fault reset by enable(): " + _RESUMED, True,
@@ -243,6 +260,7 @@ class EmulatorFaults:
         self._last_ft = None
         self._amp_done = set()
         self._stuck = None              # counts held by ft_stuck
+        self._tpdo_hist: dict = {}      # arb_id -> {cycle: data} of the TPDOs sent (replay)
 
     def _active(self, kind):
         for i, f in enumerate(self.faults):
@@ -310,6 +328,34 @@ class EmulatorFaults:
             self._emit(emu, arb_id, data, now)
             self._emit(emu, arb_id, data, now)
             return True
+        return self._frozen_or_replayed(emu, arb_id, data, now)
+
+    def _frozen_or_replayed(self, emu, arb_id, data, now) -> bool:
+        """can_frozen: the last set before the fault again; can_replay: the set of age_cycles
+        ago, each sent in place of this cycle's (the master sees a complete, on-time set)."""
+        hist = self._tpdo_hist.setdefault(arb_id, {})
+        for kind in ("can_frozen", "can_replay"):
+            i, f = self._active(kind)
+            if i is None:
+                continue
+            if kind == "can_frozen":
+                j = int(f.params["joint"])
+                if j >= 0:
+                    from drivers import can_protocol as cp
+
+                    if cp.tpdo1_cob_id(emu.node_ids[j]) != arb_id:
+                        continue
+                old = hist.get(f.at - 1)
+            else:
+                old = hist.get(self.cycle - int(f.params["age_cycles"]))
+            if old is None:
+                continue
+            self.injected[i] += 1
+            self._emit(emu, arb_id, old, now)
+            return True
+        hist[self.cycle] = bytes(data)
+        if len(hist) > 256:
+            del hist[min(hist)]
         return False
 
     def after_tpdos(self, emu, now):
@@ -354,6 +400,12 @@ class EmulatorFaults:
             fr = ftp.decode_frame(bytes(data))
             return ftp.frame_bytes(fr.seq, self._stuck, fr.status)
         self._stuck = None
+        i, f = self._active("ft_status")
+        if i is not None and len(data) == ftp.FRAME_LEN:
+            # this frame, flagged by the sensor (the counts unchanged, a valid CRC)
+            self.injected[i] += 1
+            fr = ftp.decode_frame(bytes(data))
+            data = ftp.frame_bytes(fr.seq, fr.counts, fr.status | int(f.params["bits"]))
         i, f = self._active("serial_truncate")
         if i is not None:
             self.injected[i] += 1
@@ -467,7 +519,7 @@ def try_rearm(ds, max_cycles: int = 400, fresh_needed: int = 5) -> tuple[bool, i
 
 # ===================================================================== report
 STALE_KINDS = ("can_drop", "can_delay", "can_reorder", "can_bus_off", "serial_corrupt",
-               "serial_truncate", "serial_disconnect", "serial_frozen", "ft_stuck")
+               "serial_truncate", "serial_disconnect", "serial_frozen", "ft_stuck", "ft_status")
 
 
 def expected_reaction(fault: Fault, stale_hold: int = 2, frozen_frames: int = 10) -> str:
@@ -559,6 +611,7 @@ def episode_report(fault: Fault, result: dict, injected: int, *, events=None, re
     stopped_ever = bool(recs) or bool(final_stop)
     recovered = finished and not final_stop and all(r.get("recovered") for r in recs)
     resume_cycle = None
+    finished = result.get("completed", result.get("safe_stop") is None)
     if reaction == "safe stop":
         for r in recs:
             if r.get("recovered") and r.get("stop_cycle", -1) >= fault.at:

@@ -35,12 +35,14 @@ class LockstepClock(Clock):
 def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T: float = 0.005,
              uncertainty: bool = True, friction=(5.0, 8.0), payload: float = 10.0,
              options: dict | None = None, keep_log: bool = False, model=None,
-             payload_model: str = "tip", trajectory_obj=None) -> dict:
+             payload_model: str = "tip", trajectory_obj=None, safety=None) -> dict:
     """Run one scheme on one trajectory; return the JSON-ready result of ``nnctl simulate``.
     ``model``: the controllers' model (:class:`RunSetup`); the plant is ``true_robot`` with the
     given ``payload_model`` ("tip" or "rod", :func:`firmware_py.model.params.true_robot`).
     ``trajectory_obj``: a :class:`firmware_py.trajectories.Trajectory` to run instead of the
-    published one named ``trajectory`` (the thesis-condition variants of lab/reproduce)."""
+    published one named ``trajectory`` (the thesis-condition variants of lab/reproduce).
+    ``safety``: the executive's SafetyConfig (None: unlimited, the thesis's simulation; the
+    result then has no ``peak_torque``); ``nnctl simulate`` passes the robot's limits."""
     setup = RunSetup(controller, trajectory, gains=gains, cycles=cycles, T=T, options=options,
                      model=model, trajectory_obj=trajectory_obj)
     table, n_steps = setup.table, setup.n_steps
@@ -49,7 +51,7 @@ def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T
     plant = Plant(true_params, T, q0=table.q[0], qd0=table.qd[0])
     hw = Hardware(MemoryEncoder(plant), MemoryAmplifier(plant))
     rec = Recorder(n_steps + 1)
-    ex = Executive(setup.controller, hw, table, LockstepClock(plant), rec)
+    ex = Executive(setup.controller, hw, table, LockstepClock(plant), rec, safety=safety)
     ex.run(n_steps)
     # The state after the last cycle closes the last cycle's sum (sample k = cycles * N).
     rec.push(n_steps * T, _final_meas(plant), reference_at(table, n_steps), np.zeros(3))
@@ -57,6 +59,11 @@ def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T
                              stopped_reason=ex.stopped_reason, keep_log=keep_log)
     result["torque"] = torque_summary(rec.tau[:rec.n], ex.safety.config.tau_max,
                                       "offline: no actuator limit modelled")
+    if safety is not None:
+        s = ex.safety.summary()
+        result["peak_torque"] = s["peak_torque"]
+        result["safety"] = {"counts": s["counts"], "margins": s["margins"],
+                            "fallback": s["fallback"]}
     return result
 
 

@@ -62,6 +62,10 @@ def register(sub):
                    help="NN schemes: update rate (scheme default; overrides --config's nn.eta)")
     p.add_argument("--alpha", type=finite_float, default=None,
                    help="NN schemes: momentum (overrides --config's nn.alpha)")
+    p.add_argument("--no-limits", action="store_true",
+                   help="run without the robot's joint, speed, following-error and "
+                        "plausibility limits and with the thesis's zero NN start; the torque "
+                        "stays clamped to the drives' range before the codec (said in the output)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--telemetry", default=None, metavar="FILE.mcap|FILE.csv",
                    help="per-cycle telemetry log (docs/deploy.md columns; overrides --config's "
@@ -118,8 +122,10 @@ def apply_config(args) -> dict:
         args.node_ids = ",".join(map(str, opts["node_ids"]))
     if opts["uncertainty"] is False:
         args.no_uncertainty = True
+    if not args.sync_offset and cfg.controller.sync_offset:   # the file's, unless the flag is given
+        args.sync_offset = cfg.controller.sync_offset
     extra = {"safety": opts["safety"], "telemetry_path": opts["telemetry_path"],
-             "options": opts.get("options"), "config": cfg}
+             "options": opts.get("options"), "robot_id": cfg.robot.id, "config": cfg}
     if args.gains is None and args.kp is None and args.kd is None and opts["gains"] is not None:
         extra["gains"] = opts["gains"]
     cal = opts["calibration"]
@@ -230,9 +236,18 @@ def _run(args) -> int:
     if args.calibration is not None:
         from firmware_py import calibration_file as cf
 
-        cal = cf.load(args.calibration)       # a bad file: named error, exit 2
+        # a bad file, or one of another robot: named error, exit 2
+        cal = cf.load(args.calibration, robot_id=_robot_id(args))
         calibration, torque_offset = cal.drive_calibration(), cal.torque_offset()
         model = cal.robot_params()            # identified payload/friction (nominal if none)
+    safety, relaxed, source = _limits(args, model)
+    options = _nn_options(args)
+    if not relaxed:
+        from firmware_py.controllers.neural import safe_start
+
+        options = safe_start(args.controller, options)
+    elif options is None:
+        options = {}            # the thesis's zero start (not the builder's safe start)
     if args.live and not args.json and args.live_port:
         print(f"live: ws://127.0.0.1:{args.live_port} (Foxglove: Open connection)", flush=True)
     from nnctl.progress import Bar, enabled
@@ -247,10 +262,10 @@ def _run(args) -> int:
                     node_ids=node_ids, channel=args.channel, ft_port=args.ft_port,
                     ft_baud=args.ft_baud, calibration=calibration,
                     torque_offset=torque_offset, model=model, sync_offset=args.sync_offset,
-                    safety=args._config.get("safety"),
+                    safety=safety,
                     telemetry_path=args.telemetry or args._config.get("telemetry_path"),
                     live_port=args.live_port if args.live else None,
-                    options=_nn_options(args), config=args._config.get("config"),
+                    options=options, config=args._config.get("config"),
                     progress=bar.set)
     except HilError as exc:
         print(f"nnctl hil: error: {exc}", file=sys.stderr)
@@ -263,6 +278,7 @@ def _run(args) -> int:
                           f"an option that '{args.controller}' takes") from None
     finally:
         bar.close()
+    r["limits"].update(relaxed=relaxed, source=source)
     code = exit_code(r)                                   # as nnctl run (docs/reliability.md)
     if args.json:
         emit_json(r)
@@ -283,6 +299,10 @@ def _run(args) -> int:
     load = bus["load_pct"]
     print(f"bus: load {load if load is None else round(load, 1)} %, frames lost {bus['frames_lost']}, "
           f"{bus['frames_tx']} sent, {bus['frames_rx']} received")
+    from firmware_py.safety import limits_line, peak_line
+
+    print(limits_line(r["limits"], relaxed, source))
+    print(peak_line(r["peak_torque"]))
     if r.get("telemetry_complete") is False:
         print("telemetry: INCOMPLETE:", r.get("telemetry_error"))
     if r.get("can_log_complete") is False:
@@ -294,3 +314,29 @@ def _run(args) -> int:
 
     print_verdict(r, f"HIL {h['transport']} {h['clock']} {h['rate_hz']:g} Hz")
     return code
+
+
+def _robot_id(args):
+    """The robot a calibration file must belong to: the config's robot.id, else the emulator
+    this run starts (hil.calibration_campaign.robot_id of --seed / --imperfections)."""
+    cfg_id = args._config.get("robot_id")
+    if cfg_id is not None:
+        return cfg_id
+    if args.channel is not None:
+        raise ConfigError("calibration", args.calibration, "a --config whose robot.id names the "
+                          "attached robot (the file's robot_id cannot be checked otherwise)")
+    from hil.calibration_campaign import robot_id
+
+    return robot_id(args.seed, args.imperfections)
+
+
+def _limits(args, model):
+    """(SafetyConfig, relaxed, source) of this run: the config's [limits], else the robot's
+    defaults (firmware_py.safety.run_safety); --no-limits relaxes either."""
+    from firmware_py.safety import robot_limits, run_safety
+
+    if args.no_limits:
+        return run_safety(robot_limits(model), relaxed=True), True, "robot"
+    if args._config.get("safety") is not None:
+        return args._config["safety"], False, "config"
+    return run_safety(robot_limits(model), realtime=args.clock == "realtime"), False, "robot"

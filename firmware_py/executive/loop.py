@@ -59,6 +59,7 @@ from firmware_py.safety import (
     SafetyConfig,
     SafetyLayer,
     fallback_for,
+    force_status_source,
 )
 from firmware_py.trajectories import TrajectoryTable
 
@@ -124,6 +125,7 @@ class Executive(Stopping, Report):
         self._now = clock.now               # bound once
         self._timer = time.perf_counter
         self._fs = getattr(hardware, "force_sensor", None)
+        self._fstat_src = force_status_source(self._fs)     # F/T frame status (or None)
         self._stamped = cfg.max_sample_age is not None
         self._c_now = self._c_w0 = 0.0      # the read block's now, start stamp, sequence
         self._c_seq = 0
@@ -216,8 +218,11 @@ class Executive(Stopping, Report):
         seq = hw.encoder.read(meas.q, meas.qd)
         meas.seq = seq
         fseq = -2
+        fstat = 0
         if self._fs is not None:
             fseq = self._fs.read(meas.wrench)
+            if self._fstat_src is not None:
+                fstat = self._fstat_src.status
         age = -1.0
         if self._stamped:
             stamp = getattr(hw.encoder, "stamp", None)
@@ -226,7 +231,7 @@ class Executive(Stopping, Report):
         self._c_now = now
         self._c_w0 = w0
         self._c_seq = seq
-        return self._path.pre(seq, fseq, age, now)
+        return self._path.pre(seq, fseq, age, now, fstat)
 
     def step(self) -> bool:
         """One cycle; False once the loop has stopped (then the drivers are not touched)."""

@@ -2,9 +2,9 @@
 
 Each cycle the loop (:mod:`firmware_py.executive.loop`) calls, on its path object:
 
-    action = path.pre(seq, fseq, age, now)    # reference row k, latency, safety input checks
+    action = path.pre(seq, fseq, age, now, fstat)   # reference row k, latency, input checks
     kind   = path.nn()                        # NN divergence guard (when armed)
-    bad    = path.filt()                      # NaN/Inf guard, torque clamp, rate limit
+    bad    = path.filt()                      # NaN/Inf, following error, clamp, rate limit
     stop   = path.post(now, w0, w1, w2, w3, seq)   # accounting, rings, recorder, next deadline
     more   = path.blend(kf)                   # re-arm blend of the reference (1 while blending)
 
@@ -21,7 +21,10 @@ import firmware_py.executive.cycle as C
 from firmware_py.executive.blend import blend_ptr, blend_reference
 from firmware_py.executive.cycle import load_reference
 from firmware_py.rt import ptr
-from firmware_py.safety import _ST_SIZE, end_cycle_kernel, mark_kernel, sent_kernel
+from firmware_py.safety import (_R_DEADLINE_MISSED, _ST_SIZE, Reason, end_cycle_kernel, mark_kernel,
+                                sent_kernel)
+
+_R_WATCHDOG_CYCLE = int(Reason.WATCHDOG_CYCLE)
 
 
 class FastPath:
@@ -62,7 +65,7 @@ class FastPath:
             t.put_int(C.P_THN, ex._net.state.theta.shape[0])
         self.addr = a0 = t.address
         # compiled entry points for exactly these argument types (ints and floats)
-        self._k_pre = ptr.entry(C.pre, a0, 1, 1, 1.0, 1.0)
+        self._k_pre = ptr.entry(C.pre, a0, 1, 1, 1.0, 1.0, 1)
         self._k_nn = ptr.entry(C.nn, a0)
         self._k_filt = ptr.entry(C.filt, a0)
         self._k_post = ptr.entry(C.post, a0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1)
@@ -115,8 +118,8 @@ class FastPath:
                     and t.same(C.P_RQ, r.q) and t.same(C.P_RQD, r.qd)
                     and t.same(C.P_RQDD, r.qdd) and t.same(C.P_RF, r.f))
 
-    def pre(self, seq, fseq, age, now):
-        return self._k_pre(self.addr, seq, fseq, age, now)
+    def pre(self, seq, fseq, age, now, fstat=0):
+        return self._k_pre(self.addr, seq, fseq, age, now, fstat)
 
     def nn(self):
         return self._k_nn(self.addr)
@@ -142,7 +145,7 @@ class ReferencePath:
     def stale(self, ex) -> bool:
         return False
 
-    def pre(self, seq, fseq, age, now):
+    def pre(self, seq, fseq, age, now, fstat=0):
         ex = self.ex
         ls = ex.ls
         kf = ls.item(C.L_K)
@@ -152,7 +155,7 @@ class ReferencePath:
         if lat > ls.item(C.L_LATMAX):
             ls[C.L_LATMAX] = lat
         load_reference(ex._tab, kf, ex.ref.q, ex.ref.qd, ex.ref.qdd)
-        return ex.safety.check_inputs(kf, seq, ex.meas, age, fseq)
+        return ex.safety.check_inputs(kf, seq, ex.meas, age, fseq, fstat)
 
     def nn(self):
         ex = self.ex
@@ -160,7 +163,7 @@ class ReferencePath:
 
     def filt(self):
         ex = self.ex
-        return not ex.safety.filter(ex.tau_raw, ex.tau)
+        return not ex.safety.filter(ex.tau_raw, ex.tau, ex.meas.q, ex.ref.q)
 
     def blend(self, kf):
         ex = self.ex
@@ -185,10 +188,11 @@ class ReferencePath:
             nd = ex.t0 + nk * T
             ls[C.L_MISSED] = ls.item(C.L_MISSED) + missed
             ls[C.L_OVR] = ls.item(C.L_OVR) + 1.0
-            mark_kernel(st, evb, evc, kf, 11, missed, work * 1e6)
+            mark_kernel(st, evb, evc, kf, _R_DEADLINE_MISSED, missed, work * 1e6)
         if work > ls.item(C.L_BUDGET):
             ls[C.L_WDC] = ls.item(C.L_WDC) + 1.0
-            mark_kernel(st, evb, evc, kf, 12, work * 1e6, ls.item(C.L_BUDGET) * 1e6)
+            mark_kernel(st, evb, evc, kf, _R_WATCHDOG_CYCLE, work * 1e6,
+                        ls.item(C.L_BUDGET) * 1e6)
         else:
             ls[C.L_WDC] = 0.0
         flags = end_cycle_kernel(st, safety.counts, evb, evc, kf)

@@ -64,10 +64,10 @@ def warm_up(ex, cycles: int = 3) -> None:
     if ex.fast:
         return
     s = SafetyLayer(ex.safety.config, T, 4)
-    s.check_inputs(0.0, 1, m, -1.0, -2 if ex._fs is None else 1)
+    s.check_inputs(0.0, 1, m, -1.0, -2 if ex._fs is None else 1, 0)
     if ex._net is not None:
         s.check_nn(0.0, ex._net)
-    s.filter(tau, out)
+    s.filter(tau, out, m.q, r.q)
     s.sent(out)
     s.mark(0.0, 11, 0.0, 0.0)
     s.end_cycle(0.0)

@@ -71,7 +71,10 @@ def plan(cfg, *, model=None, gains=None, options=None, cal_file=None):
         model = cal_file.robot_params()
     c = cfg.controller
     if options is None:
-        options = nn_options(cfg)
+        from firmware_py.controllers.neural import safe_start
+
+        # the NN schemes' safe start (docs/schemes.md, 'Safe start'); the config's [nn] wins
+        options = safe_start(c.name, nn_options(cfg))
     return RunSetup(c.name, c.trajectory or "circle", gains=gains or cfg.gains(),
                     cycles=c.cycles or 1, T=1.0 / c.rate_hz, options=options, model=model)
 
@@ -295,8 +298,14 @@ def build(cfg, *, clock, setup=None, model=None, gains=None, options=None, n_ste
             if getattr(sink, "url", None):
                 lines.append(("live view", f"{sink.url} (Foxglove: Open connection)"))
         rec = Recorder(n_steps + 1)
-        ex = Executive(setup.controller, hw, setup.table, clock, rec,
-                       safety=cfg.safety_config() if safety is None else safety, telemetry=tel)
+        from firmware_py.safety import with_drive_limits
+
+        # the clamp is before the codec: never above the drives' range (the calibration's rated
+        # torque here; the drives' own 0x6072 x 0x6076 once configured: SafetyLayer.
+        # apply_drive_limits before enable())
+        safety = with_drive_limits(cfg.safety_config() if safety is None else safety, ds)
+        ex = Executive(setup.controller, hw, setup.table, clock, rec, safety=safety,
+                       telemetry=tel)
     except BaseException:
         for obj in (raw, ds):
             if obj is not None:

@@ -135,9 +135,15 @@ def run(cfg, *, dry_run=False, waive_rt=False, duration=None, out=print,
             out(f"pre-flight {ch['check']:<12} {'ok  ' if ch['ok'] else 'FAIL'} {ch['detail']}")
         if not all(ch["ok"] for ch in checks):
             return EXIT_PREFLIGHT
+        from firmware_py.safety import limits_line
+
         if dry_run:
+            out(limits_line(ex.safety.config, source="config"))
             out("dry run: every check passed; drives not enabled")
             return EXIT_OK
+        ds.configure()          # SDO start-up now: the drives' own max torque (0x6072 x 0x6076)
+        ex.safety.apply_drive_limits(ds)        # the clamp never above it
+        out(limits_line(ex.safety.config, source="config"))
         ex.warmup()             # compile every kernel now: the first armed cycle runs at speed
         try:
             for s in old:
@@ -190,6 +196,9 @@ def _armed(cfg, system, status, clock, T, out) -> int:
         status["stopped"] = f"DRIVE_OR_BUS: {exc}"
         code = EXIT_DRIVE
     out(f"stopped: {status['stopped']} after {ex.k} cycles")
+    from firmware_py.safety import peak_line
+
+    out(peak_line(ex.safety.peak_torque()))
     _quietly(_tracking, system.recorder, setup.table.n, out)
     _quietly(_print_verdict, cfg, system, clock, out)
     data_ok = _telemetry_status(system, out)

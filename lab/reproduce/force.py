@@ -262,17 +262,33 @@ def _srnn(fid, env, title):
 
 
 # -- 8.2 robust adaptive impedance --------------------------------------------------------------------
-def _eta_checks(b, ke, lam, eta, m=1.0):
+def _eta_checks(b, ke, lam, eta, m=1.0, T=None):
+    """The eta bounds of a case: the ideal impedance loop's (firmware_py.stability.impedance)
+    and, at lam = T, the loop that runs (firmware_py.stability.loop: law + time-delay inner loop
+    + the 10 kg arm along the wall), the bound raic's gate and config validation apply. The loop
+    model updates Omega every sample; with lam > T and the held update it is not this law, so
+    no loop bound is claimed there (None)."""
     from firmware_py.stability.impedance import (exact_eta_star, taylor_bound,
                                                  thesis_simulation_expression)
 
     star = exact_eta_star("sampled_impedance", m, b, ke, lam)
     eta = float(eta)
-    return {"eta": eta, "eta_star_exact": star,
-            "eta_star_continuous": exact_eta_star("continuous_impedance", m, b, ke, lam),
-            "taylor_bound_8_32": taylor_bound(m, b, lam),
-            "thesis_expression": thesis_simulation_expression(b, ke, lam),
-            "eta_within_exact": bool(eta < star)}
+    out = {"eta": eta, "eta_star_exact": star,
+           "eta_star_continuous": exact_eta_star("continuous_impedance", m, b, ke, lam),
+           "taylor_bound_8_32": taylor_bound(m, b, lam),
+           "thesis_expression": thesis_simulation_expression(b, ke, lam),
+           "eta_within_exact": bool(eta < star), "eta_star_loop": None, "eta_within_loop": None}
+    T = lam if T is None else T
+    if abs(T - lam) < 1e-12:
+        from firmware_py.force.tasks import make_task
+        from firmware_py.model import nominal, true_robot
+        from firmware_py.stability.loop import check_loop_eta
+
+        table, _ = make_task("slide", lam, 6.0, 20.0, 0.03, standoff=0.05)
+        v = check_loop_eta(m, b, ke, lam, max(eta, 1e-9), lam, nominal(), true_robot(), table.x,
+                           table.frame[0])
+        out.update(eta_star_loop=v.eta_star, eta_within_loop=bool(eta < v.eta_star))
+    return out
 
 
 CONDITIONS = ("thesis", "firmware")
@@ -377,11 +393,11 @@ def _crack(adapt: bool, position=False, fid="fig-8.10"):
             lbl = (f"crack, Omega eta={eta:g}" + (" (printed)" if conditions == "thesis" else
                                                   " (0.3 x T/5 ms)"))
             cases.append((lbl, "raic", dict(base, eta=eta),
-                          dict(_eta_checks(b, ke, lam, eta), condition=conditions)))
+                          dict(_eta_checks(b, ke, lam, eta, T=kw["T"]), condition=conditions)))
             if conditions == "firmware":
                 cases.append(("crack, Omega eta=0.3 literal at 1 ms", "raic",
                               dict(base, eta=0.3),
-                              dict(_eta_checks(b, ke, lam, 0.3), condition="firmware-literal")))
+                              dict(_eta_checks(b, ke, lam, 0.3, T=kw["T"]), condition="firmware-literal")))
             else:
                 cases += _alternatives(lbl, dict(base, eta=eta), 0.3, ke / 10)
         rows, runs = _runner(cases, progress)
@@ -414,12 +430,22 @@ def _crack(adapt: bool, position=False, fid="fig-8.10"):
                          f"(8.32) {r1['taylor_bound_8_32']:.3f}, thesis's b/(k_e lambda) = "
                          f"{r1['thesis_expression']:.2f}.")
             if conditions == "firmware":
-                notes.append("eta = 0.3 taken literally at 1 ms is 5x the thesis's adaptation "
-                             "per second and sits near the exact bound; on the full plant it "
-                             + ("diverges." if rows[2]["safe_stop"] or
-                                (rows[2]["rms_force_error_contact"] or 0)
-                                > 10 * (r1["rms_force_error_contact"] or 1)
-                                else "is still stable here."))
+                r2 = rows[2]
+                diverged = bool(r2["safe_stop"] or (r2["rms_force_error_contact"] or 0)
+                                > 10 * (r1["rms_force_error_contact"] or 1))
+                r2["diverged"] = diverged
+                r2["stable"] = bool(r2["eta_within_loop"] and not diverged)
+                notes.append(f"These are bounds of the ideal impedance loop; the loop that runs "
+                             f"(law + time-delay inner loop + the 10 kg arm, "
+                             f"firmware_py.stability.loop, the bound raic and config validation "
+                             f"apply) keeps eta* = {r1['eta_star_loop']:.3f}. eta = 0.3 taken "
+                             f"literally at 1 ms is 5x the thesis's adaptation per second: "
+                             f"inside the ideal loop's eta* ({r2['eta_star_exact']:.3f}) but "
+                             f"{'inside' if r2['eta_within_loop'] else 'OUTSIDE'} the running "
+                             f"loop's ({r2['eta_star_loop']:.3f}): the gate "
+                             f"{'passes' if r2['eta_within_loop'] else 'refuses'} it (run here "
+                             f"without the gate, no ke_estimate, to show why); on the full plant "
+                             f"it " + ("diverges." if diverged else "is still stable here."))
             else:
                 notes.append("In the thesis condition the law runs at 1 ms, so the 'sampled "
                              "impedance' bound at lambda = 5 ms (the whole law held over "
@@ -453,7 +479,7 @@ def _sine_raic(fid):
         cases = [("sine, no Omega", "raic", dict(base, eta=0.0),
                   {"eta": 0.0, "condition": conditions}),
                  (lbl, "raic", dict(base, eta=eta),
-                  dict(_eta_checks(b, ke, lam, eta), condition=conditions))]
+                  dict(_eta_checks(b, ke, lam, eta, T=kw["T"]), condition=conditions))]
         if conditions == "thesis":
             cases += _alternatives(lbl, dict(base, eta=eta), 0.2, ke / 10)
         rows, runs = _runner(cases, progress)
