@@ -3,6 +3,10 @@
 It watches its stdin (EOF: exit) and gets PR_SET_PDEATHSIG; :meth:`EmulatorProcess.stop` closes
 its stdin, waits with a timeout, then SIGTERM / SIGKILL to its group. Every live one is killed
 at interpreter exit. It prints one JSON line with its endpoints when it is ready.
+
+Started without arguments (``--argv-stdin``; :func:`prestart`, :func:`take_started`) it imports
+and loads its kernels at once and takes its arguments later (:meth:`EmulatorProcess.send_argv`),
+so its start-up overlaps with the host's imports and planning.
 """
 from __future__ import annotations
 
