@@ -241,6 +241,7 @@ class CanDriveSet(Encoder, Amplifier):
         self._need_sync = True
         self._closed = False
         self.last_bus_error: str | None = None
+        self.bus_errors = 0                # = stats.bus_errors (Encoder.bus_errors: BUS_ERROR)
         self.do_configure = bool(configure)
         self._configured = [False, False, False]
         self.identity: list[dict | None] = [None, None, None]
@@ -284,6 +285,7 @@ class CanDriveSet(Encoder, Amplifier):
     # ---------------------------------------------------------------------------------- frames
     def _bus_error(self, exc) -> None:
         self.stats.bus_errors += 1
+        self.bus_errors += 1
         if self.last_bus_error is None:
             self.last_bus_error = f"{type(exc).__name__}: {exc}".split("\n")[0][:200]
 

@@ -14,7 +14,11 @@ Every cycle the executive asks it three things, in this order:
    replayed or re-ordered old sample), a joint whose position and velocity repeat bit for bit
    while it reports motion (ENCODER_FROZEN: a drive repeating its last TPDO set). Force data
    stale, NaN, frozen or flagged invalid by the sensor (status bits, magnitude bound:
-   FORCE_INVALID) is held, degraded to position hold or stopped on.
+   FORCE_INVALID) is held, degraded to position hold or stopped on. A transport error in the
+   cycle's read (the encoder's ``bus_errors`` counter moved: a malformed or garbled frame, a
+   wedged parser, a lost connection) is a safe stop at once (BUS_ERROR; the executive compares
+   the counter each cycle, :func:`bus_error_source`): never silence, never acting on what the
+   transport delivered around it.
 2. ``check_nn``: for a controller with an on-line network (``controller.net``), are its
    output and weights finite and within ``nn_output_bound`` / ``nn_weight_bound``? If not, the
    executive drops to the scheme's base controller (PD or computed torque, built here in
@@ -93,6 +97,8 @@ class Reason(enum.IntEnum):
     #                            (leaky sum of q_k - q_k-1 - T (qd_k + qd_k-1) / 2 beyond margin)
     FORCE_INVALID = 24       # hold / position hold, then stop: the F/T sensor flags its frame
     #                          (saturated, supply fault, overtemperature) or |F| / |M| too large
+    BUS_ERROR = 25           # stop: the transport under the encoder failed in this cycle's read
+    #                          (a malformed / garbled frame, a wedged parser, a lost connection)
 
 
 N_REASONS = len(Reason)
@@ -110,11 +116,13 @@ ACTIONS = {
     Reason.RESUMED: "re-armed, resumed (blend back onto the trajectory)",
     Reason.FOLLOWING_ERROR: "safe stop", Reason.ENCODER_FROZEN: "safe stop",
     Reason.ENCODER_INCONSISTENT: "safe stop", Reason.FORCE_INVALID: "hold last command",
+    Reason.BUS_ERROR: "safe stop",
 }
 
 #: Safe stops the executive may recover from by itself (``SafetyConfig.resume``): the drives
 #: are re-armed once the data is fresh again. Not here: a jumped, frozen or inconsistent encoder
-#: (the feedback itself is in doubt: re-reference / inspect), a lost link, limits and the
+#: (the feedback itself is in doubt: re-reference / inspect), a transport error (BUS_ERROR: what
+#: the parser delivered around it is in doubt; reconnect and restart), a lost link, limits and the
 #: following error (operator), a NaN command, the watchdog thread, an operator stop.
 REARMABLE = frozenset({Reason.SENSOR_STALE, Reason.SENSOR_MISSING, Reason.SENSOR_NONFINITE,
                        Reason.FORCE_STALE, Reason.FORCE_FROZEN, Reason.DRIVE_FAULT,
@@ -1103,6 +1111,24 @@ def force_status_source(sensor):
         if isinstance(st, int) and not isinstance(st, bool):
             return s
         s = d.get("inner", d.get("_sensor"))
+    return None
+
+
+def bus_error_source(encoder):
+    """The driver object whose own ``bus_errors`` attribute (an int: transport errors so far,
+    :attr:`drivers.base.Encoder.bus_errors`) counts the transport errors behind ``encoder``
+    (through wrappers that keep the real driver as ``inner`` or ``_enc``), or None if it counts none (the
+    memory drivers: no transport). The executive reads ``.bus_errors`` of it each cycle (a plain
+    attribute, no allocation) and stops with BUS_ERROR when it moved."""
+    s = encoder
+    for _ in range(8):
+        d = getattr(s, "__dict__", None)
+        if d is None:
+            return None
+        n = d.get("bus_errors")
+        if isinstance(n, int) and not isinstance(n, bool):
+            return s
+        s = d.get("inner", d.get("_enc"))
     return None
 
 

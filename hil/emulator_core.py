@@ -63,6 +63,10 @@ def drive_factory(imp: Imperfections, j: int, node_id: int, period: float,
     return f
 
 
+#: arbitration id of an ``Emulator.out`` entry whose data is one raw transport line, sent as is
+#: by the socketcand transport and skipped by the others (fault injection: ``can_garbage``)
+RAW_LINE = -1
+
 class Emulator:
     faults = None       # hil.faults.EmulatorFaults (fault injection hooks), None: no faults
 

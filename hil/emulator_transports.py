@@ -38,6 +38,8 @@ class VirtualPort:
         return msg
 
     def send_frame(self, arb_id: int, data, ts=None) -> None:
+        if arb_id < 0:          # a raw socketcand line (RAW_LINE): no such thing on this bus
+            return
         msg = self._can.Message(arbitration_id=arb_id, data=data, is_extended_id=False)
         msg.timestamp = ts if ts is not None else time.time()
         self.bus.send(msg)

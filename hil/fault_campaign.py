@@ -81,7 +81,7 @@ def run_campaign(scenario: Scenario, *, controller: str, trajectory: str, cycles
                 # top of computed torque) is insensitive to 1 ms of latency
                 ctrl = "nn-fb"
         tr = transport
-        if spec.needs == "process" and tr == "virtual":
+        if spec.needs == "process" and tr == "virtual" or spec.needs == "socketcand":
             tr = "socketcand"
         tel_path = os.path.join(tdir, f"episode-{i:03d}-{fault.kind}.csv")
         t_ep = time.perf_counter()

@@ -51,7 +51,7 @@ class Kind:
     recovery: str
     rearm: bool          # drives re-armed (enable()) after the fault clears
     params: dict = field(default_factory=dict)   # name -> (default, lo, hi)
-    needs: str = ""      # "ft", "nn", "process"
+    needs: str = ""      # "ft", "nn", "process", "socketcand" (the campaign's transport)
 
 
 _RESUMED = ("re-armed (5 fresh samples, enable()) and resumed: controller re-initialised, "
@@ -116,6 +116,13 @@ KINDS: dict[str, Kind] = {
                        "safe stop", "ENCODER_INCONSISTENT",
                        "not re-armed: the feedback is in doubt (inspect the bus)", False,
                        {"age_cycles": (10, 1, 200)}),
+    "can_garbage": Kind("emulator", "one malformed socketcand line (`< frame 181 1.0 0 >`) "
+                        "among a cycle's TPDOs: the strict client (drivers.can_bus."
+                        "SocketcandBus) counts a transport error, keeps the valid frames "
+                        "around it and replays nothing; the encoder's bus_errors moved in this "
+                        "cycle's read (executive)", "safe stop", "BUS_ERROR",
+                        "not re-armed: what the transport delivered is in doubt (reconnect, "
+                        "restart the run)", False, {}, "socketcand"),
     "amp_fault": Kind("emulator", "statusword fault bit + EMCY (0x2310 overcurrent): the "
                       "drive set's fault, polled by the executive each cycle", "safe stop",
                       "DRIVE_FAULT", "fault reset by enable(): " + _RESUMED, True,
@@ -261,6 +268,7 @@ class EmulatorFaults:
         self._amp_done = set()
         self._stuck = None              # counts held by ft_stuck
         self._tpdo_hist: dict = {}      # arb_id -> {cycle: data} of the TPDOs sent (replay)
+        self._garbled = -1              # last cycle a can_garbage line was sent
 
     def _active(self, kind):
         for i, f in enumerate(self.faults):
@@ -328,7 +336,24 @@ class EmulatorFaults:
             self._emit(emu, arb_id, data, now)
             self._emit(emu, arb_id, data, now)
             return True
+        i, f = self._active("can_garbage")
+        if i is not None and self._garbled != self.cycle:
+            # the cycle's first TPDO, then one malformed line in the same burst (the window):
+            # the TPDOs after it are sent as usual
+            self._garbled = self.cycle
+            self.injected[i] += 1
+            self._emit(emu, arb_id, data, now)
+            self._raw_line(emu, b"< frame %03X 1.0 0 >" % arb_id)
+            return True
         return self._frozen_or_replayed(emu, arb_id, data, now)
+
+    @staticmethod
+    def _raw_line(emu, line: bytes) -> None:
+        """Queue ``line`` right after the last frame queued, in its burst (socketcand only)."""
+        from hil.emulator_core import RAW_LINE
+
+        t, _, _, burst, ts = emu.out[-1]
+        emu.out.append((t, RAW_LINE, line, burst, ts))
 
     def _frozen_or_replayed(self, emu, arb_id, data, now) -> bool:
         """can_frozen: the last set before the fault again; can_replay: the set of age_cycles

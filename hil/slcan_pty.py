@@ -148,7 +148,7 @@ class SlcanPty:
             self._reply("\a")
 
     def send_frame(self, arb_id: int, data, ts: float = 0.0) -> None:
-        if not self.is_open:
+        if not self.is_open or arb_id < 0:      # RAW_LINE: a socketcand line, not for SLCAN
             return
         s = "t%03X%d%s\r" % (arb_id, len(data), bytes(data).hex().upper())
         if self.out.write(s.encode("ascii")):

@@ -361,6 +361,10 @@ class SocketcandServer:
         raw = [c for c in self.clients if c.phase == "raw"]
         if not raw:
             return
+        if arb_id < 0:          # hil.emulator_core.RAW_LINE: a garbled line (fault injection)
+            for c in raw:
+                self._put(c, bytes(data))
+            return
         line = self._line(arb_id, data, time.time() if ts is None else ts, arb_id > 0x7FF)
         self.frames_tx += 1
         for c in raw:

@@ -58,6 +58,7 @@ from firmware_py.safety import (
     Reason,
     SafetyConfig,
     SafetyLayer,
+    bus_error_source,
     fallback_for,
     force_status_source,
 )
@@ -126,6 +127,8 @@ class Executive(Stopping, Report):
         self._timer = time.perf_counter
         self._fs = getattr(hardware, "force_sensor", None)
         self._fstat_src = force_status_source(self._fs)     # F/T frame status (or None)
+        self._be_src = bus_error_source(hardware.encoder)   # transport errors (or None)
+        self._be0 = 0                       # its count when the loop started
         self._stamped = cfg.max_sample_age is not None
         self._c_now = self._c_w0 = 0.0      # the read block's now, start stamp, sequence
         self._c_seq = 0
@@ -192,6 +195,8 @@ class Executive(Stopping, Report):
         if self._path.stale(self):   # someone rebound an array: rebuild (not per cycle)
             self._path = FastPath(self)
         self.meas.seq = self.hw.encoder.read(self.meas.q, self.meas.qd)
+        if self._be_src is not None:       # earlier transport errors are history
+            self._be0 = self._be_src.bus_errors
         if self._fs is not None:
             self._fs.read(self.meas.wrench)
         self._reference(0)
@@ -243,6 +248,9 @@ class Executive(Stopping, Report):
         # -- read
         action = self._read()
         now, w0, seq = self._c_now, self._c_w0, self._c_seq
+        be = self._be_src
+        if be is not None and be.bus_errors != self._be0:     # a transport error in this read
+            return self._bus_error_stop(now, w0, seq)
         if self._blending and not path.blend(self.ls.item(C.L_K)):
             self._blending = False
         if self._mon is not None:

@@ -2,7 +2,7 @@
 
 :class:`Stopping` is the part of :class:`~firmware_py.executive.Executive` that ends or pauses
 the motion: the safe stop (zero torque, brake), the stop reactions of the cycle (safety,
-drive monitor, watchdog, stop request), and with ``SafetyConfig.resume`` the recovery of a
+drive monitor, transport errors, watchdog, stop request), and with ``SafetyConfig.resume`` the recovery of a
 REARMABLE stop: cycles that read and check but command zero torque until the data are fresh
 again, then re-arm, re-initialise the controller and blend back onto the trajectory.
 """
@@ -101,6 +101,18 @@ class Stopping:
         self.safe_stop(f"{Reason(code).name}: {self._mon.detail()}", code)
         return self._stopped_cycle(now, w0, w0, seq)
 
+    def _bus_error_stop(self, now, w0, seq) -> bool:
+        """The encoder's transport failed in this cycle's read (its ``bus_errors`` moved): safe
+        stop BUS_ERROR at once, not re-armed (the parser's output is in doubt: reconnect and
+        restart); while recovering from another stop, the recovery ends here."""
+        src = self._be_src
+        n = src.bus_errors - self._be0
+        self._be0 = src.bus_errors
+        last = getattr(src, "last_bus_error", None)
+        self.fault_stop(Reason.BUS_ERROR, f"{n} transport error(s) in the read of cycle "
+                        f"{self.k}" + (f" (first since the bus opened: {last})" if last else ""))
+        return self._stopped_cycle(now, w0, w0, seq)
+
     def _watchdog_stop(self) -> bool:
         """The cycle was already recorded: a recovering stop only paces to the next deadline."""
         ls = self.ls
@@ -124,6 +136,9 @@ class Stopping:
         cfg = self.safety.config
         action = self._read()
         now, w0, seq = self._c_now, self._c_w0, self._c_seq
+        be = self._be_src
+        if be is not None and be.bus_errors != self._be0:
+            return self._bus_error_stop(now, w0, seq)
         w1 = self._timer()
         ok = action != HOLD and action != STOP
         self._rec_fresh = self._rec_fresh + 1 if ok else 0
