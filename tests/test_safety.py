@@ -238,6 +238,46 @@ def test_nonfinite_sample_is_a_safe_stop(fast):
     assert c.calls == 1
 
 
+def test_transport_error_in_a_read_is_a_bus_error_stop(fast):
+    """Encoder.bus_errors moved during a cycle's read (a garbled frame, a wedged parser, a lost
+    connection): BUS_ERROR safe stop on that cycle, the controller not run on its data, not
+    re-armed even with resume on; errors before the loop started are history."""
+    class TransportEncoder(FakeEncoder):
+        def __init__(self):
+            super().__init__()
+            self.bus_errors = 2                  # before the loop: not this run's
+            self.fail_at = None
+
+        def read(self, q_out, qd_out):
+            seq = super().read(q_out, qd_out)
+            if self.k == self.fail_at:
+                self.bus_errors += 1             # e.g. SocketcandBus.on_error during the read
+            return seq
+
+    enc = TransportEncoder()
+    c = Const(lambda k: [1.0, 1.0, 1.0])
+    ex, enc, amp = make(c, enc=enc, fast=fast, resume=True)
+    ex.start()
+    for _ in range(5):
+        assert ex.step()
+    enc.fail_at = enc.k + 1
+    calls = c.calls
+    assert not ex.step()
+    assert c.calls == calls                      # its data never reached the controller
+    assert ex.stopped_reason.startswith("BUS_ERROR: 1 transport error(s) in the read of cycle 5")
+    assert_safe_stop(ex, amp, Reason.BUS_ERROR)
+    assert not ex.recovering and ex.recoveries == []
+    assert S.ACTIONS[Reason.BUS_ERROR] == "safe stop" and Reason.BUS_ERROR not in S.REARMABLE
+    assert int(Reason.BUS_ERROR) == 25
+
+
+def test_memory_drivers_have_no_transport_errors():
+    from drivers.memory import memory_hardware
+
+    hw = memory_hardware(Plant(true_robot(), T))
+    assert hw.encoder.bus_errors == 0 and S.bus_error_source(hw.encoder) is None
+
+
 def test_old_sample_by_timestamp_is_stale(fast):
     enc = FakeEncoder()
     ex, enc, amp = make(Const(lambda k: [0.0] * 3), enc=enc, fast=fast, stale_hold=0,

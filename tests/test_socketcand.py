@@ -324,6 +324,45 @@ def test_drive_set_counts_transport_errors_as_bus_errors():
         ds.bus.shutdown()
 
 
+def test_a_garbled_line_inside_a_window_keeps_the_windows_tpdos(served):
+    """Fault kind can_garbage against the emulator: one `< frame 181 1.0 0 >` after the first
+    TPDO of a SYNC window. That cycle's sample is still complete and fresh (the TPDOs before
+    and after the line delivered, none missing, none late), and the drive set counts exactly
+    one bus error in that read (Encoder.bus_errors: the executive's BUS_ERROR)."""
+    from hil.faults import EmulatorFaults, Fault
+
+    srv, emu = served()
+    emu.faults = inj = EmulatorFaults([Fault("can_garbage", 20, 1, {})])
+    ds = CanDriveSet(interface="socketcand", channel="can0", read_timeout=1.0,
+                     heartbeat_timeout=30.0, enable_timeout=30.0, probe_timeout=0.5,
+                     bus_kwargs={"host": "127.0.0.1", "port": srv.port})
+    q, qd = np.zeros(3), np.zeros(3)
+    try:
+        ds.enable()
+        st = ds.stats
+        seq = ds.read(q, qd)
+        ds.write(np.zeros(3))
+        t_end = time.monotonic() + 60
+        while ds.bus_errors == 0:
+            assert time.monotonic() < t_end, inj.report()
+            before = (seq, st.tpdo_rx, st.tpdo_missing, st.tpdo_late, st.stale_reads)
+            seq = ds.read(q, qd)
+            ds.write(np.zeros(3))
+        assert inj.injected[0] == 1 and ds.bus_errors == st.bus_errors == ds.bus.errors == 1
+        assert "malformed frame" in ds.last_bus_error and "181 1.0 0" in ds.last_bus_error
+        assert seq != before[0]                                      # a fresh sample
+        assert st.tpdo_rx - before[1] == len(ds._tpdo)               # the whole window
+        assert (st.tpdo_missing, st.tpdo_late, st.stale_reads) == before[2:]
+        for _ in range(5):                                           # and nothing replayed
+            last = (seq, st.tpdo_late, st.stale_reads)
+            seq = ds.read(q, qd)
+            ds.write(np.zeros(3))
+            assert seq != last[0] and (st.tpdo_late, st.stale_reads) == last[1:]
+        assert ds.bus_errors == 1 and ds.bus.wedged is None
+    finally:
+        ds.close()
+
+
 def test_connection_refused_is_a_named_error_quickly():
     t0 = time.monotonic()
     with pytest.raises(ConfigError) as e:
