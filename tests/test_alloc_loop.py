@@ -171,6 +171,45 @@ def test_executive_telemetry_safety_recorder_make_no_call_at_all():
     assert ex.telemetry.dropped > 0     # the full ring drops without allocating either
 
 
+class _TransportEncoder:
+    """A memory encoder behind a transport that counts its errors in its own ``bus_errors``
+    int (drivers.base.Encoder.bus_errors, as CanDriveSet does): the executive compares it each
+    cycle (BUS_ERROR)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.bus_errors = 0
+
+    def read(self, q_out, qd_out):
+        return self.inner.read(q_out, qd_out)
+
+    def close(self):
+        pass
+
+
+def test_bus_error_check_with_rct1_makes_no_call_at_all():
+    from drivers.base import Hardware
+    from firmware_py.safety import bus_error_source
+
+    T = 0.005
+    tb = trajectories.make("circle", chapter=5).table(T)
+    plant = Plant(true_robot(), T, q0=tb.q[0], qd0=tb.qd[0])
+    hw = loopback_hardware(plant)
+    enc = _TransportEncoder(hw.encoder)
+    c = ctl.make("rct1", RobotModel(nominal()), ctl.gains_preset("high"), T, eta=1e-6)
+    ex = Executive(c, Hardware(enc, hw.amplifier), tb, StepClock(),
+                   safety=SafetyConfig.deployment(watchdog_timeout=None, encoder_frozen_frames=0,
+                                                  encoder_consistency_margin=math.inf,
+                                                  following_error_max=(math.inf,) * 3))
+    assert bus_error_source(enc) is enc and ex._be_src is enc
+    ex.start()
+    r = alloccount.measure(ex.step, N)
+    assert ex.stopped_reason is None
+    assert r["calls"] == 0 and r["blocks"] == 0, r
+    enc.bus_errors += 1                       # the check is live: the next cycle stops
+    assert not ex.step() and ex.stopped_reason.startswith("BUS_ERROR:")
+
+
 def test_fused_rct1_step_is_allocation_free():
     T = 0.005
     c = ctl.make("rct1", RobotModel(nominal()), ctl.gains_preset("high"), T)
