@@ -17,8 +17,9 @@ from firmware_py.errors import ConfigError
 class Encoder(abc.ABC):
     """Joint position (rad) and velocity (rad/s) of all joints."""
 
-    #: transport errors seen so far (a malformed or garbled frame, a wedged parser, a lost
-    #: connection): a driver over a transport keeps its own int attribute and counts each one;
+    #: transport errors seen so far (a malformed or garbled frame, a wedged parser, a bus
+    #: exception; not a connection that is gone: that is the link lost, the amplifier's
+    #: DriveMonitor): a driver over a transport keeps its own int attribute and counts each one;
     #: the executive stops with BUS_ERROR on the cycle whose read moved it. 0: no transport
     #: (the memory drivers).
     bus_errors: int = 0

@@ -92,6 +92,9 @@ class SocketcandBus(can.BusABC):
         self.consecutive_errors = 0
         self.last_error: str | None = None
         self.wedged: str | None = None
+        #: the connection itself is gone (reset / closed by the server, a failed send): a lost
+        #: link, not a garbled stream (the drive set reports it as the link lost, not a bus error)
+        self.lost: str | None = None
         self.frames_rx = 0
         self.frames_tx = 0
         self.reconnects = 0
@@ -130,6 +133,7 @@ class SocketcandBus(can.BusABC):
                                              f"failed ({exc})") from None
         sock.settimeout(self.send_timeout)
         self.wedged = None
+        self.lost = None
         self.consecutive_errors = 0
 
     def _expect(self, word: bytes, deadline: float) -> None:
@@ -279,10 +283,12 @@ class SocketcandBus(can.BusABC):
         except (BlockingIOError, InterruptedError, TimeoutError):
             return None, False
         except OSError as exc:
+            self.lost = f"receive failed ({exc})"
             self._error(f"receive failed ({exc})")
             self._wedge(f"receive failed ({exc})")
             self._raise_wedged()
         if not data:
+            self.lost = "connection closed by the server"
             self._error("connection closed by the server")
             self._wedge("connection closed by the server")
             self._raise_wedged()
@@ -310,6 +316,8 @@ class SocketcandBus(can.BusABC):
             self._sock.sendall(line)
         except OSError as exc:
             reason = f"send failed ({exc or type(exc).__name__})"
+            if not isinstance(exc, TimeoutError):
+                self.lost = reason
             self._error(reason)
             if not isinstance(exc, TimeoutError):
                 self._wedge(reason)

@@ -125,6 +125,8 @@ class DriveStats:
     frames_tx: int = 0
     frames_rx: int = 0
     bus_errors: int = 0        # exceptions from the python-can bus (connection lost, ...)
+    #                            and transport errors reported by it (garbled line, wedged parser)
+    link_lost: int = 0         # of those: the connection itself gone (SocketcandBus.lost)
     configured: int = 0        # node configurations over SDO (boot, and after a reboot)
     config_ms: float = 0.0     # duration of the last configuration
     read_us_max: float = 0.0
@@ -241,7 +243,9 @@ class CanDriveSet(Encoder, Amplifier):
         self._need_sync = True
         self._closed = False
         self.last_bus_error: str | None = None
-        self.bus_errors = 0                # = stats.bus_errors (Encoder.bus_errors: BUS_ERROR)
+        #: Encoder.bus_errors (the executive's BUS_ERROR): stats.bus_errors less the lost link
+        #: (stats.link_lost: the DriveMonitor's EMULATOR_LOST, "link lost")
+        self.bus_errors = 0
         self.do_configure = bool(configure)
         self._configured = [False, False, False]
         self.identity: list[dict | None] = [None, None, None]
@@ -285,7 +289,10 @@ class CanDriveSet(Encoder, Amplifier):
     # ---------------------------------------------------------------------------------- frames
     def _bus_error(self, exc) -> None:
         self.stats.bus_errors += 1
-        self.bus_errors += 1
+        if getattr(self.bus, "lost", None) is not None:
+            self.stats.link_lost += 1
+        else:
+            self.bus_errors += 1
         if self.last_bus_error is None:
             self.last_bus_error = f"{type(exc).__name__}: {exc}".split("\n")[0][:200]
 

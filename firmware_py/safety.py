@@ -16,9 +16,10 @@ Every cycle the executive asks it three things, in this order:
    stale, NaN, frozen or flagged invalid by the sensor (status bits, magnitude bound:
    FORCE_INVALID) is held, degraded to position hold or stopped on. A transport error in the
    cycle's read (the encoder's ``bus_errors`` counter moved: a malformed or garbled frame, a
-   wedged parser, a lost connection) is a safe stop at once (BUS_ERROR; the executive compares
+   wedged parser, a bus exception) is a safe stop at once (BUS_ERROR; the executive compares
    the counter each cycle, :func:`bus_error_source`): never silence, never acting on what the
-   transport delivered around it.
+   transport delivered around it. A connection that is gone (reset, closed) is the link lost:
+   EMULATOR_LOST from the :class:`DriveMonitor`, in the same cycle.
 2. ``check_nn``: for a controller with an on-line network (``controller.net``), are its
    output and weights finite and within ``nn_output_bound`` / ``nn_weight_bound``? If not, the
    executive drops to the scheme's base controller (PD or computed torque, built here in
@@ -98,7 +99,8 @@ class Reason(enum.IntEnum):
     FORCE_INVALID = 24       # hold / position hold, then stop: the F/T sensor flags its frame
     #                          (saturated, supply fault, overtemperature) or |F| / |M| too large
     BUS_ERROR = 25           # stop: the transport under the encoder failed in this cycle's read
-    #                          (a malformed / garbled frame, a wedged parser, a lost connection)
+    #                          (a malformed / garbled frame, a wedged parser, a bus exception;
+    #                          a connection that is gone is EMULATOR_LOST: the link lost)
 
 
 N_REASONS = len(Reason)
@@ -1136,14 +1138,16 @@ class DriveMonitor:
     """Per cycle: has the drive set reported a fault, or lost its link? Reads only what the
     driver keeps anyway (no allocation): ``fault`` (first fault text since enable(), None: all
     good: statusword fault bit, EMCY, left operation enabled) and ``stats.heartbeat_timeouts``
-    (a drive stopped answering: the link is lost). Returns 0, DRIVE_FAULT or EMULATOR_LOST.
-    (A bus error alone is not a lost link: the samples go stale and the stale rule applies.)"""
+    (a drive stopped answering: the link is lost), and ``stats.link_lost`` where the driver
+    counts it (the connection under the bus is gone: reset or closed). Returns 0, DRIVE_FAULT or
+    EMULATOR_LOST. (Any other transport error is the executive's BUS_ERROR: Encoder.bus_errors.)"""
 
     def __init__(self, drives):
         self.drives = drives
         stats = getattr(drives, "stats", None)
         self._stats = stats if hasattr(stats, "heartbeat_timeouts") else None
-        self._hb0 = 0
+        self._ll = hasattr(stats, "link_lost")
+        self._hb0 = self._ll0 = 0
         self.rearmed()
 
     @staticmethod
@@ -1158,10 +1162,16 @@ class DriveMonitor:
     def rearmed(self) -> None:
         """Baseline after enable(): earlier heartbeat timeouts / bus errors are history."""
         self._hb0 = self._stats.heartbeat_timeouts if self._stats is not None else 0
+        self._ll0 = self._stats.link_lost if self._ll else 0
+
+    def _lost(self) -> bool:
+        st = self._stats
+        return st is not None and (st.heartbeat_timeouts != self._hb0
+                                   or self._ll and st.link_lost != self._ll0)
 
     def poll(self) -> int:
         d = self.drives
-        if self._stats is not None and self._stats.heartbeat_timeouts != self._hb0:
+        if self._lost():
             return 18
         if d.fault is not None:
             return 17
@@ -1169,6 +1179,8 @@ class DriveMonitor:
 
     def detail(self) -> str:
         d = self.drives
-        if self._stats is not None and self._stats.heartbeat_timeouts != self._hb0:
+        if self._lost():
+            if self._ll and self._stats.link_lost != self._ll0:
+                return f"link lost: {getattr(d, 'last_bus_error', None) or 'connection gone'}"
             return f"link lost: {d.fault or 'heartbeat timeout'}"
         return f"drive fault: {d.fault}"

@@ -324,6 +324,31 @@ def test_drive_set_counts_transport_errors_as_bus_errors():
         ds.bus.shutdown()
 
 
+def test_a_garbled_line_is_a_bus_error_and_a_closed_connection_the_link_lost():
+    """The two named stops of a transport: a garbled line moves Encoder.bus_errors (the
+    executive's BUS_ERROR); the server closing the connection is the link lost (stats.link_lost:
+    the DriveMonitor's EMULATOR_LOST), not one more bus error."""
+    from firmware_py.safety import DriveMonitor, Reason
+
+    port, done = _fake_server([b"< frame 181 1.0 0 >"], hold=0.0)
+    ds = CanDriveSet(interface="socketcand", channel="can0",
+                     bus_kwargs={"host": "127.0.0.1", "port": port})
+    mon = DriveMonitor(ds)
+    try:
+        t_end = time.monotonic() + 5
+        while ds.stats.link_lost == 0 and time.monotonic() < t_end:
+            ds._drain()
+            time.sleep(0.01)
+        assert ds.bus_errors == 1 and "malformed frame" in ds.last_bus_error
+        assert ds.stats.link_lost >= 1 and ds.bus.lost == "connection closed by the server"
+        assert ds.stats.bus_errors == ds.bus_errors + ds.stats.link_lost
+        assert mon.poll() == Reason.EMULATOR_LOST and mon.detail().startswith("link lost")
+    finally:
+        done.set()
+        ds._closed = True          # nothing to disable: the fake server has no drives
+        ds.bus.shutdown()
+
+
 def test_a_garbled_line_inside_a_window_keeps_the_windows_tpdos(served):
     """Fault kind can_garbage against the emulator: one `< frame 181 1.0 0 >` after the first
     TPDO of a SYNC window. That cycle's sample is still complete and fresh (the TPDOs before
