@@ -324,6 +324,70 @@ def test_drive_set_counts_transport_errors_as_bus_errors():
         ds.bus.shutdown()
 
 
+def test_a_garbled_line_is_a_bus_error_and_a_closed_connection_the_link_lost():
+    """The two named stops of a transport: a garbled line moves Encoder.bus_errors (the
+    executive's BUS_ERROR); the server closing the connection is the link lost (stats.link_lost:
+    the DriveMonitor's EMULATOR_LOST), not one more bus error."""
+    from firmware_py.safety import DriveMonitor, Reason
+
+    port, done = _fake_server([b"< frame 181 1.0 0 >"], hold=0.0)
+    ds = CanDriveSet(interface="socketcand", channel="can0",
+                     bus_kwargs={"host": "127.0.0.1", "port": port})
+    mon = DriveMonitor(ds)
+    try:
+        t_end = time.monotonic() + 5
+        while ds.stats.link_lost == 0 and time.monotonic() < t_end:
+            ds._drain()
+            time.sleep(0.01)
+        assert ds.bus_errors == 1 and "malformed frame" in ds.last_bus_error
+        assert ds.stats.link_lost >= 1 and ds.bus.lost == "connection closed by the server"
+        assert ds.stats.bus_errors == ds.bus_errors + ds.stats.link_lost
+        assert mon.poll() == Reason.EMULATOR_LOST and mon.detail().startswith("link lost")
+    finally:
+        done.set()
+        ds._closed = True          # nothing to disable: the fake server has no drives
+        ds.bus.shutdown()
+
+
+def test_a_garbled_line_inside_a_window_keeps_the_windows_tpdos(served):
+    """Fault kind can_garbage against the emulator: one `< frame 181 1.0 0 >` after the first
+    TPDO of a SYNC window. That cycle's sample is still complete and fresh (the TPDOs before
+    and after the line delivered, none missing, none late), and the drive set counts exactly
+    one bus error in that read (Encoder.bus_errors: the executive's BUS_ERROR)."""
+    from hil.faults import EmulatorFaults, Fault
+
+    srv, emu = served()
+    emu.faults = inj = EmulatorFaults([Fault("can_garbage", 20, 1, {})])
+    ds = CanDriveSet(interface="socketcand", channel="can0", read_timeout=1.0,
+                     heartbeat_timeout=30.0, enable_timeout=30.0, probe_timeout=0.5,
+                     bus_kwargs={"host": "127.0.0.1", "port": srv.port})
+    q, qd = np.zeros(3), np.zeros(3)
+    try:
+        ds.enable()
+        st = ds.stats
+        seq = ds.read(q, qd)
+        ds.write(np.zeros(3))
+        t_end = time.monotonic() + 60
+        while ds.bus_errors == 0:
+            assert time.monotonic() < t_end, inj.report()
+            before = (seq, st.tpdo_rx, st.tpdo_missing, st.tpdo_late, st.stale_reads)
+            seq = ds.read(q, qd)
+            ds.write(np.zeros(3))
+        assert inj.injected[0] == 1 and ds.bus_errors == st.bus_errors == ds.bus.errors == 1
+        assert "malformed frame" in ds.last_bus_error and "181 1.0 0" in ds.last_bus_error
+        assert seq != before[0]                                      # a fresh sample
+        assert st.tpdo_rx - before[1] == len(ds._tpdo)               # the whole window
+        assert (st.tpdo_missing, st.tpdo_late, st.stale_reads) == before[2:]
+        for _ in range(5):                                           # and nothing replayed
+            last = (seq, st.tpdo_late, st.stale_reads)
+            seq = ds.read(q, qd)
+            ds.write(np.zeros(3))
+            assert seq != last[0] and (st.tpdo_late, st.stale_reads) == last[1:]
+        assert ds.bus_errors == 1 and ds.bus.wedged is None
+    finally:
+        ds.close()
+
+
 def test_connection_refused_is_a_named_error_quickly():
     t0 = time.monotonic()
     with pytest.raises(ConfigError) as e:
