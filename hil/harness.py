@@ -280,6 +280,7 @@ class HilRun:
         try:
             ex.run(s.n_steps)
             self.stopped = ex.stopped_reason
+            self._emulator_died(o)
         except StopRun as exc:
             self.stopped = f"DRIVE_FAULT: {exc}"
             ds.brake()
@@ -338,6 +339,21 @@ class HilRun:
             raise ConfigError("channel", self.opts.attach,
                               f"an arm resting within {START_TOLERANCE} rad of the trajectory's "
                               f"start (max |q - q_d(0)| = {dev:.4f} rad: move it there first)")
+
+    def _emulator_died(self, o) -> None:
+        """Outside a fault campaign, an emulator that died during the run is the HIL set-up
+        failing (exit 1, "emulator exited ..."), even when the safety layer saw the link go
+        first (EMULATOR_LOST): the stop is real, but it was not the robot's."""
+        proc = self.proc
+        if o.faults is not None or proc is None or not str(self.stopped or "").startswith(
+                "EMULATOR_LOST"):
+            return
+        try:
+            code = proc.proc.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:
+            return
+        if code != 0:                    # 0: it left after our disconnect, as told
+            raise HilError(f"emulator exited with code {code} during the run{proc._tail()}")
 
     def _health_hook(self, ds, ex):
         """Per-cycle check between the executive's cycles: a dead emulator ends the run."""
@@ -603,15 +619,18 @@ def run(cfg, opts: HilOptions, *, setup=None, **overrides) -> dict:
         h.build(**overrides)
         h.loop()
         return h.score()
-    except (DriveError, ConfigError) as exc:
-        # a drive that does not answer because the emulator died is the emulator's failure,
-        # not a configuration error: say so (exit 1), with the emulator's last output
+    except HilError:
+        raise
+    except Exception as exc:
+        # anything that fails because the emulator died (a drive that does not answer, an SDO
+        # or a send on a closed link) is the emulator's failure, not a configuration error or
+        # a traceback: say so (exit 1), with the emulator's last output
         if h is not None and h.proc is not None and _exited(h.proc.proc, 0.5) and h.proc.proc.returncode != 0:
             raise HilError(f"emulator exited with code {h.proc.proc.returncode} during start-up "
-                           f"({exc}){h.proc._tail()}") from None
-        if isinstance(exc, ConfigError):
-            raise
-        raise HilError(str(exc)) from None
+                           f"({type(exc).__name__}: {exc}){h.proc._tail()}") from None
+        if isinstance(exc, DriveError):
+            raise HilError(str(exc)) from None
+        raise
     finally:
         import gc
 
