@@ -26,7 +26,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _kill(sig=signal.SIGINT):
-    os.kill(os.getpid(), sig)     # the handler runs in this (the main) thread before the next line
+    # raise(3) in this (the main) thread; signal.raise_signal runs the Python handler before
+    # it returns (os.kill may land in another thread and the handler run some bytecodes later,
+    # after the code under test has moved on: under load that escaped into pytest)
+    signal.raise_signal(sig)
 
 
 class Drives:
@@ -38,6 +41,9 @@ class Drives:
 
     def probe(self, attempts=10):
         return [True, True, True]
+
+    def configure(self):              # the SDO start-up: nothing to configure here
+        pass
 
     def read(self, q, qd):
         q[:] = 0.0
@@ -72,6 +78,8 @@ class Loop:
         self.stopped_reason = None
         self.tau = np.full(3, 10.0)
         self._running = False
+        from firmware_py.safety import SafetyLayer
+        self.safety = SafetyLayer()      # the real one: limits and peak-torque lines
 
     def warmup(self):
         pass
@@ -114,8 +122,15 @@ class Session:
 
 @pytest.fixture
 def handlers():
-    """The SIGINT/SIGTERM handlers are put back after each test, whatever it left."""
+    """The SIGINT/SIGTERM handlers are put back after each test, whatever it left. Meanwhile a
+    signal that lands outside deploy's own handler fails this test instead of raising
+    KeyboardInterrupt into pytest (which would end the whole session)."""
     old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def stray(signum, frame):
+        raise AssertionError(f"signal {signum} outside nnctl run's handler")
+    for s in old:
+        signal.signal(s, stray)
     yield
     for s, h in old.items():
         signal.signal(s, h)
