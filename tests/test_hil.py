@@ -209,11 +209,15 @@ def test_realtime_clock_reports_loop_and_bus_statistics():
     assert loop["latency_us"]["n"] > 0 and loop["latency_us"]["p50"] < 5000
     assert bus["enforce_timing"] is True and 17.0 < bus["load_pct"] < 20.7   # standard mapping
     assert children() == []
-    if "safe_stop" not in r:       # a loaded machine may end the run early (stale TPDOs): then
-        assert 3.9 < h["wall_s"]   # only the statistics are checked
+    if "safe_stop" not in r:       # tracked: the whole cycle ran
+        assert 3.9 < h["wall_s"]
         assert loop["latency_us"]["n"] >= 790
         assert bus["frames_lost"] <= 0.05 * 800 * 3
         assert r["cycles"][0]["E_p"] < 100        # PD tracks (thesis friction and payload)
+    else:                          # or a documented real-time reaction of a loaded machine:
+        # late TPDOs (SENSOR_STALE) or cycles over budget (WATCHDOG_CYCLE), never anything else
+        reason = str(r["safe_stop"]).split(":")[0]
+        assert reason in ("SENSOR_STALE", "WATCHDOG_CYCLE"), r["safe_stop"]
 
 
 def test_attach_to_a_running_emulator():
