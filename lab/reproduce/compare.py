@@ -134,9 +134,11 @@ def summary(items: list) -> dict:
     return out
 
 
-def _f(v) -> str:
+def fmt(v, none: str = "") -> str:
+    """A table cell: ``none`` for a missing value, 'withheld', a string as it is, 'unstable'
+    for a non-finite number, else 4 significant digits."""
     if v is None:
-        return "-"
+        return none
     if v == W:
         return "withheld"
     if isinstance(v, str):
@@ -144,6 +146,10 @@ def _f(v) -> str:
     if not math.isfinite(v):
         return "unstable"
     return f"{v:.4g}"
+
+
+def _f(v) -> str:
+    return fmt(v, none="-")
 
 
 def markdown(items: list, search_label: str = "eta search") -> str:
@@ -160,7 +166,7 @@ def markdown(items: list, search_label: str = "eta search") -> str:
     for c in items:
         rk = {True: "yes", False: "NO", None: "-"}[c.rank_ok]
         line = (f"| {c.group} | {c.scheme} | {c.metric} | {_f(c.thesis)} | {_f(c.ours)} | "
-                f"{_f(c.ratio) if c.ratio is not None else '-'} | {rk} |")
+                f"{_f(c.ratio)} | {rk} |")
         if has_search:
             line += f" {_f(c.search_value)} | {_f(c.search)} |"
         lines.append(line)

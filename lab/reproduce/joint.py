@@ -10,14 +10,14 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from lab.reproduce import Reproduction
-from lab.reproduce.compare import Compared, markdown, summary
+from lab.reproduce.compare import Compared, fmt, markdown, summary
 from lab.reproduce.conditions import DEFAULT as DEFAULT_CONDITIONS
 from lab.reproduce.conditions import FIRMWARE
 from lab.reproduce.conditions import get as get_conditions
 from lab.reproduce.search import DEFAULT_GRIDS, search
 from lab.reproduce.cells import run_cell
 from lab.reproduce.tables import GIVEN as TABLE_GIVEN
-from lab.reproduce.tables import TABLES, Cell, W, th
+from lab.reproduce.tables import TABLES, Cell, th
 
 RESULTS_DIR = os.path.join(os.path.dirname(__file__), "..", "..", "docs", "results")
 CACHE_PATH = os.path.normpath(os.path.join(RESULTS_DIR, "tuned.json"))
@@ -98,17 +98,6 @@ def run_cells(cells_and_values, workers=2, progress=None):
     return out
 
 
-# -- formatting ---------------------------------------------------------------------------------
-def fmt(v) -> str:
-    if v is None:
-        return ""
-    if v == W:
-        return "withheld"
-    if isinstance(v, str):
-        return v
-    if not math.isfinite(v):
-        return "unstable"
-    return f"{v:.4g}"
 
 
 def table_markdown(rows, cells, keys=("eta", "E_p", "E_v", "E_c")) -> str:
