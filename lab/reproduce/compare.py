@@ -18,7 +18,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
-W = "withheld"
+from lab.reproduce.tables import W
+
 TIE = 1.25
 
 
