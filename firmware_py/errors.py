@@ -25,6 +25,17 @@ def check_positive(field: str, value, *, allow_zero: bool = False) -> float:
     return v
 
 
+def check_finite(field: str, value) -> float:
+    """Return ``value`` as float, or raise ConfigError if it is not a finite number."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(field, value, "a finite number") from None
+    if not math.isfinite(v):
+        raise ConfigError(field, value, "a finite number")
+    return v
+
+
 def check_range(field: str, value, lo: float, hi: float, *, lo_open=False, hi_open=False) -> float:
     """Return ``value`` as float if it lies in the interval, else raise ConfigError."""
     lb, rb = ("(" if lo_open else "["), (")" if hi_open else "]")

@@ -10,24 +10,13 @@ See docs/stability.md for the derivations.
 from __future__ import annotations
 
 import json
-import math
 
-from firmware_py.errors import ConfigError, check_positive, check_range
+from firmware_py.errors import ConfigError, check_finite, check_positive, check_range
 
 
 def _num(field):
     """argparse type that defers validation to ConfigError (named field, exit 2)."""
     return lambda s: s
-
-
-def _finite(field, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(field, value, "a finite number") from None
-    if not math.isfinite(v):
-        raise ConfigError(field, value, "a finite number")
-    return v
 
 
 def _fmt(v, digits=6):
@@ -156,7 +145,7 @@ def _cmd_nonlinear(args) -> int:
     k = check_positive("k", args.k)
     ke = check_positive("ke", args.ke)
     fd = check_positive("fd", args.fd)
-    dxe = _finite("dxe", args.dxe)
+    dxe = check_finite("dxe", args.dxe)
     m = check_positive("m", args.m)
     b = check_positive("b", args.b)
     v = analyse(k, ke, fd, dxe, m, b)

@@ -32,17 +32,7 @@ from dataclasses import dataclass, asdict
 
 import numpy as np
 
-from firmware_py.errors import ConfigError, check_positive
-
-
-def _finite(field, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(field, value, "a finite number") from None
-    if not math.isfinite(v):
-        raise ConfigError(field, value, "a finite number")
-    return v
+from firmware_py.errors import check_finite, check_positive
 
 
 def k_eff(k, ke) -> float:
@@ -85,7 +75,7 @@ def equilibria(k, ke, fd, dxe, m=1.0, b=200.0):
     """Both equilibria of the contact force equation with their local stability (analytic)."""
     k, ke, fd = check_positive("k", k), check_positive("ke", ke), check_positive("fd", fd)
     m, b = check_positive("m", m), check_positive("b", b)
-    dxe = _finite("dxe", dxe)
+    dxe = check_finite("dxe", dxe)
     out = []
     for name, f in (("desired f_e = f_d", fd), ("spurious f_e = k_eff*dxe", k_eff(k, ke) * dxe)):
         if f == 0.0:
