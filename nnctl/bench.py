@@ -254,21 +254,11 @@ def bench_cycle(controller: str, steps: int, alloc_steps: int, T: float = 0.005)
     from firmware_py.executive import Executive
     from firmware_py.model import RobotModel, nominal, true_robot
     from firmware_py.rt.alloccount import available, measure
-    from firmware_py.rt.clock import Clock
+    from firmware_py.rt.clock import DeadlineClock
     from firmware_py.safety import SafetyConfig
     from firmware_py.telemetry import Telemetry
     from hil.plant import Plant
     from firmware_py.system.setup import default_gains
-
-    class JumpClock(Clock):          # simulated time: each sleep jumps to the deadline
-        def __init__(self):
-            self.t = 0.0
-
-        def now(self):
-            return self.t
-
-        def sleep_until(self, t):
-            self.t = t
 
     chapter = ctl.CONTROLLERS[controller][1]
     tb = trajectories.make("circle", chapter=chapter).table(T)
@@ -284,7 +274,7 @@ def bench_cycle(controller: str, steps: int, alloc_steps: int, T: float = 0.005)
     safety = SafetyConfig.deployment(watchdog_timeout=None, encoder_frozen_frames=1 << 40,
                                      encoder_consistency_margin=math.inf,
                                      following_error_max=(math.inf,) * 3)
-    ex = Executive(c, hw, tb, JumpClock(), safety=safety, telemetry=tel)
+    ex = Executive(c, hw, tb, DeadlineClock(), safety=safety, telemetry=tel)
     ex.warmup()
     ex.start()
     step = ex.step

@@ -26,7 +26,8 @@ from firmware_py import controllers as ctl
 from firmware_py import trajectories
 from firmware_py.controllers import fused_joint
 from firmware_py.controllers.neural import NeuralScheme
-from firmware_py.executive import Clock, Executive, Recorder
+from firmware_py.executive import Executive, Recorder
+from firmware_py.rt.clock import DeadlineClock as StepClock   # each sleep jumps to its deadline
 from firmware_py.model import RobotModel, nominal, true_robot
 from firmware_py.rt import alloccount, ptr
 from drivers.memory import memory_hardware as loopback_hardware
@@ -47,19 +48,6 @@ N = 10_000      # cycles per measurement (the issue's figure)
 ALLOCATING: dict = {}
 # NeuralScheme specs without a fused step would run the generic numpy path (18-60 objects/cycle)
 GENERIC_NN = "neural.py generic update: slices, x[a:b] = y, np.clip, Python-float operands"
-
-
-class StepClock(Clock):
-    """Deadline-exact clock: each sleep jumps to the deadline (no wall time, no plant)."""
-
-    def __init__(self):
-        self.t = 0.0
-
-    def now(self):
-        return self.t
-
-    def sleep_until(self, t):
-        self.t = t
 
 
 def _expected_to_allocate(name):

@@ -16,7 +16,8 @@ from firmware_py import controllers as ctl
 from firmware_py import trajectories
 from firmware_py.controllers.base import Controller
 from firmware_py.errors import ConfigError
-from firmware_py.executive import Clock, Executive
+from firmware_py.executive import Executive
+from firmware_py.rt.clock import DeadlineClock as StepClock   # each sleep jumps to its deadline
 from firmware_py.model import RobotModel, nominal, true_robot
 from firmware_py import safety as S
 from firmware_py.safety import (N_REASONS, Reason, SafetyConfig, SafetyLayer,
@@ -26,17 +27,6 @@ from firmware_py.telemetry import Telemetry
 from hil.plant import Plant
 
 T = 0.005
-
-
-class StepClock(Clock):
-    def __init__(self):
-        self.t = 0.0
-
-    def now(self):
-        return self.t
-
-    def sleep_until(self, t):
-        self.t = t
 
 
 class FakeEncoder(Encoder):

@@ -15,24 +15,14 @@ from drivers.base import Amplifier, Encoder, ForceSensor, Hardware
 from firmware_py import controllers as ctl
 from firmware_py import trajectories
 from firmware_py.controllers.base import Controller
-from firmware_py.executive import Clock, Executive
+from firmware_py.executive import Executive
+from firmware_py.rt.clock import DeadlineClock as StepClock   # each sleep jumps to its deadline
 from firmware_py.limits import PUMA560
 from firmware_py.model import RobotModel, nominal
 from firmware_py.safety import (REARMABLE, Reason, SafetyConfig, force_status_source,
                                 run_safety, with_drive_limits)
 
 T = 0.005
-
-
-class StepClock(Clock):
-    def __init__(self):
-        self.t = 0.0
-
-    def now(self):
-        return self.t
-
-    def sleep_until(self, t):
-        self.t = t
 
 
 class Zero(Controller):

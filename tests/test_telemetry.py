@@ -15,7 +15,8 @@ import pytest
 
 from firmware_py import controllers as ctl
 from firmware_py import trajectories
-from firmware_py.executive import Clock, Executive
+from firmware_py.executive import Executive
+from firmware_py.rt.clock import DeadlineClock as StepClock   # each sleep jumps to its deadline
 from firmware_py.model import RobotModel, nominal, true_robot
 from drivers.memory import memory_hardware as loopback_hardware
 from firmware_py.rt.ring import RingBuffer
@@ -26,17 +27,6 @@ from firmware_py.telemetry import (CsvSink, McapSink, Telemetry, columns, read_l
 from hil.plant import Plant
 
 T = 0.005
-
-
-class StepClock(Clock):
-    def __init__(self):
-        self.t = 0.0
-
-    def now(self):
-        return self.t
-
-    def sleep_until(self, t):
-        self.t = t
 
 
 def executive(name="rct1", capacity=4096, **cfg):

@@ -20,3 +20,17 @@ class Clock(abc.ABC):
     @abc.abstractmethod
     def sleep_until(self, t: float) -> None:
         """Return at (or as soon as possible after) time ``t``."""
+
+
+class DeadlineClock(Clock):
+    """Simulated time with nothing behind it: each sleep jumps to its deadline. For running the
+    executive without a plant or wall time (benchmarks of the cycle itself, unit tests)."""
+
+    def __init__(self, t: float = 0.0):
+        self.t = float(t)
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, t: float) -> None:
+        self.t = t
