@@ -90,6 +90,17 @@ class Rectangular(Trajectory):
         return q, z, z.copy()
 
 
+def circle_path(t, centre, radius, u, v, cycle):
+    """Tip position, velocity and acceleration (rows per time in ``t``) on the circle of
+    ``radius`` about ``centre`` in the plane of unit vectors ``u``, ``v``, once per ``cycle`` s."""
+    w = 2.0 * math.pi / cycle
+    c, s = np.cos(w * t)[:, None], np.sin(w * t)[:, None]
+    x = centre + radius * (c * u + s * v)
+    xd = radius * w * (-s * u + c * v)
+    xdd = -radius * w * w * (c * u + s * v)
+    return x, xd, xdd
+
+
 class Circle(Trajectory):
     """Tip circle of radius 0.30 m tilted 45 degrees, 4 s cycle, constant speed (Ch. 4, 8.1).
 
@@ -111,12 +122,7 @@ class Circle(Trajectory):
         self.elbow = elbow
 
     def cartesian(self, t):
-        w = 2.0 * math.pi / self.cycle
-        c, s = np.cos(w * t)[:, None], np.sin(w * t)[:, None]
-        x = self.centre + self.radius * (c * self.u + s * self.v)
-        xd = self.radius * w * (-s * self.u + c * self.v)
-        xdd = -self.radius * w * w * (c * self.u + s * self.v)
-        return x, xd, xdd
+        return circle_path(t, self.centre, self.radius, self.u, self.v, self.cycle)
 
     def sample(self, t):
         x, xd, xdd = self.cartesian(np.asarray(t, float))

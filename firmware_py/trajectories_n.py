@@ -29,7 +29,7 @@ import math
 import numpy as np
 
 from firmware_py.errors import ConfigError, check_positive
-from firmware_py.trajectories import Trajectory, TrajectoryTable
+from firmware_py.trajectories import Trajectory, TrajectoryTable, circle_path
 
 # home / rest poses, circle planes and the control period of the shipped arms
 HOME = {
@@ -138,12 +138,7 @@ class TipCircle(Trajectory):
             self.u, self.v = u, v
 
     def cartesian(self, t):
-        w = 2.0 * math.pi / self.cycle
-        c, s = np.cos(w * t)[:, None], np.sin(w * t)[:, None]
-        x = self.centre + self.radius * (c * self.u + s * self.v)
-        xd = self.radius * w * (-s * self.u + c * self.v)
-        xdd = -self.radius * w * w * (c * self.u + s * self.v)
-        return x, xd, xdd
+        return circle_path(t, self.centre, self.radius, self.u, self.v, self.cycle)
 
     def sample(self, t):
         t = np.asarray(t, float)
