@@ -65,3 +65,24 @@ PLAUSIBILITY = dict(stale_hold=2, nn_guard=True, nn_output_bound=1e3, nn_weight_
                     encoder_frozen_speed=0.05, force_frozen_frames=10, force_max=1000.0,
                     moment_max=100.0, force_status_mask=FT_STATUS_INVALID, resume=True)
 
+
+
+#: following-error bound of an arm from a URDF (rad, every joint): the PUMA table's
+ARM_FOLLOWING_ERROR = 1.0
+#: torque-rate bound of an arm from a URDF (N m/s, every joint): the PUMA table's
+ARM_TAU_RATE = 1e5
+
+
+def arm_limits(arm) -> RobotLimits:
+    """The limits of an arm from a URDF (:class:`firmware_py.model.urdf.Arm`): its joints'
+    <limit> lower / upper / velocity / effort (inf where the URDF gives none); the drives'
+    rated torque 0x6076 is the effort limit at 1000 per mille (0x6072), as the emulator's
+    drives of that arm report over SDO. Following error and torque rate: the PUMA table's."""
+    n = arm.n
+
+    def tup(v):
+        return tuple(float(x) for x in v)
+    return RobotLimits(name=arm.name, q_min=tup(arm.lower), q_max=tup(arm.upper),
+                       qd_max=tup(arm.velocity), rated_torque=tup(arm.effort),
+                       max_torque_permille=(1000.0,) * n, tau_rate_max=(ARM_TAU_RATE,) * n,
+                       following_error_max=(ARM_FOLLOWING_ERROR,) * n)

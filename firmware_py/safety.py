@@ -165,10 +165,24 @@ _QMIN, _QMAX, _QDMAX, _TAUMAX, _DTAUMAX = 0, 1, 2, 3, 4
 SEQ_HISTORY = 8
 #: fresh samples further apart than this many cycles restart the velocity-consistency sum
 CONSISTENCY_MAX_GAP = 8
+#: joints the kernel state has room for (every per-joint slot is this wide; a run uses the
+#: first n: ``lim.shape[1]``); an arm with more is refused by name (:func:`check_joints`)
+JOINTS_MAX = 16
 
 
-def _vec3(name, v, lo_ok=None):
-    a = np.broadcast_to(np.asarray(v, dtype=float), (3,)).copy()
+def check_joints(n, field: str = "joints") -> int:
+    """n as an int, or ConfigError(field) unless 1 <= n <= JOINTS_MAX."""
+    if isinstance(n, bool) or int(n) != n or not 1 <= n <= JOINTS_MAX:
+        raise ConfigError(field, n, f"an integer 1..{JOINTS_MAX} (joints the safety layer, "
+                          "executive and telemetry are sized for)")
+    return int(n)
+
+
+def _vec3(name, v, lo_ok=None, n: int = 3):
+    try:
+        a = np.broadcast_to(np.asarray(v, dtype=float), (n,)).copy()
+    except ValueError:
+        raise ConfigError(name, v, f"one number or {n} (one per joint)") from None
     if np.isnan(a).any():
         raise ConfigError(name, v, "numbers (inf allowed: no limit)")
     if lo_ok is not None and (a <= lo_ok).any():
@@ -190,7 +204,7 @@ class SafetyConfig:
     :func:`run_safety` gives the defaults of every simulate / HIL / robot run,
     :meth:`deployment` the same for the PUMA 560 in real time."""
 
-    q_min: tuple = (-math.inf,) * 3          # rad
+    q_min: tuple = (-math.inf,) * 3          # rad (one number broadcasts to every joint)
     q_max: tuple = (math.inf,) * 3           # rad
     qd_max: tuple = (math.inf,) * 3          # rad/s
     tau_max: tuple = (math.inf,) * 3         # N m
@@ -220,11 +234,18 @@ class SafetyConfig:
     force_max: float = math.inf              # N, per axis -> FORCE_INVALID
     moment_max: float = math.inf             # N m, per axis -> FORCE_INVALID
     force_status_mask: int = 0               # F/T status bits -> FORCE_INVALID (0: ignored)
+    joints: int = 3                          # n: every joint vector has n entries
 
     def __post_init__(self):
+        n = check_joints(self.joints)
+        object.__setattr__(self, "joints", n)
         for name in ("q_min", "q_max", "qd_max", "tau_max", "tau_rate_max",
                      "following_error_max"):
-            object.__setattr__(self, name, tuple(float(x) for x in _vec3(name, getattr(self, name))))
+            v = getattr(self, name)
+            if n != 3 and isinstance(v, tuple) and len(v) == 3 and \
+                    all(math.isinf(x) for x in v) and len(set(v)) == 1:
+                v = v[0]                     # a 3-joint default "no limit": every joint
+            object.__setattr__(self, name, tuple(float(x) for x in _vec3(name, v, n=n)))
         for name in ("qd_max", "tau_max", "tau_rate_max", "following_error_max"):
             if min(getattr(self, name)) <= 0:
                 raise ConfigError(name, getattr(self, name), "values > 0 (inf: no limit)")
@@ -309,14 +330,16 @@ def run_safety(limits: RobotLimits | None = None, *, realtime: bool = False,
     is still clamped to ``tau_max`` when given (the codec's range is never relied on).
     ``overrides`` win (e.g. the deployment TOML's [limits])."""
     lim = limits or PUMA560
-    drive = None if tau_max is None else tuple(float(x) for x in _vec3("tau_max", tau_max, 0.0))
+    n = len(lim.q_min)
+    drive = None if tau_max is None else tuple(float(x) for x in _vec3("tau_max", tau_max, 0.0,
+                                                                        n))
     if relaxed:
-        base = {} if drive is None else {"tau_max": drive}
+        base = {"joints": n} if drive is None else {"tau_max": drive, "joints": n}
     else:
         t = lim.tau_max if drive is None else tuple(min(a, b) for a, b in zip(lim.tau_max, drive))
         base = dict(PLAUSIBILITY, q_min=lim.q_min, q_max=lim.q_max, qd_max=lim.qd_max,
                     tau_max=t, tau_rate_max=lim.tau_rate_max,
-                    following_error_max=lim.following_error_max)
+                    following_error_max=lim.following_error_max, joints=n)
         if realtime:
             base.update(watchdog_cycles=3, watchdog_timeout=0.05)
     base.update(overrides)
@@ -336,10 +359,11 @@ def with_drive_limits(cfg: SafetyConfig, drives) -> SafetyConfig:
                   getattr(drives, "rated_torque", None)):
         if rated is not None:
             caps.append([32767.0 * float(r) / 1000.0 for r in rated])
-    caps = [c for c in caps if len(c) == 3 and all(math.isfinite(x) and x > 0 for x in c)]
+    n = cfg.joints
+    caps = [c for c in caps if len(c) == n and all(math.isfinite(x) and x > 0 for x in c)]
     if not caps:
         return cfg
-    cap = [min(c[j] for c in caps) for j in range(3)]
+    cap = [min(c[j] for c in caps) for j in range(n)]
     t = tuple(min(a, b) for a, b in zip(cfg.tau_max, cap))
     return cfg if t == cfg.tau_max else cfg.with_(tau_max=t)
 
@@ -409,14 +433,14 @@ _LAST_SEQ = _slot("last_seq", 1, "encoder sequence of this cycle")
 _LAST_FSEQ = _slot("last_fseq", 1, "force-sensor sequence of the previous cycle")
 _MAX_AGE = _slot("max_age", 1, "config: max sample age, s (inf: unchecked)")
 _SELF_POSTED = _slot("self_posted", 1, "reason bits whose event mark() already queued")
-_TAU_PREV = _slot("tau_prev", 3, "last command sent (rate-limit reference)")
+_TAU_PREV = _slot("tau_prev", JOINTS_MAX, "last command sent (rate-limit reference)")
 _STOP_VALUE = _slot("stop_value", 1, "cycles / count behind the stop")
 _ENC_HAVE = _slot("enc_have", 1, "an accepted encoder baseline exists")
 _ENC_N = _slot("enc_n", 1, "cycles since the baseline sample (missed deadlines included)")
 _MISSED_ACC = _slot("missed_acc", 1, "deadlines missed this cycle (mark_kernel adds them)")
 _JUMP_MARGIN = _slot("jump_margin", 1, "config: encoder_jump_margin, rad")
-_JUMP_RATE = _slot("jump_rate", 3, "config: qd_max T per joint, rad per cycle")
-_Q_LAST = _slot("q_last", 3, "baseline q: the last accepted fresh sample")
+_JUMP_RATE = _slot("jump_rate", JOINTS_MAX, "config: qd_max T per joint, rad per cycle")
+_Q_LAST = _slot("q_last", JOINTS_MAX, "baseline q: the last accepted fresh sample")
 _FFROZEN_N = _slot("force_frozen_n", 1, "config: force_frozen_frames")
 _FSAME = _slot("force_same", 1, "force reads bit-identical to the previous one, in a row")
 _W_LAST = _slot("w_last", 6, "previous wrench (frozen-force detector)")
@@ -431,27 +455,34 @@ _JUMP_JOINT = _slot("jump_joint", 1, "joint of that jump")
 _PERIOD = _slot("period", 1, "config: T, s")
 _SEQ_HIST = _slot("seq_hist", SEQ_HISTORY, "encoder sequences seen (ring; -1: empty)")
 _SEQ_HIST_I = _slot("seq_hist_i", 1, "next write index of seq_hist")
-_QD_LAST = _slot("qd_last", 3, "baseline qd")
+_QD_LAST = _slot("qd_last", JOINTS_MAX, "baseline qd")
 _CONS_MARGIN = _slot("consistency_margin", 1, "config: encoder_consistency_margin, rad")
 _CONS_LEAK = _slot("consistency_leak", 1, "config: exp(-T / encoder_consistency_window_s)")
-_CONS_ACC = _slot("consistency_sum", 3, "leaky sum of q_k - q_k-1 - T (qd_k + qd_k-1)/2, rad")
-_CONS_PEAK = _slot("consistency_peak", 3, "largest |consistency_sum| seen, rad")
-_ENC_SAME = _slot("enc_same", 3, "fresh reads of (q_j, qd_j) bit-identical in a row")
+_CONS_ACC = _slot("consistency_sum", JOINTS_MAX,
+                  "leaky sum of q_k - q_k-1 - T (qd_k + qd_k-1)/2, rad")
+_CONS_PEAK = _slot("consistency_peak", JOINTS_MAX, "largest |consistency_sum| seen, rad")
+_ENC_SAME = _slot("enc_same", JOINTS_MAX,
+                  "fresh reads of (q_j, qd_j) bit-identical in a row")
 _EFROZEN_N = _slot("enc_frozen_n", 1, "config: encoder_frozen_frames (0: off)")
 _EFROZEN_SPEED = _slot("enc_frozen_speed", 1, "config: encoder_frozen_speed, rad/s")
 _EFROZEN_JOINT = _slot("enc_frozen_joint", 1, "first joint of an ENCODER_FROZEN stop")
-_FE_MAX = _slot("following_error_max", 3, "config: |q_ref - q| bound per joint, rad")
-_FE_PEAK = _slot("following_error_peak", 3, "largest |q_ref - q| seen, rad")
+_FE_MAX = _slot("following_error_max", JOINTS_MAX,
+               "config: |q_ref - q| bound per joint, rad")
+_FE_PEAK = _slot("following_error_peak", JOINTS_MAX, "largest |q_ref - q| seen, rad")
 _DET_VALUE = _slot("detail_value", 1, "value behind a plausibility / following-error stop")
 _DET_JOINT = _slot("detail_joint", 1, "joint of that stop")
 _F_MAX = _slot("force_max", 1, "config: |F| bound per axis, N")
 _M_MAX = _slot("moment_max", 1, "config: |M| bound per axis, N m")
 _F_MASK = _slot("force_status_mask", 1, "config: F/T status bits that invalidate a frame")
 _FSTATUS = _slot("force_status", 1, "status of the last invalid F/T frame")
-_TAU_PEAK = _slot("tau_peak", 3, "largest |command sent| (after the filter), N m")
-_RAW_PEAK = _slot("raw_peak", 3, "largest |controller output| (before the filter), N m")
+_TAU_PEAK = _slot("tau_peak", JOINTS_MAX,
+                  "largest |command sent| (after the filter), N m")
+_RAW_PEAK = _slot("raw_peak", JOINTS_MAX,
+                  "largest |controller output| (before the filter), N m")
 _LAST_K = _slot("last_cycle", N_REASONS, "per reason: the last cycle it was raised (-1: never)")
 _ST_SIZE = sum(k for _, k, _ in STATE_LAYOUT)
+#: the per-joint slots (JOINTS_MAX wide; :meth:`SafetyLayer.state` shows the run's n)
+JOINT_SLOTS = frozenset(name for name, k, _ in STATE_LAYOUT if k == JOINTS_MAX)
 
 # check_inputs actions
 RUN, HOLD, STOP, ENTER_POSITION_HOLD, LEAVE_POSITION_HOLD = 0, 1, 2, 3, 4
@@ -485,13 +516,13 @@ def _motion_kernel(q, qd, st):
     flags = 0
     n = st[_ENC_N]
     if n > CONSISTENCY_MAX_GAP:       # too long since the last fresh sample: restart
-        for i in range(3):
+        for i in range(q.shape[0]):
             st[_CONS_ACC + i] = 0.0
             st[_ENC_SAME + i] = 0.0
         return 0
     leak = st[_CONS_LEAK] ** n
     h = 0.5 * n * st[_PERIOD]
-    for i in range(3):
+    for i in range(q.shape[0]):
         r = (q[i] - st[_Q_LAST + i]) - h * (qd[i] + st[_QD_LAST + i])
         a = st[_CONS_ACC + i] * leak + r
         st[_CONS_ACC + i] = a
@@ -521,7 +552,7 @@ def _encoder_kernel(q, qd, lim, st, seq, age):
     the reason bits."""
     flags = 0
     bad_meas = False
-    for i in range(3):
+    for i in range(q.shape[0]):
         a = q[i]
         b = qd[i]
         if not (math.isfinite(a) and math.isfinite(b)):
@@ -553,7 +584,7 @@ def _encoder_kernel(q, qd, lim, st, seq, age):
         jump = False
         if st[_ENC_HAVE] > 0.0:
             n = st[_ENC_N]
-            for i in range(3):
+            for i in range(q.shape[0]):
                 d = abs(q[i] - st[_Q_LAST + i])
                 if d > st[_JUMP_RATE + i] * n + st[_JUMP_MARGIN]:
                     jump = True
@@ -565,7 +596,7 @@ def _encoder_kernel(q, qd, lim, st, seq, age):
         else:
             if st[_ENC_HAVE] > 0.0:
                 flags |= _motion_kernel(q, qd, st)
-            for i in range(3):
+            for i in range(q.shape[0]):
                 st[_Q_LAST + i] = q[i]
                 st[_QD_LAST + i] = qd[i]
             st[_ENC_HAVE] = 1.0
@@ -686,13 +717,13 @@ def filter_kernel(tau_raw, lim, st, tau_out, q, q_ref):
     """tau_out <- clamp(tau_raw, +-tau_max), then rate-limited against the last command
     (st[_TAU_PREV]); returns 1 (tau_out untouched, st[_STOP] = the reason) if tau_raw is not
     finite or a joint is further than following_error_max from its reference q_ref."""
-    for i in range(3):
+    for i in range(tau_raw.shape[0]):
         if not math.isfinite(tau_raw[i]):
             _or_flags(st, 1 << _R_NONFINITE_TORQUE)
             st[_STOP] = _R_NONFINITE_TORQUE
             return 1
     fe = False
-    for i in range(3):
+    for i in range(tau_raw.shape[0]):
         d = abs(q_ref[i] - q[i])
         if d > st[_FE_PEAK + i]:
             st[_FE_PEAK + i] = d
@@ -706,7 +737,7 @@ def filter_kernel(tau_raw, lim, st, tau_out, q, q_ref):
         st[_STOP] = _R_FOLLOWING_ERROR
         return 1
     flags = 0
-    for i in range(3):
+    for i in range(tau_raw.shape[0]):
         v = tau_raw[i]
         if abs(v) > st[_RAW_PEAK + i]:
             st[_RAW_PEAK + i] = abs(v)
@@ -736,7 +767,7 @@ def filter_kernel(tau_raw, lim, st, tau_out, q, q_ref):
 @jit
 def sent_kernel(st, tau):
     """The command that went out: the rate limit's reference."""
-    for i in range(3):
+    for i in range(tau.shape[0]):
         st[_TAU_PREV + i] = tau[i]
 
 
@@ -844,7 +875,8 @@ class SafetyLayer:
 
         self.config = cfg = config or SafetyConfig()
         self.period = float(period)
-        self.lim = np.zeros((5, 3))
+        self.joints = n = cfg.joints
+        self.lim = np.zeros((5, n))
         self.lim[_QMIN], self.lim[_QMAX] = cfg.q_min, cfg.q_max
         self.lim[_QDMAX], self.lim[_TAUMAX] = cfg.qd_max, cfg.tau_max
         self.lim[_DTAUMAX] = np.asarray(cfg.tau_rate_max) * self.period
@@ -865,7 +897,8 @@ class SafetyLayer:
         st[_LAST_SEQ] = st[_LAST_FSEQ] = -1.0
         st[_MAX_AGE] = math.inf if c.max_sample_age is None else c.max_sample_age
         st[_JUMP_MARGIN] = c.encoder_jump_margin
-        st[_JUMP_RATE:_JUMP_RATE + 3] = np.asarray(c.qd_max) * self.period
+        n = self.joints
+        st[_JUMP_RATE:_JUMP_RATE + n] = np.asarray(c.qd_max) * self.period
         st[_FFROZEN_N] = c.force_frozen_frames
         st[_FHOLD_MAX] = c.force_hold_max
         st[_FFRESH_NEED] = c.force_fresh_cycles
@@ -877,7 +910,7 @@ class SafetyLayer:
         st[_CONS_LEAK] = math.exp(-self.period / c.encoder_consistency_window_s)
         st[_EFROZEN_N] = c.encoder_frozen_frames
         st[_EFROZEN_SPEED] = c.encoder_frozen_speed
-        st[_FE_MAX:_FE_MAX + 3] = c.following_error_max
+        st[_FE_MAX:_FE_MAX + n] = c.following_error_max
         st[_F_MAX] = c.force_max
         st[_M_MAX] = c.moment_max
         st[_F_MASK] = c.force_status_mask
@@ -1029,23 +1062,23 @@ class SafetyLayer:
     def peak_torque(self) -> dict:
         """Largest |command| sent per joint (after the filter: what reached the drivers),
         the largest controller output, and the limit: the ``peak_torque`` JSON entry."""
-        st = self.st
-        return {"value": [float(x) for x in st[_TAU_PEAK:_TAU_PEAK + 3]],
-                "controller": [float(x) for x in st[_RAW_PEAK:_RAW_PEAK + 3]],
+        st, n = self.st, self.joints
+        return {"value": [float(x) for x in st[_TAU_PEAK:_TAU_PEAK + n]],
+                "controller": [float(x) for x in st[_RAW_PEAK:_RAW_PEAK + n]],
                 "max": [None if math.isinf(x) else float(x) for x in self.config.tau_max]}
 
     def margins(self) -> dict:
         """How close the run came to the plausibility bounds (rad): largest following error
         and largest velocity-consistency sum per joint."""
-        st = self.st
-        return {"following_error": [float(x) for x in st[_FE_PEAK:_FE_PEAK + 3]],
-                "consistency": [float(x) for x in st[_CONS_PEAK:_CONS_PEAK + 3]]}
+        st, n = self.st, self.joints
+        return {"following_error": [float(x) for x in st[_FE_PEAK:_FE_PEAK + n]],
+                "consistency": [float(x) for x in st[_CONS_PEAK:_CONS_PEAK + n]]}
 
     def state(self) -> dict:
         """The kernel state by slot name (:data:`STATE_LAYOUT`), for a report or a debugger."""
         out, off = {}, 0
         for name, n, _ in STATE_LAYOUT:
-            v = self.st[off:off + n]
+            v = self.st[off:off + (self.joints if name in JOINT_SLOTS else n)]
             out[name] = float(v[0]) if n == 1 else [float(x) for x in v]
             off += n
         return out

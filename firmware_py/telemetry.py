@@ -13,8 +13,8 @@ or more sinks:
 * :class:`McapSink`: an MCAP file (Foxglove): one JSON message per record on ``/telemetry``
   with a JSON Schema; log time = start epoch + t.
 
-Record columns (:func:`columns`): t, cycle, q_1..3, qdot_1..3, q_d_1..3, qdot_d_1..3, tau_1..3
-(sent), tau_raw_1..3 (controller output before the safety layer), f_e_x/y/z (measured force),
+Record columns (:func:`columns`, n joints: 3 for the thesis's arm): t, cycle, q_1..n, qdot_1..n,
+q_d_1..n, qdot_d_1..n, tau_1..n (sent), tau_raw_1..n (controller output before the safety layer), f_e_x/y/z (measured force),
 f_d_x/y/z (desired), nn_1..n (network output, if any), t_read_us, t_update_us, t_write_us,
 t_cycle_us (the cycle's work), latency_us (wake-up latency), missed (cycles skipped before the
 next one), safety_flags (bit set of :class:`firmware_py.safety.Reason`), seq (encoder sequence).
@@ -50,16 +50,29 @@ from firmware_py.rt.ringpush import _gil_jit, storage
 log = logging.getLogger("firmware_py.telemetry")
 
 TIMING = ("t_read_us", "t_update_us", "t_write_us", "t_cycle_us", "latency_us")
-GROUPS = (("q", ("q_1", "q_2", "q_3")), ("qdot", ("qdot_1", "qdot_2", "qdot_3")),
-          ("q_d", ("q_d_1", "q_d_2", "q_d_3")), ("qdot_d", ("qdot_d_1", "qdot_d_2", "qdot_d_3")),
-          ("tau", ("tau_1", "tau_2", "tau_3")), ("tau_raw", ("tau_raw_1", "tau_raw_2", "tau_raw_3")),
-          ("f_e", ("f_e_x", "f_e_y", "f_e_z")), ("f_d", ("f_d_x", "f_d_y", "f_d_z")))
+JOINT_GROUPS = ("q", "qdot", "q_d", "qdot_d", "tau", "tau_raw")
+
+
+def groups(joints: int = 3) -> tuple:
+    """The vector column groups of an arm of ``joints`` joints: (group, (column, ...))."""
+    out = tuple((g, tuple(f"{g}_{i + 1}" for i in range(joints))) for g in JOINT_GROUPS)
+    return out + (("f_e", ("f_e_x", "f_e_y", "f_e_z")), ("f_d", ("f_d_x", "f_d_y", "f_d_z")))
+
+
+GROUPS = groups(3)
 INTEGER_COLUMNS = ("cycle", "missed", "safety_flags", "seq")
 
 
-def columns(n_nn: int = 0) -> list:
+def _groups_of(cols) -> tuple:
+    """The groups of a column list (its joint count from the tau_raw_* columns)."""
+    return groups(max(1, sum(1 for c in cols if c.startswith("tau_raw_"))))
+
+
+def columns(n_nn: int = 0, joints: int = 3) -> list:
+    """Record columns: t, cycle, q_1..n, qdot_1..n, q_d_1..n, qdot_d_1..n, tau_1..n,
+    tau_raw_1..n, f_e_x/y/z, f_d_x/y/z, nn_1.., timing, missed, safety_flags, seq."""
     cols = ["t", "cycle"]
-    for _, names in GROUPS:
+    for _, names in groups(joints):
         cols.extend(names)
     cols.extend(f"nn_{i + 1}" for i in range(n_nn))
     cols.extend(TIMING)
@@ -80,16 +93,19 @@ def record_kernel(buf, ctr, t, k, q, qd, rq, rqd, tau, tau_raw, fe, fd, nn, tm, 
     s = w % cap
     buf[s, 0] = t
     buf[s, 1] = k
-    for i in range(3):
+    n = q.shape[0]
+    for i in range(n):
         buf[s, 2 + i] = q[i]
-        buf[s, 5 + i] = qd[i]
-        buf[s, 8 + i] = rq[i]
-        buf[s, 11 + i] = rqd[i]
-        buf[s, 14 + i] = tau[i]
-        buf[s, 17 + i] = tau_raw[i]
-        buf[s, 20 + i] = fe[i]
-        buf[s, 23 + i] = fd[i]
-    o = 26
+        buf[s, 2 + n + i] = qd[i]
+        buf[s, 2 + 2 * n + i] = rq[i]
+        buf[s, 2 + 3 * n + i] = rqd[i]
+        buf[s, 2 + 4 * n + i] = tau[i]
+        buf[s, 2 + 5 * n + i] = tau_raw[i]
+    o = 2 + 6 * n
+    for i in range(3):
+        buf[s, o + i] = fe[i]
+        buf[s, o + 3 + i] = fd[i]
+    o += 6
     for i in range(nn.shape[0]):
         buf[s, o + i] = nn[i]
     o += nn.shape[0]
@@ -105,10 +121,12 @@ def record_kernel(buf, ctr, t, k, q, qd, rq, rqd, tau, tau_raw, fe, fd, nn, tm, 
 class Telemetry:
     """The loop side: a typed record ring (``capacity`` records of ``len(columns)`` float64)."""
 
-    def __init__(self, n_nn: int = 0, capacity: int = 8192, decimation: int = 1):
+    def __init__(self, n_nn: int = 0, capacity: int = 8192, decimation: int = 1,
+                 joints: int = 3):
         if isinstance(decimation, bool) or int(decimation) != decimation or decimation < 1:
             raise ConfigError("decimation", decimation, "an integer >= 1")
-        self.columns = columns(int(n_nn))
+        self.joints = int(joints)
+        self.columns = columns(int(n_nn), self.joints)
         self.n_nn = int(n_nn)
         self.width = len(self.columns)
         self.ring = RingBuffer(int(capacity), self.width, mode="spsc")
@@ -124,9 +142,11 @@ class Telemetry:
 
     @staticmethod
     def for_controller(controller, capacity: int = 8192, decimation: int = 1) -> "Telemetry":
+        """Sized for ``controller``: its network's outputs, its model's joints."""
         net = getattr(controller, "net", None)
         n = 0 if net is None else int(net.ws.phi.shape[0])
-        return Telemetry(n, capacity, decimation)
+        joints = getattr(getattr(controller, "model", None), "n", 3)
+        return Telemetry(n, capacity, decimation, joints)
 
     @property
     def dropped(self) -> int:
@@ -383,12 +403,13 @@ def _message_layout(cols):
     """[(field, index | [indices])]: vector groups as arrays, everything else as scalars."""
     pos = {c: i for i, c in enumerate(cols)}
     out, used = [], set()
+    grp = _groups_of(cols)
     for c in cols:
         if c in used:
             continue
-        group = next((g for g, names in GROUPS if c in names), None)
+        group = next((g for g, names in grp if c in names), None)
         if group is not None:
-            names = dict(GROUPS)[group]
+            names = dict(grp)[group]
             out.append((group, [pos[n] for n in names]))
             used.update(names)
         elif c.startswith("nn_"):
@@ -477,10 +498,11 @@ def _read_mcap(f, path, info) -> dict:
     if not rows:
         raise ConfigError("log", path, "an MCAP file with /telemetry messages")
     out = {}
+    grp = dict(groups(len(rows[0].get("tau_raw") or ()) or 3))
     try:
         for key, val in rows[0].items():
             if isinstance(val, list):
-                names = dict(GROUPS).get(key) or [f"nn_{i + 1}" for i in range(len(val))]
+                names = grp.get(key) or [f"nn_{i + 1}" for i in range(len(val))]
                 for i, n in enumerate(names):
                     out[n] = np.array([r[key][i] for r in rows], float)
             else:

@@ -38,7 +38,7 @@ from firmware_py.rt.ptr import AVAILABLE, f32p, f64p, gil_jit, i64p
 (P_LS, P_TAB, P_TABN, P_MQ, P_MQD, P_MW, P_RQ, P_RQD, P_RQDD, P_RF, P_LIM, P_ST, P_CNT, P_NCNT,
  P_EVB, P_EVCAP, P_EVC, P_TAU, P_RAW, P_TM, P_TIMB, P_TIMCAP, P_TIMIDX, P_TELB, P_TELCAP, P_TELW,
  P_TELC, P_NN, P_NNN, P_RECC, P_RECCAP, P_REC_T, P_REC_Q, P_REC_QD, P_REC_QR, P_REC_QDR,
- P_REC_QDDR, P_REC_TAU, P_PHI, P_PHIN, P_TH, P_THN, P_SIZE) = range(43)
+ P_REC_QDDR, P_REC_TAU, P_PHI, P_PHIN, P_TH, P_THN, P_NJ, P_SIZE) = range(44)
 
 # -- loop state slots ------------------------------------------------------------------------------
 (L_K, L_T, L_T0, L_DL, L_DT, L_TNOW, L_CYC, L_MISSED, L_OVR, L_WDC, L_WDLIM, L_BUDGET, L_LAT,
@@ -48,12 +48,13 @@ from firmware_py.rt.ptr import AVAILABLE, f32p, f64p, gil_jit, i64p
 
 @jit
 def load_reference(tab, kf, q, qd, qdd):
-    """Reference sample k of the periodic table (rows [q_d, qd_d, qdd_d])."""
+    """Reference sample k of the periodic table (rows [q_d, qd_d, qdd_d], n joints each)."""
     i = np.int64(kf) % tab.shape[0]
-    for j in range(3):
+    n = q.shape[0]
+    for j in range(n):
         q[j] = tab[i, j]
-        qd[j] = tab[i, 3 + j]
-        qdd[j] = tab[i, 6 + j]
+        qd[j] = tab[i, n + j]
+        qdd[j] = tab[i, 2 * n + j]
 
 
 @jit
@@ -62,7 +63,7 @@ def recorder_push(cnt, t_arr, q_a, qd_a, qr_a, qdr_a, qddr_a, tau_a, t, q, qd, q
     if k >= t_arr.shape[0]:
         return
     t_arr[k] = t
-    for j in range(3):
+    for j in range(q.shape[0]):
         q_a[k, j] = q[j]
         qd_a[k, j] = qd[j]
         qr_a[k, j] = qr[j]
@@ -91,6 +92,7 @@ if AVAILABLE:
     @gil_jit(deps=_DEPS)
     def pre(addr, seq, fseq, age, now, fstat):
         P = numba_carray(i64p(addr), P_SIZE)
+        nj = P[P_NJ]
         ls = numba_carray(f64p(P[P_LS]), L_SIZE)
         kf = ls[L_K]
         ls[L_TNOW] = kf * ls[L_T]
@@ -98,15 +100,15 @@ if AVAILABLE:
         ls[L_LAT] = lat
         if lat > ls[L_LATMAX]:
             ls[L_LATMAX] = lat
-        tab = numba_carray(f64p(P[P_TAB]), (P[P_TABN], 9))
-        rq = numba_carray(f64p(P[P_RQ]), 3)
-        rqd = numba_carray(f64p(P[P_RQD]), 3)
-        rqdd = numba_carray(f64p(P[P_RQDD]), 3)
+        tab = numba_carray(f64p(P[P_TAB]), (P[P_TABN], 3 * nj))
+        rq = numba_carray(f64p(P[P_RQ]), nj)
+        rqd = numba_carray(f64p(P[P_RQD]), nj)
+        rqdd = numba_carray(f64p(P[P_RQDD]), nj)
         load_reference(tab, kf, rq, rqd, rqdd)
-        mq = numba_carray(f64p(P[P_MQ]), 3)
-        mqd = numba_carray(f64p(P[P_MQD]), 3)
+        mq = numba_carray(f64p(P[P_MQ]), nj)
+        mqd = numba_carray(f64p(P[P_MQD]), nj)
         mw = numba_carray(f64p(P[P_MW]), 6)
-        lim = numba_carray(f64p(P[P_LIM]), (5, 3))
+        lim = numba_carray(f64p(P[P_LIM]), (5, nj))
         st = numba_carray(f64p(P[P_ST]), _safety._ST_SIZE)
         return _safety.check_inputs_kernel(mq, mqd, mw, lim, st, seq, fseq, age, fstat)
 
@@ -127,20 +129,22 @@ if AVAILABLE:
     @gil_jit(deps=_DEPS)
     def filt(addr):
         P = numba_carray(i64p(addr), P_SIZE)
-        raw = numba_carray(f64p(P[P_RAW]), 3)
-        tau = numba_carray(f64p(P[P_TAU]), 3)
-        lim = numba_carray(f64p(P[P_LIM]), (5, 3))
+        nj = P[P_NJ]
+        raw = numba_carray(f64p(P[P_RAW]), nj)
+        tau = numba_carray(f64p(P[P_TAU]), nj)
+        lim = numba_carray(f64p(P[P_LIM]), (5, nj))
         st = numba_carray(f64p(P[P_ST]), _safety._ST_SIZE)
-        mq = numba_carray(f64p(P[P_MQ]), 3)
-        rq = numba_carray(f64p(P[P_RQ]), 3)
+        mq = numba_carray(f64p(P[P_MQ]), nj)
+        rq = numba_carray(f64p(P[P_RQ]), nj)
         return _safety.filter_kernel(raw, lim, st, tau, mq, rq)
 
     @gil_jit(deps=_DEPS)
     def post(addr, now, end, w0, w1, w2, w3, seq):
         P = numba_carray(i64p(addr), P_SIZE)
+        nj = P[P_NJ]
         ls = numba_carray(f64p(P[P_LS]), L_SIZE)
         st = numba_carray(f64p(P[P_ST]), _safety._ST_SIZE)
-        tau = numba_carray(f64p(P[P_TAU]), 3)
+        tau = numba_carray(f64p(P[P_TAU]), nj)
         _safety.sent_kernel(st, tau)
         evb = numba_carray(f64p(P[P_EVB]), (P[P_EVCAP], 4))
         evc = numba_carray(i64p(P[P_EVC]), 3)
@@ -174,10 +178,10 @@ if AVAILABLE:
         timi = numba_carray(i64p(P[P_TIMIDX]), 3)
         _ring.ring_push(timb, timi, tm)
         t = ls[L_TNOW]
-        mq = numba_carray(f64p(P[P_MQ]), 3)
-        mqd = numba_carray(f64p(P[P_MQD]), 3)
-        rq = numba_carray(f64p(P[P_RQ]), 3)
-        rqd = numba_carray(f64p(P[P_RQD]), 3)
+        mq = numba_carray(f64p(P[P_MQ]), nj)
+        mqd = numba_carray(f64p(P[P_MQD]), nj)
+        rq = numba_carray(f64p(P[P_RQ]), nj)
+        rqd = numba_carray(f64p(P[P_RQD]), nj)
         if ls[L_HASTEL] > 0.0:
             go = True
             if ls[L_DEC] > 1.0:
@@ -189,7 +193,7 @@ if AVAILABLE:
             if go:
                 telb = numba_carray(f64p(P[P_TELB]), (P[P_TELCAP], P[P_TELW]))
                 telc = numba_carray(i64p(P[P_TELC]), 3)
-                raw = numba_carray(f64p(P[P_RAW]), 3)
+                raw = numba_carray(f64p(P[P_RAW]), nj)
                 mw = numba_carray(f64p(P[P_MW]), 6)
                 rf = numba_carray(f64p(P[P_RF]), 3)
                 nnv = numba_carray(f32p(P[P_NN]), P[P_NNN])
@@ -197,14 +201,14 @@ if AVAILABLE:
                                          nnv, tm, missed, flags, seq)
         if ls[L_HASREC] > 0.0:
             n = P[P_RECCAP]
-            rqdd = numba_carray(f64p(P[P_RQDD]), 3)
+            rqdd = numba_carray(f64p(P[P_RQDD]), nj)
             recorder_push(numba_carray(i64p(P[P_RECC]), 1), numba_carray(f64p(P[P_REC_T]), n),
-                          numba_carray(f64p(P[P_REC_Q]), (n, 3)),
-                          numba_carray(f64p(P[P_REC_QD]), (n, 3)),
-                          numba_carray(f64p(P[P_REC_QR]), (n, 3)),
-                          numba_carray(f64p(P[P_REC_QDR]), (n, 3)),
-                          numba_carray(f64p(P[P_REC_QDDR]), (n, 3)),
-                          numba_carray(f64p(P[P_REC_TAU]), (n, 3)), t, mq, mqd, rq, rqd, rqdd,
+                          numba_carray(f64p(P[P_REC_Q]), (n, nj)),
+                          numba_carray(f64p(P[P_REC_QD]), (n, nj)),
+                          numba_carray(f64p(P[P_REC_QR]), (n, nj)),
+                          numba_carray(f64p(P[P_REC_QDR]), (n, nj)),
+                          numba_carray(f64p(P[P_REC_QDDR]), (n, nj)),
+                          numba_carray(f64p(P[P_REC_TAU]), (n, nj)), t, mq, mqd, rq, rqd, rqdd,
                           tau)
         ls[L_K] = nk
         ls[L_DT] = (nk - kf) * T

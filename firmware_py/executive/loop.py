@@ -52,8 +52,10 @@ from firmware_py.executive.watchdog import Watchdog
 from firmware_py.rt import ptr
 from firmware_py.rt.clock import Clock
 from firmware_py.rt.ring import RingBuffer
+from firmware_py.errors import ConfigError
 from firmware_py.safety import (
     _FCODE,
+    check_joints,
     DriveMonitor,
     Reason,
     SafetyConfig,
@@ -65,6 +67,15 @@ from firmware_py.safety import (
 from firmware_py.trajectories import TrajectoryTable
 
 log = logging.getLogger("firmware_py.executive")
+
+
+def _joints(controller, table) -> int:
+    """n: the trajectory table's joints, which must be the controller's model's."""
+    n = int(np.asarray(table.q).shape[1])
+    m = getattr(getattr(controller, "model", None), "n", n)
+    if m != n:
+        raise ConfigError("trajectory", f"{n} joints", f"the controller's {m}-joint model")
+    return check_joints(n, "joints")
 
 
 def _can_hold_position(controller) -> bool:
@@ -97,23 +108,27 @@ class Executive(Stopping, Report):
         self.clock = clock
         self.period = float(table.T)
         self.recorder = recorder
-        self.meas = Measurement()
-        self.ref = Reference()
-        self.tau = np.zeros(3)          # command sent
-        self.tau_raw = np.zeros(3)      # controller output
+        self.n = n = _joints(controller, table)     # every joint vector below has n entries
+        self.meas = Measurement(n)
+        self.ref = Reference(n)
+        self.tau = np.zeros(n)          # command sent
+        self.tau_raw = np.zeros(n)      # controller output
         self._tab = np.ascontiguousarray(np.hstack([table.q, table.qd, table.qdd]), float)
         if isinstance(safety, SafetyLayer):
             self.safety = safety
         else:
-            self.safety = SafetyLayer(safety if safety is not None else SafetyConfig(),
+            self.safety = SafetyLayer(safety if safety is not None else SafetyConfig(joints=n),
                                       self.period)
         cfg = self.safety.config
+        if cfg.joints != n:
+            raise ConfigError("limits", f"{cfg.joints} joints",
+                              f"one value per joint of the {n}-joint arm")
         self.fallback = fallback_for(controller) if cfg.nn_guard else None
         self._net = getattr(controller, "net", None)
         self.safety.set_position_hold_capable(_can_hold_position(controller))
         self._mon = DriveMonitor.for_amplifier(hardware.amplifier) if drive_monitor == "auto" \
             else drive_monitor
-        self._bs = np.zeros(6)              # blend state [k0, n_b, T, q0]
+        self._bs = np.zeros(3 + n)          # blend state [k0, n_b, T, q0]
         self._bs[2] = self.period
         self.recoveries: list = []
         self._recovering = self._blending = self._wd_pause = False

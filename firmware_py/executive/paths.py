@@ -38,17 +38,19 @@ class FastPath:
         t = self.table = ptr.AddressTable(C.P_SIZE)
         s, m, r = ex.safety, ex.meas, ex.ref
         self.meas, self.ref = m, r
+        n = ex.n
         t.put(C.P_LS, ex.ls, np.float64, (C.L_SIZE,))
         t.put_int(C.P_TABN, ex._tab.shape[0])
-        for slot, a, shape in ((C.P_MQ, m.q, (3,)), (C.P_MQD, m.qd, (3,)),
-                               (C.P_MW, m.wrench, (6,)), (C.P_RQ, r.q, (3,)),
-                               (C.P_RQD, r.qd, (3,)), (C.P_RQDD, r.qdd, (3,)), (C.P_RF, r.f, (3,)),
-                               (C.P_LIM, s.lim, (5, 3)), (C.P_ST, s.st, (_ST_SIZE,)),
+        t.put_int(C.P_NJ, n)
+        for slot, a, shape in ((C.P_MQ, m.q, (n,)), (C.P_MQD, m.qd, (n,)),
+                               (C.P_MW, m.wrench, (6,)), (C.P_RQ, r.q, (n,)),
+                               (C.P_RQD, r.qd, (n,)), (C.P_RQDD, r.qdd, (n,)), (C.P_RF, r.f, (3,)),
+                               (C.P_LIM, s.lim, (5, n)), (C.P_ST, s.st, (_ST_SIZE,)),
                                (C.P_EVB, s._evbuf, (s._evbuf.shape[0], 4)),
-                               (C.P_TAU, ex.tau, (3,)), (C.P_RAW, ex.tau_raw, (3,)),
+                               (C.P_TAU, ex.tau, (n,)), (C.P_RAW, ex.tau_raw, (n,)),
                                (C.P_TM, ex._tm, (5,)),
                                (C.P_TIMB, ex.timing._buf, (ex.timing.capacity, 5)),
-                               (C.P_TAB, ex._tab, (ex._tab.shape[0], 9))):
+                               (C.P_TAB, ex._tab, (ex._tab.shape[0], 3 * n))):
             t.put(slot, a, np.float64, shape)
         t.put(C.P_CNT, s.counts, np.int64)
         t.put_int(C.P_NCNT, s.counts.shape[0])
@@ -56,8 +58,8 @@ class FastPath:
         t.put(C.P_EVC, s._evctr, np.int64)
         t.put_int(C.P_TIMCAP, ex.timing.capacity)
         t.put(C.P_TIMIDX, ex.timing._idx, np.int64)
-        self._put_telemetry(t, ex.telemetry, ex._net)
-        self._put_recorder(t, ex.recorder)
+        self._put_telemetry(t, ex.telemetry, ex._net, n)
+        self._put_recorder(t, ex.recorder, n)
         if ex._net is not None:
             t.put(C.P_PHI, ex._net.ws.phi, np.float32)
             t.put_int(C.P_PHIN, ex._net.ws.phi.shape[0])
@@ -70,23 +72,25 @@ class FastPath:
         self._k_filt = ptr.entry(C.filt, a0)
         self._k_post = ptr.entry(C.post, a0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1)
         self._now = ex._now
-        b = self.btable = ptr.AddressTable(6)
-        b.put(0, ex._tab, np.float64, (ex._tab.shape[0], 9))
+        b = self.btable = ptr.AddressTable(7)
+        b.put(0, ex._tab, np.float64, (ex._tab.shape[0], 3 * n))
         b.put_int(1, ex._tab.shape[0])
+        b.put_int(6, n)
         for slot, a in ((2, ex._bs), (3, r.q), (4, r.qd), (5, r.qdd)):
             b.put(slot, a)
         self.baddr = b.address
         self._k_blend = ptr.entry(blend_ptr, self.baddr, 1.0)
 
     @staticmethod
-    def _put_telemetry(t, tel, net):
+    def _put_telemetry(t, tel, net, n):
         if tel is None:
             return
         from firmware_py.rt.ringpush import storage
 
         buf, ctr = storage(tel.ring)
-        if buf.shape[1] != 34 + tel.n_nn:
-            raise ValueError("telemetry record width does not match the record kernel")
+        if buf.shape[1] != 16 + 6 * n + tel.n_nn or tel.joints != n:
+            raise ValueError(f"telemetry record width does not match the record kernel of {n} "
+                             f"joints (use Telemetry.for_controller)")
         t.put(C.P_TELB, buf)
         t.put_int(C.P_TELCAP, buf.shape[0])
         t.put_int(C.P_TELW, buf.shape[1])
@@ -99,9 +103,11 @@ class FastPath:
         t.put_int(C.P_NNN, nn.shape[0])
 
     @staticmethod
-    def _put_recorder(t, rec):
+    def _put_recorder(t, rec, nj):
         if rec is None:
             return
+        if rec.q.shape[1] != nj:
+            raise ValueError(f"recorder of {rec.q.shape[1]} joints for an executive of {nj}")
         t.put(C.P_RECC, rec._cnt, np.int64)
         t.put_int(C.P_RECCAP, rec.t.shape[0])
         n = rec.t.shape[0]
@@ -109,7 +115,7 @@ class FastPath:
         for slot, a in ((C.P_REC_Q, rec.q), (C.P_REC_QD, rec.qd), (C.P_REC_QR, rec.q_d),
                         (C.P_REC_QDR, rec.qd_d), (C.P_REC_QDDR, rec.qdd_d),
                         (C.P_REC_TAU, rec.tau)):
-            t.put(slot, a, np.float64, (n, 3))
+            t.put(slot, a, np.float64, (n, nj))
 
     def stale(self, ex) -> bool:
         """True if the executive rebound an array the table points at (start() time)."""

@@ -12,11 +12,11 @@ class Recorder:
 
     FIELDS = ("q", "qd", "q_d", "qd_d", "qdd_d", "tau")
 
-    def __init__(self, n_steps: int):
+    def __init__(self, n_steps: int, joints: int = 3):
         self._cnt = np.zeros(1, np.int64)
         self.t = np.zeros(n_steps)
         for f in self.FIELDS:
-            setattr(self, f, np.zeros((n_steps, 3)))
+            setattr(self, f, np.zeros((n_steps, int(joints))))
 
     @property
     def n(self) -> int:

@@ -190,7 +190,7 @@ class Stopping:
         nb = int(round(cfg.resume_blend_s / self.period))
         bs = self._bs
         bs[0], bs[1] = k, max(1, nb)
-        bs[3:6] = self.meas.q
+        bs[3:] = self.meas.q
         self._blending = nb > 0
         self._reference(k)
         if self._blending:
