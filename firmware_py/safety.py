@@ -853,6 +853,11 @@ def fallback_for(controller):
     if getattr(controller, "net", None) is None:
         return None
     base = getattr(getattr(controller, "spec", None), "base", None) or "pd"
+    if getattr(controller.model, "n", 3) != 3 or hasattr(controller.model, "arm"):
+        from firmware_py import controllers      # an n-joint chain model: its n-joint law
+
+        return controllers.make("pd" if base == "pd" else "ct", controller.model,
+                                controller.gains, controller.period)
     if base == "pd":
         return PD(controller.model, controller.gains, controller.period)
     return ComputedTorque(controller.model, controller.gains, controller.period,
