@@ -1,6 +1,7 @@
-"""The three joint drives over CAN (standard CiA 301 / 402) on any python-can bus.
+"""The joint drives over CAN (standard CiA 301 / 402) on any python-can bus: three for the
+thesis's arm, n for an arm from a URDF (one node a joint, in joint order).
 
-:class:`CanDriveSet` is one python-can ``Bus`` with nodes 1..3 and implements both
+:class:`CanDriveSet` is one python-can ``Bus`` with nodes 1..n (default 1..3) and implements both
 :class:`~drivers.base.Encoder` and :class:`~drivers.base.Amplifier` (``Hardware(ds, ds)``).
 
 Start-up (outside real time, :meth:`CanDriveSet.configure`, run by the first ``probe()`` /
@@ -61,20 +62,29 @@ DEFAULT_COUNTS_PER_RAD = ENCODER_COUNTS_PER_REV / (2.0 * math.pi)
 #: rated torque (0x6076) of the default calibration, N m per joint (1 per mille = rated / 1000)
 DEFAULT_RATED_TORQUE = (100.0, 200.0, 100.0)
 
-def _triple(field_name: str, value, *, positive: bool) -> tuple[float, float, float]:
+#: drives one set serves at most (the safety layer's joint count: firmware_py.safety.JOINTS_MAX)
+MAX_JOINTS = 16
+
+
+def _triple(field_name: str, value, *, positive: bool, n: int | None = None) -> tuple:
+    """One finite number per joint (``n`` of them; None: 1..MAX_JOINTS, a scalar is 3)."""
+    want = "three" if n in (None, 3) else str(n)
     try:
-        vals = tuple(float(v) for v in (value if np.ndim(value) else (value,) * 3))
+        vals = tuple(float(v) for v in (value if np.ndim(value) else (value,) * (n or 3)))
     except (TypeError, ValueError):
-        raise ConfigError(field_name, value, "three finite numbers") from None
-    if len(vals) != 3 or not all(math.isfinite(v) for v in vals) or (
+        raise ConfigError(field_name, value, f"{want} finite numbers") from None
+    ok_len = len(vals) == n if n is not None else 1 <= len(vals) <= MAX_JOINTS
+    if not ok_len or not all(math.isfinite(v) for v in vals) or (
             positive and not all(v > 0 for v in vals)):
-        raise ConfigError(field_name, value, "three finite numbers" + (" > 0" if positive else ""))
+        raise ConfigError(field_name, value, f"{want} finite numbers" + (" > 0" if positive
+                                                                          else ""))
     return vals
 
 
 @dataclass(frozen=True)
 class DriveCalibration:
-    """Counts <-> SI conversion of the three drives.
+    """Counts <-> SI conversion of the drives (three for the thesis's arm; one entry per joint,
+    every field the same length: :meth:`for_joints` sizes the defaults).
 
     q = (position_counts - zero_offset_counts) / counts_per_rad, qd = velocity_counts_s /
     counts_per_rad, torque_permille = 1000 tau / rated_torque. Defaults: 2^18 counts per joint
@@ -86,10 +96,28 @@ class DriveCalibration:
     rated_torque: tuple = DEFAULT_RATED_TORQUE
 
     def __post_init__(self):
-        object.__setattr__(self, "counts_per_rad", _triple("counts_per_rad", self.counts_per_rad, positive=True))
+        cpr = _triple("counts_per_rad", self.counts_per_rad, positive=True)
+        n = len(cpr)
+        object.__setattr__(self, "counts_per_rad", cpr)
         object.__setattr__(self, "zero_offset_counts",
-                           _triple("zero_offset_counts", self.zero_offset_counts, positive=False))
-        object.__setattr__(self, "rated_torque", _triple("rated_torque", self.rated_torque, positive=True))
+                           _triple("zero_offset_counts", self.zero_offset_counts, positive=False,
+                                   n=n))
+        object.__setattr__(self, "rated_torque", _triple("rated_torque", self.rated_torque,
+                                                         positive=True, n=n))
+
+    @property
+    def joints(self) -> int:
+        return len(self.counts_per_rad)
+
+    @classmethod
+    def for_joints(cls, n: int, rated_torque=None) -> "DriveCalibration":
+        """The default calibration of ``n`` drives: 2^18 counts per revolution, zero offsets 0,
+        ``rated_torque`` (N m per joint; default the PUMA's 100 / 200 / 100 for 3 joints)."""
+        if n == 3 and rated_torque is None:
+            return cls()
+        if rated_torque is None:
+            raise ConfigError("rated_torque", None, f"{n} rated torques (N m, one a drive)")
+        return cls((DEFAULT_COUNTS_PER_RAD,) * n, (0.0,) * n, tuple(rated_torque))
 
     @classmethod
     def from_dict(cls, d: dict) -> "DriveCalibration":
@@ -175,7 +203,8 @@ def _open_bus(interface, channel, bitrate, bus_kwargs):
 
 
 class CanDriveSet(Encoder, Amplifier):
-    """Joint drives 1..3 on one python-can bus: Encoder (TPDOs) + Amplifier (RPDOs).
+    """Joint drives 1..n on one python-can bus: Encoder (TPDOs) + Amplifier (RPDOs); n = the
+    node count (3 for the thesis's arm, the default node ids).
 
     ``nodes``: the bus description (:class:`drivers.canopen_config.NodeSpec` per joint; default:
     ``node_ids`` with our drive's EDS and the standard mapping). ``configure=False`` skips the
@@ -189,21 +218,31 @@ class CanDriveSet(Encoder, Amplifier):
                  probe_timeout: float = 0.05, time_fn=time.monotonic, listeners=(),
                  bus_kwargs: dict | None = None, busy_wait: bool = False,
                  configure: bool = True, sdo_timeout: float = 0.5, bus_timestamps: bool = True):
+        given_ids = nodes is None
         if nodes is None:
             ids = tuple(node_ids)
-            if len(ids) != 3:
-                raise ConfigError("node_ids", node_ids, "three node ids (joints 1, 2, 3)")
+            if not 1 <= len(ids) <= MAX_JOINTS:
+                raise ConfigError("node_ids", node_ids, f"1..{MAX_JOINTS} node ids (one a joint, "
+                                  "in joint order)")
             ids = tuple(cp.check_node_id(n, "node_id") for n in ids)
-            if len(set(ids)) != 3:
-                raise ConfigError("node_ids", node_ids, "three different node ids")
+            if len(set(ids)) != len(ids):
+                raise ConfigError("node_ids", node_ids, "different node ids")
             nodes = cc.default_nodes(ids)
         nodes = tuple(nodes)
-        if len(nodes) != 3 or len({n.node_id for n in nodes}) != 3:
+        nj = self.n = len(nodes)
+        if not 1 <= nj <= MAX_JOINTS or len({n.node_id for n in nodes}) != nj:
             raise ConfigError("drivers.can.nodes", [n.node_id for n in nodes],
-                              "three nodes with different node ids (joints 1, 2, 3)")
+                              f"1..{MAX_JOINTS} nodes with different node ids (one a joint)")
         self.nodes = nodes
         self.node_ids = tuple(n.node_id for n in nodes)
+        if calibration is None and nj != 3:    # the default calibration is the PUMA's 3 drives
+            raise ConfigError("node_ids" if given_ids else "drivers.can.nodes",
+                              list(self.node_ids), "3 nodes, or a DriveCalibration of "
+                              f"{nj} drives (DriveCalibration.for_joints: their rated torques)")
         self.calibration = calibration or DriveCalibration()
+        if self.calibration.joints != nj:
+            raise ConfigError("calibration", f"{self.calibration.joints} drives",
+                              f"{nj} (one a node of the drive set)")
         self.read_timeout = check_positive("read_timeout", read_timeout)
         self.heartbeat_timeout = check_positive("heartbeat_timeout", heartbeat_timeout)
         self.enable_timeout = check_positive("enable_timeout", enable_timeout)
@@ -230,12 +269,12 @@ class CanDriveSet(Encoder, Amplifier):
             bus.on_error = self._bus_error
         self._channel = channel_name(bus, channel)
         self.stats = DriveStats()
-        self.masters = [cia402.Cia402Master() for _ in range(3)]
+        self.masters = [cia402.Cia402Master() for _ in range(nj)]
         hb = [self.heartbeat_timeout if s.heartbeat_ms is None else
               max(self.heartbeat_timeout, 3.5e-3 * s.heartbeat_ms) for s in nodes]
         self.heartbeats = [cp.HeartbeatConsumer(n, t) for n, t in zip(self.node_ids, hb)]
-        self.statusword = [0, 0, 0]
-        self.state: list[cia402.State | None] = [None, None, None]
+        self.statusword = [0] * nj
+        self.state: list[cia402.State | None] = [None] * nj
         self.emcy: deque = deque(maxlen=64)       # (time, node, error_code, register)
         self.faults: list[str] = []
         self.mode = MODE_IDLE
@@ -247,8 +286,8 @@ class CanDriveSet(Encoder, Amplifier):
         #: (stats.link_lost: the DriveMonitor's EMULATOR_LOST, "link lost")
         self.bus_errors = 0
         self.do_configure = bool(configure)
-        self._configured = [False, False, False]
-        self.identity: list[dict | None] = [None, None, None]
+        self._configured = [False] * nj
+        self.identity: list[dict | None] = [None] * nj
         # per-joint conversion constants and state (preallocated)
         cal = self.calibration
         self._cpr = np.array(cal.counts_per_rad)
@@ -258,14 +297,15 @@ class CanDriveSet(Encoder, Amplifier):
         #: the drives' rated torque (0x6076) and max torque (0x6072 x rated), N m per joint:
         #: the calibration's values until the start-up has read them
         self.rated_torque = np.array(cal.rated_torque, float)
-        self.max_torque = np.full(3, np.nan)
-        self.q = np.zeros(3)
-        self.qd = np.zeros(3)
-        self.torque_actual = np.zeros(3)          # N m, from 0x6077 when mapped
-        self.torque_actual_permille = [0, 0, 0]   # 0x6077 as sent
-        self._fresh = np.zeros(3, dtype=bool)
-        self._mask = [0, 0, 0]
-        self._full = [0, 0, 0]
+        self.max_torque = np.full(nj, np.nan)
+        self.q = np.zeros(nj)
+        self.qd = np.zeros(nj)
+        self.torque_actual = np.zeros(nj)         # N m, from 0x6077 when mapped
+        self.torque_actual_permille = [0] * nj    # 0x6077 as sent
+        self._fresh = np.zeros(nj, dtype=bool)
+        self._zero_tau = (0.0,) * nj
+        self._mask = [0] * nj
+        self._full = [0] * nj
         self._t_sync = 0.0
         self._node_index = {n: j for j, n in enumerate(self.node_ids)}
         self._tpdo = {}
@@ -443,7 +483,12 @@ class CanDriveSet(Encoder, Amplifier):
         fresh = self._fresh
         fresh[:] = False
         mask = self._mask
-        mask[0] = mask[1] = mask[2] = 0
+        nj = self.n
+        if nj == 3:
+            mask[0] = mask[1] = mask[2] = 0
+        else:
+            for j in range(nj):
+                mask[j] = 0
         t_start = time.perf_counter()
         deadline = t_start + timeout
         self._t_sync = time.time()        # the window opens: the SYNC's bus time (wall clock)
@@ -452,7 +497,7 @@ class CanDriveSet(Encoder, Amplifier):
         n_fresh = 0
         recv = self._recv
         busy = self.busy_wait
-        while n_fresh < 3:
+        while n_fresh < nj:
             left = deadline - time.perf_counter()
             if left <= 0.0:
                 break
@@ -469,8 +514,8 @@ class CanDriveSet(Encoder, Amplifier):
         if dt_us > self.stats.read_us_max:
             self.stats.read_us_max = dt_us
         self._need_sync = False
-        if n_fresh < 3:
-            self.stats.tpdo_missing += 3 - n_fresh
+        if n_fresh < nj:
+            self.stats.tpdo_missing += nj - n_fresh
             self.stats.stale_reads += 1
             return False
         return True
@@ -500,7 +545,7 @@ class CanDriveSet(Encoder, Amplifier):
 
     def _send_rpdos(self, tau) -> None:
         ppn = self._permille_per_nm
-        for j in range(3):
+        for j in range(self.n):
             st = self.state[j]
             if self.mode == MODE_ENABLED:
                 if st == cia402.State.OPERATION_ENABLED:
@@ -515,7 +560,7 @@ class CanDriveSet(Encoder, Amplifier):
                 cw, torque = cia402.CONTROLWORD_DISABLE_VOLTAGE, 0
             self.masters[j].last_controlword = cw
             self._send_rpdo(j, cw, torque)
-        self.stats.rpdo_tx += 3
+        self.stats.rpdo_tx += self.n
         self._need_sync = True
 
     def write(self, tau) -> None:
@@ -532,10 +577,10 @@ class CanDriveSet(Encoder, Amplifier):
         Returns per joint whether its node answered. A node that does not answer raises
         ConfigError('node_id', ...) unless ``missing_ok``; identity, mapping or mode refused:
         :class:`drivers.canopen_config.IdentityMismatch` / ``NodeConfigError`` (ConfigError)."""
-        todo = [j for j in range(3) if not self._configured[j]]
-        answered = [True, True, True]
+        todo = [j for j in range(self.n) if not self._configured[j]]
+        answered = [True] * self.n
         if not todo or not self.do_configure:
-            self._configured = [True, True, True]
+            self._configured = [True] * self.n
             return answered
         t0 = time.perf_counter()
         for j in todo:
@@ -621,11 +666,11 @@ class CanDriveSet(Encoder, Amplifier):
         for n in self.node_ids:
             self._send_nmt(cp.NmtCommand.START, n)
         t_end = time.perf_counter() + self.enable_timeout
-        seen = [False, False, False]
+        seen = [False] * self.n
         answered = 0          # SYNCs since some node answered
         while True:
             complete = self._sync_cycle(self.probe_timeout)
-            for j in range(3):
+            for j in range(self.n):
                 seen[j] = seen[j] or self.state[j] is not None
             if complete and all(s == cia402.State.OPERATION_ENABLED for s in self.state):
                 break
@@ -643,13 +688,13 @@ class CanDriveSet(Encoder, Amplifier):
                                      f"node {n}: {s.value if s else '?'}"
                                      for n, s in zip(self.node_ids, self.state)))
             # one arming step per drive, torque 0
-            for j in range(3):
+            for j in range(self.n):
                 if self.state[j] is None:
                     cw = cia402.CONTROLWORD_DISABLE_VOLTAGE
                 else:
                     cw = self.masters[j].arm(self.statusword[j], reset_faults=True)
                 self._send_rpdo(j, cw, 0)
-            self.stats.rpdo_tx += 3
+            self.stats.rpdo_tx += self.n
         self.seq += 1           # the SYNC that showed all drives enabled is this cycle's sample
         self.mode = MODE_ENABLED
         self.faults.clear()
@@ -661,10 +706,10 @@ class CanDriveSet(Encoder, Amplifier):
         answered = self.configure(missing_ok=True)
         for n in self.node_ids:
             self._send_nmt(cp.NmtCommand.START, n)
-        seen = [False, False, False]
+        seen = [False] * self.n
         for _ in range(int(attempts)):
             self._sync_cycle(self.probe_timeout)
-            for j in range(3):
+            for j in range(self.n):
                 seen[j] = seen[j] or self.state[j] is not None
             if all(seen):
                 break
@@ -675,14 +720,14 @@ class CanDriveSet(Encoder, Amplifier):
         if self._closed:
             return
         self.mode = MODE_BRAKED
-        self._send_rpdos((0.0, 0.0, 0.0))
+        self._send_rpdos(self._zero_tau)
 
     def disable(self) -> None:
         """Disable voltage: power stage off (brakes engaged), drives in switch on disabled."""
         if self._closed:
             return
         self.mode = MODE_DISABLED
-        self._send_rpdos((0.0, 0.0, 0.0))
+        self._send_rpdos(self._zero_tau)
 
     @property
     def operation_enabled(self) -> bool:
