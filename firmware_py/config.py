@@ -383,6 +383,9 @@ class DeploymentConfig:
     source: str = "<string>"
     warnings: tuple = field(default=())
     doc: dict = field(default_factory=dict, repr=False)   # the validated input, sections flat
+    #: False only for a lockstep HIL run (hil_config): the emulated bus has no bit timing, so
+    #: a bus load over 100 % is a warning there; every deployment (nnctl run) refuses it
+    bus_timing: bool = True
 
     def override(self, updates: dict, source: str | None = None) -> "DeploymentConfig":
         """A new config: this one's input with ``updates`` ({section: {key: value}}) laid over
@@ -390,7 +393,7 @@ class DeploymentConfig:
         doc = {name: dict(body) for name, body in self.doc.items()}
         for name, body in updates.items():
             doc.setdefault(name, {}).update(body)
-        return validate(doc, source or self.source)
+        return validate(doc, source or self.source, bus_timing=self.bus_timing)
 
     def __getattr__(self, k):
         s = self.__dict__.get("sections", {})
@@ -411,6 +414,15 @@ class DeploymentConfig:
                 "stale_hold", "encoder_jump_margin", "encoder_consistency_margin",
                 "encoder_frozen_frames", "force_frozen_frames", "force_hold_max",
                 "force_fresh_cycles", "force_max", "moment_max")
+        if self.sections["robot"].urdf is not None:    # the URDF's joint limits (n joints)
+            from firmware_py.limits import arm_limits
+            from firmware_py.safety import run_safety
+
+            kw = {k: getattr(lim, k) for k in keys[6:]}
+            return run_safety(arm_limits(self.arm), realtime=True, **kw, resume=rec.resume,
+                              resume_fresh_cycles=rec.fresh_cycles,
+                              resume_wait_cycles=rec.wait_cycles, resume_blend_s=rec.blend_s,
+                              max_resumes=rec.max_resumes)
         return SafetyConfig.deployment(**{k: getattr(lim, k) for k in keys},
                                        resume=rec.resume, resume_fresh_cycles=rec.fresh_cycles,
                                        resume_wait_cycles=rec.wait_cycles,
@@ -420,15 +432,13 @@ class DeploymentConfig:
         """What ``nnctl hil --config`` takes from the file (CLI flags left at their defaults
         are replaced by these): run_hil keyword arguments plus ``faults`` / ``duration`` /
         ``seed`` of the [faults] section."""
-        self.require_three_joints("nnctl hil")
         s = self.sections
         c, can, ft, tel, fa = (s["controller"], s["drivers.can"], s["drivers.ft"],
                                s["telemetry"], s["faults"])
         out = {"controller": c.name, "trajectory": c.trajectory, "cycles": c.cycles,
                "rate": c.rate_hz, "gains": self.gains(), "safety": self.safety_config(),
                "uncertainty": s["robot"].uncertainty, "bitrate": can.bitrate,
-               "node_ids": tuple(can.node_ids) if can.nodes is None else
-               tuple(n.node_id for n in can.nodes), "nodes": can.nodes,
+               "node_ids": self.node_ids(), "nodes": can.nodes,
                "ft": bool(ft.enabled), "ft_baud": ft.baud,
                "ft_port": ft.port, "telemetry_path": tel.path,
                "calibration": s["calibration"].file,
@@ -454,6 +464,29 @@ class DeploymentConfig:
     def joints(self) -> int:
         """The arm's joint count: 3, or that of ``robot.urdf``."""
         return _joints(self.sections)
+
+    @property
+    def arm(self):
+        """The :class:`firmware_py.model.urdf.Arm` of ``robot.urdf`` (None: the 3-link arm)."""
+        path = self.sections["robot"].urdf
+        if path is None:
+            return None
+        cache = self.__dict__.setdefault("_arm_cache", {})
+        if path not in cache:
+            from firmware_py.model import urdf
+
+            cache[path] = urdf.from_file(path)
+        return cache[path]
+
+    def node_ids(self) -> tuple:
+        """The drives' node ids in joint order: [[drivers.can.nodes]], else node_ids, else
+        1..n (n the arm's joints)."""
+        can = self.sections["drivers.can"]
+        if can.nodes is not None:
+            return tuple(n.node_id for n in can.nodes)
+        if "node_ids" in can.given or self.sections["robot"].urdf is None:
+            return tuple(can.node_ids)
+        return tuple(range(1, self.joints + 1))
 
     def require_three_joints(self, what: str) -> None:
         """A ConfigError for an arm from a URDF where only the 3-link wiring exists."""
@@ -518,7 +551,9 @@ def _flatten_sections(doc: dict) -> dict:
     return out
 
 
-def validate(doc: dict, source: str = "<dict>") -> DeploymentConfig:
+def validate(doc: dict, source: str = "<dict>", *, bus_timing: bool = True) -> DeploymentConfig:
+    """The checked config of ``doc``. ``bus_timing=False`` (lockstep HIL only: simulated time,
+    the emulated bus has no bit timing): a bus load over 100 % is a warning, not a refusal."""
     if not isinstance(doc, dict):
         raise ConfigError("config", doc, "a TOML table")
     flat = _flatten_sections(doc)
@@ -548,9 +583,10 @@ def validate(doc: dict, source: str = "<dict>") -> DeploymentConfig:
             else:
                 vals[k] = default
         sections[name] = Section(name, vals, set(body))
-    warnings = _cross_checks(sections)
+    warnings = _cross_checks(sections, bool(bus_timing))
     return DeploymentConfig(sections=sections, source=source, warnings=tuple(warnings),
-                            doc={name: dict(body) for name, body in flat.items()})
+                            doc={name: dict(body) for name, body in flat.items()},
+                            bus_timing=bool(bus_timing))
 
 
 def _nodes_check(f, v, source: str):
@@ -579,7 +615,7 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
-def _cross_checks(s: dict) -> list:
+def _cross_checks(s: dict, bus_timing: bool = True) -> list:
     warnings = []
     c = s["controller"]
     if (c.kp is None) != (c.kd is None):
@@ -633,7 +669,7 @@ def _cross_checks(s: dict) -> list:
         raise ConfigError("drivers.can.node_ids", list(can.node_ids),
                           "the node ids of [[drivers.can.nodes]] "
                           f"({[n.node_id for n in can.nodes]}), or leave node_ids out")
-    warnings += _check_bus(s, n)
+    warnings += _check_bus(s, n, bus_timing)
     ft = s["drivers.ft"]
     if ft.enabled:
         from drivers import ft_protocol as ftp
@@ -705,16 +741,26 @@ def _joints(s: dict) -> int:
     return n
 
 
-def _check_bus(s: dict, n: int) -> list:
+def _check_bus(s: dict, n: int, bus_timing: bool = True) -> list:
     """Bus load of the bus description (PDO mappings, node count, bit rate, control rate):
-    refused over 100 % without stuff bits, a warning over 100 % with worst-case stuffing."""
-    from drivers.canopen_config import check_bus_load, default_nodes
+    refused over 100 % without stuff bits, a warning over 100 % with worst-case stuffing.
+    ``bus_timing=False`` (lockstep HIL): the refusal becomes a warning that says so."""
+    from drivers.canopen_config import bus_load, check_bus_load, default_nodes
 
     can, rate = s["drivers.can"], s["controller"].rate_hz
     if can.nodes is not None:
         specs = can.nodes
     else:
         specs = default_nodes(can.node_ids if "node_ids" in can.given else range(1, n + 1))
+    if not bus_timing:
+        r = bus_load(specs, rate, can.bitrate)
+        if r["nominal_pct"] > 100.0:
+            return [f"drivers.can: {r['nodes']} nodes at {rate:g} Hz need "
+                    f"{r['nominal_pct']:.1f} % of {can.bitrate} bit/s without stuff bits: "
+                    f"refused on a real bus (nnctl run, nnctl hil --clock realtime: at most "
+                    f"{r['max_rate_hz']['nominal']:.0f} Hz, {r['max_rate_hz']['worst']:.0f} Hz "
+                    f"with worst-case stuffing, or a second bus); lockstep HIL runs it in "
+                    f"simulated time without bus timing"]
     r = check_bus_load(specs, rate, can.bitrate, "drivers.can")
     if r["worst_pct"] > 100.0:
         return [f"drivers.can: {r['nodes']} nodes at {rate:g} Hz use {r['nominal_pct']:.1f} % of "

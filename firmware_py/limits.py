@@ -76,13 +76,14 @@ ARM_TAU_RATE = 1e5
 def arm_limits(arm) -> RobotLimits:
     """The limits of an arm from a URDF (:class:`firmware_py.model.urdf.Arm`): its joints'
     <limit> lower / upper / velocity / effort (inf where the URDF gives none); the drives'
-    rated torque 0x6076 is the effort limit at 1000 per mille (0x6072), as the emulator's
-    drives of that arm report over SDO. Following error and torque rate: the PUMA table's."""
+    rated torque 0x6076 is a third of the effort limit and their peak 0x6072 3000 per mille
+    (the PUMA drives' 3x peak), so ``tau_max`` is the effort limit, as the emulator's drives
+    of that arm report over SDO. Following error and torque rate: the PUMA table's."""
     n = arm.n
 
     def tup(v):
         return tuple(float(x) for x in v)
     return RobotLimits(name=arm.name, q_min=tup(arm.lower), q_max=tup(arm.upper),
-                       qd_max=tup(arm.velocity), rated_torque=tup(arm.effort),
-                       max_torque_permille=(1000.0,) * n, tau_rate_max=(ARM_TAU_RATE,) * n,
+                       qd_max=tup(arm.velocity), rated_torque=tup(arm.effort / 3.0),
+                       max_torque_permille=(3000.0,) * n, tau_rate_max=(ARM_TAU_RATE,) * n,
                        following_error_max=(ARM_FOLLOWING_ERROR,) * n)

@@ -71,7 +71,7 @@ def densify(rec: Recorder, table, n_steps: int, T: float, extra=None):
     idx = np.rint(rec.t[:n] / T).astype(np.int64)
     if n == n_steps + 1 and np.array_equal(idx, np.arange(n)):
         return rec, extra, 0
-    out = Recorder(n_steps + 1)
+    out = Recorder(n_steps + 1, rec.q.shape[1])
     m = n_steps + 1
     src = np.full(m, -1, np.int64)
     ok = (idx >= 0) & (idx < m)
@@ -143,7 +143,7 @@ class HilRun:
                                         seed=o.seed, imperfections=o.imperfections,
                                         bitrate=can.bitrate,
                                         uncertainty=cfg.robot.uncertainty, ft=ft.enabled,
-                                        truth_capacity=truth_capacity)
+                                        truth_capacity=truth_capacity, **self._arm_kwargs())
             if o.faults is not None:
                 from hil.faults import attach_emulator_faults
 
@@ -164,6 +164,9 @@ class HilRun:
             argv += ["--rt-priority", str(o.rt_priority)] + (["--busy-poll"] if o.busy_poll else [])
             if not cfg.robot.uncertainty:
                 argv.append("--no-uncertainty")
+            for k, v in self._arm_kwargs().items():      # an n-joint arm: its world and drives
+                argv += [f"--{k.replace('_', '-')}",
+                         ",".join(map(str, v)) if k == "node_ids" else str(v)]
             if o.faults is not None:
                 argv += ["--faults-json", o.faults.to_json()]
             argv += list(emulator_argv)       # e.g. a contact environment
@@ -179,6 +182,20 @@ class HilRun:
             self.proc = proc
             self.endpoints = self.proc.info["endpoints"]
             self.proc_info = self.proc.info
+
+    def _arm_kwargs(self) -> dict:
+        """The emulator's arm for an n-joint setup (ArmRunSetup): ``robot`` (a shipped arm: its
+        payload and friction, as nnctl simulate --robot) or ``urdf``, and the node ids; {} for
+        the 3-link arm (the emulator's default, unchanged)."""
+        arm = getattr(self.setup, "arm", None)
+        if arm is None:
+            return {}
+        robot = getattr(self.setup, "robot", None)
+        out = {"robot": robot} if robot else {"urdf": self.cfg.robot.urdf}
+        ids = tuple(self.cfg.node_ids())
+        if ids != tuple(range(1, arm.n + 1)):
+            out["node_ids"] = ids
+        return out
 
     # -- 2. the bus settings, then the deployed wiring ------------------------------------------
     def point_bus(self):
@@ -307,9 +324,9 @@ class HilRun:
             # the state after the last cycle closes the last cycle's sum (as in simulate)
             from firmware_py.controllers import Measurement
 
-            m = Measurement()
+            m = Measurement(ds.n)
             ds.read(m.q, m.qd)
-            s.recorder.push(s.n_steps * self.T, m, s.setup.final_reference(), np.zeros(3))
+            s.recorder.push(s.n_steps * self.T, m, s.setup.final_reference(), np.zeros(ds.n))
         self.run_stats = ds.stats.as_dict()
         self.drive_info = ds.describe()
         self.ft_stats = s.hardware.force_sensor.stats() if s.hardware.force_sensor is not None \
@@ -332,7 +349,7 @@ class HilRun:
             silent = [n for n, a in zip(ds.node_ids, answered) if not a]
             raise ConfigError("channel", self.opts.attach, f"a bus whose drives answer (silent: "
                               f"{', '.join(map(str, silent))})")
-        q, qd = np.zeros(3), np.zeros(3)
+        q, qd = np.zeros(ds.n), np.zeros(ds.n)
         ds.read(q, qd)
         dev = float(np.max(np.abs(q - np.asarray(q_start, float))))
         if not dev <= START_TOLERANCE:
@@ -655,8 +672,9 @@ def load_controller_kernels(setup) -> None:
 
     from firmware_py.controllers.base import Measurement, Reference
 
+    n = setup.table.q.shape[1]
     cc = copy.deepcopy(c)
-    cc._fast.prepare(Measurement(), Reference(), np.zeros(3))
+    cc._fast.prepare(Measurement(n), Reference(n), np.zeros(n))
 
 
 def _progress_thread(progress, ex, total: int, interval: float = 0.25):

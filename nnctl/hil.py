@@ -32,7 +32,8 @@ def register(sub):
                    " (required unless --scenario)")
     add_gain_args(p)
     p.add_argument("--cycles", type=int, default=2, help="trajectory cycles to run (default 2)")
-    p.add_argument("--rate", type=finite_float, default=200.0, help="control rate, Hz (default 200)")
+    p.add_argument("--rate", type=finite_float, default=None,
+                   help="control rate, Hz (default 200; --robot panda 1000, as nnctl simulate)")
     p.add_argument("--transport", default="socketcand", help="socketcand (default), slcan or virtual")
     p.add_argument("--clock", default=None,
                    help="lockstep (default) or realtime (the default with --scenario)")
@@ -44,7 +45,21 @@ def register(sub):
     p.add_argument("--ft", action="store_true", help="also open and tare the serial F/T sensor")
     p.add_argument("--ft-baud", type=int, default=921_600,
                    help="F/T sensor baud rate on the host side (default 921600; implies --ft)")
-    p.add_argument("--node-ids", default="1,2,3", help="CAN node ids of joints 1,2,3 (default 1,2,3)")
+    p.add_argument("--node-ids", default=None,
+                   help="CAN node ids of joints 1..n (default 1,2,3; an n-joint arm 1..n)")
+    arm = p.add_argument_group("arm")
+    arm.add_argument("--robot", choices=names.ROBOTS, default="puma3",
+                     help="puma3: the thesis's 3-link arm (default); puma560 (6 DoF), panda "
+                          "(7 DoF): n CiA 402 drives, the n-joint law on the shipped URDF along "
+                          "the tip circle, as nnctl simulate --robot; schemes "
+                          + ", ".join(names.N_JOINT))
+    arm.add_argument("--urdf", default=None, metavar="ARM.urdf",
+                     help="a serial arm of your own (n drives; tip circle around --home)")
+    arm.add_argument("--radius", type=finite_float, default=None,
+                     help="n-joint arm: tip-circle radius in m (default 0.2)")
+    arm.add_argument("--home", default=None, metavar="Q1,...,QN",
+                     help="n-joint arm: the circle's centre pose in rad (default: the arm's "
+                          "home pose; --urdf: the middle of the joint ranges)")
     p.add_argument("--channel", default=None,
                    help="attach to a running bus instead of starting the emulator: the SLCAN "
                         "tty, or HOST:PORT of a socketcand server")
@@ -102,7 +117,7 @@ _CONFIG_FLAGS = {"controller": "controller", "trajectory": "trajectory", "cycles
                  "rate": "rate", "transport": "transport", "bitrate": "bitrate", "ft": "ft",
                  "ft_baud": "ft_baud", "ft_port": "ft_port", "channel": "channel",
                  "faults": "faults", "duration": "duration", "seed": "seed"}
-_FLAG_DEFAULTS = {"controller": None, "trajectory": None, "cycles": 2, "rate": 200.0,
+_FLAG_DEFAULTS = {"controller": None, "trajectory": None, "cycles": 2, "rate": None,
                   "transport": "socketcand", "bitrate": 1_000_000, "ft": False,
                   "ft_baud": 921_600, "ft_port": None, "channel": None, "faults": None,
                   "duration": None, "seed": 0}
@@ -118,7 +133,7 @@ def apply_config(args) -> dict:
     for flag, key in _CONFIG_FLAGS.items():
         if getattr(args, flag, None) == _FLAG_DEFAULTS[flag] and opts.get(key) is not None:
             setattr(args, flag, opts[key])
-    if args.node_ids == "1,2,3":
+    if args.node_ids is None:
         args.node_ids = ",".join(map(str, opts["node_ids"]))
     if opts["uncertainty"] is False:
         args.no_uncertainty = True
@@ -206,6 +221,19 @@ def _run(args) -> int:
         raise ConfigError("tool", args.tool, "a tool only with --scenario (the force runs)")
     args.clock = args.clock or "lockstep"
     args._config = apply_config(args) if getattr(args, "config", None) else {}
+    cfg = args._config.get("config")
+    if args.robot != "puma3" or args.urdf is not None or \
+            (cfg is not None and cfg.robot.urdf is not None):
+        from hil.emulator_process import prestart
+
+        if args.channel is None and args.transport in ("socketcand", "slcan"):
+            prestart()
+        announce_compile(getattr(args, "quiet", False))
+        return _run_arm(args)
+    if args.rate is None:
+        args.rate = 200.0
+    if args.node_ids is None:
+        args.node_ids = "1,2,3"
     if args._config and args.clock == "lockstep":     # simulated time: no wall-clock watchdog
         args._config["safety"] = args._config["safety"].with_(watchdog_timeout=None)
     if args.faults is None and args.duration is None and args.channel is None and \
@@ -279,12 +307,118 @@ def _run(args) -> int:
     finally:
         bar.close()
     r["limits"].update(relaxed=relaxed, source=source)
-    code = exit_code(r)                                   # as nnctl run (docs/reliability.md)
+    return _report(args, r, relaxed, source)           # as nnctl run (docs/reliability.md)
+
+
+def _arm_setup(args, urdf):
+    """The n-joint run (firmware_py.system.setup.ArmRunSetup) of --robot / --urdf / a config's
+    robot.urdf, with nnctl simulate --robot's gains, eta, circle and period."""
+    from firmware_py.system.setup import ArmRunSetup
+    from nnctl.simulate import _unit_gains
+
+    if args.trajectory not in (None, "circle"):
+        raise ConfigError("trajectory", args.trajectory, "circle (the tip circle of an n-joint "
+                          "arm)")
+    for flag in ("calibration", "faults", "duration", "sync_offset", "ft_port", "can_log"):
+        if getattr(args, flag, None) not in (None, False, 0.0):
+            raise ConfigError(flag.replace("_", "-"), getattr(args, flag),
+                              "unset for an n-joint arm (a 3-link option)")
+    if args.ft:
+        raise ConfigError("ft", True, "off for an n-joint arm (the F/T sensor and force "
+                          "control are of the 3-link arm)")
+    if args.cycles < 1:
+        raise ConfigError("cycles", args.cycles, "an integer >= 1")
+    home = None
+    if args.home is not None:
+        try:
+            home = [float(x) for x in args.home.split(",")]
+        except ValueError:
+            raise ConfigError("home", args.home, "comma-separated joint values in rad") from None
+    kp, kd = _unit_gains(args)
+    options = _nn_options(args) or {}
+    T = None if args.rate is None else 1.0 / args.rate
+    if args.rate is not None and not 1 <= args.rate <= 10_000:
+        raise ConfigError("rate", args.rate, "a control rate in 1..10000 Hz")
+    return ArmRunSetup(args.controller, robot=None if urdf else args.robot, urdf=urdf,
+                       kp=kp, kd=kd, cycles=args.cycles, T=T, options=options, home=home,
+                       radius=args.radius)
+
+
+def _run_arm(args) -> int:
+    """``nnctl hil --robot puma560|panda`` / ``--urdf`` / a config with robot.urdf: the emulator
+    with n CiA 402 drives of that arm, the same builder, executive and safety layer sized n."""
+    import os
+
+    from firmware_py import limits
+    from firmware_py.config import validate
+    from firmware_py.model import robots
+    from firmware_py.safety import run_safety
+    from hil.emulator_process import HilError
+    from hil.runner import run_hil
+
+    cfg = args._config.get("config")
+    if cfg is not None and cfg.robot.urdf is not None:
+        urdf = cfg.robot.urdf
+    elif args.urdf is not None:
+        if args.robot != "puma3":
+            raise ConfigError("urdf", args.urdf, "either --robot or --urdf, not both")
+        urdf = args.urdf
+    else:
+        urdf = None
+    setup = _arm_setup(args, urdf)
+    n = setup.n
+    if args.node_ids is None:
+        node_ids = tuple(range(1, n + 1))
+    else:
+        try:
+            node_ids = tuple(int(x) for x in args.node_ids.split(","))
+        except ValueError:
+            raise ConfigError("node-ids", args.node_ids, f"{n} comma-separated node ids "
+                              "1..127") from None
+    rate = 1.0 / setup.T
+    if cfg is None:        # the run's deployment config: the arm's URDF, n drives
+        path = urdf or os.path.join(os.path.dirname(robots.__file__), f"{args.robot}.urdf")
+        cfg = validate({"robot": {"id": "emulator", "urdf": path,
+                                  "uncertainty": not args.no_uncertainty},
+                        "controller": {"name": args.controller, "trajectory": "circle",
+                                       "rate_hz": rate, "cycles": args.cycles},
+                        "drivers.can": {"interface": args.transport, "bitrate": args.bitrate,
+                                        "node_ids": list(node_ids)}},
+                       "nnctl hil", bus_timing=args.clock != "realtime")
+    relaxed = bool(args.no_limits)
+    safety = run_safety(limits.arm_limits(setup.arm), relaxed=True) if relaxed else None
+    from nnctl.progress import Bar, enabled
+
+    bar = Bar(f"{args.controller} on {setup.name}", unit="cycle",
+              on=enabled(args.quiet or args.json))
+    try:
+        r = run_hil(args.controller, None, cycles=args.cycles, rate=rate,
+                    transport=args.transport, clock=args.clock, seed=args.seed,
+                    imperfections=args.imperfections, uncertainty=not args.no_uncertainty,
+                    bitrate=args.bitrate, node_ids=node_ids, channel=args.channel,
+                    safety=safety, setup=setup, config=cfg,
+                    telemetry_path=args.telemetry or args._config.get("telemetry_path"),
+                    live_port=args.live_port if args.live else None, progress=bar.set)
+    except HilError as exc:
+        print(f"nnctl hil: error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        bar.close()
+    source = "config" if args._config.get("config") is not None else "urdf"
+    r["limits"].update(relaxed=relaxed, source=source)
+    r["bus"]["warnings"] = [w for w in cfg.warnings if w.startswith("drivers.can")]
+    return _report(args, r, relaxed, source)
+
+
+def _report(args, r, relaxed, source) -> int:
+    """Print the run (text or --json); the exit code (exit_code)."""
+    code = exit_code(r)
     if args.json:
         emit_json(r)
         return code
     h, loop, bus = r["hil"], r["loop"], r["bus"]
-    print(f"{r['controller']} on {r['trajectory']}  HIL {h['transport']} {h['clock']}  "
+    arm = f"{r['robot']} ({r['joints']} joints, {r['joints']} nodes)  " if "joints" in r else ""
+    print(f"{r['controller']} on {r['trajectory']}  {arm}HIL {h['transport']} {h['clock']}  "
           f"{h['rate_hz']:g} Hz  CAN {h['bitrate'] / 1e6:g} Mbit/s  reference: {r['reference']}")
     print(f"{'cycle':>5}  {'E_p (rad^2)':>14}  {'E_v (rad/s)^2':>14}  {'E_c (m^2)':>14}  "
           f"{'E_p true':>14}")
@@ -299,6 +433,8 @@ def _run(args) -> int:
     load = bus["load_pct"]
     print(f"bus: load {load if load is None else round(load, 1)} %, frames lost {bus['frames_lost']}, "
           f"{bus['frames_tx']} sent, {bus['frames_rx']} received")
+    for w in bus.get("warnings", ()):
+        print("bus:", w)
     from firmware_py.safety import limits_line, peak_line
 
     print(limits_line(r["limits"], relaxed, source))

@@ -67,9 +67,25 @@ def plan(cfg, *, model=None, gains=None, options=None, cal_file=None):
     nominal model without a file)."""
     from firmware_py.system.setup import RunSetup
 
+    c = cfg.controller
+    if cfg.robot.urdf is not None:        # an n-joint arm: its law, tip circle and limits
+        from firmware_py.system.setup import ArmRunSetup
+
+        if model is not None:
+            raise ConfigError("model", type(model).__name__, "none with robot.urdf (the "
+                              "controllers know the URDF's nominal model)")
+        g, kp, kd = gains, None, None
+        if g is None and c.kp is not None and len(c.kp) > 1:    # n numbers: the joints' gains
+            g = cfg.gains()
+        elif g is None and c.kp is not None:      # one number: per unit joint inertia (simulate)
+            kp, kd = float(c.kp[0]), float(c.kd[0])
+        elif g is None and c.gains is not None:   # a preset: per unit joint inertia
+            p = cfg.gains()
+            kp, kd = float(p.kp[0]), float(p.kd[0])
+        return ArmRunSetup(c.name, urdf=cfg.robot.urdf, gains=g, kp=kp, kd=kd,
+                           cycles=c.cycles or 1, T=1.0 / c.rate_hz, options=options)
     if model is None and cal_file is not None:
         model = cal_file.robot_params()
-    c = cfg.controller
     if options is None:
         from firmware_py.controllers.neural import safe_start
 
@@ -136,6 +152,15 @@ def drive_calibration(cfg, cal_file):
     or the nominal one."""
     from drivers.can_drives import DriveCalibration
 
+    arm = cfg.arm
+    if arm is not None:          # n drives scaled from the URDF's effort limits (limits.arm_limits)
+        sec = cfg.sections.get("calibration")
+        if cal_file is not None or (sec is not None and getattr(sec, "file", None)):
+            raise ConfigError("calibration.file", getattr(sec, "file", None),
+                              "unset with robot.urdf (calibration files are of the 3-link arm)")
+        from firmware_py.limits import arm_limits
+
+        return DriveCalibration.for_joints(arm.n, arm_limits(arm).rated_torque)
     if cal_file is not None:
         return cal_file.drive_calibration()
     sec = cfg.sections.get("calibration")
@@ -151,7 +176,7 @@ def open_drives(cfg, time_fn, calibration, *, listeners=(), read_timeout=None,
 
     can = cfg.sections["drivers.can"]
     T = 1.0 / cfg.controller.rate_hz
-    kw = dict(node_ids=tuple(can.node_ids), nodes=can.nodes, calibration=calibration,
+    kw = dict(node_ids=cfg.node_ids(), nodes=can.nodes, calibration=calibration,
               read_timeout=0.8 * T if read_timeout is None else read_timeout,
               enable_timeout=5.0, probe_timeout=0.2, time_fn=time_fn, listeners=list(listeners),
               busy_wait=busy_wait)
@@ -168,7 +193,7 @@ def open_drives(cfg, time_fn, calibration, *, listeners=(), read_timeout=None,
 def _read_q(ds):
     """The present joint angles, read when first asked for (the tare of a tool compensation)."""
     def read():
-        q, qd = np.zeros(3), np.zeros(3)
+        q, qd = np.zeros(ds.n), np.zeros(ds.n)
         ds.read(q, qd)
         return q
     return read
@@ -192,6 +217,9 @@ def open_force_sensor(cfg, ds, cal_file, q_now, *, read_timeout=None, tare=True)
 
     if not ft.port:
         raise ConfigError("drivers.ft.port", None, "the F/T sensor's tty when drivers.ft.enabled")
+    if cfg.robot.urdf is not None:
+        raise ConfigError("drivers.ft.enabled", True, "false with robot.urdf (the F/T sensor "
+                          "and force control are of the 3-link arm)")
     kw = {} if read_timeout is None else {"read_timeout": read_timeout}
     sensor = SerialForceSensor(ft.port, baud=ft.baud, rate_hz=ft.rate_hz, **kw)
     try:
@@ -262,7 +290,6 @@ def build(cfg, *, clock, setup=None, model=None, gains=None, options=None, n_ste
     from firmware_py.executive import Executive, Recorder
     from firmware_py.system.hardware import OffsetAmplifier
 
-    cfg.require_three_joints("the deployed system (nnctl run / nnctl hil)")
     cal_file = load_calibration(cfg)
     if setup is None:
         setup = plan(cfg, model=model, gains=gains, options=options, cal_file=cal_file)
@@ -297,7 +324,7 @@ def build(cfg, *, clock, setup=None, model=None, gains=None, options=None, n_ste
         for sink in getattr(tel, "sinks", None) or ():
             if getattr(sink, "url", None):
                 lines.append(("live view", f"{sink.url} (Foxglove: Open connection)"))
-        rec = Recorder(n_steps + 1)
+        rec = Recorder(n_steps + 1, setup.table.q.shape[1])
         from firmware_py.safety import with_drive_limits
 
         # the clamp is before the codec: never above the drives' range (the calibration's rated
@@ -314,7 +341,8 @@ def build(cfg, *, clock, setup=None, model=None, gains=None, options=None, n_ste
                 except Exception:  # noqa: BLE001
                     pass
         raise
-    if cal_file is not None and setup.model.params.payload > 0:
+    if cal_file is not None and getattr(setup.model, "params", None) is not None and \
+            setup.model.params.payload > 0:
         p = setup.model.params
         lines.append(("model", f"identified payload {p.payload:.4g} kg, friction "
                       + ", ".join(f"{a:.3g}+{b:.3g} qd" for a, b in zip(p.coulomb, p.viscous))))

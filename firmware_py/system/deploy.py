@@ -66,7 +66,7 @@ def preflight(cfg, ds, waive_rt: bool, rt_session, q_start=None) -> list:
            "nodes " + ", ".join(f"{n}: {'answers' if a else 'SILENT'}"
                                 for n, a in zip(ds.node_ids, answered)))
     if q_start is not None and all(answered):
-        q, qd = np.zeros(3), np.zeros(3)
+        q, qd = np.zeros(len(ds.node_ids)), np.zeros(len(ds.node_ids))
         ds.read(q, qd)
         dev = float(np.max(np.abs(q - q_start)))
         _check(report, "start pose", dev <= START_TOLERANCE,
@@ -243,8 +243,8 @@ def _telemetry_status(system, out) -> bool:
 def _ramp_to_zero(ds, tau_last, T, clock):
     """Scale the last command to zero over RAMP_S, one write per period, then brake."""
     n = max(1, int(math.ceil(RAMP_S / T)))
-    q, qd = np.zeros(3), np.zeros(3)
     tau = np.array(tau_last, dtype=float)
+    q, qd = np.zeros(tau.shape[0]), np.zeros(tau.shape[0])
     t_next = clock.now()
     for i in range(n):
         ds.read(q, qd)

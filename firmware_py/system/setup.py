@@ -57,6 +57,77 @@ class RunSetup:
         return reference_at(self.table, self.n_steps)
 
 
+class ArmRunSetup:
+    """:class:`RunSetup` of an n-joint arm from a URDF (issue 19): the n-joint law of
+    :mod:`firmware_py.controllers.nlink` on the arm's :class:`~firmware_py.model.chain.ChainModel`
+    along the tip circle (:class:`firmware_py.trajectories_n.TipCircle`), with the gains, eta
+    and circle ``nnctl simulate --robot`` uses (lab/simulate_n.py: the same controller with the
+    same settings offline, in HIL and on the robot).
+
+    ``robot``: a shipped arm (puma560, panda: its home pose, circle and eta factor) or None with
+    ``urdf`` (a user's arm: ``home`` default the middle of the joint ranges). ``T``: the control
+    period (default the arm's: PUMA 560 5 ms, Panda 1 ms, a URDF 5 ms)."""
+
+    trajectory = "circle"
+
+    def __init__(self, controller: str, *, robot: str | None = None, urdf=None, gains=None,
+                 cycles: int = 2, T: float | None = None, options: dict | None = None,
+                 home=None, radius: float | None = None, kp=None, kd=None):
+        import numpy as np
+
+        from firmware_py.controllers import nlink
+        from firmware_py.controllers.base import GAIN_PRESETS
+        from firmware_py.model import robots
+        from firmware_py.model import urdf as _urdf
+        from firmware_py.model.chain import ChainModel
+        from firmware_py.trajectories_n import CIRCLES, ETA_FACTOR, HOME, TipCircle
+
+        if controller not in nlink.NAMES:
+            raise ConfigError("controller", controller,
+                              "one of " + ", ".join(nlink.NAMES) + " for an n-joint arm")
+        if isinstance(cycles, bool) or int(cycles) != cycles or cycles < 1:
+            raise ConfigError("cycles", cycles, "an integer >= 1")
+        if urdf is not None:
+            self.arm = _urdf.from_file(urdf)
+            self.robot = None
+            if home is None:
+                lo, hi = self.arm.lower, self.arm.upper
+                home = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+            circle = {"radius": 0.2, "T": 0.005}
+        else:
+            if robot not in HOME:
+                raise ConfigError("robot", robot, "puma560 or panda (puma3 is the 3-link arm)")
+            self.arm, self.robot = robots.arm(robot), robot
+            home = HOME[robot] if home is None else home
+            circle = dict(CIRCLES[robot])
+        self.name = self.robot or str(urdf)
+        self.model = ChainModel(self.arm.P, self.arm)
+        self.n = self.arm.n
+        T_default = circle.pop("T")
+        self.T = check_period("T", T_default if T is None else T)
+        if radius is not None:
+            circle["radius"] = radius
+        self.controller_name = controller
+        self.chapter = ctl.CONTROLLERS[controller][1]
+        self.traj = TipCircle(self.model, home, **circle)
+        check_steps("cycles", cycles, self.traj.cycle / self.T * cycles)
+        self.table = self.traj.table(self.T)
+        dkp, dkd = GAIN_PRESETS[default_gains(self.chapter)]
+        g, scale = nlink.scaled_setup(self.model, self.table.q[0], dkp if kp is None else kp,
+                                      dkd if kd is None else kd, controller)
+        self.gains = gains or g
+        options = dict(options or {})
+        if controller in nlink.NEURAL and gains is None:
+            options.setdefault("signal_scale", scale)
+        if controller in nlink.NEURAL and "eta" not in options:
+            options["eta"] = nlink.SCHEMES[controller].eta * ETA_FACTOR.get(self.robot, 1.0)
+        self.controller = ctl.make(controller, self.model, self.gains, self.T, **options)
+        self.n_steps = self.table.n * int(cycles)
+
+    def final_reference(self):
+        return reference_at(self.table, self.n_steps)
+
+
 def _controller_model(model) -> RobotModel:
     if model is None:
         return RobotModel(nominal())
@@ -101,7 +172,10 @@ def tracking_result(setup: RunSetup, rec: Recorder, *, uncertainty: bool,
         "reference": "q_f (4.30)" if chapter == 4 else "q_d",
         "cycles": errs,
     }
-    if setup.model.params != nominal():     # extra key only off the default (JSON stays as it was)
+    arm = getattr(setup, "arm", None)
+    if arm is not None:                     # an arm from a URDF (ArmRunSetup)
+        result.update(robot=setup.name, joints=arm.n)
+    elif setup.model.params != nominal():   # extra key only off the default (JSON stays as it was)
         result["model"] = model_summary(setup.model)
     if stopped_reason:
         result["safe_stop"] = stopped_reason
@@ -115,7 +189,7 @@ def tracking_result(setup: RunSetup, rec: Recorder, *, uncertainty: bool,
 
 
 def reference_at(table, k):
-    r = ctl.Reference()
+    r = ctl.Reference(table.q.shape[1])
     i = k % table.n
     r.q[:], r.qd[:], r.qdd[:] = table.q[i], table.qd[i], table.qdd[i]
     return r
