@@ -32,7 +32,8 @@ import numpy as np
 from firmware_py._jit import ANNOUNCE_ENV, announce_compile
 from firmware_py.errors import ConfigError, check_positive
 from drivers.can_timing import check_bitrate
-from hil.emulator_core import CLOCKS, TRANSPORTS, Emulator, drive_factory  # noqa: F401
+from hil.emulator_core import (CLOCKS, ROBOTS, TRANSPORTS, Emulator, arm_drive_overrides,  # noqa: F401
+                               drive_factory, load_arm)
 from hil.emulator_transports import EmulatorThread, VirtualPort, serve  # noqa: F401
 from hil.emulator_args import add_arguments, add_contact_arguments  # noqa: F401 - re-exported
 from hil.imperfections import Imperfections
@@ -94,14 +95,29 @@ def contact_from_args(args):
         raise ConfigError("contact-" + exc.field.replace("_", "-"), exc.value, exc.allowed) from None
 
 
-def make_emulator(*, clock="lockstep", period=0.005, q0=(0.0, 0.0, 0.0), qd0=(0.0, 0.0, 0.0),
+def make_emulator(*, clock="lockstep", period=0.005, q0=None, qd0=None,
                   seed=0, imperfections="default", bitrate=1_000_000, enforce_timing=None,
                   uncertainty=True, ft=False, ft_rate=1000, ft_baud=921_600, contact=None,
                   truth_capacity=1 << 17, imperfection_overrides: dict | None = None,
-                  ft_noise_pct: float = 0.0):
+                  ft_noise_pct: float = 0.0, robot: str | None = None, urdf=None,
+                  node_ids=None, arm=None):
     """An Emulator with seeded imperfections and (optionally) its F/T sensor pty.
-    ``imperfection_overrides``: fields replacing the seeded ones (e.g. a tool, calibration)."""
-    imp = Imperfections.seeded(seed, imperfections, **(imperfection_overrides or {}))
+    ``imperfection_overrides``: fields replacing the seeded ones (e.g. a tool, calibration).
+    ``robot`` / ``urdf``: the arm (:func:`hil.emulator_core.load_arm`; default the 3-link
+    ``puma3``): n drives with node ids ``node_ids`` (default 1..n), drive scaling from the
+    URDF's effort limits (:func:`hil.emulator_core.arm_drive_overrides`); ``q0``/``qd0`` n
+    values (default the arm's home pose, at rest). ``arm``: an ArmSpec already loaded (instead
+    of ``robot``/``urdf``)."""
+    if arm is None:
+        arm = load_arm(robot, urdf)
+    overrides = dict(imperfection_overrides or {})
+    if arm is not None:
+        if ft or contact is not None or overrides.get("tool_mass", 0.0) > 0.0:
+            raise ConfigError("contact" if contact is not None else "ft" if ft else "tool",
+                              "on", f"off for {arm.name} ({arm.n} joints): the F/T sensor, "
+                              "tool and contact environment are the 3-link arm's")
+        overrides = {**arm_drive_overrides(arm), **overrides}
+    imp = Imperfections.seeded(seed, imperfections, **overrides)
     sensor = None
     if ft:
         from hil.ft_pty import FtSensorPty
@@ -112,12 +128,69 @@ def make_emulator(*, clock="lockstep", period=0.005, q0=(0.0, 0.0, 0.0), qd0=(0.
         emu = Emulator(period=period, clock=clock, q0=q0, qd0=qd0, uncertainty=uncertainty,
                        imperfections=imp, bitrate=bitrate, enforce_timing=enforce_timing,
                        ft=sensor, contact=contact, truth_capacity=truth_capacity,
-                       ft_noise_pct=ft_noise_pct, seed=seed)
+                       ft_noise_pct=ft_noise_pct, seed=seed, arm=arm, node_ids=node_ids)
     except BaseException:
         if sensor is not None:
             sensor.close()
         raise
     return emu, sensor
+
+
+def _floats_n(field: str, text: str | None, n: int):
+    """``text``: n comma-separated finite numbers (None: None)."""
+    if text is None:
+        return None
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise ConfigError(field, text, f"{n} comma-separated numbers (one per joint)") from None
+    if len(v) != n or not all(math.isfinite(x) for x in v):
+        raise ConfigError(field, text, f"{n} comma-separated finite numbers (one per joint)")
+    return v
+
+
+def _node_ids(text: str | None, n: int):
+    if text is None:
+        return None
+    try:
+        ids = tuple(int(x) for x in str(text).split(","))
+    except ValueError:
+        ids = ()
+    if len(ids) != n or len(set(ids)) != n or not all(1 <= i <= 127 for i in ids):
+        raise ConfigError("node-ids", text, f"{n} different comma-separated node ids 1..127 "
+                          "(joints 1..n)")
+    return ids
+
+
+def _arm_args(args, arm) -> None:
+    """What an n-joint arm (``--robot``/``--urdf``) refuses by name and defaults differently:
+    the F/T sensor, tool, contact environment, 3-link trajectories and fault injection are the
+    3-link arm's (hil.environment, hil.ft_pty, hil.faults work on its closed form)."""
+    what = f"{arm.name} ({arm.n} joints)"
+    kind = getattr(args, "contact", "none")
+    if kind not in (None, "none"):
+        raise ConfigError("contact", kind, f"none for {what}: the contact environment is the "
+                          "3-link arm's (--robot puma3)")
+    if args.ft:
+        raise ConfigError("ft", "on", f"off for {what}: the F/T sensor is the 3-link arm's")
+    if getattr(args, "tool", None) is not None:
+        raise ConfigError("tool", args.tool, f"none for {what}: the tool on the F/T sensor is "
+                          "the 3-link arm's")
+    if args.trajectory is not None:
+        raise ConfigError("trajectory", args.trajectory, f"none for {what} (the 3-link "
+                          "trajectories): give the start state with --q0/--qd0")
+    if getattr(args, "faults_json", None):
+        raise ConfigError("faults-json", "a scenario", f"none for {what}: fault injection "
+                          "(hil.faults) is sized for the 3-link arm")
+
+
+def _default_period(arm) -> float:
+    """The arm's ``nnctl simulate`` period: 5 ms, the Panda's 1 ms (trajectories_n.CIRCLES)."""
+    if arm is None or arm.name not in ("puma560", "panda"):
+        return 0.005
+    from firmware_py.trajectories_n import CIRCLES
+
+    return float(CIRCLES[arm.name]["T"])
 
 
 def build(args):
@@ -135,27 +208,40 @@ def build(args):
         raise ConfigError("transport", args.transport, "socketcand, slcan or socketcand,slcan")
     if args.imperfections not in ("default", "none"):
         raise ConfigError("imperfections", args.imperfections, "default or none")
-    check_positive("period", args.period)
+    arm = load_arm(getattr(args, "robot", None), getattr(args, "urdf", None))
+    n = 3 if arm is None else arm.n
+    if arm is None:
+        ft_on = True if args.ft is None else bool(args.ft)
+    else:
+        _arm_args(args, arm)
+        ft_on = False
+    period = _default_period(arm) if args.period is None else args.period
+    check_positive("period", period)
     check_bitrate(args.bitrate)
-    if args.ft:
+    if ft_on:
         ftp.check_stream_config(args.ft_rate, args.ft_baud)
-    q0, qd0 = _floats3("q0", args.q0), _floats3("qd0", args.qd0)
+    node_ids = _node_ids(getattr(args, "node_ids", None), n)
+    if arm is None:
+        q0, qd0 = _floats3("q0", args.q0), _floats3("qd0", args.qd0)
+    else:
+        q0, qd0 = _floats_n("q0", args.q0, n), _floats_n("qd0", args.qd0, n)
     if args.trajectory is not None:
         from firmware_py import trajectories
 
-        table = trajectories.make(args.trajectory, chapter=args.chapter).table(args.period)
+        table = trajectories.make(args.trajectory, chapter=args.chapter).table(period)
         q0, qd0 = tuple(table.q[0]), tuple(table.qd[0])
     enforce = {"auto": None, "on": True, "off": False}[args.enforce_timing]
     contact = contact_from_args(args)
     noise_pct = getattr(args, "ft_noise_pct", 0.0)
     if not (math.isfinite(noise_pct) and 0.0 <= noise_pct <= 0.5):
         raise ConfigError("ft-noise-pct", noise_pct, "a fraction in [0, 0.5] (0.01 = 1 %)")
-    emu, ft = make_emulator(clock=args.clock, period=args.period, q0=q0, qd0=qd0, seed=args.seed,
+    emu, ft = make_emulator(clock=args.clock, period=period, q0=q0, qd0=qd0, seed=args.seed,
                             imperfections=args.imperfections, bitrate=args.bitrate,
                             enforce_timing=enforce, uncertainty=not args.no_uncertainty,
-                            ft=args.ft, ft_rate=args.ft_rate, ft_baud=args.ft_baud,
+                            ft=ft_on, ft_rate=args.ft_rate, ft_baud=args.ft_baud,
                             truth_capacity=args.truth_capacity, contact=contact,
-                            ft_noise_pct=noise_pct, imperfection_overrides=_tool_from_args(args))
+                            ft_noise_pct=noise_pct, imperfection_overrides=_tool_from_args(args),
+                            arm=arm, node_ids=node_ids)
     if getattr(args, "faults_json", None):
         from hil.faults import attach_emulator_faults
 
@@ -231,6 +317,7 @@ def run(args) -> int:
         gc.collect()
         gc.freeze()     # everything allocated so far is permanent: later collections stay short
         info = {"event": "ready", "pid": os.getpid(), "clock": emu.clock, "period": emu.period,
+                "robot": emu.robot, "joints": emu.n, "node_ids": list(emu.node_ids),
                 "bitrate": emu.bitrate, "sched": sched, "endpoints": endpoints(server, slcan, ft)}
         sys.stdout.write(json.dumps(info) + "\n")
         sys.stdout.flush()

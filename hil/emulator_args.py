@@ -11,6 +11,8 @@ import argparse
 # hil.environment.ALL_SURFACES and PROFILES
 ALL_SURFACES = ("flat", "tilted", "crack", "sine", "curved")
 PROFILES = ("7.43", "7.85", "7.93", "8.45")
+# hil.emulator_core.ROBOTS (tests/test_emulator_n.py checks they agree)
+ROBOTS = ("puma3", "puma560", "panda")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,8 +25,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--token-file", default=None,
                    help="socketcand clients must present this file's token (< open can0 TOKEN >;"
                         " default: $NNCTL_SOCKETCAND_TOKEN if set, else no token)")
+    p.add_argument("--robot", default="puma3",
+                   help="the arm: puma3 (the thesis's 3 links, closed form; default), puma560 "
+                        "(6 joints), panda (7): one CiA 402 drive per joint, node ids 1..n")
+    p.add_argument("--urdf", default=None, metavar="PATH",
+                   help="a serial arm from this URDF instead of --robot (n joints, n drives)")
+    p.add_argument("--node-ids", default=None, metavar="ID1,...,IDn",
+                   help="CAN node ids of joints 1..n (default 1..n)")
     p.add_argument("--clock", default="lockstep", help="lockstep or realtime")
-    p.add_argument("--period", type=float, default=0.005, help="control period T in s")
+    p.add_argument("--period", type=float, default=None,
+                   help="control period T in s (default: 0.005; panda 0.001, as nnctl simulate)")
     p.add_argument("--bitrate", type=int, default=1_000_000, help="CAN bit rate (default 1 Mbit/s)")
     p.add_argument("--enforce-timing", choices=["auto", "on", "off"], default="auto",
                    help="serialise frames at the bit rate (auto: on in realtime)")
@@ -33,11 +43,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trajectory", default=None,
                    help="start on this trajectory (q0, qd0 of its first sample)")
     p.add_argument("--chapter", type=int, default=4, help="chapter variant of the trajectory")
-    p.add_argument("--q0", default=None, help="initial joint angles q1,q2,q3 (rad)")
-    p.add_argument("--qd0", default=None, help="initial joint velocities (rad/s)")
+    p.add_argument("--q0", default=None,
+                   help="initial joint angles q1,...,qn (rad; default 0 for puma3, else the "
+                        "arm's home pose)")
+    p.add_argument("--qd0", default=None, help="initial joint velocities qd1,...,qdn (rad/s)")
     p.add_argument("--no-uncertainty", action="store_true", help="plant = nominal model")
-    p.add_argument("--ft", dest="ft", action="store_true", default=True,
-                   help="serve the F/T sensor on a pty (default)")
+    p.add_argument("--ft", dest="ft", action="store_true", default=None,
+                   help="serve the F/T sensor on a pty (default for puma3; 3-link arm only)")
     p.add_argument("--no-ft", dest="ft", action="store_false")
     p.add_argument("--ft-rate", type=int, default=1000, help="F/T output rate, Hz")
     p.add_argument("--ft-baud", type=int, default=921_600, help="F/T sensor baud rate")

@@ -1,4 +1,10 @@
-"""The HIL emulator's bus side: three CiA 402 drives on one CAN bus, the clock, the bus model.
+"""The HIL emulator's bus side: n CiA 402 drives on one CAN bus, the clock, the bus model.
+
+n = 3 (node ids 1, 2, 3) for the thesis's arm (the closed-form plant of hil/plant.py, the
+default); an arm from a URDF (:func:`load_arm`: ``--robot puma560|panda`` or ``--urdf``) has one
+drive per joint, node ids 1..n, every node the same EDS and mapping, and the true plant
+:class:`hil.plant_n.PlantN` with the robot's default payload and friction (the world of
+``nnctl simulate --robot``).
 
 :class:`Emulator` is transport-free: feed it received frames (:meth:`Emulator.on_frame`) and
 the time (:meth:`Emulator.poll`), take the frames to transmit (:meth:`Emulator.pop_due`). Each
@@ -48,6 +54,50 @@ CLOCKS = ("lockstep", "realtime")
 TRANSPORTS = ("socketcand", "slcan", "virtual")
 #: emulated drives' serial numbers (0x1018:04): SERIAL_BASE + node id
 SERIAL_BASE = 0x00010000
+#: the robot names of ``--robot``: puma3 (the closed form, 3 drives) and the shipped URDF arms
+ROBOTS = ("puma3", "puma560", "panda")
+DEFAULT_ROBOT = "puma3"
+
+
+class ArmSpec:
+    """An arm from a URDF as the emulator serves it: ``name`` (robot name or the URDF path),
+    ``arm`` (:class:`firmware_py.model.urdf.Arm`), ``unc`` (the true plant's payload and
+    friction: :mod:`firmware_py.model.robots`), ``home`` (the default start pose)."""
+
+    def __init__(self, name: str, arm, unc, home):
+        self.name, self.arm, self.unc = name, arm, unc
+        self.home = tuple(float(v) for v in home)
+
+    @property
+    def n(self) -> int:
+        return self.arm.n
+
+
+def load_arm(robot: str | None = None, urdf_path=None) -> ArmSpec | None:
+    """The arm of ``--robot`` / ``--urdf`` (None: the 3-link closed form, ``puma3``).
+    ConfigError (exit 2) naming the flag: an unknown robot, both flags, a URDF the firmware
+    cannot run (its named URDFError)."""
+    robot = DEFAULT_ROBOT if robot is None else robot
+    if robot not in ROBOTS:
+        raise ConfigError("robot", robot, "one of " + ", ".join(ROBOTS))
+    if urdf_path is not None:
+        if robot != DEFAULT_ROBOT:
+            raise ConfigError("urdf", urdf_path, f"either --robot {robot} or --urdf, not both")
+        import numpy as _np
+
+        from firmware_py.model import robots, urdf
+
+        arm = urdf.from_file(urdf_path)
+        lo, hi = arm.lower, arm.upper     # home: the middle of the joint ranges (as simulate)
+        home = _np.where(_np.isfinite(lo) & _np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+        return ArmSpec(str(urdf_path), arm, robots.default_uncertainty(arm), home)
+    if robot == DEFAULT_ROBOT:
+        return None
+    from firmware_py.model import robots
+    from firmware_py.trajectories_n import HOME
+
+    arm = robots.arm(robot)
+    return ArmSpec(robot, arm, robots.uncertainty(robot, arm), HOME[robot])
 
 
 def drive_factory(imp: Imperfections, j: int, node_id: int, period: float,
@@ -63,6 +113,43 @@ def drive_factory(imp: Imperfections, j: int, node_id: int, period: float,
     return f
 
 
+def _count(n: int) -> str:
+    return {3: "three"}.get(n, str(n))
+
+
+def _joint_vector(field: str, default, value, n: int) -> np.ndarray:
+    """``value`` (None: ``default``) as n finite floats; ConfigError naming ``field``."""
+    v = np.array(default if value is None else value, float).ravel()
+    if v.size != n or not np.all(np.isfinite(v)):
+        raise ConfigError(field, value, f"{n} finite numbers (one per joint)")
+    return v
+
+
+def arm_drive_overrides(arm: ArmSpec) -> dict:
+    """The per-drive fields of an arm from a URDF (for :class:`hil.imperfections.Imperfections`):
+    rated torque 0x6076 = effort / 3 (mN m), so that the drives' 3x peak (the amplifier's limit
+    and 0x6072 = 3000 per mille in the default profile) is the URDF's effort limit, as the PUMA
+    table's 100 / 200 / 100 N m and 3x peak are for the 3-link arm; the encoder index's gear
+    ratios (hil.imperfections.GEAR_RATIOS, else 100). A joint without a finite effort limit is
+    refused by name."""
+    from hil.imperfections import DEFAULT_GEAR_RATIO, GEAR_RATIOS, TORQUE_LIMIT_X_RATED
+
+    a = arm.arm
+    rated = []
+    for name, e in zip(a.joints, a.effort):
+        e = float(e)
+        if not (math.isfinite(e) and e > 0.0):
+            raise ConfigError(f"urdf joint {name} limit effort", e, "a finite effort limit > 0 "
+                              "(the drive's rated torque 0x6076 is effort / 3)")
+        r = round(e / TORQUE_LIMIT_X_RATED * 1000.0) / 1000.0    # what 0x6076 (mN m) holds
+        if not 0.001 <= r <= 4_294_967.295:
+            raise ConfigError(f"urdf joint {name} limit effort", e, "0.003 .. 1.2e7 (0x6076: "
+                              "effort / 3 in mN m, UNSIGNED32)")
+        rated.append(r)
+    gear = GEAR_RATIOS.get(arm.name, (DEFAULT_GEAR_RATIO,) * a.n)
+    return {"rated_torque": tuple(rated), "gear_ratio": tuple(gear)}
+
+
 #: arbitration id of an ``Emulator.out`` entry whose data is one raw transport line, sent as is
 #: by the socketcand transport and skipped by the others (fault injection: ``can_garbage``)
 RAW_LINE = -1
@@ -70,27 +157,52 @@ RAW_LINE = -1
 class Emulator:
     faults = None       # hil.faults.EmulatorFaults (fault injection hooks), None: no faults
 
-    def __init__(self, *, period: float = 0.005, clock: str = "lockstep", node_ids=(1, 2, 3),
-                 q0=(0.0, 0.0, 0.0), qd0=(0.0, 0.0, 0.0), uncertainty: bool = True,
+    def __init__(self, *, period: float = 0.005, clock: str = "lockstep", node_ids=None,
+                 q0=None, qd0=None, uncertainty: bool = True,
                  payload: float = 10.0, friction=(5.0, 8.0),
                  imperfections: Imperfections | None = None, bitrate: int = 1_000_000,
                  enforce_timing: bool | None = None, heartbeat_period: float = 0.1,
                  rpdo_timeout: int | None = 20, contact=None, ft=None,
                  truth_capacity: int = 1 << 17, time_fn=time.perf_counter,
-                 ft_noise_pct: float = 0.0, seed: int | None = 0, wall_fn=time.time):
+                 ft_noise_pct: float = 0.0, seed: int | None = 0, wall_fn=time.time,
+                 arm: ArmSpec | None = None):
+        """``arm`` (:func:`load_arm`): an arm from a URDF, n drives; None: the 3-link arm
+        (``payload``, ``friction``: its true plant's). ``node_ids``: joint j's node id
+        (default 1..n); ``q0``/``qd0``: n values (default the arm's home pose / 0)."""
         if clock not in CLOCKS:
             raise ConfigError("clock", clock, "one of " + ", ".join(CLOCKS))
         self.period = check_positive("period", period)
         self.clock = clock
         self.lockstep = clock == "lockstep"
+        self.arm = arm
+        self.robot = DEFAULT_ROBOT if arm is None else arm.name
+        nj = self.n = 3 if arm is None else arm.n
+        if node_ids is None:
+            node_ids = tuple(range(1, nj + 1))
         ids = tuple(cp.check_node_id(n, "node_id") for n in node_ids)
-        if len(ids) != 3 or len(set(ids)) != 3:
-            raise ConfigError("node_ids", node_ids, "three different node ids (joints 1, 2, 3)")
+        if len(ids) != nj or len(set(ids)) != nj:
+            raise ConfigError("node_ids", node_ids, f"{_count(nj)} different node ids (joints "
+                              f"1..{nj})" if nj != 3 else "three different node ids (joints 1, 2, 3)")
         self.node_ids = ids
-        self.imp = imperfections or Imperfections.ideal()
-        self.params = true_robot(payload, *friction) if uncertainty else nominal()
-        self.q0 = np.array(q0, float)
-        self.qd0 = np.array(qd0, float)
+        self.imp = imperfections or (Imperfections.ideal() if arm is None else
+                                     Imperfections.ideal(**arm_drive_overrides(arm)))
+        if self.imp.joints != nj:
+            raise ConfigError("imperfections", f"{self.imp.joints} joints", f"{nj} (the arm's)")
+        if arm is None:
+            self.params = true_robot(payload, *friction) if uncertainty else nominal()
+            true_arm = None
+        else:
+            if contact is not None or ft is not None or self.imp.tool_mass > 0.0:
+                raise ConfigError("contact" if contact is not None else "ft" if ft is not None
+                                  else "tool", "on", f"off for {self.robot} ({nj} joints): the "
+                                  "F/T sensor, tool and contact environment are the 3-link arm's")
+            from hil.plant_n import true_arm as _true_arm
+
+            self.params = None
+            true_arm = _true_arm(arm.arm, arm.unc, uncertainty)
+        self.uncertainty = bool(uncertainty)
+        self.q0 = _joint_vector("q0", (0.0,) * 3 if arm is None else arm.home, q0, nj)
+        self.qd0 = _joint_vector("qd0", (0.0,) * nj, qd0, nj)
         self.contact = contact
         self.ft = ft
         if not (isinstance(ft_noise_pct, (int, float)) and 0.0 <= ft_noise_pct <= 0.5):
@@ -110,7 +222,8 @@ class Emulator:
         self.mech = Mechanics(self.params, self.period, self.q0, self.qd0, contact=contact,
                               imperfections=self.imp, truth_capacity=truth_capacity,
                               ft_noise_pct=self.ft_noise_pct,
-                              noise_seed=None if seed is None else [int(seed), 31337])
+                              noise_seed=None if seed is None else [int(seed), 31337],
+                              true_arm=true_arm)
         self._now = 0.0
         self.nodes = [DriveNode(n, j, self._send_now,
                                 drive_factory(self.imp, j, n, self.period, heartbeat_period,
@@ -295,7 +408,7 @@ class Emulator:
             self.started = True
             self.t_start_wall = now
             self._t_phys = now
-            for j in range(3):
+            for j in range(self.n):
                 self._update_torque(j)
 
     # ------------------------------------------------------------------------------ input
@@ -390,7 +503,7 @@ class Emulator:
                 self.started = True
                 self.t_start_wall = now
                 self.mech.restart_noise()
-                for j in range(3):
+                for j in range(self.n):
                     self._update_torque(j)
         else:
             self._advance_to(now)
@@ -519,6 +632,7 @@ class Emulator:
             duration = (now - self.t_start_wall) if self.t_start_wall is not None else 0.0
         load = self.bus_bits_running / self.bitrate / duration if duration > 0 else 0.0
         return {
+            "robot": self.robot, "joints": self.n, "node_ids": list(self.node_ids),
             "clock": self.clock, "period": self.period, "session": self.sessions,
             "started": self.started, "syncs": self.syncs, "syncs_running": self.syncs_running,
             "frames_rx": self.frames_rx, "frames_tx": self.frames_tx, "nmt_rx": self.nmt_rx,

@@ -35,7 +35,23 @@ FT_NOISE_STD = (0.05, 0.002)          # N, N m
 #: gear ratios of the PUMA 560 joints 1..3: the motor encoder's index signal repeats every
 #: 2 pi / N of joint angle (the homing reference; see docs/calibration.md)
 GEAR_RATIO = (62.61, 107.36, 53.69)
+#: the full PUMA 560's six (Corke's Robotics Toolbox; joints 1..3 as above) and the index period
+#: of an arm with no table (the emulator's encoder index only: homing is a 3-link procedure)
+GEAR_RATIOS = {"puma3": GEAR_RATIO, "puma560": GEAR_RATIO + (76.04, 71.92, 76.69)}
+DEFAULT_GEAR_RATIO = 100.0
 TOOL_MASS_RANGE = (0.5, 2.0)          # kg, drawn by draw_tool(seed)
+#: the per-joint fields (one entry a joint; their count is the arm's: len(rated_torque))
+JOINT_FIELDS = ("counts_per_rad", "rated_torque", "zero_offset_counts", "amp_gain", "amp_offset",
+                "torque_limit", "gear_ratio")
+
+
+def joint_defaults(n: int) -> dict:
+    """The ideal per-joint fields of an n-joint arm (n = 3: the class defaults, the PUMA's)."""
+    if n == 3:
+        return {}
+    return {"counts_per_rad": (DEFAULT_COUNTS_PER_RAD,) * n, "rated_torque": (100.0,) * n,
+            "zero_offset_counts": (0,) * n, "amp_gain": (1.0,) * n, "amp_offset": (0.0,) * n,
+            "torque_limit": (math.inf,) * n, "gear_ratio": (DEFAULT_GEAR_RATIO,) * n}
 
 
 def _vec(name, v, n):
@@ -66,33 +82,52 @@ class Imperfections:
     velocity_step_counts_s: int = 100
 
     def __post_init__(self):
-        for name, n in (("counts_per_rad", 3), ("rated_torque", 3), ("amp_gain", 3),
-                        ("amp_offset", 3), ("torque_limit", 3), ("ft_bias", 6), ("ft_noise", 6),
-                        ("gear_ratio", 3), ("tool_cog", 3)):
+        j = len(tuple(self.rated_torque))         # the arm's joints (3: the PUMA's first three)
+        if j < 1:
+            raise ConfigError("rated_torque", self.rated_torque, "one rated torque per joint")
+        for name, n in (("counts_per_rad", j), ("rated_torque", j), ("amp_gain", j),
+                        ("amp_offset", j), ("torque_limit", j), ("ft_bias", 6), ("ft_noise", 6),
+                        ("gear_ratio", j), ("tool_cog", 3)):
             object.__setattr__(self, name, _vec(name, getattr(self, name), n))
-        object.__setattr__(self, "zero_offset_counts", tuple(int(x) for x in self.zero_offset_counts))
+        zero = tuple(int(x) for x in self.zero_offset_counts)
+        if len(zero) != j:
+            raise ConfigError("zero_offset_counts", self.zero_offset_counts, f"{j} integers")
+        object.__setattr__(self, "zero_offset_counts", zero)
         step = self.velocity_step_counts_s
         if isinstance(step, bool) or not isinstance(step, int) or not 1 <= step <= 10_000:
             raise ConfigError("velocity_step_counts_s", step, "an integer in 1..10000 counts/s")
 
+    @property
+    def joints(self) -> int:
+        return len(self.rated_torque)
+
     @classmethod
     def ideal(cls, **overrides) -> "Imperfections":
-        return cls(**overrides)
+        """Only what the protocol imposes; an n-joint arm: pass its n rated torques (the other
+        per-joint fields default to n entries)."""
+        n = len(tuple(overrides.get("rated_torque", DEFAULT_RATED_TORQUE)))
+        return cls(**{**joint_defaults(n), **overrides})
 
     @classmethod
     def seeded(cls, seed: int = 0, profile: str = "default", **overrides) -> "Imperfections":
+        """The ``profile`` drawn from ``seed``; n joints = len(``rated_torque``) (default the
+        PUMA's 3). The draws, per joint: zero offsets, gains, offsets (n each, in that order),
+        then the F/T bias: for 3 joints the stream of every earlier version."""
         if profile not in PROFILES:
             raise ConfigError("imperfections", profile, "one of " + ", ".join(PROFILES))
+        n = len(tuple(overrides.get("rated_torque", DEFAULT_RATED_TORQUE)))
+        base = joint_defaults(n)
         if profile == "none":
-            return cls(seed=seed, **overrides)
+            return cls(seed=seed, **{**base, **overrides})
         rng = np.random.default_rng(seed)
         rated = np.array(overrides.get("rated_torque", DEFAULT_RATED_TORQUE), float)
         fb, tb = FT_BIAS_MAX
         fields = dict(
+            base,
             zero_offset_counts=tuple(int(x) for x in rng.integers(-ZERO_OFFSET_MAX_COUNTS,
-                                                                 ZERO_OFFSET_MAX_COUNTS + 1, 3)),
-            amp_gain=tuple(1.0 + rng.uniform(-GAIN_ERROR_MAX, GAIN_ERROR_MAX, 3)),
-            amp_offset=tuple(rng.uniform(-OFFSET_MAX_FRACTION, OFFSET_MAX_FRACTION, 3) * rated),
+                                                                 ZERO_OFFSET_MAX_COUNTS + 1, n)),
+            amp_gain=tuple(1.0 + rng.uniform(-GAIN_ERROR_MAX, GAIN_ERROR_MAX, n)),
+            amp_offset=tuple(rng.uniform(-OFFSET_MAX_FRACTION, OFFSET_MAX_FRACTION, n) * rated),
             torque_limit=tuple(TORQUE_LIMIT_X_RATED * rated),
             ft_bias=tuple(np.concatenate([rng.uniform(-fb, fb, 3), rng.uniform(-tb, tb, 3)])),
             ft_noise=(FT_NOISE_STD[0],) * 3 + (FT_NOISE_STD[1],) * 3,

@@ -4,6 +4,10 @@
 the torque each drive's power stage produces, the holding brakes (a joint whose drive does not
 apply torque is held: q fixed, qd = 0), the wrench at the F/T sensor and the record of true
 states. It knows nothing of CAN: the emulator tells it the torques and when to step.
+
+An arm from a URDF (``true_arm=(P, F)``: the packed true arm and its friction table, see
+:func:`hil.plant_n.true_arm`) runs :class:`hil.plant_n.PlantN` instead, n joints; the F/T
+sensor, the tool and the contact environment are the 3-link arm's only (refused before here).
 """
 from __future__ import annotations
 
@@ -16,8 +20,13 @@ from hil.plant import Plant
 
 class Mechanics:
     def __init__(self, params, period: float, q0, qd0, *, contact=None, imperfections,
-                 truth_capacity: int, ft_noise_pct: float = 0.0, noise_seed=None):
+                 truth_capacity: int, ft_noise_pct: float = 0.0, noise_seed=None,
+                 true_arm=None):
         self.params = params
+        self.true_arm = true_arm
+        self.n = 3 if true_arm is None else int(true_arm[0][0])
+        if true_arm is not None and (contact is not None or imperfections.tool_mass > 0.0):
+            raise ValueError("contact and tool: 3-link arm only")
         self.period = period
         self.q0 = np.array(q0, float)
         self.qd0 = np.array(qd0, float)
@@ -31,7 +40,12 @@ class Mechanics:
         self._R = np.zeros((3, 3))
         self.reset()
 
-    def _plant(self) -> Plant:
+    def _plant(self):
+        if self.true_arm is not None:
+            from hil.plant_n import PlantN
+
+            P, F = self.true_arm
+            return PlantN(P, F, self.period, q0=self.q0, qd0=self.qd0)
         kwargs = {"q0": self.q0, "qd0": self.qd0}
         if self.contact is not None:
             kwargs["contact"] = self.contact
@@ -46,14 +60,15 @@ class Mechanics:
     def reset(self) -> None:
         """Power-cycle: plant at its initial state, no torque, brakes released, no record."""
         self.plant = self._plant()
-        self.tau = np.zeros(3)               # torque acting on the plant, N m
-        self.braked = np.zeros(3, dtype=bool)
-        self.q_hold = np.zeros(3)
+        j = self.n
+        self.tau = np.zeros(j)               # torque acting on the plant, N m
+        self.braked = np.zeros(j, dtype=bool)
+        self.q_hold = np.zeros(j)
         n = self.truth_capacity
         self.truth_t = np.zeros(n)
-        self.truth_q = np.zeros((n, 3))
-        self.truth_qd = np.zeros((n, 3))
-        self.truth_tau = np.zeros((n, 3))
+        self.truth_q = np.zeros((n, j))
+        self.truth_qd = np.zeros((n, j))
+        self.truth_tau = np.zeros((n, j))
         self.truth_f = np.zeros((n, 3)) if self.contact is not None else None
         self.truth_n = 0
         self.wrench = np.zeros(6)
@@ -86,7 +101,7 @@ class Mechanics:
         p.command(self.tau)
         p.advance(h)
         if self.braked.any():
-            for j in range(3):
+            for j in range(self.n):
                 if self.braked[j]:
                     p.q[j] = self.q_hold[j]
                     p.qd[j] = 0.0

@@ -344,3 +344,15 @@ class PlantN:
             c_world = self._W[i, 21:24] * m + R @ hvec
             pot -= g @ c_world
         return 0.5 * self.qd @ M @ self.qd + pot
+
+
+def true_arm(arm, unc, uncertainty: bool = True):
+    """(P, F) of the true plant of ``arm`` (a :class:`firmware_py.model.urdf.Arm`): the nominal
+    URDF plus ``unc``'s payload and friction (a :class:`firmware_py.model.robots.Uncertainty`),
+    or the nominal arm without friction (``uncertainty`` false). The world of ``nnctl simulate
+    --robot`` (lab/simulate_n.py: ArmSetup.plant) and of the emulator (``--robot``/``--urdf``)."""
+    n = arm.n
+    if not uncertainty:
+        return np.array(arm.P, float), friction_table(n)
+    return (with_payload(arm.P, unc.payload),
+            friction_table(n, unc.coulomb, unc.viscous, unc.width, unc.offset))
