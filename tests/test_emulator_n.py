@@ -233,6 +233,35 @@ def test_panda_seven_nodes_identity_state_machine_pdos_and_joint_mapping(panda):
     assert tr["q"].shape[1] == n and tr["tau"].shape[1] == n
 
 
+def test_realtime_clock_serves_the_puma560():
+    """Real time: the physics follows the wall clock between events, six drives enabled."""
+    emu, _ = make_emulator(robot="puma560", clock="realtime", imperfections="none")
+    ch = _channel("rt")
+    th = EmulatorThread(emu, ch).start()
+    net = canopen.Network()
+    net.connect(interface="virtual", channel=ch, receive_own_messages=False)
+    try:
+        ids = list(range(1, 7))
+        drives = _arm_drives(net, ids, [0] * 6)
+        net.sync.start(0.005)
+        try:
+            for d in drives:
+                d.state = "OPERATION ENABLED"
+            assert all(d.state == "OPERATION ENABLED" for d in drives)
+            assert _wait(lambda: emu.mech.truth_n > 20)
+        finally:
+            net.sync.stop()
+        time.sleep(0.05)
+        tr = emu.truth()
+        assert tr["q"].shape[1] == 6 and np.all(np.diff(tr["t"]) > 0)
+        assert emu.plant.t > 0.05                      # wall-clock physics, not per SYNC
+        assert np.max(np.abs(tr["q"][-1] - emu.q0)) > 1e-6   # unheld, the arm moves
+        assert emu.stats()["faults"] == [[]] * 6
+    finally:
+        net.disconnect()
+        th.stop()
+
+
 def test_emulator_process_over_socketcand_report_and_truth_have_n_joints(tmp_path):
     from hil.emulator_process import EmulatorProcess
 
