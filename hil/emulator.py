@@ -8,6 +8,16 @@ the ``canopen`` library's SDO server, NMT, CiA 402, PDOs compiled from the mappi
 states), :mod:`hil.emulator_transports` (:func:`serve`, :class:`EmulatorThread`: socketcand,
 SLCAN, virtual, F/T pty). This module builds them from the command line and runs the process.
 
+The arm: ``--robot puma3`` (default: the thesis's 3 links, closed form, node ids 1, 2, 3, the
+PUMA table of drive ratings) or an arm from a URDF, ``--robot puma560|panda`` / ``--urdf PATH``:
+n drives (node ids 1..n, ``--node-ids``), the same EDS and mapping on each, the true plant
+:class:`hil.plant_n.PlantN` of ``nnctl simulate --robot`` (the robot's default payload and
+friction), the period of ``nnctl simulate`` unless ``--period`` (PUMA 560 5 ms, Panda 1 ms),
+``--q0``/``--qd0`` n values (default the arm's home pose), rated torque 0x6076 = the URDF's
+effort limit / 3 with the 3x peak (0x6072 = 3000 per mille in the default profile) at the
+effort limit. The F/T sensor (off by default), tool, contact environment, 3-link trajectories
+and fault injection are the 3-link arm's: refused by name (exit 2) for n joints.
+
 Contact: ``contact`` (e.g. :class:`hil.environment.Environment`; ``nnctl emulate --contact``)
 is handed to the plant, which evaluates the contact force in every RK4 stage. The F/T sensor
 streams the true contact force in the *sensor frame* (:func:`firmware_py.model.kinematics.sensor_rotation`
