@@ -154,8 +154,9 @@ class HilRun:
         else:
             argv = ["--transport", o.transport, "--port", "0", "--clock", o.clock,
                     "--period", repr(self.T),
-                    "--q0", ",".join(repr(float(v)) for v in q0),
-                    "--qd0", ",".join(repr(float(v)) for v in qd0),
+                    # "--q0=...": a first value below zero is not an option
+                    "--q0=" + ",".join(repr(float(v)) for v in q0),
+                    "--qd0=" + ",".join(repr(float(v)) for v in qd0),
                     "--seed", str(o.seed), "--imperfections", o.imperfections,
                     "--bitrate", str(can.bitrate), "--report", self.report_path,
                     "--truth", self.truth_path, "--truth-capacity", str(truth_capacity),

@@ -384,7 +384,7 @@ def _run_arm(args) -> int:
                                        "rate_hz": rate, "cycles": args.cycles},
                         "drivers.can": {"interface": args.transport, "bitrate": args.bitrate,
                                         "node_ids": list(node_ids)}},
-                       "nnctl hil", bus_timing=args.clock != "realtime")
+                       "nnctl hil", bus_timing=args.clock == "realtime")
     relaxed = bool(args.no_limits)
     safety = run_safety(limits.arm_limits(setup.arm), relaxed=True) if relaxed else None
     from nnctl.progress import Bar, enabled
