@@ -553,6 +553,9 @@ class HilRun:
                             "torque_saturated": emu.get("torque_saturated"),
                             "calibration": di["calibration"],
                             "imperfections": emu.get("imperfections")}
+        if getattr(s.setup, "arm", None) is not None:     # an n-joint arm: n nodes both sides
+            result["drives"]["node_ids"] = list(di["node_ids"])
+            result["hil"]["emulator_node_ids"] = (self.proc_info or {}).get("node_ids")
         if self.ft_stats is not None:
             result["ft"] = self.ft_stats
         ts = getattr(self, "telemetry_status", None)      # None: no telemetry configured
