@@ -2,7 +2,7 @@
 
 * ``robot.urdf`` is parsed on load: a bad URDF is refused with the URDF's named error under the
   field ``robot.urdf``; what must match the joint count (kp/kd, node_ids, [[drivers.can.nodes]],
-  the scheme) is checked against it; the 3-link wiring (nnctl hil / run) refuses it by name.
+  the scheme) is checked against it; nnctl hil / run size their wiring from it.
 * The bus load of the bus description (SYNC + every node's PDOs per cycle, heartbeats) is
   refused over 100 % without stuff bits and warned about over 100 % with worst-case stuffing.
 """
@@ -78,11 +78,11 @@ def test_a_bad_urdf_in_the_config_is_refused_with_its_named_error(tmp_path):
 
 
 @needs_pin
-def test_the_three_link_wiring_refuses_an_arm_from_a_urdf():
+def test_the_wiring_takes_an_arm_from_a_urdf_sized_n():
+    """nnctl hil / nnctl run accept it (issue 19 item 5): n node ids, the URDF's limits."""
     cfg = parse_config(toml(f'urdf = "{PANDA}"', 'name = "rct1"\nrate_hz = 200'))
-    with pytest.raises(ConfigError) as e:
-        cfg.hil_options()
-    assert e.value.field == "robot.urdf"
+    assert cfg.hil_options()["node_ids"] == tuple(range(1, 8))
+    assert cfg.safety_config().joints == 7
 
 
 @needs_pin
