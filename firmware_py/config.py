@@ -23,7 +23,8 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
                   uncertainty (bool), urdf (an existing .urdf: a serial arm of n joints, parsed
                   on load, a bad one refused with the URDF's named error; then controller.name
                   is an n-joint scheme, trajectory circle, kp/kd 1 or n numbers, node_ids /
-                  [[drivers.can.nodes]] n, and [limits] joint vectors come from the URDF)
+                  [[drivers.can.nodes]] n, and [limits] joint vectors come from the URDF),
+                  home (with urdf: n rad, the tip circle's centre pose), radius (m, 0..2)
     [controller]  name* (a scheme), trajectory, gains (preset) | kp + kd (1 or n numbers > 0),
                   rate_hz (1..10000), cycles (>= 1), sync_offset (0..0.1 s)
     [nn]          eta (0, 10], alpha [0, 1), n_hidden 1..256, allow_unstable
@@ -218,6 +219,10 @@ SCHEMA: dict = {
         "uncertainty": (_bool, True, False),
         # a serial arm of the user's own: parsed and refused with a named error on load
         "urdf": (_path((".urdf",), must_exist=True), None, False),
+        # with urdf: the tip circle's centre pose (n joint values, rad; default the middle of
+        # the joint ranges) and radius (m), as nnctl simulate --urdf --home --radius
+        "home": (_vec(_JOINT_COUNTS, _finite, "finite numbers (rad, one a joint)"), None, False),
+        "radius": (_num(0.0, 2.0, lo_open=True, unit="m"), None, False),
     },
     "controller": {
         "name": (_Lazy(_controllers, _choice), None, True),
@@ -712,6 +717,10 @@ def _joints(s: dict) -> int:
     rob, c, lim = s["robot"], s["controller"], s["limits"]
     if rob.urdf is None:
         n = 3
+        for k in ("home", "radius"):
+            if k in rob.given:
+                raise ConfigError(f"robot.{k}", getattr(rob, k), "unset without robot.urdf "
+                                  "(the tip circle of an arm from a URDF)")
     else:
         from firmware_py.model import urdf
 
@@ -730,6 +739,8 @@ def _joints(s: dict) -> int:
         if c.trajectory != "circle":
             raise ConfigError("controller.trajectory", c.trajectory,
                               "circle (the tip circle of an arm from a URDF)")
+        if rob.home is not None and len(rob.home) != n:
+            raise ConfigError("robot.home", list(rob.home), f"{n} joint values (rad)")
         for k in ("q_min", "q_max", "qd_max", "tau_max", "tau_rate_max"):
             if k in lim.given:
                 raise ConfigError(f"limits.{k}", list(getattr(lim, k)), "unset with robot.urdf "

@@ -310,7 +310,7 @@ def _run(args) -> int:
     return _report(args, r, relaxed, source)           # as nnctl run (docs/reliability.md)
 
 
-def _arm_setup(args, urdf):
+def _arm_setup(args, urdf, cfg=None):
     """The n-joint run (firmware_py.system.setup.ArmRunSetup) of --robot / --urdf / a config's
     robot.urdf, with nnctl simulate --robot's gains, eta, circle and period."""
     from firmware_py.system.setup import ArmRunSetup
@@ -334,6 +334,12 @@ def _arm_setup(args, urdf):
             home = [float(x) for x in args.home.split(",")]
         except ValueError:
             raise ConfigError("home", args.home, "comma-separated joint values in rad") from None
+    rob = getattr(cfg, "robot", None)
+    if home is None and rob is not None and rob.urdf is not None and rob.home is not None:
+        home = list(rob.home)                 # the config's circle (flags win)
+    radius = args.radius
+    if radius is None and rob is not None and rob.urdf is not None:
+        radius = rob.radius
     kp, kd = _unit_gains(args)
     options = _nn_options(args) or {}
     T = None if args.rate is None else 1.0 / args.rate
@@ -341,7 +347,7 @@ def _arm_setup(args, urdf):
         raise ConfigError("rate", args.rate, "a control rate in 1..10000 Hz")
     return ArmRunSetup(args.controller, robot=None if urdf else args.robot, urdf=urdf,
                        kp=kp, kd=kd, cycles=args.cycles, T=T, options=options, home=home,
-                       radius=args.radius)
+                       radius=radius)
 
 
 def _run_arm(args) -> int:
@@ -365,7 +371,7 @@ def _run_arm(args) -> int:
         urdf = args.urdf
     else:
         urdf = None
-    setup = _arm_setup(args, urdf)
+    setup = _arm_setup(args, urdf, cfg)
     n = setup.n
     if args.node_ids is None:
         node_ids = tuple(range(1, n + 1))

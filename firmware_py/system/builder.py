@@ -83,7 +83,8 @@ def plan(cfg, *, model=None, gains=None, options=None, cal_file=None):
             p = cfg.gains()
             kp, kd = float(p.kp[0]), float(p.kd[0])
         return ArmRunSetup(c.name, urdf=cfg.robot.urdf, gains=g, kp=kp, kd=kd,
-                           cycles=c.cycles or 1, T=1.0 / c.rate_hz, options=options)
+                           cycles=c.cycles or 1, T=1.0 / c.rate_hz, options=options,
+                           home=cfg.robot.home, radius=cfg.robot.radius)
     if model is None and cal_file is not None:
         model = cal_file.robot_params()
     if options is None:

@@ -57,7 +57,7 @@ def preflight(cfg, ds, waive_rt: bool, rt_session, q_start=None) -> list:
     report = []
     _check(report, "config", True, cfg.source + (f" ({len(cfg.warnings)} warnings)"
                                                    if cfg.warnings else ""))
-    lim = cfg.limits
+    lim = cfg.limits if cfg.robot.urdf is None else cfg.safety_config()   # a URDF's: n joints
     _check(report, "limits", all(a < b for a, b in zip(lim.q_min, lim.q_max)),
            "q_min < q_max on every joint")
     # every drive answers a SYNC (NMT start; CiA 402 stays switch-on-disabled: no torque)
