@@ -222,11 +222,13 @@ class ForceSetup:
 
     def __init__(self, scenario: str, *, T: float = 0.005, eta: float | None = None,
                  noise_pct: float | None = None, force_unstable: bool = False,
-                 tool=None, calibration=None, calibration_path: str | None = None):
+                 tool=None, calibration=None, calibration_path: str | None = None,
+                 conditions: str = scn.DEFAULT_CONDITIONS):
         """``tool``: None or (mass kg, CoG m) of a tool on the emulator's sensor (its hidden
         truth); ``calibration``: a :class:`firmware_py.calibration_file.CalibrationFile` whose tool values
-        the controller side compensates (None: tare only)."""
-        self.scenario = scn.get(scenario)
+        the controller side compensates (None: tare only); ``conditions``: the world
+        (:data:`hil.scenarios.CONDITIONS`: the hidden surface and the approach)."""
+        self.scenario = scn.get(scenario, conditions)
         sc = self.scenario
         self.T = T
         self.noise_pct = sc.noise_pct if noise_pct is None else float(noise_pct)
@@ -372,7 +374,11 @@ def score_run(setup: ForceSetup, t, f, x, estimator, *, hidden=None, t_true=None
         "gains": {"kp": setup.controller.gains.kp.tolist(), "kd": setup.controller.gains.kd.tolist(),
                   "frame": "[n = -z, x, y]"},
         "eta": setup.eta, "T": setup.T, "fd_n": sc.fd,
-        "stability": scn.stability_report(sc, setup.T, setup.eta),
+        "conditions": sc.conditions,
+        "world": {"ke_n_per_m": sc.ke, "be_n_s_per_m": sc.be, "standoff_m": sc.standoff,
+                  "location_error_m": sc.location_error, "note": sc.world or None},
+        "stability": dict(scn.stability_report(sc, setup.T, setup.eta),
+                          loop_modes=scn.loop_modes(sc, setup.T, setup.eta)),
         "task": {"surface_z_told_m": setup.ze_hat, "location_error_m": sc.location_error,
                  "standoff_m": sc.standoff, "approach_s": sc.approach_s, "move_s": sc.move_s,
                  "travel_m": scn.TRAVEL, "noise_pct": setup.noise_pct},
@@ -419,17 +425,20 @@ def score_run(setup: ForceSetup, t, f, x, estimator, *, hidden=None, t_true=None
 def run_scenario_hil(scenario: str, *, clock: str = "realtime", transport: str = "socketcand",
                      rate: float = 200.0, eta: float | None = None,
                      noise_pct: float | None = None, seed: int = 0,
-                     tool=None, calibration: str | None = None, **kw) -> dict:
+                     tool=None, calibration: str | None = None,
+                     conditions: str = scn.DEFAULT_CONDITIONS, **kw) -> dict:
     """``nnctl hil --scenario``: the scenario through :func:`hil.runner.run_hil`.
 
     ``tool``: a tool on the emulator's sensor (``--tool``: None, "seed", "KG,X,Y,Z" or
     (mass, cog)); ``calibration``: a calibration file (``nnctl calibrate``): its tool values
     compensate the sensor, its encoder / amplifier values (if any) go to the drivers as in a
-    joint-space ``nnctl hil --calibration``."""
+    joint-space ``nnctl hil --calibration``; ``conditions``: the world (``--conditions``:
+    firmware, the default, or thesis; :func:`hil.scenarios.get`)."""
     from hil.runner import run_hil
 
     if scenario not in scn.SCENARIOS:
         raise ConfigError("scenario", scenario, "one of " + ", ".join(scn.SCENARIOS))
+    scn.check_conditions(conditions)
     if transport not in ("socketcand", "slcan"):
         raise ConfigError("transport", transport, "socketcand or slcan (the contact environment "
                           "lives in the emulator process)")
@@ -448,7 +457,7 @@ def run_scenario_hil(scenario: str, *, clock: str = "realtime", transport: str =
         kw.setdefault("calibration", cal.drive_calibration())
         kw.setdefault("torque_offset", cal.torque_offset())
     setup = ForceSetup(scenario, T=1.0 / rate, eta=eta, noise_pct=noise_pct, tool=tool,
-                       calibration=cal, calibration_path=calibration)
+                       calibration=cal, calibration_path=calibration, conditions=conditions)
     r = run_hil("raic", scenario, rate=rate, transport=transport, clock=clock, seed=seed,
                 ft=True, setup=setup, **kw)
     r["_setup"] = setup             # for the caller's figure (lab.force_scenarios.figure)

@@ -34,7 +34,7 @@ m = 50, b = 1571, lambda = 5 ms -> see :func:`stability_report`.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -74,6 +74,8 @@ class Scenario:
     blend_s: float = 1.5
     noise_pct: float = 0.01         # relative F/T noise (uniform +-), on top of the white noise
     thesis: str = ""
+    conditions: str = "firmware"    # the world reading (CONDITIONS)
+    world: str = ""                 # why this world (the thesis condition's argument)
 
     @property
     def duration(self) -> float:
@@ -93,10 +95,52 @@ SCENARIOS = {
 }
 
 
-def get(name: str) -> Scenario:
+# -- world conditions (issue 17): which reading of the thesis's unstated world runs ---------------
+#: ``firmware``: the world above (published with the scenarios, the default); ``thesis``: the
+#: reading of 8.2.6 argued in docs/hil.md "The thesis's bands" (only the world differs: the hidden
+#: surface and the approach; the controller, impedance, eta and rate are the thesis's in both)
+CONDITIONS = ("firmware", "thesis")
+DEFAULT_CONDITIONS = "firmware"
+JOG_ERROR = 0.002           # m: how well a surface's height is found by jogging the arm to it
+
+
+def sheet_sag(radius: float = 1.0, half_travel: float = TRAVEL / 2) -> float:
+    """Height the curved sheet drops from its apex to the path's ends (m): 7.84 mm at R = 1 m."""
+    return radius - math.sqrt(radius * radius - half_travel * half_travel)
+
+
+def _thesis_world() -> dict:
+    """Per scenario: the fields the thesis condition changes, and why (one line each)."""
+    d_sheet = JOG_ERROR + sheet_sag()
+    return {
+        "fig-8.15": ({"ke": 4.0e4},
+                     "k_e 4e4 N/m: the bench seen through the JR3, the tool and the drive train "
+                     "in series (every series compliance lowers it), the low end of the thesis's "
+                     "own 'stiff' 8.2.5 range 4e4-8e4; approach as firmware (2 mm: the jog error)"),
+        "fig-8.16": ({"standoff": d_sheet, "location_error": d_sheet},
+                     f"start {d_sheet * 1e3:.2f} mm above and told {d_sheet * 1e3:.2f} mm beyond: "
+                     "the jog error (2 mm) plus the sheet's own sag along the path "
+                     f"({sheet_sag() * 1e3:.2f} mm), the clearance an operator needs over a "
+                     "surface whose height along the path is unknown; k_e as firmware (1e4 N/m)"),
+    }
+
+
+def check_conditions(conditions: str) -> str:
+    if conditions not in CONDITIONS:
+        raise ConfigError("conditions", conditions, "thesis or firmware (the scenario's world)")
+    return conditions
+
+
+def get(name: str, conditions: str = DEFAULT_CONDITIONS) -> Scenario:
+    """The scenario ``name`` in the world ``conditions`` (``firmware``: SCENARIOS as published;
+    ``thesis``: the same with the thesis reading's world fields replaced)."""
     if name not in SCENARIOS:
         raise ConfigError("scenario", name, "one of " + ", ".join(SCENARIOS))
-    return SCENARIOS[name]
+    sc = SCENARIOS[name]
+    if check_conditions(conditions) == "firmware":
+        return sc
+    fields, note = _thesis_world()[name]
+    return replace(sc, conditions="thesis", world=note, **fields)
 
 
 # -- pieces ---------------------------------------------------------------------------------------
@@ -213,6 +257,28 @@ def stability_report(sc: Scenario, T: float = 0.005, eta: float | None = None) -
                       "rho": _f(v.rho), "reason": v.reason}
     out["thesis_expression_b_over_ke_lambda"] = b / (sc.ke_design * T)
     return out
+
+
+def loop_modes(sc: Scenario, T: float = 0.005, eta: float | None = None, n: int = 4) -> dict:
+    """The ``n`` slowest modes (s = ln z / T, 1/s) of the loop that runs at the start pose, in
+    contact (firmware_py.stability.loop: impedance law + time-delay inner loop + the emulator's
+    arm along n, exact for the sampled linear model; Coulomb friction and loss of contact are
+    outside it), at the hidden k_e and the contact damping b_e (added to the joints' viscous
+    friction along n: both are forces ~ x')."""
+    from firmware_py.model import RobotModel, nominal, true_robot
+    from firmware_py.stability.loop import TdcImpedanceLoop, contact_dynamics
+
+    e = sc.eta if eta is None else eta
+    q = RobotModel(nominal()).ik(np.array([PATH_X0, PATH_Y, contact_height(sc)]))
+    M, g, c = contact_dynamics(nominal(), true_robot(), q, NORMAL)
+    L = TdcImpedanceLoop(IMPEDANCE_M, IMPEDANCE_B[2], sc.ke, T, T, M, g, c + sc.be)
+    z = np.linalg.eigvals(L.matrix(max(e, 1e-12))).astype(complex)
+    s = np.log(z) / T
+    s = s[s.imag >= -1e-9]                      # one of each conjugate pair
+    s = s[np.argsort(-s.real)][:n]
+    return {"modes_per_s": [[float(v.real), float(v.imag)] for v in s],
+            "arm_M_kg": float(M), "model_fraction_g": float(g), "c_n_s_per_m": float(c),
+            "omega_integrator_per_s": -e / T}
 
 
 def _f(v):

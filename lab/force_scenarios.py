@@ -14,9 +14,10 @@ from hil.force_hil import ForceSetup, WristForceSensor, score_run
 
 def simulate_scenario(scenario: str, *, T: float = 0.005, eta: float | None = None,
                       noise_pct: float | None = None, seed: int = 0, noise_abs: float = 0.05,
-                      uncertainty: bool = True) -> dict:
+                      uncertainty: bool = True, conditions: str = "firmware") -> dict:
     """The scenario offline: plant (contact in every RK4 stage) + memory drivers + the same
-    executive and controller; the F/T model samples the true force with the relative noise."""
+    executive and controller; the F/T model samples the true force with the relative noise.
+    ``conditions``: the world (hil.scenarios.CONDITIONS)."""
     from drivers.base import Hardware
     from drivers.memory import MemoryAmplifier, MemoryEncoder, MemoryForceSensor
     from firmware_py.executive import Executive
@@ -25,7 +26,7 @@ def simulate_scenario(scenario: str, *, T: float = 0.005, eta: float | None = No
     from hil.plant import Plant
     from lab.force_simulation import ContactClock
 
-    setup = ForceSetup(scenario, T=T, eta=eta, noise_pct=noise_pct)
+    setup = ForceSetup(scenario, T=T, eta=eta, noise_pct=noise_pct, conditions=conditions)
     params = true_robot() if uncertainty else nominal()
     plant = Plant(params, T, q0=setup.q0, qd0=setup.qd0, contact=setup.env)
     enc = MemoryEncoder(plant)

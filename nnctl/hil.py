@@ -85,6 +85,9 @@ def register(sub):
     p.add_argument("--scenario", default=None, metavar="fig-8.15|fig-8.16",
                    help="the 8.2.6 PUMA force experiment (raic on a hidden surface; "
                         "docs/hil.md): replaces --controller/--trajectory")
+    p.add_argument("--conditions", default=None, choices=("firmware", "thesis"),
+                   help="--scenario: the world (hidden surface, approach; hil/scenarios.py): "
+                        "firmware (default, as published) or thesis (docs/hil.md)")
     p.add_argument("--plot", default=None, metavar="FILE.png", help="--scenario: force/position plot")
     p.add_argument("--tool", default=None, metavar="KG,X,Y,Z|seed",
                    help="--scenario: a tool on the emulator's F/T sensor (mass kg, CoG m in the "
@@ -204,6 +207,8 @@ def _run(args) -> int:
         return run_cli(args)
     if getattr(args, "tool", None) is not None:
         raise ConfigError("tool", args.tool, "a tool only with --scenario (the force runs)")
+    if getattr(args, "conditions", None) is not None:
+        raise ConfigError("conditions", args.conditions, "only with --scenario (the force runs)")
     args.clock = args.clock or "lockstep"
     args._config = apply_config(args) if getattr(args, "config", None) else {}
     if args._config and args.clock == "lockstep":     # simulated time: no wall-clock watchdog

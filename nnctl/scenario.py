@@ -32,6 +32,7 @@ def run_cli(args) -> int:
                              uncertainty=not args.no_uncertainty,
                              tool=getattr(args, "tool", None),
                              calibration=getattr(args, "calibration", None),
+                             conditions=getattr(args, "conditions", None) or "firmware",
                              progress=bar.set, telemetry_path=getattr(args, "telemetry", None),
                              live_port=args.live_port if getattr(args, "live", False) else None)
     except HilError as exc:
@@ -65,7 +66,7 @@ def summary(r: dict) -> str:
     lat = loop["latency_us"]
     lines = [
         f"{r['scenario']}: {r['title']}  raic eta = {r['eta']:g}  HIL {h['transport']} "
-        f"{h['clock']} {h['rate_hz']:g} Hz",
+        f"{h['clock']} {h['rate_hz']:g} Hz  [conditions: {r.get('conditions', 'firmware')}]",
         f"force: contact at {g(f['contact_s'], '{:.2f}')} s, overshoot {g(f['overshoot_pct'])} % "
         f"(peak {g(f['peak_n'])} N), settling to +-{f['settling_band_pct']:g} % in "
         f"{g(f['settling_s'], '{:.2f}')} s, motion max |f - f_d|/f_d {g(f['motion_max_dev_pct'])} %"
