@@ -14,10 +14,12 @@ from hil.force_hil import ForceSetup, WristForceSensor, score_run
 
 def simulate_scenario(scenario: str, *, T: float = 0.005, eta: float | None = None,
                       noise_pct: float | None = None, seed: int = 0, noise_abs: float = 0.05,
-                      uncertainty: bool = True, conditions: str = "firmware") -> dict:
+                      uncertainty: bool = True, conditions: str = "firmware",
+                      coulomb: float = 5.0) -> dict:
     """The scenario offline: plant (contact in every RK4 stage) + memory drivers + the same
     executive and controller; the F/T model samples the true force with the relative noise.
-    ``conditions``: the world (hil.scenarios.CONDITIONS)."""
+    ``conditions``: the world (hil.scenarios.CONDITIONS); ``coulomb``: the plant's Coulomb
+    friction per joint, N m (the emulator's 5; 0 to see what the friction does)."""
     from drivers.base import Hardware
     from drivers.memory import MemoryAmplifier, MemoryEncoder, MemoryForceSensor
     from firmware_py.executive import Executive
@@ -27,7 +29,7 @@ def simulate_scenario(scenario: str, *, T: float = 0.005, eta: float | None = No
     from lab.force_simulation import ContactClock
 
     setup = ForceSetup(scenario, T=T, eta=eta, noise_pct=noise_pct, conditions=conditions)
-    params = true_robot() if uncertainty else nominal()
+    params = true_robot(coulomb=coulomb) if uncertainty else nominal()
     plant = Plant(params, T, q0=setup.q0, qd0=setup.qd0, contact=setup.env)
     enc = MemoryEncoder(plant)
     fs = MemoryForceSensor()
