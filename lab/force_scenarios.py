@@ -15,11 +15,12 @@ from hil.force_hil import ForceSetup, WristForceSensor, score_run
 def simulate_scenario(scenario: str, *, T: float = 0.005, eta: float | None = None,
                       noise_pct: float | None = None, seed: int = 0, noise_abs: float = 0.05,
                       uncertainty: bool = True, conditions: str = "firmware",
-                      coulomb: float = 5.0) -> dict:
+                      coulomb: float = 5.0, keep_log: bool = False) -> dict:
     """The scenario offline: plant (contact in every RK4 stage) + memory drivers + the same
     executive and controller; the F/T model samples the true force with the relative noise.
     ``conditions``: the world (hil.scenarios.CONDITIONS); ``coulomb``: the plant's Coulomb
-    friction per joint, N m (the emulator's 5; 0 to see what the friction does)."""
+    friction per joint, N m (the emulator's 5; 0 to see what the friction does); ``keep_log``:
+    add ``_log`` = {"t", "f"} (s from the first cycle, measured normal force, N)."""
     from drivers.base import Hardware
     from drivers.memory import MemoryAmplifier, MemoryEncoder, MemoryForceSensor
     from firmware_py.executive import Executive
@@ -56,8 +57,11 @@ def simulate_scenario(scenario: str, *, T: float = 0.005, eta: float | None = No
     hidden = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in hidden.items()}
     hidden["ft_noise_pct"] = setup.noise_pct
     t, f, x = sensor.cycles()
-    return score_run(setup, t, f, x, sensor.estimator, hidden=hidden,
-                     stopped_reason=ex.stopped_reason)
+    out = score_run(setup, t, f, x, sensor.estimator, hidden=hidden,
+                    stopped_reason=ex.stopped_reason)
+    if keep_log:
+        out["_log"] = {"t": t.copy(), "f": f.copy()}
+    return out
 
 
 def figure(setup: ForceSetup, r: dict, path: str) -> None:
