@@ -341,7 +341,15 @@ class LocalDrives:
                 self.net.send_message(cob_id & 0x7FF, raw)
 
     def close(self):
+        # the LocalNodes' heartbeat producers are python-can periodic-send threads that
+        # disconnect() leaves running (stop() only flags them); stop and join them, or they
+        # allocate during later tests' allocation proofs
+        for node in self.nodes.values():
+            node.nmt.stop_heartbeat()
         self.net.disconnect()
+        for t in threading.enumerate():
+            if t.name.startswith("Cyclic send task"):
+                t.join(timeout=5.0)
 
 
 def test_our_master_arms_drives_simulated_by_canopen_localnodes():
