@@ -211,11 +211,15 @@ def _growth(fn, n):
     first calls then refill: that must happen in the warm-up, not in the window), ``gc.disable()``
     so no collection runs inside the window, 200 warm-up calls, then n calls driven by
     ``itertools.repeat`` (a ``range`` loop would itself leave its last int alive).
-    ``sys.getallocatedblocks()`` counts live pymalloc blocks; ``tracemalloc`` counts traced bytes
-    of every Python-level allocation (including numpy's data buffers, which numpy reports to
-    tracemalloc). The reading taken before the window is itself an int object that is alive at
-    the second reading, so callers compare the growth of n calls against the growth of 0 calls.
+    ``sys.getallocatedblocks()`` counts live pymalloc blocks of the whole process, so it is read
+    only while no other thread runs (blocks = None otherwise: a daemon thread another test or a
+    library left behind, e.g. a heartbeat sender, allocates at its own pace). ``tracemalloc``
+    counts traced bytes of every Python-level allocation (including numpy's data buffers, which
+    numpy reports to tracemalloc) whose traceback passes through this file, i.e. made by fn in
+    this thread. Callers compare the growth of n calls against the growth of 0 calls.
     """
+    alone = threading.active_count() == 1
+    mine = [tracemalloc.Filter(True, __file__)]
     gc.collect()
     gc.disable()
     try:
@@ -225,19 +229,20 @@ def _growth(fn, n):
         for _ in itertools.repeat(None, n):
             fn()
         b1 = sys.getallocatedblocks()
-        tracemalloc.start()
+        tracemalloc.start(64)
         try:
             for _ in itertools.repeat(None, 200):
                 fn()
-            m0 = tracemalloc.get_traced_memory()[0]
+            s0 = tracemalloc.take_snapshot().filter_traces(mine)
             for _ in itertools.repeat(None, n):
                 fn()
-            m1 = tracemalloc.get_traced_memory()[0]
+            s1 = tracemalloc.take_snapshot().filter_traces(mine)
         finally:
             tracemalloc.stop()
     finally:
         gc.enable()
-    return b1 - b0, m1 - m0
+    grown = sum(st.size_diff for st in s1.compare_to(s0, "traceback"))
+    return (b1 - b0 if alone else None), grown
 
 
 def assert_allocation_free(fn, n=None):
