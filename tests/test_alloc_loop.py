@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 
 import gc
-import itertools
 import logging
 
 import numpy as np
@@ -239,6 +238,33 @@ def test_counter_counts_each_domain():
         gc.enable()
     assert after["raw"]["malloc"] - before["raw"]["malloc"] >= 1
     assert after["raw"]["free"] - before["raw"]["free"] >= 1
+
+
+def test_counter_counts_only_the_measuring_thread():
+    """A daemon thread that allocates all the time (a library's heartbeat sender, a progress
+    monitor) must not count against the measured call; the measured thread's own calls still
+    do."""
+    import threading
+    import time
+
+    stop, keep = threading.Event(), []
+
+    def noisy():
+        while not stop.is_set():
+            keep.append([0] * 10)
+            time.sleep(0.0002)
+
+    th = threading.Thread(target=noisy, daemon=True)
+    th.start()
+    try:
+        a = np.zeros(3)
+        before = len(keep)
+        assert alloccount.measure(lambda: a.__setitem__(0, 1.0), 20_000)["calls"] == 0
+        assert len(keep) > before            # the other thread did allocate meanwhile
+        assert alloccount.measure(lambda: np.empty(1), 2000)["calls"] >= 2000
+    finally:
+        stop.set()
+        th.join()
 
 
 def test_memory_drivers_make_no_python_object_per_cycle():

@@ -24,9 +24,11 @@ Usage::
         n = ac.calls() - before
 
 The hooks are compiled once per process (not cached: the wrapped allocator's address is frozen
-into the machine code, and it differs between processes). Install them only from one thread
-while no other thread allocates; they stay correct if other threads do, the counts just include
-them.
+into the machine code, and it differs between processes). They count only the calls of the
+thread that installed them (``pthread_self`` compared with the owner stored beside the
+counters): a daemon thread a library started (a heartbeat sender, a progress-bar monitor)
+allocates at its own pace and must not make a cycle look as if it allocated. The block growth
+of ``measure`` (``sys.getallocatedblocks``) is process-wide.
 """
 from __future__ import annotations
 
@@ -39,6 +41,7 @@ import numpy as np
 
 DOMAINS = ("raw", "mem", "obj")
 _N = 4 * len(DOMAINS)     # per domain: malloc, calloc, realloc, free
+_OWNER = _N               # counters[_OWNER]: pthread_self() of the counting thread
 
 
 class _PyMemAllocatorEx(ctypes.Structure):
@@ -54,6 +57,14 @@ _api.PyMem_SetAllocator.argtypes = [ctypes.c_int, ctypes.POINTER(_PyMemAllocator
 _api.PyMem_SetAllocator.restype = None
 
 _HOOKS = None   # (originals, replacements, keep-alive refs, counters): built once per process
+_libc = ctypes.CDLL(None)
+_libc.pthread_self.restype = ctypes.c_uint64
+_libc.pthread_self.argtypes = []
+
+
+def _thread_id() -> int:
+    """This thread's pthread_self() as the int64 the hooks compare with."""
+    return int(np.array(_libc.pthread_self(), np.uint64).view(np.int64))
 
 
 def _build_domain(domain: int, counters: np.ndarray):
@@ -69,35 +80,41 @@ def _build_domain(domain: int, counters: np.ndarray):
     o_realloc = ctypes.CFUNCTYPE(ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p,
                                  ctypes.c_size_t)(orig.realloc)
     o_free = ctypes.CFUNCTYPE(None, ctypes.c_int64, ctypes.c_void_p)(orig.free)
+    self_id = ctypes.CFUNCTYPE(ctypes.c_int64)(ctypes.cast(_libc.pthread_self, ctypes.c_void_p).value)
     base = 4 * domain
 
     @cfunc(types.voidptr(types.voidptr, types.uintp))
     def h_malloc(ctx, n):
-        c = carray(ctx, _N, np.int64)
-        c[base] += 1
+        c = carray(ctx, _N + 1, np.int64)
+        if self_id() == c[_OWNER]:
+            c[base] += 1
         return o_malloc(octx, n)
 
     @cfunc(types.voidptr(types.voidptr, types.uintp, types.uintp))
     def h_calloc(ctx, n, s):
-        c = carray(ctx, _N, np.int64)
-        c[base + 1] += 1
+        c = carray(ctx, _N + 1, np.int64)
+        if self_id() == c[_OWNER]:
+            c[base + 1] += 1
         return o_calloc(octx, n, s)
 
     @cfunc(types.voidptr(types.voidptr, types.voidptr, types.uintp))
     def h_realloc(ctx, p, n):
-        c = carray(ctx, _N, np.int64)
-        c[base + 2] += 1
+        c = carray(ctx, _N + 1, np.int64)
+        if self_id() == c[_OWNER]:
+            c[base + 2] += 1
         return o_realloc(octx, p, n)
 
     @cfunc(types.void(types.voidptr, types.voidptr))
     def h_free(ctx, p):
-        c = carray(ctx, _N, np.int64)
-        c[base + 3] += 1
+        c = carray(ctx, _N + 1, np.int64)
+        if self_id() == c[_OWNER]:
+            c[base + 3] += 1
         o_free(octx, p)
 
     new = _PyMemAllocatorEx(counters.ctypes.data, h_malloc.address, h_calloc.address,
                             h_realloc.address, h_free.address)
-    keep = (h_malloc, h_calloc, h_realloc, h_free, o_malloc, o_calloc, o_realloc, o_free)
+    keep = (h_malloc, h_calloc, h_realloc, h_free, o_malloc, o_calloc, o_realloc, o_free,
+            self_id)
     return orig, new, keep
 
 
@@ -113,7 +130,7 @@ def available() -> bool:
 def _hooks():
     global _HOOKS
     if _HOOKS is None:
-        counters = np.zeros(_N, np.int64)
+        counters = np.zeros(_N + 1, np.int64)
         built = [_build_domain(d, counters) for d in range(len(DOMAINS))]
         _HOOKS = (built, counters)
     return _HOOKS
@@ -131,8 +148,10 @@ class AllocCounter:
         self._active = False
 
     def install(self) -> None:
+        """Hook the allocator; count the calls of the calling thread from now on."""
         if self._active:
             return
+        self.counters[_OWNER] = _thread_id()
         for d, (_orig, new, _keep) in enumerate(self._built):
             _api.PyMem_SetAllocator(d, ctypes.byref(new))
         self._active = True
@@ -155,7 +174,7 @@ class AllocCounter:
         return int(c[0] + c[1] + c[2] + c[4] + c[5] + c[6] + c[8] + c[9] + c[10])
 
     def by_domain(self) -> dict:
-        c = self.counters.reshape(len(DOMAINS), 4)
+        c = self.counters[:_N].reshape(len(DOMAINS), 4)
         return {name: {"malloc": int(r[0]), "calloc": int(r[1]), "realloc": int(r[2]),
                        "free": int(r[3])} for name, r in zip(DOMAINS, c)}
 
@@ -172,7 +191,7 @@ def measure(fn, n: int = 10_000, warmup: int = 200) -> dict:
     the measurement itself makes (the counter reads are Python ints).
     """
     counter = AllocCounter()
-    snaps = np.zeros((8, _N), np.int64)     # preallocated: reading the counters allocates nothing
+    snaps = np.zeros((8, _N + 1), np.int64)     # preallocated: reading the counters allocates nothing
     blocks = [0] * 8
     was_enabled = gc.isenabled()
     gc.collect()
@@ -191,7 +210,7 @@ def measure(fn, n: int = 10_000, warmup: int = 200) -> dict:
     finally:
         if was_enabled:
             gc.enable()
-    d = (snaps[1::2] - snaps[0::2]).reshape(4, len(DOMAINS), 4)
+    d = (snaps[1::2, :_N] - snaps[0::2, :_N]).reshape(4, len(DOMAINS), 4)
     allocs = d[:, :, 0:3].sum(axis=2)          # (window, domain)
     grow = [blocks[2 * w + 1] - blocks[2 * w] for w in range(4)]
     # two empty and two full windows; per domain the smaller of each pair (a one-time event,
