@@ -64,6 +64,8 @@ def simulate(controller: str, trajectory: str, *, gains=None, cycles: int = 2, T
         result["peak_torque"] = s["peak_torque"]
         result["safety"] = {"counts": s["counts"], "margins": s["margins"],
                             "fallback": s["fallback"]}
+    if keep_log:       # the controller as the run left it (its learned state, for diagnosis)
+        result["_log"]["controller"] = setup.controller
     return result
 
 

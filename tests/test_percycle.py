@@ -1,0 +1,42 @@
+"""lab.reproduce.percycle: the per-cycle figures docs/reproduction.md quotes as measured reasons."""
+from __future__ import annotations
+
+import pytest
+
+from lab.reproduce import percycle
+from lab.reproduce.conditions import THESIS
+from lab.reproduce.tables import TABLES
+
+
+def test_set_items_become_one_override_each():
+    assert percycle.parse_set(None) == [{}]
+    assert percycle.parse_set(["eta=0.05", "init=uniform,seed=1"]) == [
+        {"eta": 0.05}, {"init": "uniform", "seed": 1}]
+    with pytest.raises(SystemExit, match="key=value"):
+        percycle.parse_set(["eta"])
+
+
+def test_unknown_table_or_cell_names_the_choices():
+    with pytest.raises(SystemExit, match="unknown"):
+        percycle._cell("table-9.9", "x")
+    with pytest.raises(SystemExit, match="nn-ff circ"):
+        percycle._cell("table-4.1", "no such cell")
+
+
+def test_cycles_out_of_range_is_exit_2(capsys):
+    assert percycle.main(["table-4.1", "nn-ff circ", "--cycles", "0"]) == 2
+    assert "1..50" in capsys.readouterr().err
+
+
+def test_first_cycle_of_the_table_cell_and_its_hidden_layer():
+    """One cycle of nn-ff on the circle: the same first-cycle errors as the table's own run
+    (cells.run_cell), and the hidden layer of w(0) = 0: six identical units (spread 0)."""
+    from lab.reproduce.cells import run_cell
+
+    cell = percycle._cell("table-4.1", "nn-ff circ")
+    r = percycle.run(cell, THESIS, 1, {}, hidden=True)
+    ref = run_cell(cell, cycles=1, conditions=THESIS)
+    assert r["cycles"][0]["E_p"] == ref["E_p_cycle1"]
+    h = r["hidden"][0]
+    assert h["y_spread"] == 0.0 and 0.0 < h["y_min"] < 1.0
+    assert cell in TABLES["table-4.1"].cells
