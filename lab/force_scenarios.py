@@ -15,12 +15,17 @@ from hil.force_hil import ForceSetup, WristForceSensor, score_run
 def simulate_scenario(scenario: str, *, T: float = 0.005, eta: float | None = None,
                       noise_pct: float | None = None, seed: int = 0, noise_abs: float = 0.05,
                       uncertainty: bool = True, conditions: str = "firmware",
-                      coulomb: float = 5.0, keep_log: bool = False) -> dict:
+                      coulomb: float = 5.0, keep_log: bool = False,
+                      ft_lowpass_hz: float | None = None) -> dict:
     """The scenario offline: plant (contact in every RK4 stage) + memory drivers + the same
     executive and controller; the F/T model samples the true force with the relative noise.
     ``conditions``: the world (hil.scenarios.CONDITIONS); ``coulomb``: the plant's Coulomb
     friction per joint, N m (the emulator's 5; 0 to see what the friction does); ``keep_log``:
-    add ``_log`` = {"t", "f"} (s from the first cycle, measured normal force, N)."""
+    add ``_log`` = {"t", "f"} (s from the first cycle, measured normal force, N);
+    ``ft_lowpass_hz``: a first-order low-pass in the sensor (a JR3 receiver's filtered output,
+    e.g. 125, 31.25, 7.8 Hz), discretised at T, before the controller reads it (offline only:
+    the emulator has none)."""
+    from firmware_py.errors import check_positive
     from drivers.base import Hardware
     from drivers.memory import MemoryAmplifier, MemoryEncoder, MemoryForceSensor
     from firmware_py.executive import Executive
@@ -36,12 +41,18 @@ def simulate_scenario(scenario: str, *, T: float = 0.005, eta: float | None = No
     fs = MemoryForceSensor()
     model = ForceSensorModel(setup.noise_pct, 0.0, seed=seed)
     rng = np.random.default_rng([seed, 7])
+    alpha = (None if ft_lowpass_hz is None else
+             1.0 - np.exp(-2.0 * np.pi * check_positive("ft_lowpass_hz", ft_lowpass_hz) * T))
+    held = np.zeros_like(fs.source)
 
     class _Clock(ContactClock):
         def sample(self):
             super().sample()
             if noise_abs:
                 self.source[0:3] += rng.normal(0.0, noise_abs, 3)
+            if alpha is not None:
+                held[:] += alpha * (self.source - held)
+                self.source[:] = held
 
     clock = _Clock(plant, model, fs.source)
     clock.sample()
