@@ -27,6 +27,11 @@ Ours (the figures are lost; fixed once published, docs/hil.md "PUMA force experi
 * timeline: 3 s approach and settle at x = 0.30 m, 15 s move (raised-cosine velocity blends of
   1.5 s: 25 cm exactly), 1 s hold; the motion window scored is the 15 s move.
 
+World conditions (issue 17): the above is the ``firmware`` world (the default); ``get(name,
+"thesis")`` is the reading of 8.2.6 argued in docs/hil.md "The thesis condition" (flat k_e 4e4 N/m,
+the low end of the thesis's "stiff" range; the sheet approached from its sag + 2 mm), selected by
+``nnctl hil --scenario NAME --conditions thesis``. Only the world differs.
+
 Stability: raic's exact sampled-loop bound (firmware_py.stability) is checked at the
 controller's design stiffness ``ke_design`` (an upper guess, not the hidden value):
 m = 50, b = 1571, lambda = 5 ms -> see :func:`stability_report`.
