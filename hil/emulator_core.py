@@ -113,10 +113,6 @@ def drive_factory(imp: Imperfections, j: int, node_id: int, period: float,
     return f
 
 
-def _count(n: int) -> str:
-    return {3: "three"}.get(n, str(n))
-
-
 def _joint_vector(field: str, default, value, n: int) -> np.ndarray:
     """``value`` (None: ``default``) as n finite floats; ConfigError naming ``field``."""
     v = np.array(default if value is None else value, float).ravel()
@@ -181,8 +177,8 @@ class Emulator:
             node_ids = tuple(range(1, nj + 1))
         ids = tuple(cp.check_node_id(n, "node_id") for n in node_ids)
         if len(ids) != nj or len(set(ids)) != nj:
-            raise ConfigError("node_ids", node_ids, f"{_count(nj)} different node ids (joints "
-                              f"1..{nj})" if nj != 3 else "three different node ids (joints 1, 2, 3)")
+            raise ConfigError("node_ids", node_ids, "three different node ids (joints 1, 2, 3)"
+                              if nj == 3 else f"{nj} different node ids (joints 1..{nj})")
         self.node_ids = ids
         self.imp = imperfections or (Imperfections.ideal() if arm is None else
                                      Imperfections.ideal(**arm_drive_overrides(arm)))

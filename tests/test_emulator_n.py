@@ -354,3 +354,21 @@ def test_bad_combinations_exit_2_naming_the_flag(argv, field, allowed, capsys):
     assert main(argv + ["--port", "0"]) == 2
     err = capsys.readouterr().err
     assert f"error: {field}" in err and allowed in err, err
+
+
+def test_imperfections_sized_by_the_arm_and_the_3_link_draws_unchanged():
+    from hil.imperfections import Imperfections
+
+    three = Imperfections.seeded(0)
+    assert three.joints == 3 and three.zero_offset_counts == (70, 28, 2)     # every earlier run's
+    assert three.amp_gain[0] == 0.9816389409574477 and three.ft_bias[0] == 0.17449996586169148
+    seven = Imperfections.seeded(0, rated_torque=(29.0,) * 4 + (4.0,) * 3)
+    assert seven.joints == 7
+    for name in ("counts_per_rad", "zero_offset_counts", "amp_gain", "amp_offset",
+                 "torque_limit", "gear_ratio"):
+        assert len(getattr(seven, name)) == 7, name
+    assert seven.torque_limit == (87.0,) * 4 + (12.0,) * 3
+    assert len(seven.ft_bias) == 6 and len(Imperfections.ideal(rated_torque=(1.0,) * 6).amp_gain) == 6
+    with pytest.raises(ConfigError) as e:
+        Imperfections.seeded(0, rated_torque=(1.0,) * 7, amp_gain=(1.0,) * 3)
+    assert e.value.field == "amp_gain" and "7" in e.value.allowed
