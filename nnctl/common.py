@@ -100,7 +100,8 @@ def thesis_for(result: dict):
         return None
     g = result.get("gains") or {}
     if not g or abs(float(result.get("T", 0.005)) - 0.005) > 1e-12 or \
-            result.get("uncertainty") is False:
+            result.get("uncertainty") is False or len(g["kp"]) != 3 or \
+            result.get("joints", 3) != 3:      # the thesis's arm has 3 joints
         return None
     return thesis_figure(result.get("controller"), result.get("trajectory"), g["kp"], g["kd"])
 

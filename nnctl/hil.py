@@ -347,6 +347,10 @@ def _arm_setup(args, urdf, cfg=None):
         radius = rob.radius
     kp, kd = _unit_gains(args)
     options = _nn_options(args) or {}
+    if not args.no_limits:     # the NN schemes' safe start in every limited run, as for 3 links
+        from firmware_py.controllers.neural import safe_start
+
+        options = safe_start(args.controller, options)
     T = None if args.rate is None else 1.0 / args.rate
     if args.rate is not None and not 1 <= args.rate <= 10_000:
         raise ConfigError("rate", args.rate, "a control rate in 1..10000 Hz")

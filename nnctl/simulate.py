@@ -167,8 +167,9 @@ def _unit_gains(args):
 
 
 def run_arm(args) -> int:
-    """``--robot puma560|panda`` or ``--urdf``: lab.simulate_n (tip circle, n-joint laws)."""
-    from lab.simulate_n import simulate_arm
+    """``--robot puma560|panda`` or ``--urdf``: lab.simulate_n (tip circle, n-joint laws), with
+    the arm's limits (its URDF's) unless ``--no-limits``."""
+    from lab.simulate_n import ArmSetup, run
 
     if args.trajectory not in (None, "circle"):
         raise ConfigError("trajectory", args.trajectory, "circle (the tip circle of an n-joint "
@@ -189,10 +190,19 @@ def run_arm(args) -> int:
             home = [float(x) for x in args.home.split(",")]
         except ValueError:
             raise ConfigError("home", args.home, "comma-separated joint values in rad") from None
-    result = simulate_arm(args.robot, args.controller, T=T, cycles=args.cycles,
-                          urdf_path=args.urdf, uncertainty=not args.no_uncertainty,
-                          kp=kp, kd=kd, options=options, radius=args.radius, home=home,
-                          keep_log=bool(args.plot))
+    from firmware_py.controllers.neural import safe_start
+    from firmware_py.limits import arm_limits
+    from firmware_py.safety import limits_report, run_safety
+
+    relaxed = bool(args.no_limits)
+    if not relaxed:          # the NN schemes' safe start in every limited run, as for 3 links
+        options = safe_start(args.controller, options)
+    setup = ArmSetup(args.robot, args.controller, T=T, cycles=args.cycles,
+                     urdf_path=args.urdf, uncertainty=not args.no_uncertainty,
+                     kp=kp, kd=kd, options=options, radius=args.radius, home=home)
+    safety = run_safety(arm_limits(setup.arm), relaxed=relaxed)
+    result = run(setup, keep_log=bool(args.plot), safety=safety)
+    result["limits"] = limits_report(safety, relaxed)
     log = result.pop("_log", None)
     if args.plot:
         from lab.plots import tracking_figure
@@ -207,9 +217,15 @@ def run_arm(args) -> int:
         print(f"{'cycle':>5}  {'E_p (rad^2)':>14}  {'E_v (rad/s)^2':>14}  {'E_c (m^2)':>14}")
         for i, c in enumerate(result["cycles"], 1):
             print(f"{i:>5}  {c['E_p']:>14.6g}  {c['E_v']:>14.6g}  {c['E_c']:>14.6g}")
+        from firmware_py.safety import limits_line, peak_line
+
+        print(limits_line(safety, relaxed))
+        print(peak_line(result["peak_torque"]))
+        if "safe_stop" in result:
+            print("SAFE STOP:", result["safe_stop"])
         if args.plot:
             print("plot:", args.plot)
-    return 0
+    return EXIT_SAFE_STOP if "safe_stop" in result else 0
 
 
 def run(args) -> int:

@@ -33,12 +33,11 @@ def _doc(robot, rate, **can):
 
 
 def test_puma560_lockstep_hil_tracks_as_simulate_with_six_nodes():
-    # --no-limits: RCT I's start-up transient on the PUMA 560 (nnctl simulate's too) passes
-    # 16 rad/s, beyond the URDF's 10 rad/s (VELOCITY_LIMIT at cycle 7 with the limits on); the
-    # torque stays clamped to the drives' 0x6072 x 0x6076 (the URDF's effort)
+    # with the limits on (the URDF's) and the safe start they bring (init="quiet", as for
+    # 3 links): the zero start's transient passed 16 rad/s (VELOCITY_LIMIT at cycle 7)
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     p = subprocess.run([sys.executable, "-m", "nnctl", "hil", "--robot", "puma560",
-                        "--controller", "rct1", "--cycles", "2", "--no-limits", "--json",
+                        "--controller", "rct1", "--cycles", "2", "--json",
                         "--quiet"], cwd=ROOT, env=env, capture_output=True, text=True,
                        timeout=850)
     assert p.returncode == 0, p.stderr[-2000:]
@@ -50,6 +49,8 @@ def test_puma560_lockstep_hil_tracks_as_simulate_with_six_nodes():
     assert r["hil"]["cycles_run"] == 1600 and r["loop"]["missed"] == 0
     assert r["bus"]["frames_lost"] == 0
     assert len(r["peak_torque"]["value"]) == 6
+    assert r["limits"]["relaxed"] is False and r["diagnostics"]["init"] == "quiet"
+    assert max(r["peak_torque"]["value"]) < 200.0        # no start-up transient
     assert r["drives"]["calibration"]["rated_torque"] == pytest.approx([1000.0 / 3] * 6)
     e_p = r["cycles"][1]["E_p"]
     assert SIMULATE_E_P / 2 <= e_p <= 2 * SIMULATE_E_P, e_p

@@ -242,3 +242,23 @@ def test_nnctl_simulate_robot_refuses_what_an_n_joint_arm_cannot_take(argv, fiel
 
     assert main(["simulate"] + argv) == 2
     assert f"{field}:" in capsys.readouterr().err
+
+
+def test_nnctl_simulate_arm_runs_with_the_urdf_limits_and_the_safe_start(capsys):
+    """``nnctl simulate --robot puma560`` runs through the executive with the URDF's limits and,
+    for RCT I, the safe start (init="quiet"): no start-up transient (the zero start asked for
+    1e5 N m); ``--no-limits`` is the thesis's unlimited run with its zero start."""
+    import json
+
+    from nnctl.main import main
+
+    assert main(["simulate", "--robot", "puma560", "--controller", "rct1", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["limits"]["relaxed"] is False and r["diagnostics"]["init"] == "quiet"
+    assert "safe_stop" not in r and max(r["peak_torque"]["value"]) < 200.0
+    assert r["cycles"][1]["E_p"] < 1e-5
+    assert main(["simulate", "--robot", "puma560", "--controller", "rct1", "--no-limits",
+                 "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["limits"]["relaxed"] is True and r["diagnostics"]["init"] == "zero"
+    assert max(r["peak_torque"]["value"]) > 1000.0

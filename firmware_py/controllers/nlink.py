@@ -30,7 +30,7 @@ from firmware_py.controllers.neural import SCHEMES
 from firmware_py.errors import ConfigError, check_range
 from firmware_py.model import chain as _ch
 from firmware_py.nn import kernels as _nk
-from firmware_py.nn.network import Network
+from firmware_py.nn.network import INITS, Network
 from firmware_py.rt import ptr
 from firmware_py.rt import ring as _ring
 from firmware_py.rt.ring import RingBuffer, ring_history, ring_push
@@ -306,8 +306,8 @@ class NeuralN(NJoint):
             raise ConfigError("hidden", hidden, "an integer in [1, 256]")
         if int(taps) != taps or not 1 <= taps <= 16:
             raise ConfigError("taps", taps, "an integer in [1, 16]")
-        if init not in ("zero", "uniform"):
-            raise ConfigError("init", init, "zero or uniform")
+        if init not in INITS:
+            raise ConfigError("init", init, " or ".join(INITS))
         n = self.n
         sc = np.ones(n) if signal_scale is None else np.array(
             np.broadcast_to(np.asarray(signal_scale, float), (n,)))

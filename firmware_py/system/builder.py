@@ -82,6 +82,10 @@ def plan(cfg, *, model=None, gains=None, options=None, cal_file=None):
         elif g is None and c.gains is not None:   # a preset: per unit joint inertia
             p = cfg.gains()
             kp, kd = float(p.kp[0]), float(p.kd[0])
+        if options is None:
+            from firmware_py.controllers.neural import safe_start
+
+            options = safe_start(c.name, nn_options(cfg))    # as for 3 links; [nn] wins
         return ArmRunSetup(c.name, urdf=cfg.robot.urdf, gains=g, kp=kp, kd=kd,
                            cycles=c.cycles or 1, T=1.0 / c.rate_hz, options=options,
                            home=cfg.robot.home, radius=cfg.robot.radius)

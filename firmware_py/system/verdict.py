@@ -97,7 +97,8 @@ def torque_line(torque: dict | None) -> str:
         return "torque: not recorded"
     peak = torque["peak_nm"]
     mx = torque.get("max_nm")
-    line = f"torque: peak commanded |tau| {_fmt_vec(peak, '{:.1f}')} N m (joints 1/2/3)"
+    joints = "/".join(str(i + 1) for i in range(len(peak)))
+    line = f"torque: peak commanded |tau| {_fmt_vec(peak, '{:.1f}')} N m (joints {joints})"
     if mx is None or all(m is None or not math.isfinite(m) for m in mx):
         return line + f" vs max: none ({torque.get('max_source', 'no limit set')})"
     pct = [100.0 * p / m if m and math.isfinite(m) else float("nan") for p, m in zip(peak, mx)]
