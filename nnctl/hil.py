@@ -213,6 +213,10 @@ def _run(args) -> int:
         from hil.emulator_process import prestart
 
         prestart()      # the emulator starts up while we import and plan (hil.harness.run)
+        from firmware_py._jit import start_helper
+
+        start_helper("firmware_py.executive.cycle")   # first run: a second process compiles
+        # the executive's kernels while this one compiles the controller's (docs/executive.md)
     announce_compile(getattr(args, "quiet", False))
     from firmware_py.controllers import CONTROLLERS
     from firmware_py.system.setup import default_gains

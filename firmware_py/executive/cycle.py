@@ -30,7 +30,7 @@ import numpy as np
 
 from firmware_py import safety as _safety
 from firmware_py import telemetry as _telemetry
-from firmware_py._jit import jit
+from firmware_py._jit import from_helper, jit
 from firmware_py.rt import ring as _ring
 from firmware_py.rt.ptr import AVAILABLE, f32p, f64p, gil_jit, i64p
 
@@ -213,5 +213,15 @@ if AVAILABLE:
         ls[L_FLAGS] = flags
         ls[L_MISS_LAST] = missed
         return 1 if ls[L_WDC] >= ls[L_WDLIM] else 0
+    from numba import types as _t
+
+    _i, _f = _t.int64, _t.float64
+    #: what a first run's compile helper (firmware_py._jit.start_helper) compiles into the cache
+    #: while the host compiles the controller: the signatures FastPath binds (paths.py)
+    HELPER_KERNELS = ((pre, (_i, _i, _i, _f, _f, _i)), (nn, (_i,)), (filt, (_i,)),
+                      (post, (_i, _f, _f, _f, _f, _f, _f, _i)))
+    for _k, _sig in HELPER_KERNELS:
+        from_helper(_k)
 else:   # reference-only build (FIRMWARE_PY_NOJIT=1 / no numba): the executive's array path
     pre = nn = filt = post = None
+    HELPER_KERNELS = ()
