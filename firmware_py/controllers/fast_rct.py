@@ -73,6 +73,16 @@ def unsupported(spec, controller=None) -> str | None:
     return None
 
 
+def spec_codes(spec) -> tuple:
+    """The integers a spec's fused step branches on, in :func:`_make_step`'s order (SIG, BASE,
+    PLACE, INP, NG, ADD, HASD, HASA, FDV, FDR, FDA)."""
+    return (SIGNAL_CODES[spec.signal], BASES[spec.base], PLACES[spec.place],
+            INPUT_CODES[spec.inputs], len(spec.groups), 1 if spec.ref_mode == "add" else 0,
+            1 if "d" in spec.groups else 0, 1 if "a" in spec.groups else 0,
+            1 if spec.fd_velocity else 0, 1 if getattr(spec, "fd_reference", False) else 0,
+            1 if spec.fd_accel else 0)
+
+
 def attach(controller):
     """A :class:`FusedScheme` for ``controller`` if its spec is supported and compiled kernels
     are available, else None (the generic path runs)."""
@@ -96,7 +106,7 @@ if ptr.AVAILABLE:
     _stage = numba.njit(inline="always")
 
     @_stage
-    def _signal(P, sig, q, qd, rq, rqd, rqdd, a, e, n_out):
+    def _signal(P, sig, g, q, qd, rq, rqd, rqdd, a, e, n_out):
         """The training signal e (NeuralScheme._signal) from the errors [e; e'; e'']."""
         eps = carray(ptr.f64p(P[S_EPS]), (3, 3))
         v = carray(ptr.f64p(P[S_V]), 3)
@@ -118,7 +128,6 @@ if ptr.AVAILABLE:
                 v[i] = v[i] - tn_prev[i]
                 e[i] = v[i]
         elif sig == 3:                                # J_p E or J_p^T E (the table _jp)
-            g = P[S_NG]
             orders = 3 if g == 3 else 2
             for gi in range(g):
                 for i in range(3):
@@ -143,7 +152,8 @@ if ptr.AVAILABLE:
         return 0
 
     @_stage
-    def _output(P, place, base, have, T, half_t, bound, q, qd, rq, rqd, rqdd, tau, phi):
+    def _output(P, place, base, have, T, half_t, bound, q, qd, rq, rqd, rqdd, tau, phi,
+                add, hasd, hasa, fdv, fdr, fda):
         """Where the network output enters (reference, servo input, torque) and the base law."""
         phi_prev = carray(ptr.f64p(P[S_PHIP]), P[S_NOUT])
         c = carray(ptr.f64p(P[S_C]), 3)
@@ -160,22 +170,20 @@ if ptr.AVAILABLE:
         vm = carray(ptr.f64p(P[S_VM]), 3)
         u = carray(ptr.f64p(P[S_U]), 3)
         if place == 0:                                # reference (NeuralScheme._reference)
-            add = P[S_ADD]
-            hasd, hasa = P[S_HASD], P[S_HASA]
             for i in range(3):
                 c[i] = phi[i]
                 qr[i] = rq[i] + c[i] if add else c[i]
             for i in range(3):
                 if hasd:
                     c[i] = phi[3 + i]
-                elif P[S_FDV]:
+                elif fdv:
                     c[i] = phi[i]
                     c[i] = c[i] - phi_prev[i]
                     c[i] = c[i] / T
                 else:
                     c[i] = 0.0
                 qdr[i] = rqd[i] + c[i] if (add or not hasd) else c[i]
-            if P[S_FDR]:
+            if fdr:
                 for i in range(3):
                     if have:
                         qdr[i] = qr[i] - qr_prev[i]
@@ -184,7 +192,7 @@ if ptr.AVAILABLE:
             for i in range(3):
                 if hasa:
                     c[i] = phi[6 + i]
-                elif P[S_FDA]:
+                elif fda:
                     c[i] = phi[3 + i]
                     c[i] = c[i] - phi_prev[3 + i]
                     c[i] = c[i] / T
@@ -234,104 +242,122 @@ if ptr.AVAILABLE:
                 tau[i] = tau[i] + c[i]
         return 0
 
-    @ptr.gil_jit(deps=(_nk, _ring, _ck))
-    def nn_step(addr):
-        """One NeuralScheme.update, fused (see the module docstring); every branch below mirrors
-        the generic code's, operation by operation, so the results are bit-identical. The
-        per-cycle scalars are read from memory, not passed (each argument a call passes from
-        Python costs its unboxing): the controller's [have_prev, eta, alpha], the network's
-        primed flag, and the fixed [T, T/2 or 0, bound]; have_prev and primed are set here."""
-        P = carray(ptr.i64p(addr), S_SIZE)
-        hot = carray(ptr.f64p(P[S_HOT]), 3)
-        pflag = carray(ptr.f64p(P[S_PRIMED]), 1)
-        const = carray(ptr.f64p(P[S_CONST]), 3)
-        have = hot[0] != 0.0
-        primed = pflag[0] != 0.0
-        eta = hot[1] if have else 0.0
-        alpha = hot[2]
-        T = const[0]
-        half_t = const[1]
-        bound = const[2]
-        n_in, n_h, n_out, n_r = P[S_NIN], P[S_NH], P[S_NOUT], P[S_NR]
-        m = carray(ptr.f32p(P[S_MEM]), _nk.layout(n_in, n_h, n_out, n_r)[15])
-        q = carray(ptr.f64p(P[S_MQ]), 3)
-        qd = carray(ptr.f64p(P[S_MQD]), 3)
-        rq = carray(ptr.f64p(P[S_RQ]), 3)
-        rqd = carray(ptr.f64p(P[S_RQD]), 3)
-        rqdd = carray(ptr.f64p(P[S_RQDD]), 3)
-        tau = carray(ptr.f64p(P[S_TAU]), 3)
-        a = carray(ptr.f64p(P[S_A]), 3)
-        qd_prev = carray(ptr.f64p(P[S_QDP]), 3)
-        q_prev = carray(ptr.f64p(P[S_QP]), 3)
-        tau_prev = carray(ptr.f64p(P[S_TAUP]), 3)
-        phi_prev = carray(ptr.f64p(P[S_PHIP]), n_out)
-        w3 = carray(ptr.f64p(P[S_W3]), 3)
-        pmin = carray(ptr.f64p(P[S_PMIN]), n_out)
-        pmax = carray(ptr.f64p(P[S_PMAX]), n_out)
-        th = carray(ptr.f64p(P[S_TH]), 6)
-        tm = carray(ptr.f64p(P[S_TM]), 3)
-        qm = carray(ptr.f64p(P[S_QM]), 3)
-        vm = carray(ptr.f64p(P[S_VM]), 3)
-        x = carray(ptr.f32p(P[S_X]), n_in)
-        e = carray(ptr.f32p(P[S_E]), n_out)
-        phi = carray(ptr.f32p(P[S_PHI]), n_out)
-        sig, base, place, inp = P[S_SIG], P[S_BASE], P[S_PLACE], P[S_INP]
-        # -- measured mean acceleration; Ishiguro's delayed model torque
-        if have:
-            for i in range(3):
-                a[i] = qd[i] - qd_prev[i]
-                a[i] = a[i] / T
-            if sig == 4:
-                _ck.delayed_model_torque(th, q, qd, q_prev, qd_prev, T, half_t, qm, vm, w3, tm)
-        else:
-            for i in range(3):
-                a[i] = rqdd[i]
-        # -- training signal (NeuralScheme._signal)
-        _signal(P, sig, q, qd, rq, rqd, rqdd, a, e, n_out)
-        # -- network inputs (NeuralScheme._inputs)
-        if inp <= 1:
-            hbuf = carray(ptr.f64p(P[S_HBUF]), (P[S_TAPS], 3))
-            hidx = carray(ptr.i64p(P[S_HIDX]), 3)
-            if inp == 1:
-                ring_push(hbuf, hidx, q)
-            else:
-                ring_push(hbuf, hidx, rq)
-            ring_history(hbuf, hidx, x)
-        else:
-            for i in range(3):
-                if inp == 2:
-                    x[i], x[3 + i], x[6 + i] = rq[i], rqd[i], rqdd[i]
-                elif inp == 3:
-                    x[i], x[3 + i], x[6 + i] = q[i], qd[i], a[i]
-                elif inp == 4:
-                    x[i], x[3 + i] = rq[i], rqd[i]
-                else:
-                    x[i], x[3 + i] = q[i], qd[i]
-        # -- weights at the previous activations, then the forward pass
-        if primed:
-            _nk.update(e, eta, alpha, m, n_in, n_h, n_out, n_r)
-        _nk.forward(x, phi, m, n_in, n_h, n_out, n_r)
-        for k in range(n_out):
-            p = np.float64(phi[k])
-            if p < pmin[k] or p != p:
-                pmin[k] = p
-            if p > pmax[k] or p != p:
-                pmax[k] = p
-        # -- where the output enters, and the base law
-        _output(P, place, base, have, T, half_t, bound, q, qd, rq, rqd, rqdd, tau, phi)
-        for k in range(n_out):
-            phi_prev[k] = phi[k]
-        for i in range(3):
-            tau_prev[i] = tau[i]
-            q_prev[i] = q[i]
-            qd_prev[i] = qd[i]
-        pflag[0] = 1.0          # net._primed = True
-        hot[0] = 1.0            # controller._have_prev = True
-        return 0
-else:
-    nn_step = None
+    def _make_step(codes):
+        """The fused step for one spec's codes (:func:`spec_codes`): every branch on them is
+        resolved before numba types the function (its dead-branch pruning sees closure
+        constants), so only the stages and base laws this scheme runs are compiled: a first
+        run compiles one scheme's step, not every scheme's (docs/executive.md, 'First run')."""
+        SIG, BASE, PLACE, INP, NG, ADD, HASD, HASA, FDV, FDR, FDA = codes
 
-rct_step = nn_step   # the name the first version had
+        @ptr.gil_jit(deps=(_nk, _ring, _ck))
+        def nn_step(addr):
+            """One NeuralScheme.update, fused (see the module docstring); every branch below mirrors
+            the generic code's, operation by operation, so the results are bit-identical. The
+            per-cycle scalars are read from memory, not passed (each argument a call passes from
+            Python costs its unboxing): the controller's [have_prev, eta, alpha], the network's
+            primed flag, and the fixed [T, T/2 or 0, bound]; have_prev and primed are set here."""
+            P = carray(ptr.i64p(addr), S_SIZE)
+            hot = carray(ptr.f64p(P[S_HOT]), 3)
+            pflag = carray(ptr.f64p(P[S_PRIMED]), 1)
+            const = carray(ptr.f64p(P[S_CONST]), 3)
+            have = hot[0] != 0.0
+            primed = pflag[0] != 0.0
+            eta = hot[1] if have else 0.0
+            alpha = hot[2]
+            T = const[0]
+            half_t = const[1]
+            bound = const[2]
+            n_in, n_h, n_out, n_r = P[S_NIN], P[S_NH], P[S_NOUT], P[S_NR]
+            m = carray(ptr.f32p(P[S_MEM]), _nk.layout(n_in, n_h, n_out, n_r)[15])
+            q = carray(ptr.f64p(P[S_MQ]), 3)
+            qd = carray(ptr.f64p(P[S_MQD]), 3)
+            rq = carray(ptr.f64p(P[S_RQ]), 3)
+            rqd = carray(ptr.f64p(P[S_RQD]), 3)
+            rqdd = carray(ptr.f64p(P[S_RQDD]), 3)
+            tau = carray(ptr.f64p(P[S_TAU]), 3)
+            a = carray(ptr.f64p(P[S_A]), 3)
+            qd_prev = carray(ptr.f64p(P[S_QDP]), 3)
+            q_prev = carray(ptr.f64p(P[S_QP]), 3)
+            tau_prev = carray(ptr.f64p(P[S_TAUP]), 3)
+            phi_prev = carray(ptr.f64p(P[S_PHIP]), n_out)
+            w3 = carray(ptr.f64p(P[S_W3]), 3)
+            pmin = carray(ptr.f64p(P[S_PMIN]), n_out)
+            pmax = carray(ptr.f64p(P[S_PMAX]), n_out)
+            th = carray(ptr.f64p(P[S_TH]), 6)
+            tm = carray(ptr.f64p(P[S_TM]), 3)
+            qm = carray(ptr.f64p(P[S_QM]), 3)
+            vm = carray(ptr.f64p(P[S_VM]), 3)
+            x = carray(ptr.f32p(P[S_X]), n_in)
+            e = carray(ptr.f32p(P[S_E]), n_out)
+            phi = carray(ptr.f32p(P[S_PHI]), n_out)
+            sig = SIG           # one assignment each: numba's pruning follows plain copies
+            base = BASE
+            place = PLACE
+            inp = INP
+            # -- measured mean acceleration; Ishiguro's delayed model torque
+            if have:
+                for i in range(3):
+                    a[i] = qd[i] - qd_prev[i]
+                    a[i] = a[i] / T
+                if sig == 4:
+                    _ck.delayed_model_torque(th, q, qd, q_prev, qd_prev, T, half_t, qm, vm, w3, tm)
+            else:
+                for i in range(3):
+                    a[i] = rqdd[i]
+            # -- training signal (NeuralScheme._signal)
+            _signal(P, sig, NG, q, qd, rq, rqd, rqdd, a, e, n_out)
+            # -- network inputs (NeuralScheme._inputs)
+            if inp <= 1:
+                hbuf = carray(ptr.f64p(P[S_HBUF]), (P[S_TAPS], 3))
+                hidx = carray(ptr.i64p(P[S_HIDX]), 3)
+                if inp == 1:
+                    ring_push(hbuf, hidx, q)
+                else:
+                    ring_push(hbuf, hidx, rq)
+                ring_history(hbuf, hidx, x)
+            else:
+                for i in range(3):
+                    if inp == 2:
+                        x[i], x[3 + i], x[6 + i] = rq[i], rqd[i], rqdd[i]
+                    elif inp == 3:
+                        x[i], x[3 + i], x[6 + i] = q[i], qd[i], a[i]
+                    elif inp == 4:
+                        x[i], x[3 + i] = rq[i], rqd[i]
+                    else:
+                        x[i], x[3 + i] = q[i], qd[i]
+            # -- weights at the previous activations, then the forward pass
+            if primed:
+                _nk.update(e, eta, alpha, m, n_in, n_h, n_out, n_r)
+            _nk.forward(x, phi, m, n_in, n_h, n_out, n_r)
+            for k in range(n_out):
+                p = np.float64(phi[k])
+                if p < pmin[k] or p != p:
+                    pmin[k] = p
+                if p > pmax[k] or p != p:
+                    pmax[k] = p
+            # -- where the output enters, and the base law
+            _output(P, place, base, have, T, half_t, bound, q, qd, rq, rqd, rqdd, tau, phi,
+                    ADD, HASD, HASA, FDV, FDR, FDA)
+            for k in range(n_out):
+                phi_prev[k] = phi[k]
+            for i in range(3):
+                tau_prev[i] = tau[i]
+                q_prev[i] = q[i]
+                qd_prev[i] = qd[i]
+            pflag[0] = 1.0          # net._primed = True
+            hot[0] = 1.0            # controller._have_prev = True
+            return 0
+        return nn_step
+    _STEPS = {}
+
+    def step_for(codes):
+        """The compiled fused step of these spec codes (made once per process)."""
+        k = _STEPS.get(codes)
+        if k is None:
+            k = _STEPS[codes] = _make_step(codes)
+        return k
+else:
+    step_for = None
 
 
 class FusedScheme(ptr.FusedStep):
@@ -391,7 +417,7 @@ class FusedScheme(ptr.FusedStep):
         t.put(S_PRIMED, net._pflag, np.float64, (1,))
         self._const = np.array([c.period, c.half_t, float(spec.bound)], float)
         t.put(S_CONST, self._const, np.float64, (3,))
-        return ptr.entry(nn_step, t.address)
+        return ptr.entry(step_for(spec_codes(spec)), t.address)
 
     def _stale(self) -> bool:
         c = self.c
