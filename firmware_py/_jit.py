@@ -28,6 +28,7 @@ import hashlib
 import os
 import subprocess
 import sys
+import time
 
 NOJIT = os.environ.get("FIRMWARE_PY_NOJIT", "") not in ("", "0")
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -153,7 +154,7 @@ def announce_compile(out) -> None:
 
 
 # -- the first-run compile helper ------------------------------------------------------------------
-_helper = {"proc": None}
+_helper = {"proc": None, "marker": None}
 
 
 def _helper_marker(module: str) -> str | None:
@@ -179,6 +180,7 @@ def start_helper(module: str) -> bool:
         return False
     env = dict(os.environ, NUMBA_CACHE_DIR=sys.modules["numba"].config.CACHE_DIR)
     env.pop(ANNOUNCE_ENV, None)
+    _helper["marker"] = marker
     try:
         _helper["proc"] = subprocess.Popen(
             [sys.executable, "-c", "from firmware_py._jit import _helper_main; _helper_main()",
@@ -217,20 +219,30 @@ def wait_helper(timeout: float = 600.0) -> None:
 
 
 def from_helper(disp):
-    """Mark a dispatcher the helper compiles: its cache lookup first waits for a running helper
-    (then finds the helper's machine code instead of compiling it a second time)."""
+    """Mark a dispatcher the helper compiles: while a helper runs, its cache lookup first waits
+    until the helper has saved it (the helper's per-kernel marker, or the helper's end), then
+    finds the helper's machine code instead of compiling it a second time."""
     cache = getattr(disp, "_cache", None)
     load = getattr(cache, "load_overload", None)
     if load is None:
         return disp
+    name = _kernel_name(disp)
 
     def load_overload(sig, target_context):
-        if _helper["proc"] is not None:
-            wait_helper()
+        proc = _helper["proc"]
+        if proc is not None:
+            done = _helper["marker"] + "." + name
+            while proc.poll() is None and not os.path.exists(done):
+                time.sleep(0.02)
         return load(sig, target_context)
 
     cache.load_overload = load_overload
     return disp
+
+
+def _kernel_name(disp) -> str:
+    f = getattr(disp, "py_func", disp)
+    return f"{f.__module__}.{f.__qualname__}"
 
 
 def _helper_main() -> None:
@@ -241,7 +253,12 @@ def _helper_main() -> None:
     mod = importlib.import_module(module)
     for disp, sig in getattr(mod, "HELPER_KERNELS", ()):
         disp.compile(sig)
-    tmp = f"{marker}.tmp.{os.getpid()}"
+        _touch(marker + "." + _kernel_name(disp))    # this one is in the cache: go on
+    _touch(marker)
+
+
+def _touch(path: str) -> None:
+    tmp = f"{path}.tmp.{os.getpid()}"
     with open(tmp, "w") as f:
-        f.write(module + "\n")
-    os.replace(tmp, marker)
+        f.write("done\n")
+    os.replace(tmp, path)

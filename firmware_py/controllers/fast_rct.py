@@ -75,7 +75,7 @@ def unsupported(spec, controller=None) -> str | None:
 
 def spec_codes(spec) -> tuple:
     """The integers a spec's fused step branches on, in :func:`_make_step`'s order (SIG, BASE,
-    PLACE, INP, NG, ADD, HASD, HASA, FDV, FDR, FDA)."""
+    PLACE, INP, NG, ADD, HASD, HASA, FDV, FDR, FDA; the network's shape follows)."""
     return (SIGNAL_CODES[spec.signal], BASES[spec.base], PLACES[spec.place],
             INPUT_CODES[spec.inputs], len(spec.groups), 1 if spec.ref_mode == "add" else 0,
             1 if "d" in spec.groups else 0, 1 if "a" in spec.groups else 0,
@@ -104,6 +104,11 @@ if ptr.AVAILABLE:
     # the stages are inlined into nn_step at numba's IR level: one compiled function, as fast as
     # a single body (a plain call cost ~0.1 us per cycle), split only for the reader
     _stage = numba.njit(inline="always")
+
+    # the network's kernels, inlined too (the same code as nn.kernels.forward / update): with the
+    # shape constant their loops have fixed counts and the recurrent branches drop out
+    _forward = _stage(_nk.forward.py_func)
+    _update = _stage(_nk.update.py_func)
 
     @_stage
     def _signal(P, sig, g, q, qd, rq, rqd, rqdd, a, e, n_out):
@@ -247,7 +252,7 @@ if ptr.AVAILABLE:
         resolved before numba types the function (its dead-branch pruning sees closure
         constants), so only the stages and base laws this scheme runs are compiled: a first
         run compiles one scheme's step, not every scheme's (docs/executive.md, 'First run')."""
-        SIG, BASE, PLACE, INP, NG, ADD, HASD, HASA, FDV, FDR, FDA = codes
+        SIG, BASE, PLACE, INP, NG, ADD, HASD, HASA, FDV, FDR, FDA, N_IN, N_H, N_OUT, N_R = codes
 
         @ptr.gil_jit(deps=(_nk, _ring, _ck))
         def nn_step(addr):
@@ -267,7 +272,10 @@ if ptr.AVAILABLE:
             T = const[0]
             half_t = const[1]
             bound = const[2]
-            n_in, n_h, n_out, n_r = P[S_NIN], P[S_NH], P[S_NOUT], P[S_NR]
+            n_in = N_IN         # the network's shape, constant too: fixed loop counts
+            n_h = N_H
+            n_out = N_OUT
+            n_r = N_R
             m = carray(ptr.f32p(P[S_MEM]), _nk.layout(n_in, n_h, n_out, n_r)[15])
             q = carray(ptr.f64p(P[S_MQ]), 3)
             qd = carray(ptr.f64p(P[S_MQD]), 3)
@@ -327,8 +335,8 @@ if ptr.AVAILABLE:
                         x[i], x[3 + i] = q[i], qd[i]
             # -- weights at the previous activations, then the forward pass
             if primed:
-                _nk.update(e, eta, alpha, m, n_in, n_h, n_out, n_r)
-            _nk.forward(x, phi, m, n_in, n_h, n_out, n_r)
+                _update(e, eta, alpha, m, n_in, n_h, n_out, n_r)
+            _forward(x, phi, m, n_in, n_h, n_out, n_r)
             for k in range(n_out):
                 p = np.float64(phi[k])
                 if p < pmin[k] or p != p:
@@ -417,7 +425,7 @@ class FusedScheme(ptr.FusedStep):
         t.put(S_PRIMED, net._pflag, np.float64, (1,))
         self._const = np.array([c.period, c.half_t, float(spec.bound)], float)
         t.put(S_CONST, self._const, np.float64, (3,))
-        return ptr.entry(step_for(spec_codes(spec)), t.address)
+        return ptr.entry(step_for(spec_codes(spec) + (n_in, n_h, n_out, n_r)), t.address)
 
     def _stale(self) -> bool:
         c = self.c

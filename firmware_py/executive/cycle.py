@@ -121,7 +121,8 @@ if AVAILABLE:
             st = numba_carray(f64p(P[P_ST]), _safety._ST_SIZE)
             evb = numba_carray(f64p(P[P_EVB]), (P[P_EVCAP], 4))
             evc = numba_carray(i64p(P[P_EVC]), 3)
-            _safety.mark_kernel(st, evb, evc, ls[L_K], _safety._R_NN_DIVERGED, 0.0, kind)
+            _safety.mark_kernel(st, evb, evc, ls[L_K], _safety._R_NN_DIVERGED, 0.0,
+                                float(kind))   # float: post's signature, one compile
         return kind
 
     @gil_jit(deps=_DEPS)
@@ -158,7 +159,7 @@ if AVAILABLE:
             _safety.mark_kernel(st, evb, evc, kf, _safety._R_DEADLINE_MISSED, missed, work * 1e6)
         if work > ls[L_BUDGET]:
             ls[L_WDC] += 1.0
-            _safety.mark_kernel(st, evb, evc, kf, _R_WATCHDOG_CYCLE, work * 1e6,
+            _safety.mark_kernel(st, evb, evc, kf, np.int64(_R_WATCHDOG_CYCLE), work * 1e6,
                                 ls[L_BUDGET] * 1e6)
         else:
             ls[L_WDC] = 0.0
@@ -217,9 +218,9 @@ if AVAILABLE:
 
     _i, _f = _t.int64, _t.float64
     #: what a first run's compile helper (firmware_py._jit.start_helper) compiles into the cache
-    #: while the host compiles the controller: the signatures FastPath binds (paths.py)
-    HELPER_KERNELS = ((pre, (_i, _i, _i, _f, _f, _i)), (nn, (_i,)), (filt, (_i,)),
-                      (post, (_i, _f, _f, _f, _f, _f, _f, _i)))
+    #: while the host compiles the controller: the two big ones, in the order FastPath binds
+    #: them (paths.py), with its signatures; the host compiles nn and filt (~1.5 s) meanwhile
+    HELPER_KERNELS = ((pre, (_i, _i, _i, _f, _f, _i)), (post, (_i, _f, _f, _f, _f, _f, _f, _i)))
     for _k, _sig in HELPER_KERNELS:
         from_helper(_k)
 else:   # reference-only build (FIRMWARE_PY_NOJIT=1 / no numba): the executive's array path
