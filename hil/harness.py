@@ -71,7 +71,7 @@ def densify(rec: Recorder, table, n_steps: int, T: float, extra=None):
     idx = np.rint(rec.t[:n] / T).astype(np.int64)
     if n == n_steps + 1 and np.array_equal(idx, np.arange(n)):
         return rec, extra, 0
-    out = Recorder(n_steps + 1)
+    out = Recorder(n_steps + 1, rec.q.shape[1])
     m = n_steps + 1
     src = np.full(m, -1, np.int64)
     ok = (idx >= 0) & (idx < m)
@@ -143,7 +143,7 @@ class HilRun:
                                         seed=o.seed, imperfections=o.imperfections,
                                         bitrate=can.bitrate,
                                         uncertainty=cfg.robot.uncertainty, ft=ft.enabled,
-                                        truth_capacity=truth_capacity)
+                                        truth_capacity=truth_capacity, **self._arm_kwargs())
             if o.faults is not None:
                 from hil.faults import attach_emulator_faults
 
@@ -154,8 +154,9 @@ class HilRun:
         else:
             argv = ["--transport", o.transport, "--port", "0", "--clock", o.clock,
                     "--period", repr(self.T),
-                    "--q0", ",".join(repr(float(v)) for v in q0),
-                    "--qd0", ",".join(repr(float(v)) for v in qd0),
+                    # "--q0=...": a first value below zero is not an option
+                    "--q0=" + ",".join(repr(float(v)) for v in q0),
+                    "--qd0=" + ",".join(repr(float(v)) for v in qd0),
                     "--seed", str(o.seed), "--imperfections", o.imperfections,
                     "--bitrate", str(can.bitrate), "--report", self.report_path,
                     "--truth", self.truth_path, "--truth-capacity", str(truth_capacity),
@@ -164,6 +165,9 @@ class HilRun:
             argv += ["--rt-priority", str(o.rt_priority)] + (["--busy-poll"] if o.busy_poll else [])
             if not cfg.robot.uncertainty:
                 argv.append("--no-uncertainty")
+            for k, v in self._arm_kwargs().items():      # an n-joint arm: its world and drives
+                argv += [f"--{k.replace('_', '-')}",
+                         ",".join(map(str, v)) if k == "node_ids" else str(v)]
             if o.faults is not None:
                 argv += ["--faults-json", o.faults.to_json()]
             argv += list(emulator_argv)       # e.g. a contact environment
@@ -179,6 +183,20 @@ class HilRun:
             self.proc = proc
             self.endpoints = self.proc.info["endpoints"]
             self.proc_info = self.proc.info
+
+    def _arm_kwargs(self) -> dict:
+        """The emulator's arm for an n-joint setup (ArmRunSetup): ``robot`` (a shipped arm: its
+        payload and friction, as nnctl simulate --robot) or ``urdf``, and the node ids; {} for
+        the 3-link arm (the emulator's default, unchanged)."""
+        arm = getattr(self.setup, "arm", None)
+        if arm is None:
+            return {}
+        robot = getattr(self.setup, "robot", None)
+        out = {"robot": robot} if robot else {"urdf": self.cfg.robot.urdf}
+        ids = tuple(self.cfg.node_ids())
+        if ids != tuple(range(1, arm.n + 1)):
+            out["node_ids"] = ids
+        return out
 
     # -- 2. the bus settings, then the deployed wiring ------------------------------------------
     def point_bus(self):
@@ -307,9 +325,9 @@ class HilRun:
             # the state after the last cycle closes the last cycle's sum (as in simulate)
             from firmware_py.controllers import Measurement
 
-            m = Measurement()
+            m = Measurement(ds.n)
             ds.read(m.q, m.qd)
-            s.recorder.push(s.n_steps * self.T, m, s.setup.final_reference(), np.zeros(3))
+            s.recorder.push(s.n_steps * self.T, m, s.setup.final_reference(), np.zeros(ds.n))
         self.run_stats = ds.stats.as_dict()
         self.drive_info = ds.describe()
         self.ft_stats = s.hardware.force_sensor.stats() if s.hardware.force_sensor is not None \
@@ -332,7 +350,7 @@ class HilRun:
             silent = [n for n, a in zip(ds.node_ids, answered) if not a]
             raise ConfigError("channel", self.opts.attach, f"a bus whose drives answer (silent: "
                               f"{', '.join(map(str, silent))})")
-        q, qd = np.zeros(3), np.zeros(3)
+        q, qd = np.zeros(ds.n), np.zeros(ds.n)
         ds.read(q, qd)
         dev = float(np.max(np.abs(q - np.asarray(q_start, float))))
         if not dev <= START_TOLERANCE:
@@ -535,6 +553,9 @@ class HilRun:
                             "torque_saturated": emu.get("torque_saturated"),
                             "calibration": di["calibration"],
                             "imperfections": emu.get("imperfections")}
+        if getattr(s.setup, "arm", None) is not None:     # an n-joint arm: n nodes both sides
+            result["drives"]["node_ids"] = list(di["node_ids"])
+            result["hil"]["emulator_node_ids"] = (self.proc_info or {}).get("node_ids")
         if self.ft_stats is not None:
             result["ft"] = self.ft_stats
         ts = getattr(self, "telemetry_status", None)      # None: no telemetry configured
@@ -655,8 +676,9 @@ def load_controller_kernels(setup) -> None:
 
     from firmware_py.controllers.base import Measurement, Reference
 
+    n = setup.table.q.shape[1]
     cc = copy.deepcopy(c)
-    cc._fast.prepare(Measurement(), Reference(), np.zeros(3))
+    cc._fast.prepare(Measurement(n), Reference(n), np.zeros(n))
 
 
 def _progress_thread(progress, ex, total: int, interval: float = 0.25):
