@@ -175,12 +175,15 @@ class _TpdoSlot:
     """One TPDO the master receives: its joint, its bit in the node's mask, the codec and where
     the objects the master reads sit in the unpacked tuple (-1: not in this PDO)."""
 
-    __slots__ = ("joint", "bit", "struct", "size", "pos", "vel", "sw", "tq")
+    __slots__ = ("joint", "bit", "struct", "size", "pos", "vel", "sw", "tq", "every", "seen")
 
-    def __init__(self, joint, bit, codec):
+    def __init__(self, joint, bit, codec, every=1):
         self.joint, self.bit, self.struct, self.size = joint, bit, codec.struct, codec.size
         self.pos, self.vel = codec.slot(0x6064), codec.slot(0x606C)
         self.sw, self.tq = codec.slot(0x6041), codec.slot(0x6077)
+        #: transmission type N: on every N-th SYNC (N > 1: not part of a cycle's sample, but
+        #: overdue after N + 1 SYNCs without one); ``seen``: the SYNC count it last came in
+        self.every, self.seen = int(every), 0
 
 
 class _RpdoSlot:
@@ -309,10 +312,16 @@ class CanDriveSet(Encoder, Amplifier):
         self._t_sync = 0.0
         self._node_index = {n: j for j, n in enumerate(self.node_ids)}
         self._tpdo = {}
-        for j, (n, codecs) in enumerate(zip(self.node_ids, tx_codecs)):
+        self._slow = []               # the TPDOs on every N-th SYNC (N > 1)
+        self._t_sync_prev = 0.0       # the previous SYNC window's opening (a slow TPDO's grace)
+        for j, (n, codecs, spec) in enumerate(zip(self.node_ids, tx_codecs, nodes)):
             for k, codec in enumerate(codecs):
-                self._tpdo[cp.tpdo_cob_id(n, k + 1)] = _TpdoSlot(j, 1 << k, codec)
-                self._full[j] |= 1 << k
+                slot = _TpdoSlot(j, 1 << k, codec, spec.tpdo_every(k))
+                self._tpdo[cp.tpdo_cob_id(n, k + 1)] = slot
+                if slot.every == 1:
+                    self._full[j] |= 1 << k
+                else:
+                    self._slow.append(slot)
         self._hb_ids = {cp.heartbeat_cob_id(n): j for j, n in enumerate(self.node_ids)}
         self._emcy_ids = {cp.emcy_cob_id(n): j for j, n in enumerate(self.node_ids)}
         self._sdo_ids = {cp.SDO_TX_BASE + n for n in self.node_ids}
@@ -407,9 +416,26 @@ class CanDriveSet(Encoder, Amplifier):
         j = slot.joint
         # the SYNC window: stamped at or after this SYNC was sent, received before the next
         ts = msg.timestamp if self.bus_timestamps else 0.0
+        if slot.every != 1:
+            # on every N-th SYNC: lowest priority, so it may come after the read deadline; it
+            # counts if it belongs to this window or the one before (never older)
+            if (ts and ts < self._t_sync_prev) or (in_cycle and self._mask[j] & slot.bit):
+                st.tpdo_late += 1
+                return -1
+            if in_cycle:
+                self._mask[j] |= slot.bit
+            slot.seen = self.stats.syncs
+            self._unpack(slot, j, data)
+            return -1
         if not in_cycle or (ts and ts < self._t_sync) or self._mask[j] & slot.bit:
             st.tpdo_late += 1
             return -1
+        self._unpack(slot, j, data)
+        m = self._mask[j] | slot.bit
+        self._mask[j] = m
+        return j if (m & self._full[j]) == self._full[j] else -1
+
+    def _unpack(self, slot: _TpdoSlot, j: int, data) -> None:
         vals = slot.struct.unpack_from(data, 0)
         if slot.pos >= 0:
             self.q[j] = (vals[slot.pos] - self._zero[j]) * self._inv_cpr[j]
@@ -420,9 +446,6 @@ class CanDriveSet(Encoder, Amplifier):
             self.torque_actual[j] = vals[slot.tq] / self._permille_per_nm[j]
         if slot.sw >= 0:
             self._set_status(j, vals[slot.sw])
-        m = self._mask[j] | slot.bit
-        self._mask[j] = m
-        return j if m == self._full[j] else -1
 
     def _on_heartbeat(self, j: int, msg) -> None:
         st = self.stats
@@ -491,6 +514,7 @@ class CanDriveSet(Encoder, Amplifier):
                 mask[j] = 0
         t_start = time.perf_counter()
         deadline = t_start + timeout
+        self._t_sync_prev = self._t_sync
         self._t_sync = time.time()        # the window opens: the SYNC's bus time (wall clock)
         self._send(self._sync_msg)
         self.stats.syncs += 1
@@ -514,11 +538,28 @@ class CanDriveSet(Encoder, Amplifier):
         if dt_us > self.stats.read_us_max:
             self.stats.read_us_max = dt_us
         self._need_sync = False
+        if self._slow:
+            n_fresh -= self._overdue(fresh)
         if n_fresh < nj:
             self.stats.tpdo_missing += nj - n_fresh
             self.stats.stale_reads += 1
             return False
         return True
+
+    def _overdue(self, fresh) -> int:
+        """Nodes whose TPDO on every N-th SYNC has not come for N + 1 SYNCs: their sample is
+        not fresh (its statusword is too old to act on). Returns how many were fresh."""
+        syncs, k = self.stats.syncs, 0
+        for slot in self._slow:
+            if syncs - slot.seen > slot.every + 1 and fresh[slot.joint]:
+                fresh[slot.joint] = False
+                k += 1
+        return k
+
+    def restart_slow_tpdos(self) -> None:
+        """A slow TPDO's N + 1 SYNCs start now (at enable: the drives start counting SYNCs)."""
+        for slot in self._slow:
+            slot.seen = self.stats.syncs
 
     # ------------------------------------------------------------------------------- Encoder
     def read(self, q_out, qd_out) -> int:
@@ -665,6 +706,7 @@ class CanDriveSet(Encoder, Amplifier):
         self.mode = MODE_IDLE
         for n in self.node_ids:
             self._send_nmt(cp.NmtCommand.START, n)
+        self.restart_slow_tpdos()
         t_end = time.perf_counter() + self.enable_timeout
         seen = [False] * self.n
         answered = 0          # SYNCs since some node answered
@@ -706,8 +748,10 @@ class CanDriveSet(Encoder, Amplifier):
         answered = self.configure(missing_ok=True)
         for n in self.node_ids:
             self._send_nmt(cp.NmtCommand.START, n)
+        self.restart_slow_tpdos()
         seen = [False] * self.n
-        for _ in range(int(attempts)):
+        # the statusword may come on every N-th SYNC only: wait N SYNCs more
+        for _ in range(int(attempts) + max((t.every for t in self._slow), default=1) - 1):
             self._sync_cycle(self.probe_timeout)
             for j in range(self.n):
                 seen[j] = seen[j] or self.state[j] is not None

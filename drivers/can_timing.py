@@ -241,7 +241,8 @@ def bus_budget(rates=(200.0, 1000.0), *, bitrate: int = 1_000_000, n_nodes: int 
 
 def cycle_load(nodes, rate_hz: float, *, bitrate: int = 1_000_000) -> dict:
     """The bus load of one deployment: ``nodes`` = per node (tpdo DLCs, rpdo DLCs, heartbeat
-    period in s or None for none), one SYNC and every node's PDOs once per control cycle at
+    period in s or None for none; a DLC may be (DLC, N): a PDO on every N-th SYNC, its bits
+    averaged over N cycles), one SYNC and every node's PDOs once per control cycle at
     ``rate_hz``, plus every node's heartbeat. ``nominal_pct``: the load without stuff bits,
     the least any data can take (over 100 %: the cycle cannot fit, whatever is sent);
     ``worst_pct``: with the maximum number of stuff bits (over 100 %: a cycle of unlucky
@@ -250,6 +251,10 @@ def cycle_load(nodes, rate_hz: float, *, bitrate: int = 1_000_000) -> dict:
     nominal, worst, hb = nominal_bits(0), worst_case_bits(0), 0.0
     for tx, rx, hb_s in nodes:
         for d in tuple(tx) + tuple(rx):
+            if isinstance(d, tuple):        # (DLC, N): on every N-th SYNC, averaged
+                nominal += nominal_bits(d[0]) / d[1]
+                worst += worst_case_bits(d[0]) / d[1]
+                continue
             nominal += nominal_bits(d)
             worst += worst_case_bits(d)
         if hb_s:

@@ -88,6 +88,12 @@ class NodeSpec:
     rpdo_timeout_ms: int | None = None  # None: keep the drive's 0x1400:05
     identity: dict = field(default_factory=dict)   # expected 0x1000 / 0x1018 values
     field: str = "drivers.can.nodes"
+    #: per TPDO its CiA 301 transmission type 1..240: sent on every N-th SYNC (() = all 1)
+    tpdo_transmission: tuple = ()
+
+    def tpdo_every(self, k: int) -> int:
+        """TPDO ``k``'s transmission type (1: every SYNC)."""
+        return self.tpdo_transmission[k] if k < len(self.tpdo_transmission) else 1
 
     def od(self):
         return load_od(self.eds, self.node_id, f"{self.field}.eds")
@@ -164,7 +170,9 @@ def _check_mapping(od, pdos, field_name: str, rx: bool) -> tuple:
 REQUIRED_RX = ((0x6040, 0), (0x6071, 0))
 REQUIRED_TX = ((0x6041, 0), (0x6064, 0), (0x606C, 0))
 NODE_KEYS = ("node_id", "eds", "dcf", "rpdo", "tpdo", "mode", "heartbeat_ms", "rpdo_timeout_ms",
-             "identity")
+             "identity", "tpdo_transmission")
+#: objects the controller needs from every SYNC: their TPDO must have transmission type 1
+EVERY_SYNC_TX = ((0x6064, 0), (0x606C, 0))
 
 
 def node_spec(table: dict, field_name: str = "drivers.can.nodes[0]",
@@ -242,13 +250,54 @@ def node_spec(table: dict, field_name: str = "drivers.can.nodes[0]",
         if not 0 <= iv <= 0xFFFFFFFF:
             raise ConfigError(f"{field_name}.identity.{k}", v, "an unsigned 32-bit value")
         expected[k] = iv
+    trans = _check_transmission(table.get("tpdo_transmission"), tpdo,
+                                f"{field_name}.tpdo_transmission")
     return NodeSpec(node_id=nid, eds=path, rpdo=rpdo, tpdo=tpdo, mode=mode, heartbeat_ms=hb,
-                    rpdo_timeout_ms=rt, identity=expected, field=field_name)
+                    rpdo_timeout_ms=rt, identity=expected, field=field_name,
+                    tpdo_transmission=trans)
 
 
-def default_nodes(node_ids=cp.JOINT_NODE_IDS) -> tuple:
-    """The bus of the old ``node_ids`` key: our drive's EDS and the standard mapping per node."""
-    return tuple(NodeSpec(node_id=cp.check_node_id(n), field=f"drivers.can.nodes[{j}]")
+def _check_transmission(v, tpdo, field_name: str) -> tuple:
+    """``tpdo_transmission``: one CiA 301 synchronous transmission type (1..240: on every N-th
+    SYNC) per TPDO; a TPDO with position or velocity must be 1 (the controller reads them
+    every cycle). Absent: every TPDO on every SYNC."""
+    if v is None:
+        return ()
+    if not isinstance(v, (list, tuple)) or len(v) != len(tpdo) or any(
+            isinstance(x, bool) or not isinstance(x, int) or not 1 <= x <= 240 for x in v):
+        raise ConfigError(field_name, v, f"{len(tpdo)} integers 1..240 (one a TPDO: sent on "
+                          "every N-th SYNC)")
+    for k, (every, refs) in enumerate(zip(v, tpdo)):
+        if every != 1 and any(r in refs for r in EVERY_SYNC_TX):
+            raise ConfigError(f"{field_name}[{k}]", every, "1 (this TPDO carries position or "
+                              "velocity, which the controller reads on every SYNC)")
+    return tuple(int(x) for x in v)
+
+
+#: above this rate the standard mapping's TPDO2 (statusword, torque actual) goes out on every
+#: N-th SYNC only, N = ceil(rate / STATUS_RATE_HZ): the SYNC and six TPDOs of three drives take
+#: up to 745 us at 1 Mbit/s, more than the read deadline of a 1 kHz cycle (docs/protocols.md)
+FULL_TPDO_MAX_HZ = 500.0
+STATUS_RATE_HZ = 100.0
+
+
+def status_transmission(rate_hz: float | None) -> int:
+    """The standard mapping's TPDO2 transmission type at ``rate_hz`` (1 up to 500 Hz; 1 kHz:
+    10, the statusword at 100 Hz). EMCY reports a drive fault at once whatever this is."""
+    if rate_hz is None or rate_hz <= FULL_TPDO_MAX_HZ:
+        return 1
+    import math
+
+    return min(240, math.ceil(rate_hz / STATUS_RATE_HZ))
+
+
+def default_nodes(node_ids=cp.JOINT_NODE_IDS, rate_hz: float | None = None) -> tuple:
+    """The bus of the old ``node_ids`` key: our drive's EDS and the standard mapping per node;
+    at ``rate_hz`` over 500 Hz TPDO2 on every N-th SYNC (:func:`status_transmission`)."""
+    every = status_transmission(rate_hz)
+    trans = () if every == 1 else (1, every)
+    return tuple(NodeSpec(node_id=cp.check_node_id(n), field=f"drivers.can.nodes[{j}]",
+                          tpdo_transmission=trans)
                  for j, n in enumerate(node_ids))
 
 
@@ -269,6 +318,8 @@ def bus_load(specs, rate_hz: float, bitrate: int) -> dict:
     nodes = []
     for sp in specs:
         tx, rx = pdo_dlcs(sp)
+        tx = tuple(d if sp.tpdo_every(k) == 1 else (d, sp.tpdo_every(k))
+                   for k, d in enumerate(tx))
         hb = DEFAULT_HEARTBEAT_S if sp.heartbeat_ms is None else sp.heartbeat_ms / 1000.0
         nodes.append((tx, rx, hb))
     return cycle_load(nodes, rate_hz, bitrate=bitrate)
@@ -390,7 +441,7 @@ def configure_node(network, spec: NodeSpec, *, sdo_timeout: float = 0.5) -> tupl
                 step(f"rpdo[{k - 1}]", lambda k=k: _disable(remote.sdo[0x1400 + k - 1][1]))
         for k, refs in enumerate(spec.tpdo, 1):
             step(f"tpdo[{k - 1}]", lambda k=k, refs=refs: _write_pdo(
-                remote.tpdo, k, refs, cp.tpdo_cob_id(spec.node_id, k), 1))
+                remote.tpdo, k, refs, cp.tpdo_cob_id(spec.node_id, k), spec.tpdo_every(k - 1)))
         for k in range(len(spec.tpdo) + 1, 5):
             if 0x1800 + k - 1 in spec.od():
                 step(f"tpdo[{k - 1}]", lambda k=k: _disable(remote.sdo[0x1800 + k - 1][1]))

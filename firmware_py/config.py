@@ -762,7 +762,8 @@ def _check_bus(s: dict, n: int, bus_timing: bool = True) -> list:
     if can.nodes is not None:
         specs = can.nodes
     else:
-        specs = default_nodes(can.node_ids if "node_ids" in can.given else range(1, n + 1))
+        specs = default_nodes(can.node_ids if "node_ids" in can.given else range(1, n + 1),
+                              rate)
     if not bus_timing:
         r = bus_load(specs, rate, can.bitrate)
         if r["nominal_pct"] > 100.0:

@@ -299,3 +299,29 @@ def test_a_tpdo_set_stamped_before_this_sync_is_never_fresh(bus_timestamps):
     else:
         assert seq1 == 1                                          # the old set taken as fresh
         assert seq2 == 2 and q[0] * cpr == pytest.approx(2001)   # and one period old again
+
+
+def test_statusword_tpdo_on_every_10th_sync_at_1_khz(rig):
+    """The mapping planned for 1 kHz (drivers.canopen_config.default_nodes: TPDO2, statusword
+    and torque actual, on every 10th SYNC): the start-up writes transmission type 10, every
+    cycle's sample is fresh with TPDO1 alone, the statusword still arrives; a drive whose
+    TPDO2 stops coming is stale after 10 + 1 SYNCs (its statusword too old to act on)."""
+    from drivers.canopen_config import default_nodes
+
+    emu, ds = rig({"period": 0.001}, nodes=default_nodes((1, 2, 3), 1000.0))
+    ds.enable()
+    assert [t.every for t in emu.nodes[0].tpdos] == [1, 10]      # written over SDO
+    q, qd = np.zeros(3), np.zeros(3)
+    seq0 = ds.read(q, qd)
+    for k in range(1, 31):
+        ds.write(np.zeros(3))
+        assert ds.read(q, qd) == seq0 + k
+    assert ds.stats.stale_reads == 0 and ds.stats.tpdo_late == 0
+    assert all(s == cia402.State.OPERATION_ENABLED for s in ds.state)
+    emu.nodes[1].tpdos[1].every = 10_000          # node 2's statusword TPDO stops coming
+    fresh = 0
+    for _ in range(15):
+        ds.write(np.zeros(3))
+        s = ds.seq
+        fresh += ds.read(q, qd) != s
+    assert 8 <= fresh <= 11 and ds.stats.stale_reads == 15 - fresh

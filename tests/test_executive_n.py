@@ -133,3 +133,14 @@ def test_telemetry_has_n_columns_and_reads_back(tmp_path):
     tel.stop_writer()
     log = read_log(path)
     assert log["q_7"][0] == 7.0 and log["tau_6"][0] == 10.0 and log["seq"][0] == 1
+
+
+def test_warm_up_of_an_n_joint_executive_runs_on_n_joint_copies(panda):
+    """The real-time warm-up (executive/warmup.py, one function for every joint count) runs
+    the controller, blend and safety calls on 7-joint copies and leaves the run untouched."""
+    ex, rec = _executive(panda)
+    q0 = ex.meas.q.copy()
+    ex.warmup()
+    assert ex.n == 7 and np.array_equal(ex.meas.q, q0) and rec.n == 0
+    ex.run(5)
+    assert ex.stopped_reason is None and rec.n == 5

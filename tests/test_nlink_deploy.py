@@ -87,10 +87,11 @@ def test_the_wiring_takes_an_arm_from_a_urdf_sized_n():
 
 @needs_pin
 def test_seven_nodes_at_1_khz_on_one_1_mbit_bus_are_refused():
-    """The Panda's 7 joints, one node each (node ids 1..7 by default), standard mapping."""
+    """The Panda's 7 joints, one node each (node ids 1..7 by default), standard mapping (at
+    1 kHz its statusword TPDO on every 10th SYNC: still 143.7 % without stuff bits)."""
     with pytest.raises(ConfigError) as e:
         parse_config(toml(f'urdf = "{PANDA}"', 'name = "pd"\nrate_hz = 1000'))
-    assert e.value.field == "drivers.can" and "516 Hz" in e.value.allowed
+    assert e.value.field == "drivers.can" and "143.7 %" in e.value.value
     with pytest.raises(ConfigError) as e:
         parse_config(toml(f'urdf = "{PANDA}"', 'name = "pd"\nrate_hz = 200',
                           "bitrate = 250000"))
@@ -106,9 +107,28 @@ def test_seven_nodes_at_1_mbit_fit_400_hz_and_500_hz_only_without_stuffing():
     assert len(w) == 1 and "worst-case stuffing" in w[0]
 
 
-def test_three_nodes_at_1_khz_fit_without_stuffing_but_warn():
-    w = parse_config(toml(controller='name = "pd"\nrate_hz = 1000')).warnings
-    assert len(w) == 1 and "103.2 %" in w[0]
+def test_three_nodes_at_1_khz_fit_with_the_statusword_on_every_10th_sync():
+    """Every TPDO on every SYNC: 103.2 % with worst-case stuffing at 1 kHz (a warning); the
+    mapping planned for 1 kHz (TPDO2 on every 10th SYNC) is 77.5 % (no warning)."""
+    three = [{"node_id": n} for n in (1, 2, 3)]
+    every = [dict(t, tpdo_transmission=[1, 1]) for t in three]
+    cfg = parse_config(toml(controller='name = "pd"\nrate_hz = 1000'))
+    assert cfg.warnings == ()
+    r = bus_load(default_nodes((1, 2, 3), 1000.0), 1000.0, 1_000_000)
+    assert round(r["worst_pct"], 1) == 77.5 and round(r["nominal_pct"], 1) == 64.3
+    assert [s.tpdo_every(1) for s in default_nodes((1, 2, 3), 1000.0)] == [10, 10, 10]
+    assert [s.tpdo_every(1) for s in default_nodes((1, 2, 3), 500.0)] == [1, 1, 1]
+    from drivers.canopen_config import node_spec
+
+    full = [node_spec(t, f"n[{i}]") for i, t in enumerate(every)]
+    assert round(bus_load(full, 1000.0, 1_000_000)["worst_pct"], 1) == 103.2
+    assert node_spec(dict(three[0], tpdo_transmission=[1, 10])).tpdo_every(1) == 10
+    with pytest.raises(ConfigError) as e:       # position and velocity: every SYNC
+        node_spec(dict(three[0], tpdo_transmission=[2, 1]), "n[0]")
+    assert e.value.field == "n[0].tpdo_transmission[0]"
+    with pytest.raises(ConfigError) as e:
+        node_spec(dict(three[0], tpdo_transmission=[1, 241]), "n[0]")
+    assert e.value.field == "n[0].tpdo_transmission" and "1..240" in e.value.allowed
 
 
 @settings(max_examples=30, deadline=None)

@@ -50,6 +50,20 @@ class SchemeSpec:
     bound: float = 0.0        # Ishiguro's output bound BR (0: none)
 
 
+#: the sampling period the thesis's update rates are printed for
+THESIS_PERIOD = 0.005
+
+
+def default_eta(spec: "SchemeSpec", period: float) -> float:
+    """The scheme's default update rate at ``period``: the thesis's, except for the schemes
+    whose reference correction is differenced at T (RCT I's qd_r = FD(phi), RCT II's
+    qd_r = FD(q_r)): their learning loop's gain goes as 1 / T, so below the thesis's 5 ms the
+    rate is scaled by T / 5 ms (RCT I at 1 kHz: 1.6e-4; at 8e-4 it saturates the drives)."""
+    if (spec.fd_velocity or spec.fd_reference) and period < THESIS_PERIOD:
+        return spec.eta * period / THESIS_PERIOD
+    return spec.eta
+
+
 def _s(name, title, eq, ch, base, place, **kw):
     return SchemeSpec(name, title, eq, ch, base, place, **kw)
 
@@ -132,7 +146,8 @@ class NeuralScheme(ModelBased):
             spec = replace(spec, bound=check_range("bound", bound, 0.0, 1e6))
         self.spec = spec
         self.name = spec.name
-        self.eta = check_range("eta", spec.eta if eta is None else eta, 0.0, 10.0)
+        self.eta = check_range("eta", default_eta(spec, period) if eta is None else eta, 0.0,
+                               10.0)
         self.alpha = check_range("alpha", alpha, 0.0, 1.0, hi_open=True)
         if int(hidden) != hidden or not 1 <= hidden <= 256:
             raise ConfigError("hidden", hidden, "an integer in [1, 256]")

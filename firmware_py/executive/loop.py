@@ -327,11 +327,6 @@ class Executive(Stopping, Report):
     def warmup(self, cycles: int = 3) -> None:
         """Compile (or load from cache) every kernel a cycle calls, on copies, without driver
         I/O: the first real cycle then runs at speed (:mod:`firmware_py.executive.warmup`)."""
-        if self.n != 3:       # warmup.py's copies are 3-joint arrays
-            from firmware_py.executive.warmup_n import warm_up_n
-
-            warm_up_n(self, cycles)
-            return
         from firmware_py.executive.warmup import warm_up
 
         warm_up(self, cycles)

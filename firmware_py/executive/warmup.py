@@ -34,12 +34,13 @@ def readonly_like(orig, dup, depth: int = 0) -> None:
 
 
 def warm_up(ex, cycles: int = 3) -> None:
-    """See :meth:`firmware_py.executive.Executive.warmup`."""
-    T = ex.period
-    m, r = Measurement(), Reference()
+    """See :meth:`firmware_py.executive.Executive.warmup`. Copies sized from the executive's
+    joint count ``ex.n`` (3 for the thesis's arm, n for an arm from a URDF)."""
+    n, T = ex.n, ex.period
+    m, r = Measurement(n), Reference(n)
     m.q[:], m.qd[:] = ex.meas.q, ex.meas.qd
     load_reference(ex._tab, 0.0, r.q, r.qd, r.qdd)
-    tau, out = np.zeros(3), np.zeros(3)
+    tau, out = np.zeros(n), np.zeros(n)
     for c in (ex.controller, ex.fallback):    # bind the fused steps (no I/O): the fallback's
         fast = getattr(c, "_fast", None)      # too, so taking over after an NN divergence
         if fast is not None and hasattr(fast, "prepare"):       # allocates nothing
@@ -56,8 +57,9 @@ def warm_up(ex, cycles: int = 3) -> None:
         cc.reset(m, r)
         for i in range(cycles):
             cc.update(i * T, T, m, r, tau)
-    bq, bqd, bqdd, bs = np.zeros(3), np.zeros(3), np.zeros(3), np.array([0.0, 2.0, T, 0, 0, 0])
-    blend_reference(ex._tab, 1.0, bs, bq, bqd, bqdd)     # the re-arm path, compiled now
+    bs = np.zeros(3 + n)                  # [t0, duration, T, start q (n)]
+    bs[1], bs[2] = 2.0, T
+    blend_reference(ex._tab, 1.0, bs, np.zeros(n), np.zeros(n), np.zeros(n))  # the re-arm path
     s = SafetyLayer(ex.safety.config, T, 4)              # and the stop's own calls
     s.mark(0.0, 11, -1.0)
     s.end_cycle(0.0)
@@ -75,8 +77,8 @@ def warm_up(ex, cycles: int = 3) -> None:
     if ex.telemetry is not None:
         from firmware_py.telemetry import Telemetry
 
-        Telemetry(ex.telemetry.n_nn, 2).record(
+        Telemetry(ex.telemetry.n_nn, 2, joints=n).record(
             0.0, 0.0, m, r, out, tau, None if ex._net is None else ex._net.ws.phi,
             ex._tm, 0.0, 0.0, 1)
     if ex.recorder is not None:
-        Recorder(1).push(0.0, m, r, tau)
+        Recorder(1, n).push(0.0, m, r, tau)

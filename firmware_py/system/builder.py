@@ -179,9 +179,14 @@ def open_drives(cfg, time_fn, calibration, *, listeners=(), read_timeout=None,
     """The CiA 402 drive set on the bus of ``[drivers.can]``."""
     from drivers.can_drives import CanDriveSet
 
+    from drivers.canopen_config import default_nodes
+
     can = cfg.sections["drivers.can"]
     T = 1.0 / cfg.controller.rate_hz
-    kw = dict(node_ids=cfg.node_ids(), nodes=can.nodes, calibration=calibration,
+    # no bus description: our drive's standard mapping, planned for the rate (over 500 Hz the
+    # statusword TPDO on every N-th SYNC: docs/protocols.md, "Bus load and the highest rate")
+    nodes = can.nodes or default_nodes(cfg.node_ids(), cfg.controller.rate_hz)
+    kw = dict(node_ids=cfg.node_ids(), nodes=nodes, calibration=calibration,
               read_timeout=0.8 * T if read_timeout is None else read_timeout,
               enable_timeout=5.0, probe_timeout=0.2, time_fn=time_fn, listeners=list(listeners),
               busy_wait=busy_wait)
