@@ -44,6 +44,27 @@ def add_gain_args(p):
     p.add_argument("--kd", type=str, default=None, help="K_D (one value or three, comma-separated)")
 
 
+def add_arm_args(p, what: str):
+    """--robot / --urdf / --radius / --home: the arm (``what``: how this command runs an
+    n-joint arm, for the help text)."""
+    from nnctl import names
+
+    arm = p.add_argument_group("arm")
+    arm.add_argument("--robot", choices=names.ROBOTS, default="puma3",
+                     help="puma3: the thesis's 3-link arm (default, closed form, every scheme); "
+                          f"puma560 (6 DoF), panda (7 DoF): {what}, the n-joint law on the "
+                          "shipped URDF along the tip circle (inverse kinematics); schemes "
+                          + ", ".join(names.N_JOINT))
+    arm.add_argument("--urdf", default=None, metavar="ARM.urdf",
+                     help="a serial arm of your own (tip circle around --home)")
+    arm.add_argument("--radius", type=finite_float, default=None,
+                     help="n-joint arm: tip-circle radius in m (default 0.2)")
+    arm.add_argument("--home", default=None, metavar="Q1,...,QN",
+                     help="n-joint arm: the circle's centre pose in rad (default: the arm's "
+                          "home pose; --urdf: the middle of the joint ranges)")
+    return arm
+
+
 def _vector(field: str, text: str):
     parts = [s for s in text.split(",") if s.strip()]
     if len(parts) not in (1, 3):

@@ -4,7 +4,7 @@ from __future__ import annotations
 import sys
 
 from nnctl import names
-from nnctl.common import add_gain_args, emit_json, finite_float, gains_from_args
+from nnctl.common import add_arm_args, add_gain_args, emit_json, finite_float, gains_from_args
 from firmware_py.errors import ConfigError
 
 EXIT_SAFE_STOP = 4      # the safety layer stopped the run (nnctl run, hil and bench alike)
@@ -47,19 +47,7 @@ def register(sub):
                    help="F/T sensor baud rate on the host side (default 921600; implies --ft)")
     p.add_argument("--node-ids", default=None,
                    help="CAN node ids of joints 1..n (default 1,2,3; an n-joint arm 1..n)")
-    arm = p.add_argument_group("arm")
-    arm.add_argument("--robot", choices=names.ROBOTS, default="puma3",
-                     help="puma3: the thesis's 3-link arm (default); puma560 (6 DoF), panda "
-                          "(7 DoF): n CiA 402 drives, the n-joint law on the shipped URDF along "
-                          "the tip circle, as nnctl simulate --robot; schemes "
-                          + ", ".join(names.N_JOINT))
-    arm.add_argument("--urdf", default=None, metavar="ARM.urdf",
-                     help="a serial arm of your own (n drives; tip circle around --home)")
-    arm.add_argument("--radius", type=finite_float, default=None,
-                     help="n-joint arm: tip-circle radius in m (default 0.2)")
-    arm.add_argument("--home", default=None, metavar="Q1,...,QN",
-                     help="n-joint arm: the circle's centre pose in rad (default: the arm's "
-                          "home pose; --urdf: the middle of the joint ranges)")
+    add_arm_args(p, "n CiA 402 drives of the emulator")
     p.add_argument("--channel", default=None,
                    help="attach to a running bus instead of starting the emulator: the SLCAN "
                         "tty, or HOST:PORT of a socketcand server")

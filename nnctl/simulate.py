@@ -4,7 +4,7 @@ from __future__ import annotations
 import math
 
 from nnctl import names
-from nnctl.common import add_gain_args, check_seconds, emit_json, finite_float, gains_from_args
+from nnctl.common import add_arm_args, add_gain_args, check_seconds, emit_json, finite_float, gains_from_args
 from firmware_py.errors import (ConfigError, check_period, check_positive, check_range,
                                 check_steps)
 
@@ -38,18 +38,7 @@ def register(sub):
     p.add_argument("--cycles", type=int, default=2, help="trajectory cycles to run (default 2)")
     p.add_argument("--T", "--period", dest="T", type=finite_float, default=None,
                    help="sampling period in s (default 0.005; panda 0.001)")
-    arm = p.add_argument_group("arm")
-    arm.add_argument("--robot", choices=names.ROBOTS, default="puma3",
-                     help="puma3: the thesis's 3-link arm (closed form, every scheme); puma560 "
-                          "(6 DoF), panda (7 DoF): the n-joint path on the shipped URDF, tip "
-                          "circle by inverse kinematics; schemes " + ", ".join(names.N_JOINT))
-    arm.add_argument("--urdf", default=None, metavar="ARM.urdf",
-                     help="a serial arm of your own (tip circle around its zero pose)")
-    arm.add_argument("--radius", type=finite_float, default=None,
-                     help="tip-circle radius in m (default 0.2)")
-    arm.add_argument("--home", default=None, metavar="Q1,...,QN",
-                     help="the circle's centre pose in rad (default: the arm's home pose; "
-                          "--urdf: the middle of the joint ranges)")
+    add_arm_args(p, "offline")
     p.add_argument("--no-uncertainty", action="store_true",
                    help="plant = nominal model (no payload, no friction)")
     p.add_argument("--friction", choices=["thesis", "light"], default="thesis",

@@ -24,6 +24,7 @@ import can
 import canopen
 import numpy as np
 import pytest
+from conftest import canopen_master_on
 from canopen.sdo.exceptions import SdoAbortedError
 
 from drivers import can_protocol as cp
@@ -45,16 +46,8 @@ def _channel(tag):
 def emulator():
     """The emulator (lockstep, no imperfections) on a virtual bus, and a canopen Network on it."""
     emu, _ = make_emulator(clock="lockstep", imperfections="none")
-    ch = _channel("emu")
-    th = EmulatorThread(emu, ch).start()
-    net = canopen.Network()
-    net.connect(interface="virtual", channel=ch, receive_own_messages=False)
-    time.sleep(0.05)
-    try:
+    with canopen_master_on(emu, _channel("emu")) as net:
         yield emu, net
-    finally:
-        net.disconnect()
-        th.stop()
 
 
 def _remote(net, node_id=1):

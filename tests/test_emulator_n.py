@@ -30,6 +30,7 @@ import time
 import canopen
 import numpy as np
 import pytest
+from conftest import canopen_master_on
 
 from drivers import canopen_config as cc
 from firmware_py.errors import ConfigError
@@ -66,16 +67,8 @@ def _panda_world():
 @pytest.fixture(scope="module")
 def panda():
     emu, _ = make_emulator(robot="panda", period=PANDA_T, clock="lockstep", seed=0)
-    ch = _channel("panda")
-    th = EmulatorThread(emu, ch).start()
-    net = canopen.Network()
-    net.connect(interface="virtual", channel=ch, receive_own_messages=False)
-    time.sleep(0.05)
-    try:
+    with canopen_master_on(emu, _channel("panda")) as net:
         yield emu, net
-    finally:
-        net.disconnect()
-        th.stop()
 
 
 class SyncedMaster:

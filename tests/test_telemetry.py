@@ -7,7 +7,6 @@ import os
 import json
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
