@@ -26,7 +26,8 @@ def run_cli(args) -> int:
     bar = Bar(args.scenario, unit="cycle", on=enabled(getattr(args, "quiet", False) or args.json))
     try:
         r = run_scenario_hil(args.scenario, clock=args.clock or "realtime",
-                             transport=args.transport, rate=args.rate, seed=args.seed,
+                             transport=args.transport,
+                             rate=200.0 if args.rate is None else args.rate, seed=args.seed,
                              imperfections=args.imperfections,
                              bitrate=args.bitrate, can_log=args.can_log,
                              uncertainty=not args.no_uncertainty,

@@ -57,13 +57,14 @@ def test_puma560_lockstep_hil_tracks_as_simulate_with_six_nodes():
 
 
 def test_bus_load_over_100_percent_is_refused_for_a_real_bus():
-    """7 nodes at 1 kHz on 1 Mbit/s (193.5 % without stuff bits): refused for a deployment and
-    a real-time HIL run; a lockstep HIL run (no bus timing) gets a warning saying so."""
+    """7 nodes at 1 kHz on 1 Mbit/s (143.7 % without stuff bits, with the mapping planned for
+    1 kHz: the statusword TPDO on every 10th SYNC): refused for a deployment and a real-time
+    HIL run; a lockstep HIL run (no bus timing) gets a warning saying so."""
     with pytest.raises(ConfigError) as e:
         validate(_doc("panda", 1000.0))
-    assert e.value.field == "drivers.can" and "193.5 %" in str(e.value.value)
+    assert e.value.field == "drivers.can" and "143.7 %" in str(e.value.value)
     cfg = validate(_doc("panda", 1000.0), bus_timing=False)
-    assert any("193.5 %" in w and "lockstep" in w for w in cfg.warnings)
+    assert any("143.7 %" in w and "lockstep" in w for w in cfg.warnings)
     assert cfg.override({"controller": {"cycles": 1}}).bus_timing is False
     ok = validate(_doc("panda", 400.0))               # 93.7 % worst case: fits
     assert ok.node_ids() == tuple(range(1, 8)) and ok.joints == 7
