@@ -65,6 +65,16 @@ def add_arm_args(p, what: str):
     return arm
 
 
+def arm_home(args):
+    """``--home q1,...,qn`` as floats (None when not given); a named error otherwise."""
+    if args.home is None:
+        return None
+    try:
+        return [float(x) for x in args.home.split(",")]
+    except ValueError:
+        raise ConfigError("home", args.home, "comma-separated joint values in rad") from None
+
+
 def _vector(field: str, text: str):
     parts = [s for s in text.split(",") if s.strip()]
     if len(parts) not in (1, 3):

@@ -4,7 +4,8 @@ from __future__ import annotations
 import sys
 
 from nnctl import names
-from nnctl.common import add_arm_args, add_gain_args, emit_json, finite_float, gains_from_args
+from nnctl.common import (add_arm_args, arm_home, add_gain_args, emit_json, finite_float,
+                          gains_from_args)
 from firmware_py.errors import ConfigError
 
 EXIT_SAFE_STOP = 4      # the safety layer stopped the run (nnctl run, hil and bench alike)
@@ -325,12 +326,7 @@ def _arm_setup(args, urdf, cfg=None):
                           "control are of the 3-link arm)")
     if args.cycles < 1:
         raise ConfigError("cycles", args.cycles, "an integer >= 1")
-    home = None
-    if args.home is not None:
-        try:
-            home = [float(x) for x in args.home.split(",")]
-        except ValueError:
-            raise ConfigError("home", args.home, "comma-separated joint values in rad") from None
+    home = arm_home(args)
     rob = getattr(cfg, "robot", None)
     if home is None and rob is not None and rob.urdf is not None and rob.home is not None:
         home = list(rob.home)                 # the config's circle (flags win)

@@ -4,7 +4,8 @@ from __future__ import annotations
 import math
 
 from nnctl import names
-from nnctl.common import add_arm_args, add_gain_args, check_seconds, emit_json, finite_float, gains_from_args
+from nnctl.common import (add_arm_args, arm_home, add_gain_args, check_seconds, emit_json,
+                          finite_float, gains_from_args)
 from firmware_py.errors import (ConfigError, check_period, check_positive, check_range,
                                 check_steps)
 
@@ -173,12 +174,7 @@ def run_arm(args) -> int:
     options = {k: getattr(args, k) for k in ("eta", "alpha", "hidden", "taps", "init", "seed",
                                               "ct_eval") if getattr(args, k) is not None}
     T = None if args.T is None else check_positive("T", args.T)
-    home = None
-    if args.home is not None:
-        try:
-            home = [float(x) for x in args.home.split(",")]
-        except ValueError:
-            raise ConfigError("home", args.home, "comma-separated joint values in rad") from None
+    home = arm_home(args)
     from firmware_py.controllers.neural import safe_start
     from firmware_py.limits import arm_limits
     from firmware_py.safety import limits_report, run_safety

@@ -34,3 +34,16 @@ def canopen_master_on(emu, channel):
             net.disconnect()
             th.stop()
     return run()
+
+
+def base_node_402(net, node_id, eds):
+    """A ``canopen.BaseNode402`` (the library's own CiA 402 master) from the EDS on ``net``,
+    with the library's waits lengthened: the machine is shared (2 CPUs, many test runs)."""
+    import canopen
+
+    d = canopen.BaseNode402(node_id, eds)
+    net.add_node(d)
+    d.sdo.RESPONSE_TIMEOUT = 1.0
+    d.TIMEOUT_SWITCH_STATE_FINAL, d.TIMEOUT_SWITCH_STATE_SINGLE = 5.0, 2.0
+    d.TIMEOUT_CHECK_TPDO, d.TIMEOUT_SWITCH_OP_MODE = 1.0, 2.0
+    return d

@@ -24,7 +24,7 @@ import can
 import canopen
 import numpy as np
 import pytest
-from conftest import canopen_master_on
+from conftest import base_node_402, canopen_master_on
 from canopen.sdo.exceptions import SdoAbortedError
 
 from drivers import can_protocol as cp
@@ -233,15 +233,7 @@ def test_rpdo_deadline_is_the_rpdo1_event_timer(emulator):
 def test_canopen_basenode402_arms_the_emulated_drives_and_runs_cyclic_torque(emulator):
     """A master we did not write: canopen.BaseNode402 from the EDS alone."""
     emu, net = emulator
-    drives = []
-    for n in (1, 2, 3):
-        d = canopen.BaseNode402(n, EDS)
-        net.add_node(d)
-        d.sdo.RESPONSE_TIMEOUT = 1.0
-        # the library's own waits, longer: the machine is shared (2 CPUs, many test runs)
-        d.TIMEOUT_SWITCH_STATE_FINAL, d.TIMEOUT_SWITCH_STATE_SINGLE = 5.0, 2.0
-        d.TIMEOUT_CHECK_TPDO, d.TIMEOUT_SWITCH_OP_MODE = 1.0, 2.0
-        drives.append(d)
+    drives = [base_node_402(net, n, EDS) for n in (1, 2, 3)]
     for d in drives:
         d.nmt.state = "PRE-OPERATIONAL"
         # RPDO deadline off (0x1400:05 = 0): this test thread may stall longer than 100 ms

@@ -30,7 +30,7 @@ import time
 import canopen
 import numpy as np
 import pytest
-from conftest import canopen_master_on
+from conftest import base_node_402, canopen_master_on
 
 from drivers import canopen_config as cc
 from firmware_py.errors import ConfigError
@@ -97,14 +97,7 @@ class SyncedMaster:
 
 
 def _arm_drives(net, ids, hold_permille):
-    drives = []
-    for n in ids:
-        d = canopen.BaseNode402(n, EDS)
-        net.add_node(d)
-        d.sdo.RESPONSE_TIMEOUT = 1.0
-        d.TIMEOUT_SWITCH_STATE_FINAL, d.TIMEOUT_SWITCH_STATE_SINGLE = 5.0, 2.0
-        d.TIMEOUT_CHECK_TPDO, d.TIMEOUT_SWITCH_OP_MODE = 1.0, 2.0
-        drives.append(d)
+    drives = [base_node_402(net, n, EDS) for n in ids]
     for d, tq in zip(drives, hold_permille):
         d.nmt.state = "PRE-OPERATIONAL"
         d.sdo[0x1400][5].raw = 0       # RPDO deadline off: this thread may stall on a busy machine
