@@ -19,6 +19,7 @@ allocation-free cyclic codecs (:class:`drivers.can_protocol.PdoCodec`) on the ma
 from __future__ import annotations
 
 import functools
+import math
 import os
 from dataclasses import dataclass, field
 
@@ -286,8 +287,6 @@ def status_transmission(rate_hz: float | None) -> int:
     10, the statusword at 100 Hz). EMCY reports a drive fault at once whatever this is."""
     if rate_hz is None or rate_hz <= FULL_TPDO_MAX_HZ:
         return 1
-    import math
-
     return min(240, math.ceil(rate_hz / STATUS_RATE_HZ))
 
 

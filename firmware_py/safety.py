@@ -1138,20 +1138,26 @@ _FT_STATUS_NAMES = {0x01: "saturated", 0x02: "overtemperature", 0x04: "tare in p
                     0x40: "command error", 0x80: "sync sample"}
 
 
-def force_status_source(sensor):
-    """The driver object whose own ``status`` attribute is the F/T frame status behind
-    ``sensor`` (through wrappers that keep the real sensor as ``inner`` or ``_sensor``), or None
-    if it reports none. The executive reads ``.status`` of it each cycle (a plain attribute)."""
-    s = sensor
+def _int_source(obj, attr: str, inner: str):
+    """The object behind ``obj`` (``obj`` itself or what wrappers keep as ``"inner"`` or
+    the wrapper-specific name ``inner``, up to 8 deep) whose own ``attr`` is a plain int, or None."""
+    s = obj
     for _ in range(8):
         d = getattr(s, "__dict__", None)
         if d is None:
             return None
-        st = d.get("status")
-        if isinstance(st, int) and not isinstance(st, bool):
+        v = d.get(attr)
+        if isinstance(v, int) and not isinstance(v, bool):
             return s
-        s = d.get("inner", d.get("_sensor"))
+        s = d.get("inner", d.get(inner))
     return None
+
+
+def force_status_source(sensor):
+    """The driver object whose own ``status`` attribute is the F/T frame status behind
+    ``sensor`` (through wrappers that keep the real sensor as ``inner`` or ``_sensor``), or None
+    if it reports none. The executive reads ``.status`` of it each cycle (a plain attribute)."""
+    return _int_source(sensor, "status", "_sensor")
 
 
 def bus_error_source(encoder):
@@ -1160,16 +1166,7 @@ def bus_error_source(encoder):
     (through wrappers that keep the real driver as ``inner`` or ``_enc``), or None if it counts none (the
     memory drivers: no transport). The executive reads ``.bus_errors`` of it each cycle (a plain
     attribute, no allocation) and stops with BUS_ERROR when it moved."""
-    s = encoder
-    for _ in range(8):
-        d = getattr(s, "__dict__", None)
-        if d is None:
-            return None
-        n = d.get("bus_errors")
-        if isinstance(n, int) and not isinstance(n, bool):
-            return s
-        s = d.get("inner", d.get("_enc"))
-    return None
+    return _int_source(encoder, "bus_errors", "_enc")
 
 
 class DriveMonitor:

@@ -83,14 +83,10 @@ def load_arm(robot: str | None = None, urdf_path=None) -> ArmSpec | None:
     if urdf_path is not None:
         if robot != DEFAULT_ROBOT:
             raise ConfigError("urdf", urdf_path, f"either --robot {robot} or --urdf, not both")
-        import numpy as _np
-
         from firmware_py.model import robots, urdf
 
-        arm = urdf.from_file(urdf_path)
-        lo, hi = arm.lower, arm.upper     # home: the middle of the joint ranges (as simulate)
-        home = _np.where(_np.isfinite(lo) & _np.isfinite(hi), 0.5 * (lo + hi), 0.0)
-        return ArmSpec(str(urdf_path), arm, robots.default_uncertainty(arm), home)
+        arm = urdf.from_file(urdf_path)   # home: the middle of the joint ranges (as simulate)
+        return ArmSpec(str(urdf_path), arm, robots.default_uncertainty(arm), arm.mid_range())
     if robot == DEFAULT_ROBOT:
         return None
     from firmware_py.model import robots

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 
 from firmware_py._jit import jit
 from firmware_py.nn import kernels as _nk
@@ -262,9 +261,5 @@ def nn_step(xr, v, started, eta, alpha, primed, hbuf, hidx, with_force, Ff, fsca
         _nk.update(nv, eta if started else 0.0, alpha, mem, n_in, n_h, n_out, n_r)
     _nk.forward(nx, nphi, mem, n_in, n_h, n_out, n_r)
     for k in range(n_out):
-        p = np.float64(nphi[k])
-        phi[k] = p
-        if p < pmin[k] or p != p:
-            pmin[k] = p
-        if p > pmax[k] or p != p:
-            pmax[k] = p
+        phi[k] = nphi[k]
+    _nk.widen_range(phi, pmin, pmax, n_out)

@@ -109,6 +109,7 @@ if ptr.AVAILABLE:
     # shape constant their loops have fixed counts and the recurrent branches drop out
     _forward = _stage(_nk.forward.py_func)
     _update = _stage(_nk.update.py_func)
+    _widen_range = _stage(_nk.widen_range.py_func)
 
     @_stage
     def _signal(P, sig, g, q, qd, rq, rqd, rqdd, a, e, n_out):
@@ -337,12 +338,7 @@ if ptr.AVAILABLE:
             if primed:
                 _update(e, eta, alpha, m, n_in, n_h, n_out, n_r)
             _forward(x, phi, m, n_in, n_h, n_out, n_r)
-            for k in range(n_out):
-                p = np.float64(phi[k])
-                if p < pmin[k] or p != p:
-                    pmin[k] = p
-                if p > pmax[k] or p != p:
-                    pmax[k] = p
+            _widen_range(phi, pmin, pmax, n_out)
             # -- where the output enters, and the base law
             _output(P, place, base, have, T, half_t, bound, q, qd, rq, rqd, rqdd, tau, phi,
                     ADD, HASD, HASA, FDV, FDR, FDA)

@@ -96,12 +96,7 @@ if ptr.AVAILABLE:
         _nk.forward(x, phi, m, n_in, n_h, n_out, n_r)
         pmin = carray(ptr.f64p(P[S_PMIN]), n_out)
         pmax = carray(ptr.f64p(P[S_PMAX]), n_out)
-        for k in range(n_out):
-            p = np.float64(phi[k])
-            if p < pmin[k] or p != p:
-                pmin[k] = p
-            if p > pmax[k] or p != p:
-                pmax[k] = p
+        _nk.widen_range(phi, pmin, pmax, n_out)
         return phi
 
     @ptr.gil_jit(deps=(_ch, _nk, _ring))

@@ -94,6 +94,12 @@ class Arm:
     def n(self) -> int:
         return len(self.joints)
 
+    def mid_range(self) -> np.ndarray:
+        """The middle of every joint's range (0 for an unbounded joint): the default centre pose
+        of a user's arm's tip circle."""
+        lo, hi = self.lower, self.upper
+        return np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+
 
 # -- the XML check ---------------------------------------------------------------------------------
 def _floats(text, count, where):

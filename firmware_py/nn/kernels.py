@@ -293,3 +293,15 @@ def all_finite(a):
         if not math.isfinite(a[i]):
             return False
     return True
+
+
+@jit
+def widen_range(phi, pmin, pmax, n_out):
+    """The output range seen so far (the diagnostics' phi_min / phi_max): widen ``pmin`` /
+    ``pmax`` (float64) by this step's ``phi``; a NaN output is stored, so it is never hidden."""
+    for k in range(n_out):
+        p = np.float64(phi[k])
+        if p < pmin[k] or p != p:
+            pmin[k] = p
+        if p > pmax[k] or p != p:
+            pmax[k] = p

@@ -73,8 +73,6 @@ class ArmRunSetup:
     def __init__(self, controller: str, *, robot: str | None = None, urdf=None, gains=None,
                  cycles: int = 2, T: float | None = None, options: dict | None = None,
                  home=None, radius: float | None = None, kp=None, kd=None):
-        import numpy as np
-
         from firmware_py.controllers import nlink
         from firmware_py.controllers.base import GAIN_PRESETS
         from firmware_py.model import robots
@@ -91,8 +89,7 @@ class ArmRunSetup:
             self.arm = _urdf.from_file(urdf)
             self.robot = None
             if home is None:
-                lo, hi = self.arm.lower, self.arm.upper
-                home = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+                home = self.arm.mid_range()
             circle = {"radius": 0.2, "T": 0.005}
         else:
             if robot not in HOME:
