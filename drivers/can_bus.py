@@ -54,6 +54,7 @@ class TransportError(can.CanOperationError):
 _FRAME_RE = re.compile(rb" *frame ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8}) ([0-9]{1,12}(?:\.[0-9]{1,9})?)"
                        rb"(?: ([0-9A-Fa-f]*))? *")
 _WORD_RE = re.compile(rb" *(ok|echo) *")
+_HEX = [b"%X" % i for i in range(256)]      # a data byte as socketcand writes it
 _MAX_MESSAGE = 256          # bytes between '<' and '>' (a 64-byte frame is ~170)
 
 
@@ -305,13 +306,24 @@ class SocketcandBus(can.BusABC):
             self._raise_wedged()
         return None, False
 
-    def send(self, msg: can.Message, timeout=None) -> None:
-        if self.wedged is not None:
-            self._raise_wedged()
+    @staticmethod
+    def _send_line(msg: can.Message) -> bytes:
         n = msg.dlc
         cid = msg.arbitration_id
         head = b"%08X" % (cid & 0x1FFFFFFF) if msg.is_extended_id else b"%03X" % (cid & 0x7FF)
-        line = b"< send %s %X %s >" % (head, n, b" ".join(b"%X" % b for b in msg.data[:n]))
+        return b"< send %s %X %s >" % (head, n, b" ".join([_HEX[b] for b in msg.data[:n]]))
+
+    def send(self, msg: can.Message, timeout=None) -> None:
+        self._sendall(self._send_line(msg), 1)
+
+    def send_batch(self, msgs) -> None:
+        """Several frames in one write (one system call, one wake-up of the server): the RPDOs
+        of a cycle. Same errors as :meth:`send`; the frames go out in order."""
+        self._sendall(b"".join([self._send_line(m) for m in msgs]), len(msgs))
+
+    def _sendall(self, line: bytes, n_frames: int) -> None:
+        if self.wedged is not None:
+            self._raise_wedged()
         try:
             self._sock.sendall(line)
         except OSError as exc:
@@ -322,7 +334,7 @@ class SocketcandBus(can.BusABC):
             if not isinstance(exc, TimeoutError):
                 self._wedge(reason)
             raise TransportError(f"{self.channel_info}: {reason}") from None
-        self.frames_tx += 1
+        self.frames_tx += n_frames
 
     def fileno(self) -> int:
         return self._sock.fileno() if self._sock is not None else -1

@@ -196,6 +196,13 @@ class _RpdoSlot:
 
 
 MODE_IDLE, MODE_ENABLED, MODE_BRAKED, MODE_DISABLED = "idle", "enabled", "braked", "disabled"
+#: when a cycle's SYNC goes out. "read": read() sends it and waits for its TPDOs (the sample is
+#: as fresh as it can be; the round trip must fit the read deadline, 0.8 T). "write": write()
+#: sends it right after the cycle's RPDOs, in the same write, and the next read() collects its
+#: TPDOs (the round trip has the rest of the period). The bus sees the same frames in the same
+#: order (SYNC, TPDOs, RPDOs, SYNC, ...) and a sample acts one period after it was taken
+#: either way; "write" is the planned default above 500 Hz (canopen_config.default_sync_at).
+SYNC_AT = ("read", "write")
 
 
 def _open_bus(interface, channel, bitrate, bus_kwargs):
@@ -212,7 +219,8 @@ class CanDriveSet(Encoder, Amplifier):
     ``nodes``: the bus description (:class:`drivers.canopen_config.NodeSpec` per joint; default:
     ``node_ids`` with our drive's EDS and the standard mapping). ``configure=False`` skips the
     SDO start-up (a drive already configured the same way). ``bus_timestamps=False`` measures
-    the SYNC window by arrival (a bus whose timestamps are not on this host's wall clock)."""
+    the SYNC window by arrival (a bus whose timestamps are not on this host's wall clock).
+    ``sync_at``: "read" or "write", when a cycle's SYNC goes out (:data:`SYNC_AT`)."""
 
     def __init__(self, bus=None, *, interface: str | None = None, channel=None,
                  bitrate: int | None = None, node_ids=cp.JOINT_NODE_IDS, nodes=None,
@@ -220,7 +228,8 @@ class CanDriveSet(Encoder, Amplifier):
                  heartbeat_timeout: float = 0.35, enable_timeout: float = 2.0,
                  probe_timeout: float = 0.05, time_fn=time.monotonic, listeners=(),
                  bus_kwargs: dict | None = None, busy_wait: bool = False,
-                 configure: bool = True, sdo_timeout: float = 0.5, bus_timestamps: bool = True):
+                 configure: bool = True, sdo_timeout: float = 0.5, bus_timestamps: bool = True,
+                 sync_at: str = "read"):
         given_ids = nodes is None
         if nodes is None:
             ids = tuple(node_ids)
@@ -253,6 +262,10 @@ class CanDriveSet(Encoder, Amplifier):
         self.sdo_timeout = check_positive("sdo_timeout", sdo_timeout)
         self.time_fn = time_fn
         self.busy_wait = bool(busy_wait)
+        if sync_at not in SYNC_AT:
+            raise ConfigError("sync_at", sync_at, " or ".join(SYNC_AT) + " (when the SYNC goes "
+                              "out: at read, or right after the cycle's RPDOs)")
+        self.sync_at = sync_at
         self.bus_timestamps = bool(bus_timestamps)
         from drivers.can_bus import channel_name, guard_listener
 
@@ -283,6 +296,7 @@ class CanDriveSet(Encoder, Amplifier):
         self.mode = MODE_IDLE
         self.seq = -1
         self._need_sync = True
+        self._sync_pending = False
         self._closed = False
         self.last_bus_error: str | None = None
         #: Encoder.bus_errors (the executive's BUS_ERROR): stats.bus_errors less the lost link
@@ -334,6 +348,9 @@ class CanDriveSet(Encoder, Amplifier):
                       for n, codecs in zip(self.node_ids, rx_codecs)]
         self._nmt_msg = can.Message(arbitration_id=cp.NMT_COB_ID, data=bytearray(cp.NMT_DLC),
                                     is_extended_id=False)
+        # a cycle's RPDOs, in order: one write on a bus that takes a batch (socketcand)
+        self._rpdo_msgs = [r.msg for slots in self._rpdo for r in slots]
+        self._rpdo_sync_msgs = self._rpdo_msgs + [self._sync_msg]
 
     # ---------------------------------------------------------------------------------- frames
     def _bus_error(self, exc) -> None:
@@ -367,6 +384,30 @@ class CanDriveSet(Encoder, Amplifier):
         self.stats.frames_tx += 1
         for lst in self.listeners:
             lst.on_message_received(msg)
+
+    def _send_all(self, msgs) -> None:
+        """Frames in order; in one write where the bus takes a batch (a loopback round trip
+        per frame costs ~25 us of a 1 ms cycle), else one by one. Same counting and logging."""
+        batch = getattr(self.bus, "send_batch", None)
+        if batch is None:
+            for m in msgs:
+                self._send(m)
+            return
+        t = time.time()
+        ch = self._channel
+        for m in msgs:
+            m.timestamp = t
+            m.is_rx = False
+            m.channel = ch
+        try:
+            batch(msgs)
+        except Exception as exc:  # noqa: BLE001 - the loop must not die on a bus error
+            self._bus_error(exc)
+            return
+        self.stats.frames_tx += len(msgs)
+        for m in msgs:
+            for lst in self.listeners:
+                lst.on_message_received(m)
 
     def _send_nmt(self, command, node_id: int) -> None:
         cp.encode_nmt(self._nmt_msg.data, command, node_id)
@@ -497,14 +538,20 @@ class CanDriveSet(Encoder, Amplifier):
 
     def _sync_cycle(self, timeout: float) -> bool:
         """SYNC, then collect this SYNC's TPDOs until all arrived or ``timeout`` passed."""
+        self._open_window()
+        self._send(self._sync_msg)
+        self.stats.syncs += 1
+        return self._collect(timeout)
+
+    def _open_window(self) -> None:
+        """Before a SYNC: older frames processed, heartbeats checked, the window opens."""
         self._drain()
         now = self.time_fn()
         for j, hb in enumerate(self.heartbeats):
             if hb.poll(now) == cp.HeartbeatEvent.TIMEOUT:
                 self.stats.heartbeat_timeouts += 1
                 self._fault(f"node {self.node_ids[j]}: heartbeat lost (> {hb.timeout_s:g} s)")
-        fresh = self._fresh
-        fresh[:] = False
+        self._fresh[:] = False
         mask = self._mask
         nj = self.n
         if nj == 3:
@@ -512,22 +559,30 @@ class CanDriveSet(Encoder, Amplifier):
         else:
             for j in range(nj):
                 mask[j] = 0
-        t_start = time.perf_counter()
-        deadline = t_start + timeout
         self._t_sync_prev = self._t_sync
         self._t_sync = time.time()        # the window opens: the SYNC's bus time (wall clock)
-        self._send(self._sync_msg)
-        self.stats.syncs += 1
+
+    def _collect(self, timeout: float) -> bool:
+        """The open window's TPDOs until every joint's sample is complete or ``timeout`` passed."""
+        fresh = self._fresh
+        nj = self.n
+        t_start = time.perf_counter()
+        deadline = t_start + timeout
         n_fresh = 0
         recv = self._recv
         busy = self.busy_wait
+        late_budget = 4 * nj      # frames taken past the deadline (a flood cannot hold the loop)
         while n_fresh < nj:
             left = deadline - time.perf_counter()
+            # past the deadline only what has already arrived is taken (a burst parsed together
+            # must not lose its last frames to the clock)
             if left <= 0.0:
-                break
-            msg = recv(0.0 if busy else left)
+                late_budget -= 1
+                if late_budget < 0:
+                    break
+            msg = recv(0.0 if busy or left <= 0.0 else left)
             if msg is None:
-                if busy:
+                if busy and left > 0.0:
                     continue
                 break
             j = self._dispatch(msg, True)
@@ -563,7 +618,13 @@ class CanDriveSet(Encoder, Amplifier):
 
     # ------------------------------------------------------------------------------- Encoder
     def read(self, q_out, qd_out) -> int:
-        if self._need_sync and not self._closed:
+        if self._closed:
+            pass
+        elif self._sync_pending:          # sync_at "write": the SYNC went out with the RPDOs
+            self._sync_pending = False
+            if self._collect(self.read_timeout):
+                self.seq += 1
+        elif self._need_sync and self.sync_at == "read":
             if self._sync_cycle(self.read_timeout):
                 self.seq += 1
         q_out[:] = self.q
@@ -571,7 +632,8 @@ class CanDriveSet(Encoder, Amplifier):
         return self.seq
 
     # ----------------------------------------------------------------------------- Amplifier
-    def _send_rpdo(self, j: int, cw: int, torque) -> None:
+    def _pack_rpdo(self, j: int, cw: int, torque) -> None:
+        """Joint j's RPDOs (controlword, torque) into their messages; _send_all sends them."""
         for r in self._rpdo[j]:
             vals = r.values
             if r.cw >= 0:
@@ -582,7 +644,6 @@ class CanDriveSet(Encoder, Amplifier):
                 if flags:
                     self.stats.torque_saturated += 1
             r.struct.pack_into(r.msg.data, 0, *vals)
-            self._send(r.msg)
 
     def _send_rpdos(self, tau) -> None:
         ppn = self._permille_per_nm
@@ -600,9 +661,16 @@ class CanDriveSet(Encoder, Amplifier):
             else:
                 cw, torque = cia402.CONTROLWORD_DISABLE_VOLTAGE, 0
             self.masters[j].last_controlword = cw
-            self._send_rpdo(j, cw, torque)
+            self._pack_rpdo(j, cw, torque)
         self.stats.rpdo_tx += self.n
-        self._need_sync = True
+        if self.sync_at == "write":       # the RPDOs, then the SYNC they act at: one write
+            self._open_window()
+            self._send_all(self._rpdo_sync_msgs)
+            self.stats.syncs += 1
+            self._sync_pending = True
+        else:
+            self._send_all(self._rpdo_msgs)
+            self._need_sync = True
 
     def write(self, tau) -> None:
         if self._closed:
@@ -735,7 +803,8 @@ class CanDriveSet(Encoder, Amplifier):
                     cw = cia402.CONTROLWORD_DISABLE_VOLTAGE
                 else:
                     cw = self.masters[j].arm(self.statusword[j], reset_faults=True)
-                self._send_rpdo(j, cw, 0)
+                self._pack_rpdo(j, cw, 0)
+            self._send_all(self._rpdo_msgs)
             self.stats.rpdo_tx += self.n
         self.seq += 1           # the SYNC that showed all drives enabled is this cycle's sample
         self.mode = MODE_ENABLED

@@ -300,6 +300,19 @@ def default_nodes(node_ids=cp.JOINT_NODE_IDS, rate_hz: float | None = None) -> t
                  for j, n in enumerate(node_ids))
 
 
+#: above this control rate the SYNC goes out right after the cycle's RPDOs (default_sync_at)
+SYNC_AT_WRITE_ABOVE_HZ = 500.0
+
+
+def default_sync_at(rate_hz: float | None, sync_at: str = "auto") -> str:
+    """When a cycle's SYNC goes out (drivers.can_drives.SYNC_AT): "auto" is "read" up to
+    500 Hz (the sample as fresh as it can be; every 200 Hz figure) and "write" above it, where
+    the SYNC -> TPDO round trip needs the whole period (docs/protocols.md)."""
+    if sync_at != "auto":
+        return sync_at
+    return "write" if rate_hz is not None and rate_hz > SYNC_AT_WRITE_ABOVE_HZ else "read"
+
+
 def pdo_dlcs(spec: NodeSpec) -> tuple:
     """(TPDO DLCs, RPDO DLCs) of a node's mapping (from its EDS's object sizes)."""
     return (tuple(c.size for c in spec.tpdo_codecs()), tuple(c.size for c in spec.rpdo_codecs()))

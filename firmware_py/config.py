@@ -40,7 +40,9 @@ Schema (every key optional unless marked; see docs/reliability.md and examples/d
     [faults]      scenario (an existing fault scenario TOML), duration_s (soak, > 0), seed
     [drivers.can] interface (socketcand|slcan|virtual|socketcan), channel, host, port, bitrate,
                   node_ids (n distinct 1..127), attach (bool: nnctl hil attaches to the bus
-                  instead of starting the emulator), nodes (the bus description, below)
+                  instead of starting the emulator), sync_at (auto|read|write: the SYNC at
+                  read, or right after the cycle's RPDOs; auto: write above 500 Hz),
+                  nodes (the bus description, below)
     [[drivers.can.nodes]]  one table per joint (n, in joint order): node_id*, eds | dcf (path,
                   default our drive's EDS), rpdo / tpdo (lists of PDOs, each a list of objects
                   "0x6040" or "0x6040:0"; default RPDO1 = 0x6040 + 0x6071, TPDO1 = 0x6064 +
@@ -295,6 +297,9 @@ SCHEMA: dict = {
         "node_ids": (_vec(_JOINT_COUNTS[1:], _int(1, 127), "integers 1..127 (one a joint)"),
                      (1, 2, 3), False),
         "attach": (_bool, False, False),     # nnctl hil: attach to host:port / channel
+        # when a cycle's SYNC goes out (drivers.can_drives.SYNC_AT); auto: by the rate
+        # (drivers.canopen_config.default_sync_at)
+        "sync_at": (_choice(("auto", "read", "write")), "auto", False),
         # socketcand: the token a server started with --token-file requires (else the
         # environment's NNCTL_SOCKETCAND_TOKEN, else none)
         "token_file": (_path(must_exist=True), None, False),

@@ -73,6 +73,10 @@ class ArmSpec:
         return self.arm.n
 
 
+def _cob_id(frame) -> int:
+    return frame[0]
+
+
 def load_arm(robot: str | None = None, urdf_path=None) -> ArmSpec | None:
     """The arm of ``--robot`` / ``--urdf`` (None: the 3-link closed form, ``puma3``).
     ConfigError (exit 2) naming the flag: an unknown robot, both flags, a URDF the firmware
@@ -217,6 +221,7 @@ class Emulator:
                               noise_seed=None if seed is None else [int(seed), 31337],
                               true_arm=true_arm)
         self._now = 0.0
+        self._arbitrate = None
         self.nodes = [DriveNode(n, j, self._send_now,
                                 drive_factory(self.imp, j, n, self.period, heartbeat_period,
                                               rpdo_timeout))
@@ -264,6 +269,7 @@ class Emulator:
         self.emu_time = 0.0                  # lockstep: periods of SYNCs; realtime: wall
         self.out: deque = deque()            # (release time, arb_id, bytes, burst, bus ts)
         self._burst = 0
+        self._arbitrate: list | None = None  # a SYNC's frames of all nodes, sorted by id
         self.bus = BusModel(self.bitrate)
         self.bus_bits_running = 0
         self.syncs = self.syncs_running = 0
@@ -306,6 +312,9 @@ class Emulator:
         return self.wall_fn() + (now - self.time_fn()) if self.enforce_timing else self.wall_fn()
 
     def _send_now(self, arb_id: int, data) -> None:
+        if self._arbitrate is not None:       # a SYNC's frames: queued, then in priority order
+            self._arbitrate.append((arb_id, bytes(data)))
+            return
         self._emit(arb_id, data, self._now)
 
     def _emit(self, arb_id: int, data, now: float, ts: float | None = None) -> None:
@@ -318,7 +327,9 @@ class Emulator:
         if self.enforce_timing:
             free = self.bus.free_at
             t = self.bus.occupy(now, bits)
-            contiguous = bool(self.out) and t - bits * self.bus.bit_time <= free + 1e-9
+            # one burst: back to back and of one kind (a SYNC's TPDO1s, then its TPDO2s)
+            contiguous = bool(self.out) and t - bits * self.bus.bit_time <= free + 1e-9 and \
+                (arb_id & 0x780) == (self.out[-1][1] & 0x780)
         else:
             self.bus.account(bits)
             t = now
@@ -477,11 +488,11 @@ class Emulator:
         self._rebuild_pdo_tables()
 
     def _on_rpdo(self, node: DriveNode, rx, data, now: float) -> None:
-        self._advance_to(now)
         if not node.on_rpdo(rx, data):
             return
         node.last_rpdo_time = now
-        if not rx.synchronous:
+        if not rx.synchronous:      # a synchronous one waits for the SYNC: torque held till then
+            self._advance_to(now)
             self._apply(node, now)
 
     def _on_sync(self, now: float) -> None:
@@ -540,6 +551,18 @@ class Emulator:
             self._apply(node, now)
 
     def _send_tpdos(self) -> None:
+        """Every node samples at the SYNC and queues its TPDOs; they leave in CAN arbitration
+        order (lowest id first: all TPDO1s, then the TPDO2s), as on a bus."""
+        self._arbitrate = []
+        try:
+            self._sample_nodes()
+        finally:
+            frames, self._arbitrate = self._arbitrate, None
+        frames.sort(key=_cob_id)
+        for arb_id, data in frames:
+            self._emit(arb_id, data, self._now)
+
+    def _sample_nodes(self) -> None:
         p = self.mech.plant
         for node in self.nodes:
             j = node.joint
@@ -606,10 +629,14 @@ class Emulator:
             if self.started:
                 for node in self.nodes:
                     if node.torque_enabled and node.deadline > 0.0 and \
-                            node.last_rpdo_time is not None and \
-                            now - node.last_rpdo_time > node.deadline:
-                        self._rpdo_timeout(node, now)
-                nxt = min(nxt, now + self.period)
+                            node.last_rpdo_time is not None:
+                        due = node.last_rpdo_time + node.deadline
+                        if now > due:
+                            self._rpdo_timeout(node, now)
+                        else:
+                            nxt = min(nxt, due + 1e-6)
+                if self.contact is not None or self.imp.tool_mass > 0.0:
+                    nxt = min(nxt, now + self.period)   # the free-running F/T samples the present
         r = self.next_release()
         if r is not None:
             nxt = min(nxt, r)

@@ -15,6 +15,12 @@ import threading
 import time
 
 
+#: a burst due within this many seconds is waited for by polling, not by a select() timeout
+#: (waking from one takes 50-100 us on a virtual machine: a tenth of a 1 kHz cycle). Costs at
+#: most this much CPU per burst; only real time with bus timing has future releases.
+RELEASE_SPIN_S = 150e-6
+
+
 class VirtualPort:
     """The emulator on python-can's in-process ``virtual`` bus (a thread of the test process)."""
 
@@ -95,15 +101,20 @@ def serve(emu, *, socketcand=None, slcan=None, virtual: VirtualPort | None = Non
             port.on_event = on_event
             for ev in port.take_events():
                 on_event(ev)
+    def send_due(now):
+        due = emu.pop_due(now, stamps=True)
+        if due:
+            for p in can_ports:
+                _send_burst(p, due)
+
     while not stop.is_set():
         now = clock()
+        send_due(now)             # first: a SYNC's TPDOs go out before any other work
         t_next = emu.poll(now)
         if ft is not None:
             ft.wrench[:] = emu.wrench
             t_next = min(t_next, ft.poll(now))
-        for a, d, ts in emu.pop_due(now, stamps=True):
-            for p in can_ports:
-                p.send_frame(a, d, ts)
+        send_due(now)
         rel = emu.next_release()
         if rel is not None:
             t_next = min(t_next, rel)
@@ -111,9 +122,10 @@ def serve(emu, *, socketcand=None, slcan=None, virtual: VirtualPort | None = Non
             socketcand.poll()
         if stop.is_set():
             break
-        timeout = max(0.0, min(0.05, t_next - clock()))
-        if busy_poll and emu.connected:
-            timeout = 0.0
+        left = t_next - clock()
+        timeout = max(0.0, min(0.05, left))
+        if emu.connected and (busy_poll or (rel is not None and rel - clock() < RELEASE_SPIN_S)):
+            timeout = 0.0       # a burst is due within RELEASE_SPIN_S: spin, a timer wakes late
         rlist, wlist = [], []
         if socketcand is not None:
             rlist += socketcand.read_fds()
@@ -144,6 +156,15 @@ def serve(emu, *, socketcand=None, slcan=None, virtual: VirtualPort | None = Non
         if _dispatch_fds(r, w, socketcand, slcan, ft, sinks, watch_fd, stop):
             why["reason"] = why["reason"] or "parent gone"
     return why["reason"] or "stopped"
+
+
+def _send_burst(port, due) -> None:
+    many = getattr(port, "send_frames", None)
+    if many is not None:
+        many(due)
+        return
+    for a, d, ts in due:
+        port.send_frame(a, d, ts)
 
 
 def _dispatch_fds(r, w, socketcand, slcan, ft, sinks, watch_fd, stop) -> bool:

@@ -110,6 +110,7 @@ class HilRun:
         self.report_path = os.path.join(self.tmpdir, "report.json")
         self.truth_path = os.path.join(self.tmpdir, "truth.npz")
         self.proc = self.thread = self.logger = self.system = None
+        self.sync_at = self.read_timeout_s = None
         self.can_log_status = None
         self.proc_info = None
         self.endpoints: dict = {}
@@ -236,7 +237,7 @@ class HilRun:
             listeners.append(self.logger)
         read_timeout = o.read_timeout
         if read_timeout is None:
-            read_timeout = 0.5 if o.clock == "lockstep" else 0.8 * self.T
+            read_timeout = 0.5 if o.clock == "lockstep" else None   # real time: builder.open_drives
         wrap_encoder = None
         if o.faults is not None:
             wrap_encoder = self._wrap_faults
@@ -250,6 +251,9 @@ class HilRun:
             ft_read_timeout=0.2 if o.clock == "lockstep" else 0.0, **overrides)
         if self.master_faults is not None:
             self.master_faults.ex = self.system.executive
+        # what the drive set runs with (reported after close(), which releases it)
+        self.sync_at = getattr(self.system.drives, "sync_at", None)
+        self.read_timeout_s = getattr(self.system.drives, "read_timeout", None)
         return self.system
 
     def _wrap_faults(self, hw):
@@ -517,6 +521,7 @@ class HilRun:
                          "rate_hz": self.cfg.controller.rate_hz, "bitrate": can.bitrate,
                          "seed": o.seed, "imperfections": o.imperfections,
                          "sync_offset_s": float(self.cfg.controller.sync_offset),
+                         "sync_at": self.sync_at, "read_timeout_s": self.read_timeout_s,
                          "endpoints": self.endpoints, "wall_s": self.wall, "sched": self.sched,
                          "emulator_sched": (self.proc_info or {}).get("sched", self.sched),
                          "load_average": _loadavg(), "cpu_steal_pct": self.steal,

@@ -336,7 +336,7 @@ class SocketcandServer:
         head = b"%08X" % arb_id if extended else b"%03X" % arb_id
         return b"< frame %s %d.%06d %s >" % (head, secs, usecs, bytes(data).hex().upper().encode())
 
-    def _put(self, c: _Client, line: bytes) -> None:
+    def _put(self, c: _Client, line: bytes, flush: bool = True) -> None:
         if len(c.outbuf) > self.out_limit:
             c.dropped += 1
             if c.sent_frames:
@@ -345,7 +345,7 @@ class SocketcandServer:
                 self.monitor_frames_dropped += 1
             return
         c.outbuf += line
-        if c.released:
+        if flush and c.released:
             self._flush(c)
 
     def _forward(self, sender: _Client, arb_id: int, data, extended: bool) -> None:
@@ -369,6 +369,24 @@ class SocketcandServer:
         self.frames_tx += 1
         for c in raw:
             self._put(c, line)
+
+    def send_frames(self, frames) -> None:
+        """Frames from the bus, ``[(arb_id, data, ts), ...]`` (a burst: a SYNC's TPDOs), in one
+        write per client: one wake-up of the master instead of one per frame."""
+        raw = [c for c in self.clients if c.phase == "raw"]
+        if not raw or not frames:
+            return
+        for arb_id, data, ts in frames:
+            if arb_id < 0:
+                line = bytes(data)
+            else:
+                line = self._line(arb_id, data, time.time() if ts is None else ts, arb_id > 0x7FF)
+                self.frames_tx += 1
+            for c in raw:
+                self._put(c, line, flush=False)
+        for c in raw:
+            if c.released:
+                self._flush(c)
 
     def stats(self) -> dict:
         return {"host": self.host, "port": self.port, "channel": self.channel,

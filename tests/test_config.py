@@ -214,6 +214,7 @@ def test_limits_and_recovery_reach_the_safety_config():
     ("[faults]\nscenario = \"/nonexistent.toml\"\n", "faults.scenario"),
     ("[drivers.can]\ninterface = \"virtual\"\nattach = true\n", "drivers.can.attach"),
     ("[drivers.can]\ninterface = \"socketcan\"\n", "drivers.can.interface"),
+    ("[drivers.can]\nsync_at = \"later\"\n", "drivers.can.sync_at"),
 ])
 def test_new_keys_are_named_errors(extra, field):
     with pytest.raises(ConfigError) as e:
@@ -280,3 +281,34 @@ def test_deeply_nested_toml_is_a_named_error(tmp_path):
     with pytest.raises(ConfigError) as e:
         load_config_text(tmp_path, "a = " + "[" * 5000 + "]" * 5000 + "\n")
     assert e.value.field == "config"
+
+
+def test_sync_at_auto_is_write_above_500_hz():
+    """[drivers.can] sync_at: auto (the default) sends the SYNC at read up to 500 Hz and right
+    after the cycle's RPDOs above it; read / write are kept as given."""
+    from drivers.canopen_config import default_sync_at
+
+    assert parse_config(MIN_PD).sections["drivers.can"].sync_at == "auto"
+    assert [default_sync_at(r) for r in (200.0, 500.0, 501.0, 1000.0)] == \
+        ["read", "read", "write", "write"]
+    assert default_sync_at(1000.0, "read") == "read" and default_sync_at(200.0, "write") == "write"
+    c = parse_config(MIN_PD + "[drivers.can]\nsync_at = \"write\"\n")
+    assert c.sections["drivers.can"].sync_at == "write"
+
+
+@pytest.mark.parametrize("rate,sync_at,timeout", [(200.0, "read", 0.8 * 0.005),
+                                                  (1000.0, "write", 0.5 * 0.001)])
+def test_the_drive_set_the_builder_opens_at_a_rate(rate, sync_at, timeout):
+    """builder.open_drives: the SYNC at read with a 0.8 T read deadline up to 500 Hz; above
+    it right after the RPDOs, a late TPDO set waited for up to 0.5 T."""
+    import time
+
+    from firmware_py.system import builder
+
+    cfg = parse_config(MIN_PD.replace("[controller]", f"[controller]\nrate_hz = {rate}") +
+                       "[drivers.can]\ninterface = \"virtual\"\nchannel = \"t-open-drives\"\n")
+    ds = builder.open_drives(cfg, time.monotonic, None)
+    try:
+        assert ds.sync_at == sync_at and ds.read_timeout == pytest.approx(timeout)
+    finally:
+        ds.close()

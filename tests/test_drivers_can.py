@@ -325,3 +325,102 @@ def test_statusword_tpdo_on_every_10th_sync_at_1_khz(rig):
         s = ds.seq
         fresh += ds.read(q, qd) != s
     assert 8 <= fresh <= 11 and ds.stats.stale_reads == 15 - fresh
+
+
+def _torques(k):
+    return np.array([20.0 * math.sin(0.07 * k), 40.0 * math.cos(0.05 * k), 5.0])
+
+
+@pytest.mark.parametrize("rate", [200.0, 1000.0])
+def test_sync_at_write_gives_the_same_samples_in_lockstep(rig, rate):
+    """sync_at "write" (the SYNC right after the cycle's RPDOs, the next read collects its
+    TPDOs) puts the same frames on the bus in the same order as "read", so against the lockstep
+    emulator every sample is identical; each write is RPDO1 x 3 then the SYNC."""
+    from drivers.canopen_config import default_nodes
+
+    nodes = default_nodes((1, 2, 3), rate)
+    runs = {}
+    for mode in ("read", "write"):
+        emu, ds = rig({"period": 1.0 / rate}, nodes=nodes, sync_at=mode)
+        sent = []
+
+        class Tap(can.Listener):
+            def on_message_received(self, msg):
+                if not msg.is_rx:
+                    sent.append(msg.arbitration_id)
+        ds.listeners.append(Tap())
+        ds.enable()
+        q, qd = np.zeros(3), np.zeros(3)
+        out = []
+        for k in range(40):
+            seq = ds.read(q, qd)
+            out.append((seq, q.copy(), qd.copy()))
+            ds.write(_torques(k))
+        runs[mode] = (out, ds.stats.stale_reads, sent)
+    (a, stale_a, _), (b, stale_b, sent_b) = runs["read"], runs["write"]
+    assert stale_a == stale_b == 0
+    for (sa, qa, va), (sb, qb, vb) in zip(a, b):
+        assert sa == sb and np.array_equal(qa, qb) and np.array_equal(va, vb)
+    assert sent_b[-4:] == [0x201, 0x202, 0x203, cp.SYNC_COB_ID]
+    assert len({tuple(s[1]) for s in a}) > 30          # the arm moved: the check can fail
+
+
+class _LateBurstBus(_ScriptedBus):
+    """The whole TPDO set arrives together exactly at the read deadline: a blocking recv
+    sleeps its timeout and returns the first frame, the others are already there."""
+
+    def recv(self, timeout=None):
+        if timeout and self.queue:
+            time.sleep(timeout)
+        return super().recv(timeout)
+
+
+def test_frames_already_received_at_the_deadline_count():
+    """A burst parsed at the deadline is taken whole (frames already received are not left for
+    the next window to discard as late)."""
+    bus = _LateBurstBus([[(0, 1000)], [(1, 2000)], [(2, 3000)]])
+    ds = CanDriveSet(bus, configure=False, read_timeout=0.01)
+    q, qd = np.zeros(3), np.zeros(3)
+    assert ds.read(q, qd) == 0
+    for k in (1, 2):
+        ds.write(np.zeros(3))
+        assert ds.read(q, qd) == k
+    assert ds.stats.stale_reads == 0 and ds.stats.tpdo_late == 0
+
+
+def test_bad_sync_at_is_a_named_error():
+    with pytest.raises(ConfigError) as e:
+        CanDriveSet(_ScriptedBus([]), configure=False, sync_at="later")
+    assert e.value.field == "sync_at" and "read or write" in str(e.value)
+
+
+def test_tpdos_leave_in_arbitration_order(rig):
+    """At a SYNC every node's TPDOs leave lowest COB-ID first, as CAN arbitration sends them:
+    all TPDO1s (0x181..0x183), then the TPDO2s on their 10th SYNC (not node by node)."""
+    from drivers.canopen_config import default_nodes
+
+    emu, ds = rig({"period": 0.001}, nodes=default_nodes((1, 2, 3), 1000.0))
+    got = []
+
+    class Tap(can.Listener):
+        def on_message_received(self, msg):
+            if msg.is_rx:
+                got.append(msg.arbitration_id)
+            elif msg.arbitration_id == cp.SYNC_COB_ID:
+                got.append(-1)
+    ds.listeners.append(Tap())
+    ds.enable()
+    q, qd = np.zeros(3), np.zeros(3)
+    for _ in range(25):
+        ds.write(np.zeros(3))
+        ds.read(q, qd)
+    windows, cur = [], None
+    for cid in got:
+        if cid == -1:
+            cur = []
+            windows.append(cur)
+        elif cur is not None and 0x180 < cid < 0x300:
+            cur.append(cid)
+    full = [w for w in windows if len(w) == 6]
+    assert len(full) >= 2
+    assert all(w == [0x181, 0x182, 0x183, 0x281, 0x282, 0x283] for w in full)

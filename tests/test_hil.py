@@ -277,3 +277,19 @@ def test_emulator_started_before_its_arguments():
     assert q is not p and p.alive() and q.alive()
     p.kill(), q.kill()
     assert children() == []
+
+
+def test_1_khz_sends_the_sync_at_write_and_tracks_in_lockstep():
+    """Above 500 Hz the drive set sends the SYNC right after the cycle's RPDOs (sync_at
+    "write"); in lockstep the run tracks with RCT I's default eta at
+    1 kHz (thesis * (T / 5 ms)^2 / 2) and every sample is fresh."""
+    from hil.runner import run_hil
+
+    r = run_hil("rct1", "circle", cycles=1, rate=1000, transport="virtual")
+    h = r["hil"]
+    assert h["sync_at"] == "write" and h["read_timeout_s"] == 0.5     # lockstep: 0.5 s
+    assert r["diagnostics"]["eta"] == pytest.approx(1.6e-5)
+    assert r["loop"]["missed"] == 0 and r["bus"]["frames_lost"] == 0
+    assert "safe_stop" not in r and r["cycles"][0]["E_p"] < 0.1      # PD alone: ~190
+    r2 = run_hil("pd", "circle", cycles=1, rate=200, transport="virtual")
+    assert r2["hil"]["sync_at"] == "read"

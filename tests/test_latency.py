@@ -178,3 +178,20 @@ def test_predicting_read_is_allocation_free():
     q, qd = np.zeros(3), np.zeros(3)
     r = alloccount.measure(lambda: enc.read(q, qd), 5000)
     assert r["calls"] == 0 and r["blocks"] == 0, r
+
+
+def test_rct1_default_eta_at_1_khz_tolerates_a_one_period_actuation_delay():
+    """Below 5 ms RCT I's default eta is thesis * (T / 5 ms)^2 / 2 (controllers.neural.
+    default_eta): at 1 kHz a sample that acts 0.95 ms late (one period over CAN) tracks as if
+    it acted at once; the older T / 5 ms scaling (1.6e-4) diverges with the same delay."""
+    from firmware_py.controllers.neural import SCHEMES, default_eta
+
+    assert default_eta(SCHEMES["rct1"], 0.001) == pytest.approx(8e-4 * 0.5 * 0.2 ** 2)
+    assert default_eta(SCHEMES["rct1"], 0.005) == 8e-4           # the thesis's period: printed
+    now = simulate_latency("rct1", "circle", T=0.001, cycles=1)
+    late = simulate_latency("rct1", "circle", T=0.001, cycles=1, latency=0.95e-3)
+    assert "safe_stop" not in late
+    assert late["cycles"][0]["E_p"] == pytest.approx(now["cycles"][0]["E_p"], rel=0.05)
+    old = simulate_latency("rct1", "circle", T=0.001, cycles=1, latency=0.95e-3,
+                           options={"eta": 8e-4 * 0.2})
+    assert old["cycles"] == [] and old["safe_stop"].startswith("SENSOR_NONFINITE")

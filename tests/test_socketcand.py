@@ -430,3 +430,30 @@ def test_nnctl_emulate_token_file(tmp_path):
             p.wait()
         p.stdout.close()
         p.stderr.close()
+
+
+def test_send_batch_is_one_write_the_stock_client_sees_in_order(served):
+    """SocketcandBus.send_batch (a cycle's RPDOs and SYNC in one write): python-can's stock
+    socketcand client on the same bus receives every frame, in the order given, with its data."""
+    srv, _ = served()
+    a = open_bus("socketcand", "can0", port=srv.port)
+    b = can.Bus(interface="socketcand", host="127.0.0.1", port=srv.port, channel="can0")
+    try:
+        time.sleep(srv.hold_s + 0.1)
+        msgs = [can.Message(arbitration_id=0x300 + k, data=bytes([k, 0xA0 + k]),
+                            is_extended_id=False) for k in range(4)]
+        msgs.append(can.Message(arbitration_id=0x7F0, data=b"", is_extended_id=False))
+        n0 = a.frames_tx
+        a.send_batch(msgs)
+        assert a.frames_tx - n0 == 5
+        got = []
+        t_end = time.monotonic() + 5
+        while time.monotonic() < t_end and len(got) < 5:
+            m = b.recv(0.2)
+            if m is not None and (0x300 <= m.arbitration_id < 0x304 or m.arbitration_id == 0x7F0):
+                got.append(m)
+        assert [m.arbitration_id for m in got] == [0x300, 0x301, 0x302, 0x303, 0x7F0]
+        assert [bytes(m.data) for m in got] == [bytes([k, 0xA0 + k]) for k in range(4)] + [b""]
+    finally:
+        a.shutdown()
+        b.shutdown()

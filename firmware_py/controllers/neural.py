@@ -54,13 +54,22 @@ class SchemeSpec:
 THESIS_PERIOD = 0.005
 
 
+#: below the thesis's period, the differenced schemes' eta is the thesis's times
+#: DELAY_MARGIN * (T / 5 ms)^2 (default_eta)
+DELAY_MARGIN = 0.5
+
+
 def default_eta(spec: "SchemeSpec", period: float) -> float:
     """The scheme's default update rate at ``period``: the thesis's, except for the schemes
     whose reference correction is differenced at T (RCT I's qd_r = FD(phi), RCT II's
-    qd_r = FD(q_r)): their learning loop's gain goes as 1 / T, so below the thesis's 5 ms the
-    rate is scaled by T / 5 ms (RCT I at 1 kHz: 1.6e-4; at 8e-4 it saturates the drives)."""
+    qd_r = FD(q_r)). Their learning loop's gain goes as 1 / T (T / 5 ms keeps it; RCT I at
+    1 kHz 1.6e-4, stable only while a sample acts at once), and on a drive a sample acts up to a
+    period later (at 1 kHz over CAN, one period: docs/protocols.md), which the differenced path
+    tolerates only at a rate smaller again by T / 5 ms: measured RCT I edge at 1 kHz with a
+    0.95 ms actuation delay 3.2e-5 (lab.latency.simulate_latency). Below 5 ms the default is
+    DELAY_MARGIN (1/2) of that edge: thesis eta * (T / 5 ms)^2 / 2 (RCT I at 1 kHz: 1.6e-5)."""
     if (spec.fd_velocity or spec.fd_reference) and period < THESIS_PERIOD:
-        return spec.eta * period / THESIS_PERIOD
+        return spec.eta * DELAY_MARGIN * (period / THESIS_PERIOD) ** 2
     return spec.eta
 
 

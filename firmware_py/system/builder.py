@@ -179,17 +179,21 @@ def open_drives(cfg, time_fn, calibration, *, listeners=(), read_timeout=None,
     """The CiA 402 drive set on the bus of ``[drivers.can]``."""
     from drivers.can_drives import CanDriveSet
 
-    from drivers.canopen_config import default_nodes
+    from drivers.canopen_config import default_nodes, default_sync_at
 
     can = cfg.sections["drivers.can"]
     T = 1.0 / cfg.controller.rate_hz
     # no bus description: our drive's standard mapping, planned for the rate (over 500 Hz the
     # statusword TPDO on every N-th SYNC: docs/protocols.md, "Bus load and the highest rate")
     nodes = can.nodes or default_nodes(cfg.node_ids(), cfg.controller.rate_hz)
+    sync_at = default_sync_at(cfg.controller.rate_hz, getattr(can, "sync_at", "auto"))
+    if read_timeout is None:
+        # SYNC at read: its TPDOs by 0.8 T (update and RPDOs in the rest); SYNC at write: they
+        # have had the period already, a late set is waited for up to half a period
+        read_timeout = (0.8 if sync_at == "read" else 0.5) * T
     kw = dict(node_ids=cfg.node_ids(), nodes=nodes, calibration=calibration,
-              read_timeout=0.8 * T if read_timeout is None else read_timeout,
-              enable_timeout=5.0, probe_timeout=0.2, time_fn=time_fn, listeners=list(listeners),
-              busy_wait=busy_wait)
+              read_timeout=read_timeout, enable_timeout=5.0, probe_timeout=0.2,
+              time_fn=time_fn, listeners=list(listeners), busy_wait=busy_wait, sync_at=sync_at)
     if can.interface == "socketcand":
         from drivers.can_bus import socketcand_token
 
