@@ -197,11 +197,13 @@ class _RpdoSlot:
 
 MODE_IDLE, MODE_ENABLED, MODE_BRAKED, MODE_DISABLED = "idle", "enabled", "braked", "disabled"
 #: when a cycle's SYNC goes out. "read": read() sends it and waits for its TPDOs (the sample is
-#: as fresh as it can be; the round trip must fit the read deadline, 0.8 T). "write": write()
-#: sends it right after the cycle's RPDOs, in the same write, and the next read() collects its
-#: TPDOs (the round trip has the rest of the period). The bus sees the same frames in the same
-#: order (SYNC, TPDOs, RPDOs, SYNC, ...) and a sample acts one period after it was taken
-#: either way; "write" is the planned default above 500 Hz (canopen_config.default_sync_at).
+#: as fresh as it can be; the round trip must fit the read deadline, 0.8 T, and the RPDOs, which
+#: act on arrival, go out in the rest of the period). "write": write() sends the next SYNC and
+#: then the cycle's RPDOs in one write (the SYNC first, as it wins arbitration: the drives
+#: sample while the RPDOs are on the bus), and the next read() collects its TPDOs: the round
+#: trip has the whole period, and a torque acts about one period after its sample (in
+#: lockstep exactly one period, from the next SYNC on). The default above 500 Hz
+#: (canopen_config.default_sync_at).
 SYNC_AT = ("read", "write")
 
 
@@ -350,7 +352,8 @@ class CanDriveSet(Encoder, Amplifier):
                                     is_extended_id=False)
         # a cycle's RPDOs, in order: one write on a bus that takes a batch (socketcand)
         self._rpdo_msgs = [r.msg for slots in self._rpdo for r in slots]
-        self._rpdo_sync_msgs = self._rpdo_msgs + [self._sync_msg]
+        # SYNC first (it wins arbitration on the bus): the drives sample while the RPDOs follow
+        self._sync_rpdo_msgs = [self._sync_msg] + self._rpdo_msgs
 
     # ---------------------------------------------------------------------------------- frames
     def _bus_error(self, exc) -> None:
@@ -663,9 +666,9 @@ class CanDriveSet(Encoder, Amplifier):
             self.masters[j].last_controlword = cw
             self._pack_rpdo(j, cw, torque)
         self.stats.rpdo_tx += self.n
-        if self.sync_at == "write":       # the RPDOs, then the SYNC they act at: one write
+        if self.sync_at == "write":       # the next SYNC, then these RPDOs: one write
             self._open_window()
-            self._send_all(self._rpdo_sync_msgs)
+            self._send_all(self._sync_rpdo_msgs)
             self.stats.syncs += 1
             self._sync_pending = True
         else:
@@ -809,6 +812,13 @@ class CanDriveSet(Encoder, Amplifier):
         self.seq += 1           # the SYNC that showed all drives enabled is this cycle's sample
         self.mode = MODE_ENABLED
         self.faults.clear()
+        if self.sync_at == "write":
+            # every SYNC period carries the set-points from now on (writes send SYNC, RPDOs):
+            # the first one holds torque 0, as the drives already do
+            for j in range(self.n):
+                self._pack_rpdo(j, cia402.CONTROLWORD_ENABLE_OPERATION, 0)
+            self._send_all(self._rpdo_msgs)
+            self.stats.rpdo_tx += self.n
 
     def probe(self, attempts: int = 10) -> list:
         """Pre-flight: the start-up (SDO), NMT start (PDOs on; the CiA 402 power stage stays

@@ -162,13 +162,17 @@ class BusModel:
         self.account(bits)
         return self.free_at
 
-    def observed(self, t_end: float, bits: int) -> None:
-        """A frame another node sent, seen complete at ``t_end``: the bus was busy before it."""
+    def observed(self, t_end: float, bits: int) -> float:
+        """A frame another node sent, seen complete at ``t_end``: the bus was busy before it.
+        Returns when its last bit is on the bus (later than ``t_end`` when the bus was still
+        busy with earlier frames)."""
         start = t_end - bits * self.bit_time
         if start < self.free_at:
             start = self.free_at
-        self.free_at = max(self.free_at, start + bits * self.bit_time)
+        end = start + bits * self.bit_time
+        self.free_at = max(self.free_at, end)
         self.account(bits)
+        return end
 
     def load(self, duration: float) -> float:
         """Fraction of ``duration`` seconds the bus was busy (0..1+)."""

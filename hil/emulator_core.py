@@ -222,6 +222,7 @@ class Emulator:
                               true_arm=true_arm)
         self._now = 0.0
         self._arbitrate = None
+        self._rx_on_wire: deque = deque()
         self.nodes = [DriveNode(n, j, self._send_now,
                                 drive_factory(self.imp, j, n, self.period, heartbeat_period,
                                               rpdo_timeout))
@@ -270,6 +271,7 @@ class Emulator:
         self.out: deque = deque()            # (release time, arb_id, bytes, burst, bus ts)
         self._burst = 0
         self._arbitrate: list | None = None  # a SYNC's frames of all nodes, sorted by id
+        self._rx_on_wire: deque = deque()    # (wire end, (node, RxPdo), data): RPDOs to come
         self.bus = BusModel(self.bitrate)
         self.bus_bits_running = 0
         self.syncs = self.syncs_running = 0
@@ -425,8 +427,9 @@ class Emulator:
         b = self._bits_buf
         b[:n] = np.frombuffer(bytes(data), np.uint8)
         bits = frame_bits_array(arb_id, b, n, extended)
+        t_end = now
         if self.enforce_timing:
-            self.bus.observed(now, bits)
+            t_end = self.bus.observed(now, bits)
         else:
             self.bus.account(bits)
         if self.started:
@@ -439,7 +442,10 @@ class Emulator:
             return
         hit = self._rx.get(arb_id)
         if hit is not None:
-            self._on_rpdo(hit[0], hit[1], data, now)
+            if t_end > now + 1e-6:       # still on the wire behind earlier frames: acts then
+                self._rx_on_wire.append((t_end, hit, bytes(data)))
+            else:
+                self._on_rpdo(hit[0], hit[1], data, now)
             return
         if arb_id == cp.NMT_COB_ID:
             self._on_nmt(data, now)
@@ -496,6 +502,9 @@ class Emulator:
             self._apply(node, now)
 
     def _on_sync(self, now: float) -> None:
+        if self._rx_on_wire:
+            self._rx_due(now)            # RPDOs on the bus before this SYNC act before it
+            self._now = now
         self.syncs += 1
         if self.lockstep:
             self.emu_time += self.period
@@ -611,11 +620,23 @@ class Emulator:
                 node.next_hb = t + node.hb_s
 
     # ------------------------------------------------------------------------------ time
+    def _rx_due(self, now: float) -> float | None:
+        """RPDOs whose last bit is on the bus by ``now`` act (at that instant); the next one's."""
+        q = self._rx_on_wire
+        while q and q[0][0] <= now:
+            t, (node, rx), data = q.popleft()
+            self._now = t
+            self._on_rpdo(node, rx, data, t)
+        return q[0][0] if q else None
+
     def poll(self, now: float) -> float:
         """Time-driven work (real time: physics, heartbeats, RPDO deadline); next wake-up time."""
         if not self.connected:
             return now + 0.05
         nxt = now + 0.05
+        t_rx = self._rx_due(now)
+        if t_rx is not None:
+            nxt = min(nxt, t_rx)
         self._now = now
         if not self.lockstep:
             self._advance_to(now)

@@ -327,21 +327,15 @@ def test_statusword_tpdo_on_every_10th_sync_at_1_khz(rig):
     assert 8 <= fresh <= 11 and ds.stats.stale_reads == 15 - fresh
 
 
-def _torques(k):
-    return np.array([20.0 * math.sin(0.07 * k), 40.0 * math.cos(0.05 * k), 5.0])
-
-
-@pytest.mark.parametrize("rate", [200.0, 1000.0])
-def test_sync_at_write_gives_the_same_samples_in_lockstep(rig, rate):
-    """sync_at "write" (the SYNC right after the cycle's RPDOs, the next read collects its
-    TPDOs) puts the same frames on the bus in the same order as "read", so against the lockstep
-    emulator every sample is identical; each write is RPDO1 x 3 then the SYNC."""
+def _first_change(rig, mode, rate, k0=10, n=25):
+    """Index of the first sample that differs from a zero-torque run when a torque step is
+    written in cycle k0, and the ids of the last write."""
     from drivers.canopen_config import default_nodes
 
-    nodes = default_nodes((1, 2, 3), rate)
-    runs = {}
-    for mode in ("read", "write"):
-        emu, ds = rig({"period": 1.0 / rate}, nodes=nodes, sync_at=mode)
+    runs = []
+    for step in (False, True):
+        emu, ds = rig({"period": 1.0 / rate, "q0": (0.1, 0.6, -0.6)},
+                      nodes=default_nodes((1, 2, 3), rate), sync_at=mode)
         sent = []
 
         class Tap(can.Listener):
@@ -352,17 +346,28 @@ def test_sync_at_write_gives_the_same_samples_in_lockstep(rig, rate):
         ds.enable()
         q, qd = np.zeros(3), np.zeros(3)
         out = []
-        for k in range(40):
-            seq = ds.read(q, qd)
-            out.append((seq, q.copy(), qd.copy()))
-            ds.write(_torques(k))
-        runs[mode] = (out, ds.stats.stale_reads, sent)
-    (a, stale_a, _), (b, stale_b, sent_b) = runs["read"], runs["write"]
-    assert stale_a == stale_b == 0
-    for (sa, qa, va), (sb, qb, vb) in zip(a, b):
-        assert sa == sb and np.array_equal(qa, qb) and np.array_equal(va, vb)
-    assert sent_b[-4:] == [0x201, 0x202, 0x203, cp.SYNC_COB_ID]
-    assert len({tuple(s[1]) for s in a}) > 30          # the arm moved: the check can fail
+        for k in range(n):
+            ds.read(q, qd)
+            out.append(np.concatenate([q, qd]))
+            ds.write(np.full(3, 100.0) if step and k >= k0 else np.zeros(3))
+        assert ds.stats.stale_reads == 0
+        runs.append(np.array(out))
+    diff = np.nonzero(np.any(runs[0] != runs[1], axis=1))[0]
+    return int(diff[0]) - k0, sent[-4:]
+
+
+@pytest.mark.parametrize("rate", [200.0, 1000.0])
+def test_sync_at_write_sends_the_sync_first_and_acts_one_period_later(rig, rate):
+    """sync_at "read": the torque written in cycle k acts from SYNC k on (lockstep: over the
+    period it was computed in, the first sample to show it is k + 1). sync_at "write": the
+    write is SYNC k+1 then RPDO1 x 3 (the SYNC wins arbitration; the drives sample, then the
+    set-points arrive), so in lockstep it acts one period later (sample k + 2), as over a real
+    bus where it arrives about a period after its sample."""
+    lag_read, ids_read = _first_change(rig, "read", rate)
+    lag_write, ids_write = _first_change(rig, "write", rate)
+    assert (lag_read, lag_write) == (1, 2)
+    assert ids_write == [cp.SYNC_COB_ID, 0x201, 0x202, 0x203]
+    assert ids_read[-3:] == [0x201, 0x202, 0x203] and cp.SYNC_COB_ID in ids_read[:1]
 
 
 class _LateBurstBus(_ScriptedBus):
