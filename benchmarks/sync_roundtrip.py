@@ -1,10 +1,14 @@
 """SYNC -> TPDO round trip of the master's drive set against the emulator process, real time.
 
     python benchmarks/sync_roundtrip.py [--rate 1000] [--cycles 3000] [--timing on|off]
-                                        [--every-sync] [--busy]
+                                        [--sync-at read|write] [--every-sync] [--busy]
+                                        [--master-busy]
 
-The master's loop alone (CanDriveSet over socketcand: SYNC, read with a 0.9 T deadline, zero
-torque), no controller: how many samples are fresh and how long SYNC -> all TPDOs takes.
+The master's loop alone (CanDriveSet over socketcand, zero torque), no controller: how many
+samples are fresh and how long a read waits. ``--sync-at read``: read sends the SYNC and waits
+up to 0.9 T for its TPDOs (the wait is the SYNC -> all TPDOs round trip); ``write``: the write
+sends the SYNC then the RPDOs, the next read (one period later) waits up to 0.5 T for what has
+not come yet.
 ``--timing off``: the emulator's bus is instant (what the loopback IPC costs by itself);
 ``--every-sync``: every TPDO on every SYNC (default: the mapping planned for the rate,
 drivers.canopen_config.default_nodes). docs/protocols.md quotes its figures.
@@ -38,8 +42,8 @@ def main(argv=None) -> int:
     p.add_argument("--master-busy", action="store_true",
                    help="the master busy-polls its read window (the emulator does not)")
     p.add_argument("--sync-at", choices=("read", "write"), default="read",
-                   help="read: SYNC at read, wait up to 0.9 T; write: SYNC with the RPDOs, "
-                        "read waits up to 0.2 T (drivers.can_drives.SYNC_AT)")
+                   help="read: SYNC at read, wait up to 0.9 T; write: the SYNC, then the "
+                        "RPDOs in one write, read waits up to 0.5 T (drivers.can_drives.SYNC_AT)")
     a = p.parse_args(argv)
     T = 1.0 / a.rate
     argv = ["--transport", "socketcand", "--port", "0", "--clock", "realtime", "--period",
@@ -50,7 +54,7 @@ def main(argv=None) -> int:
     nodes = default_nodes((1, 2, 3), None if a.every_sync else a.rate)
     ds = CanDriveSet(interface="socketcand", channel=ep["channel"],
                      bus_kwargs={"host": ep["host"], "port": ep["port"]}, nodes=nodes,
-                     read_timeout=(0.9 if a.sync_at == "read" else 0.2) * T,
+                     read_timeout=(0.9 if a.sync_at == "read" else 0.5) * T,
                      busy_wait=a.busy or a.master_busy, sync_at=a.sync_at)
     try:
         ds.enable()
