@@ -124,7 +124,8 @@ def test_training_signal_choice_changes_the_result():
 
 @pytest.mark.parametrize("opt,val,field", [("eta", -1, "eta"), ("alpha", 1.0, "alpha"),
                                            ("hidden", 0, "hidden"), ("inputs", "x", "inputs"),
-                                           ("init", "gauss", "init"), ("signal", "s", "signal")])
+                                           ("init", "gauss", "init"), ("signal", "s", "signal"),
+                                           ("bp_order", "late", "bp_order")])
 def test_bad_scheme_options_are_named_errors(opt, val, field):
     with pytest.raises(ConfigError) as e:
         make("rct1", RobotModel(nominal()), gains_preset("high"), 0.005, **{opt: val})
@@ -242,3 +243,41 @@ def test_craig_gamma_is_a_per_sample_increment_and_per_second_stays_selectable()
     with pytest.raises(ConfigError) as e:
         make("craig", model, g, 0.005, gamma_units="hertz")
     assert e.value.field == "gamma_units"
+
+
+def test_bp_order_sets_which_weights_give_this_cycles_output():
+    """Issue 17, readings (k)/(m): "update_first" (default) and "current_then_forward" give
+    Phi(t) from the weights after this cycle's update, "forward_first" from the weights before
+    it; the two gradient points give different weights; a non-default order runs the generic
+    path (the fused step implements the default only)."""
+    import copy
+
+    from firmware_py.controllers.neural import BP_ORDERS
+
+    model, g, T = RobotModel(nominal()), gains_preset("ch4"), 0.005
+    tb = trajectories.make("circle").table(T)
+    theta = {}
+    for order in BP_ORDERS:
+        c = NeuralScheme(model, g, T, SCHEMES["nn-ff"], bp_order=order)
+        if order != "update_first":
+            assert c._fast is None                              # generic path
+        meas, ref, tau = Measurement(), Reference(), np.zeros(3)
+        rng = np.random.default_rng(1)
+        for k in range(41):
+            i = k % tb.n
+            ref.q[:], ref.qd[:], ref.qdd[:] = tb.q[i], tb.qd[i], tb.qdd[i]
+            meas.q[:] = tb.q[i] + 0.01 * rng.standard_normal(3)
+            meas.qd[:] = tb.qd[i] + 0.05 * rng.standard_normal(3)
+            if k == 0:
+                c.reset(meas, ref)
+            if k == 40:
+                before = copy.deepcopy(c.net)
+            c.update(k * T, T, meas, ref, tau)
+        out_before, out_after = np.zeros(3, np.float32), np.zeros(3, np.float32)
+        before.forward(c._x, out_before)
+        copy.deepcopy(c.net).forward(c._x, out_after)
+        assert not np.array_equal(out_before, out_after)      # the update changed the output
+        want = out_before if order == "forward_first" else out_after
+        np.testing.assert_array_equal(c._phi, want)
+        theta[order] = c.net.state.theta.copy()
+    assert not np.array_equal(theta["update_first"], theta["current_then_forward"])

@@ -28,6 +28,15 @@ INPUTS = ("qd_hist", "q_hist", "qd_derivs", "q_derivs", "q_vel", "qd_vel")
 # [v_PD/K_P; v_PD/K_D]), the default of the Jacobian schemes; "jacobian": the earlier reading
 # J_p^T E (weights e'' by K_P), kept by name (docs/schemes.md, "Readings").
 SIGNALS = ("v", "v_pd", "v_p", "jacobian", "ishiguro", "jp_product")
+# When the cycle's back-propagation step runs (issue 17, reading (k); docs/schemes.md):
+# "update_first" (default): v(t) updates the weights at the previous cycle's activations (the
+# output that produced it), then the forward pass gives Phi(t) with the new weights;
+# "forward_first": (4.23-4.28) with every quantity at t: the forward pass at x(t) with the weights
+# so far gives Phi(t), then v(t) updates the weights at this forward pass's y_j(t), x_i(t); the
+# update acts from the next cycle (one sample more in the learning loop);
+# "current_then_forward": as "forward_first", then a second forward pass gives Phi(t) with the
+# updated weights (the gradient at this sample, no extra sample in the loop).
+BP_ORDERS = ("update_first", "forward_first", "current_then_forward")
 
 
 @dataclass(frozen=True)
@@ -48,6 +57,7 @@ class SchemeSpec:
     eta: float = 0.01         # default update rate (thesis value where it gives one)
     grad_gain: str = "unit"   # "unit": back-propagate v itself; "pd": through K_P + K_D/T (FEL II)
     bound: float = 0.0        # Ishiguro's output bound BR (0: none)
+    bp_order: str = "update_first"  # BP_ORDERS (issue 17, reading (k)); the fused step: default only
 
 
 #: the sampling period the thesis's update rates are printed for
@@ -135,12 +145,12 @@ class NeuralScheme(ModelBased):
     Options: eta (update rate), alpha (momentum, 0.9), hidden (n_H, 6), inputs (see INPUTS),
     taps (history length of *_hist inputs, 3), init ("zero" | "uniform"), seed, recurrent
     (diagonal recurrent network of 2.2.2), signal (override the training signal, e.g. v_pd or
-    v_p for Table 4.7), bound (Ishiguro's BR).
+    v_p for Table 4.7), bound (Ishiguro's BR), bp_order (BP_ORDERS: when the update runs).
     """
 
     def __init__(self, model, gains, period, spec: SchemeSpec, *, eta=None, alpha=0.9, hidden=6,
                  inputs=None, taps=3, init="zero", seed=0, recurrent=False, signal=None,
-                 bound=None, ct_eval="midpoint"):
+                 bound=None, ct_eval="midpoint", bp_order=None):
         super().__init__(model, gains, period, ct_eval)
         self._hot = np.zeros(3)          # [have_prev, eta, alpha]: read by the fused step
         if signal is not None:
@@ -153,6 +163,10 @@ class NeuralScheme(ModelBased):
             spec = replace(spec, inputs=inputs)
         if bound is not None:
             spec = replace(spec, bound=check_range("bound", bound, 0.0, 1e6))
+        if bp_order is not None:
+            if bp_order not in BP_ORDERS:
+                raise ConfigError("bp_order", bp_order, "one of " + ", ".join(BP_ORDERS))
+            spec = replace(spec, bp_order=bp_order)
         self.spec = spec
         self.name = spec.name
         self.eta = check_range("eta", default_eta(spec, period) if eta is None else eta, 0.0,
@@ -316,7 +330,13 @@ class NeuralScheme(ModelBased):
         self._signal(meas, ref)
         self._inputs(meas, ref)
         eta = self.eta if self._have_prev else 0.0
-        self.net.update_forward(self._e, eta, self.alpha, self._x, self._phi)
+        if spec.bp_order == "forward_first":
+            self.net.forward_update(self._x, self._e, eta, self.alpha, self._phi)
+        elif spec.bp_order == "current_then_forward":
+            self.net.forward_update(self._x, self._e, eta, self.alpha, self._phi)
+            self.net.forward(self._x, self._phi)
+        else:
+            self.net.update_forward(self._e, eta, self.alpha, self._x, self._phi)
         phi = self._phi
         np.minimum(self.phi_min, phi, out=self.phi_min)
         np.maximum(self.phi_max, phi, out=self.phi_max)

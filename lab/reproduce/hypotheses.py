@@ -28,6 +28,9 @@ from lab.reproduce.tables import GIVEN, TABLES
 CH4 = ("nn-ff", "nn-fb", "ct", "ishiguro", "craig", "fe-a", "fe-b", "fe-c", "inv-a", "inv-b",
        "inv-c")
 JACOBIAN = ("inv-a", "inv-b", "inv-c", "pre1", "pre2")
+CH4_NN = ("nn-ff", "nn-fb", "ishiguro", "fe-a", "fe-b", "fe-c", "inv-a", "inv-b", "inv-c")
+CH5_NN = ("fel1", "fel2", "rct1", "rct2", "pre1", "pre2")
+_FWD = {"bp_order": "forward_first"}
 
 # (key, what the alternative is, the thesis condition with it)
 SWITCHES = [
@@ -58,6 +61,18 @@ SWITCHES = [
                             for c in ("fel1", "fel2", "rct1", "rct2", "pre1", "pre2")})),
     ("j", "Ishiguro on the rectangle: BR = 50 (thesis condition: no bound where BR is blank)",
      THESIS.replace(scheme={"ishiguro@rectangular": {"bound": 50.0}})),
+    ("k", "Ch. 4 networks: back-propagation at the current sample, (4.23)-(4.28) with every "
+     "quantity at t (bp_order=forward_first: Phi(t) from the weights so far, then v(t) updates "
+     "them at y_j(t), x_i(t); thesis condition: v(t) updates them at the previous cycle's "
+     "activations, then the forward pass)", THESIS.replace(scheme={c: _FWD for c in CH4_NN})),
+    ("l", "Ch. 5 networks: back-propagation at the current sample (as (k); thesis condition: "
+     "update at the previous cycle's activations, then the forward pass)",
+     THESIS.replace(scheme={c: _FWD for c in CH5_NN})),
+    ("m", "Ch. 4 networks: the gradient at the current sample without the extra sample of (k) "
+     "(bp_order=current_then_forward: forward pass at x(t), v(t) updates the weights at its "
+     "y_j(t), x_i(t), a second forward pass gives Phi(t); thesis condition: the update at the "
+     "previous cycle's activations)",
+     THESIS.replace(scheme={c: {"bp_order": "current_then_forward"} for c in CH4_NN})),
     ("firmware", "the firmware condition (tip payload, published trajectories)", FIRMWARE),
 ]
 WITHHELD = tuple(t for t in TABLES if t not in GIVEN)
