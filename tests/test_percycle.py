@@ -40,3 +40,19 @@ def test_first_cycle_of_the_table_cell_and_its_hidden_layer():
     h = r["hidden"][0]
     assert h["y_spread"] == 0.0 and 0.0 < h["y_min"] < 1.0
     assert cell in TABLES["table-4.1"].cells
+
+
+def test_trace_follows_the_first_hidden_unit_sample_by_sample():
+    """--trace: at t = 0 the zero start (s = 0, y = 0.5, no error yet); the window and the step
+    are kept; the class-level hook is removed after the run (the fused path is back)."""
+    from firmware_py.controllers import fast_rct, neural
+
+    cell = percycle._cell("table-4.1", "nn-ff circ")
+    before = (neural.NeuralScheme.update, fast_rct.attach)
+    rows = percycle.trace(cell, THESIS, 1, {}, 0.0, 0.5, 0.1)
+    assert (neural.NeuralScheme.update, fast_rct.attach) == before
+    assert [round(r["t"], 3) for r in rows] == [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]
+    assert rows[0]["s"] == 0.0 and rows[0]["y"] == 0.5 and rows[0]["v_norm"] == 0.0
+    assert rows[-1]["v_norm"] > 0.0 and rows[-1]["y"] != 0.5     # it learned
+    with pytest.raises(SystemExit, match="T0,T1"):
+        percycle._parse_trace("2,1")

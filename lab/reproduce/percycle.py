@@ -9,7 +9,11 @@ convergence" is a later one) at the printed parameters, or with ``--set`` overri
 per ``--set``). ``--hidden``: for a network scheme, the hidden layer at the end of each cycle
 (one run per cycle count, the runs are deterministic): the largest first-layer weight, the
 hidden outputs' range and their spread across units (0 when all units are identical, as
-w(0) = 0 keeps them), which shows a layer driven into saturation.
+w(0) = 0 keeps them), which shows a layer driven into saturation. ``--trace T0,T1[,STEP]``: the first hidden unit
+sample by sample in [T0, T1] s (every STEP s): its pre-activation s and output y, the training
+signal's size |v| and the unit's back-propagated error g = sum_k v_k w_0k^2 (the weights after
+that sample's update), on the generic controller path (bit-identical to the fused one,
+tests/test_executive_fast.py) - where in a cycle the layer saturates.
 """
 from __future__ import annotations
 
@@ -91,6 +95,53 @@ def _hidden_after(cell, conditions, n_cycles: int, opts: dict):
             "y_max": float(y.max()), "y_spread": float(y.max() - y.min())}
 
 
+def trace(cell, conditions, cycles: int, override: dict, t0: float, t1: float,
+          step: float = 0.0) -> list:
+    """[{t, v_norm, g, s, y}] of the first hidden unit for the samples in [t0, t1] (every
+    ``step`` s; 0: all); [] for a cell without a network."""
+    import numpy as np
+
+    from firmware_py.controllers import fast_rct, neural
+    from lab.simulate import simulate
+
+    rows, last = [], [-math.inf]
+    orig_update, orig_attach = neural.NeuralScheme.update, fast_rct.attach
+
+    def update(self, t, period, meas, ref, tau_out):
+        orig_update(self, t, period, meas, ref, tau_out)
+        if t0 - 1e-9 <= t <= t1 + 1e-9 and t - last[0] >= step - 1e-9:
+            last[0] = t
+            st = self.net.state
+            w1 = st.W1[:, 0]
+            rows.append({"t": float(t), "v_norm": float(np.linalg.norm(self._e)),
+                         "g": float(np.dot(self._e[:st.W2.shape[1]], st.W2[0])),
+                         "s": float(st.b1[0] + np.dot(self._x, w1)),
+                         "y": float(self.net.ws.y[0])})
+
+    kw = sim_kwargs(cell, conditions)
+    opts = cell_options(cell, conditions)
+    opts.update(override)
+    neural.NeuralScheme.update = update
+    fast_rct.attach = lambda c: None          # the generic path, which calls update above
+    try:
+        simulate(kw.pop("controller"), cell.trajectory, cycles=cycles, options=opts, **kw)
+    finally:
+        neural.NeuralScheme.update, fast_rct.attach = orig_update, orig_attach
+    return rows
+
+
+def _parse_trace(text: str) -> tuple:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) not in (2, 3) or vals[0] < 0 or vals[1] < vals[0] or (len(vals) == 3
+                                                                       and vals[2] < 0):
+        raise SystemExit(f"percycle: --trace {text!r}: expected T0,T1[,STEP] with "
+                         "0 <= T0 <= T1, STEP >= 0 (seconds)")
+    return tuple(vals) if len(vals) == 3 else (vals[0], vals[1], 0.0)
+
+
 def _fmt(x):
     return "inf" if not math.isfinite(x) else f"{x:.3g}"
 
@@ -105,6 +156,8 @@ def main(argv=None) -> int:
                    help="scheme options over the printed ones (repeat for more runs)")
     p.add_argument("--conditions", default="thesis", choices=("thesis", "firmware"))
     p.add_argument("--hidden", action="store_true", help="the hidden layer after each cycle")
+    p.add_argument("--trace", metavar="T0,T1[,STEP]", help="the first hidden unit sample by "
+                   "sample in [T0, T1] s (every STEP s)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if not 1 <= a.cycles <= 50:
@@ -112,6 +165,8 @@ def main(argv=None) -> int:
         return 2
     cell = _cell(a.table, a.cell)
     cond = get_conditions(a.conditions)
+    if a.trace:
+        return _print_trace(a, cell, cond, _parse_trace(a.trace))
     results = [run(cell, cond, a.cycles, o, a.hidden) for o in parse_set(a.set)]
     if a.json:
         print(json.dumps(results, indent=2))
@@ -126,6 +181,23 @@ def main(argv=None) -> int:
                 line += (f"  | hidden y {h['y_min']:.3g}..{h['y_max']:.3g} (spread "
                          f"{h['y_spread']:.2g}), max|W1| {h['W1_max_abs']:.3g}")
             print(line)
+    return 0
+
+
+def _print_trace(a, cell, cond, window) -> int:
+    out = []
+    for o in parse_set(a.set):
+        rows = trace(cell, cond, a.cycles, o, *window)
+        out.append({"cell": cell.label, "options": o, "trace": rows})
+        if not a.json:
+            print(f"{a.table} {cell.label} ({cond.name} condition) {o}: first hidden unit")
+            if not rows:
+                print("  (no network samples in the window)")
+            for r in rows:
+                print(f"  t {r['t']:7.3f}  |v| {r['v_norm']:8.3g}  g {r['g']:+9.3g}  "
+                      f"s {r['s']:+8.3f}  y {r['y']:.4g}")
+    if a.json:
+        print(json.dumps(out, indent=2))
     return 0
 
 
