@@ -122,9 +122,9 @@ def serve(emu, *, socketcand=None, slcan=None, virtual: VirtualPort | None = Non
             socketcand.poll()
         if stop.is_set():
             break
-        left = t_next - clock()
-        timeout = max(0.0, min(0.05, left))
-        if emu.connected and (busy_poll or (rel is not None and rel - clock() < RELEASE_SPIN_S)):
+        now = clock()
+        timeout = max(0.0, min(0.05, t_next - now))
+        if emu.connected and (busy_poll or (rel is not None and rel - now < RELEASE_SPIN_S)):
             timeout = 0.0       # a burst is due within RELEASE_SPIN_S: spin, a timer wakes late
         rlist, wlist = [], []
         if socketcand is not None:

@@ -358,17 +358,7 @@ class SocketcandServer:
 
     def send_frame(self, arb_id: int, data, ts: float | None = None) -> None:
         """A frame from the bus (the emulator, another transport) to every client."""
-        raw = [c for c in self.clients if c.phase == "raw"]
-        if not raw:
-            return
-        if arb_id < 0:          # hil.emulator_core.RAW_LINE: a garbled line (fault injection)
-            for c in raw:
-                self._put(c, bytes(data))
-            return
-        line = self._line(arb_id, data, time.time() if ts is None else ts, arb_id > 0x7FF)
-        self.frames_tx += 1
-        for c in raw:
-            self._put(c, line)
+        self.send_frames(((arb_id, data, ts),))
 
     def send_frames(self, frames) -> None:
         """Frames from the bus, ``[(arb_id, data, ts), ...]`` (a burst: a SYNC's TPDOs), in one
@@ -377,7 +367,7 @@ class SocketcandServer:
         if not raw or not frames:
             return
         for arb_id, data, ts in frames:
-            if arb_id < 0:
+            if arb_id < 0:      # hil.emulator_core.RAW_LINE: a garbled line (fault injection)
                 line = bytes(data)
             else:
                 line = self._line(arb_id, data, time.time() if ts is None else ts, arb_id > 0x7FF)

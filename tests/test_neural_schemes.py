@@ -85,7 +85,8 @@ def test_rct1_and_fel2_fd_are_the_same_loop_when_trained_alike():
         np.testing.assert_allclose(ta, tb_, rtol=1e-9, atol=1e-9)
 
 
-def _drive(c, steps=300, seed=1):
+def _drive(c, steps=300, seed=1, before_update=None):
+    """The circle with measurement noise; ``before_update(k)`` is called before each update."""
     T = c.period
     tb = trajectories.make("circle").table(T)
     meas, ref, tau = Measurement(), Reference(), np.zeros(3)
@@ -97,6 +98,8 @@ def _drive(c, steps=300, seed=1):
         meas.qd[:] = tb.qd[i] + 0.05 * rng.standard_normal(3)
         if k == 0:
             c.reset(meas, ref)
+        if before_update is not None:
+            before_update(k)
         c.update(k * T, T, meas, ref, tau)
 
 
@@ -255,24 +258,18 @@ def test_bp_order_sets_which_weights_give_this_cycles_output():
     from firmware_py.controllers.neural import BP_ORDERS
 
     model, g, T = RobotModel(nominal()), gains_preset("ch4"), 0.005
-    tb = trajectories.make("circle").table(T)
     theta = {}
     for order in BP_ORDERS:
         c = NeuralScheme(model, g, T, SCHEMES["nn-ff"], bp_order=order)
         if order != "update_first":
             assert c._fast is None                              # generic path
-        meas, ref, tau = Measurement(), Reference(), np.zeros(3)
-        rng = np.random.default_rng(1)
-        for k in range(41):
-            i = k % tb.n
-            ref.q[:], ref.qd[:], ref.qdd[:] = tb.q[i], tb.qd[i], tb.qdd[i]
-            meas.q[:] = tb.q[i] + 0.01 * rng.standard_normal(3)
-            meas.qd[:] = tb.qd[i] + 0.05 * rng.standard_normal(3)
-            if k == 0:
-                c.reset(meas, ref)
+        nets = {}
+
+        def keep(k, c=c, nets=nets):
             if k == 40:
-                before = copy.deepcopy(c.net)
-            c.update(k * T, T, meas, ref, tau)
+                nets["before"] = copy.deepcopy(c.net)
+        _drive(c, steps=41, before_update=keep)
+        before = nets["before"]
         out_before, out_after = np.zeros(3, np.float32), np.zeros(3, np.float32)
         before.forward(c._x, out_before)
         copy.deepcopy(c.net).forward(c._x, out_after)
