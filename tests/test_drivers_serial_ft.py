@@ -21,6 +21,7 @@ def sensor_rig():
     def make(**kw):
         ft = FtSensorPty(**kw)
         emu = Emulator()
+        emu.warmup()  # as EmulatorThread and the emulator process do: no compile mid-exchange
         stop = threading.Event()
         th = threading.Thread(target=serve, args=(emu,), kwargs=dict(ft=ft, stop=stop), daemon=True)
         th.start()

@@ -297,6 +297,7 @@ def _serve_in_thread(emu, **kw):
 
     from hil.emulator import serve
 
+    emu.warmup()      # as EmulatorThread and the emulator process do: no compile mid-exchange
     stop = threading.Event()
     th = threading.Thread(target=serve, args=(emu,), kwargs=dict(stop=stop, **kw), daemon=True)
     th.start()

@@ -32,6 +32,7 @@ def served():
     def make(**srv_kwargs):
         srv = SocketcandServer(port=0, **srv_kwargs)
         emu = Emulator()
+        emu.warmup()      # as EmulatorThread and the emulator process do: no compile mid-SDO
         stop = threading.Event()
         th = threading.Thread(target=serve, args=(emu,), kwargs={"stop": stop, "socketcand": srv},
                               daemon=True)
