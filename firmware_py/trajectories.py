@@ -90,11 +90,12 @@ class Rectangular(Trajectory):
         return q, z, z.copy()
 
 
-def circle_path(t, centre, radius, u, v, cycle):
+def circle_path(t, centre, radius, u, v, cycle, start: float = 0.0):
     """Tip position, velocity and acceleration (rows per time in ``t``) on the circle of
-    ``radius`` about ``centre`` in the plane of unit vectors ``u``, ``v``, once per ``cycle`` s."""
+    ``radius`` about ``centre`` in the plane of unit vectors ``u``, ``v``, once per ``cycle`` s,
+    starting at angle ``start`` (rad, from ``u`` towards ``v``)."""
     w = 2.0 * math.pi / cycle
-    c, s = np.cos(w * t)[:, None], np.sin(w * t)[:, None]
+    c, s = np.cos(w * t + start)[:, None], np.sin(w * t + start)[:, None]
     x = centre + radius * (c * u + s * v)
     xd = radius * w * (-s * u + c * v)
     xdd = -radius * w * w * (c * u + s * v)
@@ -108,6 +109,11 @@ class Circle(Trajectory):
     v = (0, 1, 0), w = 2 pi / 4 s: the circle's plane contains the y axis and rises 45 degrees
     outward. Joint values by inverse kinematics (elbow up), qd_d = J^-1 Xd_d,
     qdd_d = J^-1 (Xdd_d - Jdot qd_d). The arm starts on the circle at speed (no transient).
+
+    ``start_deg``: where on the circle a cycle starts, degrees from ``u`` towards ``v`` (the
+    published 0: the top of the circle, c + r u, where joints 2 and 3 reverse, so a cycle
+    boundary falls on a Coulomb-friction reversal; the thesis condition's guess is 270,
+    docs/trajectories.md). The path is the same for every start; only its phase moves.
     """
 
     name = "circle"
@@ -117,12 +123,18 @@ class Circle(Trajectory):
     u = np.array([1.0, 0.0, 1.0]) / math.sqrt(2.0)
     v = np.array([0.0, 1.0, 0.0])
 
-    def __init__(self, model: RobotModel | None = None, elbow: int = ELBOW_UP):
+    def __init__(self, model: RobotModel | None = None, elbow: int = ELBOW_UP,
+                 start_deg: float = 0.0):
         self.model = model or RobotModel(nominal())
         self.elbow = elbow
+        start_deg = float(start_deg)
+        if not (math.isfinite(start_deg) and 0.0 <= start_deg < 360.0):
+            raise ConfigError("start_deg", start_deg, "a start angle in [0, 360) degrees")
+        self.start_deg = start_deg
 
     def cartesian(self, t):
-        return circle_path(t, self.centre, self.radius, self.u, self.v, self.cycle)
+        return circle_path(t, self.centre, self.radius, self.u, self.v, self.cycle,
+                           math.radians(self.start_deg))
 
     def sample(self, t):
         x, xd, xdd = self.cartesian(np.asarray(t, float))
@@ -264,7 +276,8 @@ TRAJECTORIES = {
 
 def make(name: str, chapter: int = 4, **details) -> Trajectory:
     """The published trajectory ``name`` (Ch. 5 variant of the composite for chapter 5);
-    ``details`` select documented variants (Rectangular: amplitude; Composite: pose, ch5)."""
+    ``details`` select documented variants (Rectangular: amplitude; Composite: pose, ch5;
+    Circle: start_deg)."""
     if name not in TRAJECTORIES:
         raise ConfigError("trajectory", name, "one of " + ", ".join(TRAJECTORIES))
     if name == "composite":

@@ -219,18 +219,20 @@ def force_figure(runs, path, title="", position="normal"):
 
 def simulate_cartesian(scheme: str = "none", *, cycles: int = 2, T: float = 0.005, gains=None,
                        uncertainty: bool = True, friction=(5.0, 8.0), payload: float = 10.0,
-                       robot=None, keep_log: bool = False, **options) -> dict:
+                       robot=None, keep_log: bool = False, circle_start_deg: float = 0.0,
+                       **options) -> dict:
     """Ch. 6: one Cartesian scheme (:mod:`firmware_py.cartesian.schemes`) on the 45-degree
     circle, through the executive; per cycle E_p = sum ||X_d - X||^2, E_v = sum ||Xd_d - Xd||^2
     (6.25) over samples k = cN+1 .. (c+1)N, and the NN output range during the cycle.
     ``robot``: the true plant's RobotParams (overrides uncertainty / friction / payload, e.g.
-    the payload spread along link 3 of the thesis condition)."""
+    the payload spread along link 3 of the thesis condition). ``circle_start_deg``: where the
+    circle's cycles start (trajectories.Circle; the thesis condition's 270)."""
     from firmware_py.cartesian.schemes import CartesianScheme
     from firmware_py.cartesian.table import circle_table
 
     if int(cycles) != cycles or cycles < 1:
         raise ConfigError("cycles", cycles, "an integer >= 1")
-    table = circle_table(T)
+    table = circle_table(T, start_deg=circle_start_deg)
     model = RobotModel(nominal())
     if gains is None:
         gains = (Gains.of(100.0, 20.0) if scheme not in ("fel", "rct", "pd")

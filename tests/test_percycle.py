@@ -1,6 +1,8 @@
 """lab.reproduce.percycle: the per-cycle figures docs/reproduction.md quotes as measured reasons."""
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from lab.reproduce import percycle
@@ -26,6 +28,19 @@ def test_unknown_table_or_cell_names_the_choices():
 def test_cycles_out_of_range_is_exit_2(capsys):
     assert percycle.main(["table-4.1", "nn-ff circ", "--cycles", "0"]) == 2
     assert "1..50" in capsys.readouterr().err
+    assert percycle.main(["table-4.1", "nn-ff circ", "--circle-start", "360"]) == 2
+    assert "[0, 360)" in capsys.readouterr().err
+
+
+def test_circle_start_overrides_the_worlds_start(capsys):
+    """--circle-start 0 runs the thesis world on the published start: a different first cycle
+    (0.00707 there, 0.0131 at the thesis condition's 270 deg)."""
+    assert percycle.main(["table-4.1", "nn-ff circ", "--cycles", "1", "--json"]) == 0
+    at_270 = json.loads(capsys.readouterr().out)[0]["cycles"][0]["E_p"]
+    assert percycle.main(["table-4.1", "nn-ff circ", "--cycles", "1", "--json",
+                          "--circle-start", "0"]) == 0
+    at_0 = json.loads(capsys.readouterr().out)[0]["cycles"][0]["E_p"]
+    assert at_0 == pytest.approx(0.00707, rel=0.01) and at_270 == pytest.approx(0.0131, rel=0.01)
 
 
 def test_first_cycle_of_the_table_cell_and_its_hidden_layer():

@@ -143,6 +143,45 @@ def test_the_two_conditions_differ_only_in_the_world():
     assert THESIS.scheme == FIRMWARE.scheme == {} and THESIS.rename == FIRMWARE.rename == {}
     assert THESIS.payload_model == "rod" and FIRMWARE.payload_model == "tip"
     assert FIRMWARE.composite_osc == "smooth" and FIRMWARE.composite_ch5 == "drop"
+    assert FIRMWARE.circle_start_deg == 0.0 and THESIS.circle_start_deg == 270.0
+
+
+def test_the_circle_start_moves_the_phase_not_the_path():
+    """Circle(start_deg=90) is the published circle a quarter cycle on: same samples, shifted
+    by N/4 rows; the thesis condition's circle is that one, the firmware's the published."""
+    import numpy as np
+
+    from firmware_py import trajectories
+    from firmware_py.errors import ConfigError
+    from lab.reproduce.conditions import FIRMWARE, THESIS
+
+    a = trajectories.make("circle").table(0.005)
+    b = trajectories.make("circle", start_deg=90.0).table(0.005)
+    n = a.n // 4
+    for x, y in ((a.q, b.q), (a.qd, b.qd), (a.qdd, b.qdd)):
+        np.testing.assert_allclose(y, np.roll(x, -n, axis=0), atol=1e-9)
+    assert THESIS.trajectory("circle", 4).start_deg == 270.0
+    assert FIRMWARE.trajectory("circle", 4).start_deg == 0.0
+    assert THESIS.signature("circle") != THESIS.replace(circle_start_deg=0.0).signature("circle")
+    for bad in (-1.0, 360.0, float("nan")):
+        with pytest.raises(ConfigError, match="start_deg"):
+            trajectories.make("circle", start_deg=bad)
+
+
+def test_a_circle_cycle_starting_at_the_joint_reversal_kills_the_hidden_layer():
+    """The measured reason for the thesis condition's start (docs/trajectories.md): nn-ff on
+    the circle at the printed eta. Starting at the top (0 deg), where joints 2 and 3 reverse, the
+    second cycle is ~44x the thesis's E_p 0.0036 (0.158) and the hidden layer is dead by the
+    third (0.249 from then on); starting 270 deg on, between the reversals, every cycle from the
+    second is within 2x (0.00533 through cycle 8 here; 30 cycles in the docs)."""
+    from lab.reproduce.conditions import THESIS
+    from lab.reproduce.percycle import _cell, run
+
+    cell = _cell("table-4.1", "nn-ff circ")
+    between = [c["E_p"] for c in run(cell, THESIS, 8, {})["cycles"]]
+    at_top = [c["E_p"] for c in run(cell, THESIS.replace(circle_start_deg=0.0), 3, {})["cycles"]]
+    assert all(0.0036 / 2 < e < 0.0036 * 2 for e in between[1:])
+    assert at_top[1] > 10 * 0.0036 and at_top[2] > 50 * 0.0036
 
 
 def test_reproduce_all_json_summarises_the_given_tables(monkeypatch, capsys):

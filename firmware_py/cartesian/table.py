@@ -75,9 +75,10 @@ def make_table(name, T, x, xd, xdd, f=None, frame=None, xe=0.0, periodic=False,
                           frame, float(xe), periodic)
 
 
-def circle_table(T: float = 0.005, cycles: int = 1) -> CartesianTable:
-    """The thesis's 45-degree circle (trajectories.Circle) as a periodic Cartesian table."""
-    c = Circle()
+def circle_table(T: float = 0.005, cycles: int = 1, start_deg: float = 0.0) -> CartesianTable:
+    """The thesis's 45-degree circle (trajectories.Circle) as a periodic Cartesian table, its
+    cycles starting ``start_deg`` on (Circle's start_deg)."""
+    c = Circle(start_deg=start_deg)
     n = int(round(c.cycle / T))
     t = np.arange(n) * T
     x, xd, xdd = c.cartesian(t)

@@ -68,10 +68,18 @@ def true_params(conditions: str):
                        viscous=(8.0,) * 3)
 
 
+def circle_start(conditions: str) -> float:
+    """Where the circle's cycles start in a condition (the joint tables' world, .conditions)."""
+    from lab.reproduce.conditions import get
+
+    return get(_check_condition(conditions)).circle_start_deg
+
+
 def _run(scheme, eta, conditions, **kw):
     from lab.force_simulation import simulate_cartesian
 
-    r = simulate_cartesian(scheme, eta=eta, cycles=3, robot=true_params(conditions), **kw)
+    r = simulate_cartesian(scheme, eta=eta, cycles=3, robot=true_params(conditions),
+                           circle_start_deg=circle_start(conditions), **kw)
     cyc = r["cycles"]
     stable = ("safe_stop" not in r and len(cyc) == 3
               and all(math.isfinite(c["E_p"]) for c in cyc)

@@ -31,6 +31,7 @@ class Conditions:
     composite_pose: str = "bent"          # (e) trajectories.COMPOSITE_POSES
     composite_osc: str = "smooth"         # (e) trajectories.COMPOSITE_OSC
     composite_ch5: str = "drop"           # (e) trajectories.COMPOSITE_CH5 (time scaling)
+    circle_start_deg: float = 0.0         # (e) where a circle cycle starts (trajectories.Circle)
     gains: dict = field(default_factory=dict)   # table id -> gain preset or (kp, kd)
     scheme: dict = field(default_factory=dict)  # hypotheses only: controller -> option overrides
     rename: dict = field(default_factory=dict)  # hypotheses only: controller -> another reading
@@ -45,12 +46,15 @@ class Conditions:
                                      osc=self.composite_osc, ch5=self.composite_ch5)
         if name == "rectangular" and self.rect_amplitude is not None:
             return trajectories.make(name, chapter, amplitude=self.rect_amplitude)
+        if name == "circle" and self.circle_start_deg:
+            return trajectories.make(name, chapter, start_deg=self.circle_start_deg)
         return trajectories.make(name, chapter)
 
     def world(self) -> dict:
         """JSON summary of the world (what differs from the published defaults)."""
         return {"payload_model": self.payload_model,
                 "rect_amplitude": 0.3 if self.rect_amplitude is None else self.rect_amplitude,
+                "circle_start_deg": self.circle_start_deg,
                 "composite": {"pose": self.composite_pose, "osc": self.composite_osc,
                               "ch5": self.composite_ch5},
                 "gains": {k: list(v) if isinstance(v, tuple) else v for k, v in self.gains.items()}}
@@ -66,6 +70,8 @@ class Conditions:
                          f"ch5={self.composite_ch5}")
         if trajectory == "rectangular":
             parts.append(f"amp={self.rect_amplitude or 0.3:g}")
+        if trajectory == "circle" and self.circle_start_deg:
+            parts.append(f"start={self.circle_start_deg:g}")
         if self.scheme or self.rename:
             parts.append(f"scheme={sorted(self.scheme.items())},rename={sorted(self.rename.items())}")
         return "|" + ";".join(parts)
@@ -78,6 +84,7 @@ THESIS = Conditions(
     payload_model="rod",
     composite_osc="sine",
     composite_ch5="scaled",
+    circle_start_deg=270.0,
 )
 
 CONDITIONS = {c.name: c for c in (THESIS, FIRMWARE)}

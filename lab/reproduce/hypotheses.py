@@ -51,6 +51,10 @@ SWITCHES = [
      "time-scaled to 12 s)", THESIS.replace(composite_ch5="drop")),
     ("e4", "rectangle steps +-0.1 rad (thesis condition: +-0.3)",
      THESIS.replace(rect_amplitude=0.1)),
+    ("e5", "circle cycles start at the top, 0 deg, where joints 2 and 3 reverse (published; "
+     "thesis condition: 270 deg on, between the reversals)", THESIS.replace(circle_start_deg=0.0)),
+    ("e6", "circle cycles start 90 deg on, the other point between the reversals (thesis "
+     "condition: 270 deg)", THESIS.replace(circle_start_deg=90.0)),
     ("g", "timing: computed torque evaluated at the sampled state (ct_eval=sample; thesis "
      "condition: hold-interval midpoint)",
      THESIS.replace(scheme={c: {"ct_eval": "sample"} for c in CH4})),
@@ -81,7 +85,7 @@ WITHHELD = tuple(t for t in TABLES if t not in GIVEN)
 def _key(cell, cond) -> str:
     kw = sim_kwargs(cell, cond)
     tr = kw["trajectory_obj"]
-    detail = {k: getattr(tr, k) for k in ("pose", "osc_shape", "ch5", "variant")
+    detail = {k: getattr(tr, k) for k in ("pose", "osc_shape", "ch5", "variant", "start_deg")
               if hasattr(tr, k)}
     if cell.trajectory == "rectangular":
         detail["amp"] = tuple(tr.amplitude)

@@ -222,7 +222,8 @@ def cell_tune(cell):
 def _world_text(c) -> str:
     w = c.world()
     comp = w["composite"]
-    return (f"payload {w['payload_model']}, rectangle +-{w['rect_amplitude']:g} rad, composite "
+    return (f"payload {w['payload_model']}, rectangle +-{w['rect_amplitude']:g} rad, circle "
+            f"from {w['circle_start_deg']:g} deg, composite "
             f"pose {comp['pose']}, oscillation {comp['osc']}, Ch. 5 composite {comp['ch5']}")
 
 

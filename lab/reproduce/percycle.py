@@ -2,7 +2,8 @@
 reasons docs/reproduction.md gives where a given table misses the thesis.
 
     python -m lab.reproduce.percycle table-4.1 "nn-ff circ" [--cycles 6] [--set eta=0.05]
-                                     [--conditions thesis|firmware] [--hidden] [--json]
+                                     [--conditions thesis|firmware] [--circle-start DEG]
+                                     [--hidden] [--json]
 
 Every cycle's E_p / E_v / E_c (the tables report the second; the thesis's "after
 convergence" is a later one) at the printed parameters, or with ``--set`` overrides (one run
@@ -13,7 +14,8 @@ w(0) = 0 keeps them), which shows a layer driven into saturation. ``--trace T0,T
 sample by sample in [T0, T1] s (every STEP s): its pre-activation s and output y, the training
 signal's size |v| and the unit's back-propagated error g = sum_k v_k w_0k^2 (the weights after
 that sample's update), on the generic controller path (bit-identical to the fused one,
-tests/test_executive_fast.py) - where in a cycle the layer saturates.
+tests/test_executive_fast.py) - where in a cycle the layer saturates. ``--circle-start DEG``:
+the circle's cycles start DEG on instead of the world's own start (thesis 270, firmware 0).
 """
 from __future__ import annotations
 
@@ -155,6 +157,9 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", metavar="K=V[,K=V]",
                    help="scheme options over the printed ones (repeat for more runs)")
     p.add_argument("--conditions", default="thesis", choices=("thesis", "firmware"))
+    p.add_argument("--circle-start", type=float, default=None, metavar="DEG",
+                   help="where the circle's cycles start, degrees in [0, 360) (default: the "
+                        "condition's, thesis 270, firmware 0)")
     p.add_argument("--hidden", action="store_true", help="the hidden layer after each cycle")
     p.add_argument("--trace", metavar="T0,T1[,STEP]", help="the first hidden unit sample by "
                    "sample in [T0, T1] s (every STEP s)")
@@ -163,8 +168,14 @@ def main(argv=None) -> int:
     if not 1 <= a.cycles <= 50:
         print(f"percycle: --cycles {a.cycles}: allowed 1..50", file=sys.stderr)
         return 2
+    if a.circle_start is not None and not 0.0 <= a.circle_start < 360.0:
+        print(f"percycle: --circle-start {a.circle_start:g}: allowed [0, 360) degrees",
+              file=sys.stderr)
+        return 2
     cell = _cell(a.table, a.cell)
     cond = get_conditions(a.conditions)
+    if a.circle_start is not None:
+        cond = cond.replace(circle_start_deg=a.circle_start)
     if a.trace:
         return _print_trace(a, cell, cond, _parse_trace(a.trace))
     results = [run(cell, cond, a.cycles, o, a.hidden) for o in parse_set(a.set)]
