@@ -375,18 +375,25 @@ class CanDriveSet(Encoder, Amplifier):
                 time.sleep(min(timeout, 0.001))
             return None
 
-    def _send(self, msg) -> None:
-        msg.timestamp = time.time()
+    def _stamp(self, msg, t: float) -> None:
+        msg.timestamp = t
         msg.is_rx = False                  # logged as sent, on this bus's channel
         msg.channel = self._channel
+
+    def _sent(self, msg) -> None:
+        """A frame the bus took: counted and handed to the listeners (the CAN log)."""
+        self.stats.frames_tx += 1
+        for lst in self.listeners:
+            lst.on_message_received(msg)
+
+    def _send(self, msg) -> None:
+        self._stamp(msg, time.time())
         try:
             self.bus.send(msg)
         except Exception as exc:  # noqa: BLE001 - the loop must not die on a bus error
             self._bus_error(exc)
             return
-        self.stats.frames_tx += 1
-        for lst in self.listeners:
-            lst.on_message_received(msg)
+        self._sent(msg)
 
     def _send_all(self, msgs) -> None:
         """Frames in order; in one write where the bus takes a batch (a loopback round trip
@@ -397,20 +404,15 @@ class CanDriveSet(Encoder, Amplifier):
                 self._send(m)
             return
         t = time.time()
-        ch = self._channel
         for m in msgs:
-            m.timestamp = t
-            m.is_rx = False
-            m.channel = ch
+            self._stamp(m, t)
         try:
             batch(msgs)
         except Exception as exc:  # noqa: BLE001 - the loop must not die on a bus error
             self._bus_error(exc)
             return
-        self.stats.frames_tx += len(msgs)
         for m in msgs:
-            for lst in self.listeners:
-                lst.on_message_received(m)
+            self._sent(m)
 
     def _send_nmt(self, command, node_id: int) -> None:
         cp.encode_nmt(self._nmt_msg.data, command, node_id)
