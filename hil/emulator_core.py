@@ -221,8 +221,6 @@ class Emulator:
                               noise_seed=None if seed is None else [int(seed), 31337],
                               true_arm=true_arm)
         self._now = 0.0
-        self._arbitrate = None
-        self._rx_on_wire: deque = deque()
         self.nodes = [DriveNode(n, j, self._send_now,
                                 drive_factory(self.imp, j, n, self.period, heartbeat_period,
                                               rpdo_timeout))
