@@ -330,13 +330,12 @@ class NeuralScheme(ModelBased):
         self._signal(meas, ref)
         self._inputs(meas, ref)
         eta = self.eta if self._have_prev else 0.0
-        if spec.bp_order == "forward_first":
-            self.net.forward_update(self._x, self._e, eta, self.alpha, self._phi)
-        elif spec.bp_order == "current_then_forward":
-            self.net.forward_update(self._x, self._e, eta, self.alpha, self._phi)
-            self.net.forward(self._x, self._phi)
-        else:
+        if spec.bp_order == "update_first":
             self.net.update_forward(self._e, eta, self.alpha, self._x, self._phi)
+        else:
+            self.net.forward_update(self._x, self._e, eta, self.alpha, self._phi)
+            if spec.bp_order == "current_then_forward":   # Phi(t) from the updated weights
+                self.net.forward(self._x, self._phi)
         phi = self._phi
         np.minimum(self.phi_min, phi, out=self.phi_min)
         np.maximum(self.phi_max, phi, out=self.phi_max)
