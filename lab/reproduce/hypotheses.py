@@ -62,7 +62,7 @@ SWITCHES = [
      "difference)", THESIS.replace(scheme={"ishiguro": {"inputs": "qd_hist"}})),
     ("h", "Ch. 5 networks start from uniform +-0.5 weights, seed 0 (thesis condition: w(0) = 0)",
      THESIS.replace(scheme={c: {"init": "uniform", "seed": 0}
-                            for c in ("fel1", "fel2", "rct1", "rct2", "pre1", "pre2")})),
+                            for c in CH5_NN})),
     ("j", "Ishiguro on the rectangle: BR = 50 (thesis condition: no bound where BR is blank)",
      THESIS.replace(scheme={"ishiguro@rectangular": {"bound": 50.0}})),
     ("k", "Ch. 4 networks: back-propagation at the current sample, (4.23)-(4.28) with every "

@@ -60,14 +60,19 @@ def parse_set(items) -> list:
     return out
 
 
+def _sim_args(cell, conditions, override: dict) -> tuple:
+    """(controller, options, simulate kwargs) of ``cell`` in ``conditions`` with ``override``."""
+    kw = sim_kwargs(cell, conditions)
+    opts = cell_options(cell, conditions)
+    opts.update(override)
+    return kw.pop("controller"), opts, kw
+
+
 def run(cell, conditions, cycles: int, override: dict, hidden: bool = False) -> dict:
     """Per-cycle errors (and the hidden layer's state after each cycle with ``hidden``)."""
     from lab.simulate import simulate
 
-    kw = sim_kwargs(cell, conditions)
-    opts = cell_options(cell, conditions)
-    opts.update(override)
-    controller = kw.pop("controller")
+    controller, opts, kw = _sim_args(cell, conditions, override)
     r = simulate(controller, cell.trajectory, cycles=cycles, options=opts, **kw)
     out = {"cell": cell.label, "controller": controller, "options": opts,
            "conditions": conditions.name, "cycles": [
@@ -85,9 +90,8 @@ def _hidden_after(cell, conditions, n_cycles: int, opts: dict):
 
     from lab.simulate import simulate
 
-    kw = sim_kwargs(cell, conditions)
-    r = simulate(kw.pop("controller"), cell.trajectory, cycles=n_cycles, options=opts,
-                 keep_log=True, **kw)
+    controller, _, kw = _sim_args(cell, conditions, {})
+    r = simulate(controller, cell.trajectory, cycles=n_cycles, options=opts, keep_log=True, **kw)
     net = getattr(r["_log"]["controller"], "net", None)
     if net is None:
         return None
@@ -120,13 +124,11 @@ def trace(cell, conditions, cycles: int, override: dict, t0: float, t1: float,
                          "s": float(st.b1[0] + np.dot(self._x, w1)),
                          "y": float(self.net.ws.y[0])})
 
-    kw = sim_kwargs(cell, conditions)
-    opts = cell_options(cell, conditions)
-    opts.update(override)
+    controller, opts, kw = _sim_args(cell, conditions, override)
     neural.NeuralScheme.update = update
     fast_rct.attach = lambda c: None          # the generic path, which calls update above
     try:
-        simulate(kw.pop("controller"), cell.trajectory, cycles=cycles, options=opts, **kw)
+        simulate(controller, cell.trajectory, cycles=cycles, options=opts, **kw)
     finally:
         neural.NeuralScheme.update, fast_rct.attach = orig_update, orig_attach
     return rows
@@ -168,13 +170,17 @@ def main(argv=None) -> int:
     if not 1 <= a.cycles <= 50:
         print(f"percycle: --cycles {a.cycles}: allowed 1..50", file=sys.stderr)
         return 2
-    if a.circle_start is not None and not 0.0 <= a.circle_start < 360.0:
-        print(f"percycle: --circle-start {a.circle_start:g}: allowed [0, 360) degrees",
-              file=sys.stderr)
-        return 2
     cell = _cell(a.table, a.cell)
     cond = get_conditions(a.conditions)
     if a.circle_start is not None:
+        from firmware_py import trajectories
+        from firmware_py.errors import ConfigError
+
+        try:                        # the Circle's own check of the angle
+            trajectories.Circle(start_deg=a.circle_start)
+        except ConfigError as exc:
+            print(f"percycle: --circle-start: {exc}", file=sys.stderr)
+            return 2
         cond = cond.replace(circle_start_deg=a.circle_start)
     if a.trace:
         return _print_trace(a, cell, cond, _parse_trace(a.trace))
