@@ -199,17 +199,7 @@ def run_arm(args) -> int:
         print(f"{args.controller} on {result['robot']} ({result['joints']} joints), tip circle  "
               f"T = {result['T'] * 1000:g} ms  uncertainty: "
               f"{'on' if result['uncertainty'] else 'off'}  reference: {result['reference']}")
-        print(f"{'cycle':>5}  {'E_p (rad^2)':>14}  {'E_v (rad/s)^2':>14}  {'E_c (m^2)':>14}")
-        for i, c in enumerate(result["cycles"], 1):
-            print(f"{i:>5}  {c['E_p']:>14.6g}  {c['E_v']:>14.6g}  {c['E_c']:>14.6g}")
-        from firmware_py.safety import limits_line, peak_line
-
-        print(limits_line(safety, relaxed))
-        print(peak_line(result["peak_torque"]))
-        if "safe_stop" in result:
-            print("SAFE STOP:", result["safe_stop"])
-        if args.plot:
-            print("plot:", args.plot)
+        _print_cycles(result, safety, relaxed, args.plot)
     return EXIT_SAFE_STOP if "safe_stop" in result else 0
 
 
@@ -293,18 +283,23 @@ def run(args) -> int:
         print(f"{args.controller} on {args.trajectory}  T = {T * 1000:g} ms  "
               f"uncertainty: {'on' if result['uncertainty'] else 'off'}  "
               f"reference: {result['reference']}")
-        print(f"{'cycle':>5}  {'E_p (rad^2)':>14}  {'E_v (rad/s)^2':>14}  {'E_c (m^2)':>14}")
-        for i, c in enumerate(result["cycles"], 1):
-            print(f"{i:>5}  {c['E_p']:>14.6g}  {c['E_v']:>14.6g}  {c['E_c']:>14.6g}")
-        from firmware_py.safety import limits_line, peak_line
-
-        print(limits_line(safety, relaxed))
-        print(peak_line(result["peak_torque"]))
-        if "safe_stop" in result:
-            print("SAFE STOP:", result["safe_stop"])
-        if args.plot:
-            print("plot:", args.plot)
+        _print_cycles(result, safety, relaxed, args.plot)
         from nnctl.common import print_verdict
 
         print_verdict(result, f"offline simulation T = {T * 1000:g} ms")
     return EXIT_SAFE_STOP if "safe_stop" in result else 0
+
+
+def _print_cycles(result, safety, relaxed, plot) -> None:
+    """The per-cycle table and the limits / peak / safe-stop / plot lines of a tracking run."""
+    from firmware_py.safety import limits_line, peak_line
+
+    print(f"{'cycle':>5}  {'E_p (rad^2)':>14}  {'E_v (rad/s)^2':>14}  {'E_c (m^2)':>14}")
+    for i, c in enumerate(result["cycles"], 1):
+        print(f"{i:>5}  {c['E_p']:>14.6g}  {c['E_v']:>14.6g}  {c['E_c']:>14.6g}")
+    print(limits_line(safety, relaxed))
+    print(peak_line(result["peak_torque"]))
+    if "safe_stop" in result:
+        print("SAFE STOP:", result["safe_stop"])
+    if plot:
+        print("plot:", plot)
