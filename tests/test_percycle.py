@@ -30,6 +30,20 @@ def test_cycles_out_of_range_is_exit_2(capsys):
     assert "1..50" in capsys.readouterr().err
     assert percycle.main(["table-4.1", "nn-ff circ", "--circle-start", "360"]) == 2
     assert "[0, 360)" in capsys.readouterr().err
+    for bad in ("0", "0.003", "0.01"):     # not a whole divisor of the tables' 5 ms
+        assert percycle.main(["table-4.1", "nn-ff circ", "--period", bad]) == 2
+        assert "(0, 0.005]" in capsys.readouterr().err
+
+
+def test_period_runs_faster_and_reports_5ms_sums():
+    """--period 0.001: five samples per table sample, so the raw sums are ~5x the 5 ms ones;
+    the report divides by 5. PD on the circle (no learning) barely depends on the rate, so the
+    scaled 1 ms figure lands near the 5 ms one, and the unscaled one would be ~5x off."""
+    cell = percycle._cell("table-5.1", "PD")
+    at5 = percycle.run(cell, THESIS, 1, {})["cycles"][0]["E_p"]
+    at1 = percycle.run(cell, THESIS, 1, {}, period=0.001)
+    assert at1["period"] == 0.001
+    assert at1["cycles"][0]["E_p"] == pytest.approx(at5, rel=0.15)
 
 
 def test_circle_start_overrides_the_worlds_start(capsys):

@@ -16,6 +16,9 @@ signal's size |v| and the unit's back-propagated error g = sum_k v_k w_0k^2 (the
 that sample's update), on the generic controller path (bit-identical to the fused one,
 tests/test_executive_fast.py) - where in a cycle the layer saturates. ``--circle-start DEG``:
 the circle's cycles start DEG on instead of the world's own start (thesis 270, firmware 0).
+``--period S``: control and learning at period S s instead of the tables' 5 ms (the printed
+eta per update, so 5 ms / S as many updates per second); each E is then reported as its 5 ms
+equivalent, the sum over the cycle's samples x S / 5 ms, to compare with the tables.
 """
 from __future__ import annotations
 
@@ -60,37 +63,46 @@ def parse_set(items) -> list:
     return out
 
 
-def _sim_args(cell, conditions, override: dict) -> tuple:
-    """(controller, options, simulate kwargs) of ``cell`` in ``conditions`` with ``override``."""
+TABLE_PERIOD = 0.005      # s: the period every table's cells run and sum at
+
+
+def _sim_args(cell, conditions, override: dict, period: float = TABLE_PERIOD) -> tuple:
+    """(controller, options, simulate kwargs) of ``cell`` in ``conditions`` with ``override``,
+    run at control period ``period``."""
     kw = sim_kwargs(cell, conditions)
+    kw["T"] = period
     opts = cell_options(cell, conditions)
     opts.update(override)
     return kw.pop("controller"), opts, kw
 
 
-def run(cell, conditions, cycles: int, override: dict, hidden: bool = False) -> dict:
-    """Per-cycle errors (and the hidden layer's state after each cycle with ``hidden``)."""
+def run(cell, conditions, cycles: int, override: dict, hidden: bool = False,
+        period: float = TABLE_PERIOD) -> dict:
+    """Per-cycle errors (and the hidden layer's state after each cycle with ``hidden``); at a
+    ``period`` other than 5 ms each E is its 5 ms equivalent (sum x period / 5 ms)."""
     from lab.simulate import simulate
 
-    controller, opts, kw = _sim_args(cell, conditions, override)
+    controller, opts, kw = _sim_args(cell, conditions, override, period)
     r = simulate(controller, cell.trajectory, cycles=cycles, options=opts, **kw)
+    scale = period / TABLE_PERIOD
     out = {"cell": cell.label, "controller": controller, "options": opts,
-           "conditions": conditions.name, "cycles": [
-               {k: c[k] for k in ("E_p", "E_v", "E_c")} for c in r["cycles"]]}
+           "conditions": conditions.name, "period": period, "cycles": [
+               {k: c[k] * scale for k in ("E_p", "E_v", "E_c")} for c in r["cycles"]]}
     if "safe_stop" in r:
         out["safe_stop"] = r["safe_stop"]
     if hidden:
-        out["hidden"] = [_hidden_after(cell, conditions, k, opts) for k in range(1, cycles + 1)]
+        out["hidden"] = [_hidden_after(cell, conditions, k, opts, period)
+                         for k in range(1, cycles + 1)]
     return out
 
 
-def _hidden_after(cell, conditions, n_cycles: int, opts: dict):
+def _hidden_after(cell, conditions, n_cycles: int, opts: dict, period: float = TABLE_PERIOD):
     """The network's hidden layer after ``n_cycles`` cycles (None: no network)."""
     import numpy as np
 
     from lab.simulate import simulate
 
-    controller, _, kw = _sim_args(cell, conditions, {})
+    controller, _, kw = _sim_args(cell, conditions, {}, period)
     r = simulate(controller, cell.trajectory, cycles=n_cycles, options=opts, keep_log=True, **kw)
     net = getattr(r["_log"]["controller"], "net", None)
     if net is None:
@@ -102,7 +114,7 @@ def _hidden_after(cell, conditions, n_cycles: int, opts: dict):
 
 
 def trace(cell, conditions, cycles: int, override: dict, t0: float, t1: float,
-          step: float = 0.0) -> list:
+          step: float = 0.0, period: float = TABLE_PERIOD) -> list:
     """[{t, v_norm, g, s, y}] of the first hidden unit for the samples in [t0, t1] (every
     ``step`` s; 0: all); [] for a cell without a network."""
     import numpy as np
@@ -124,7 +136,7 @@ def trace(cell, conditions, cycles: int, override: dict, t0: float, t1: float,
                          "s": float(st.b1[0] + np.dot(self._x, w1)),
                          "y": float(self.net.ws.y[0])})
 
-    controller, opts, kw = _sim_args(cell, conditions, override)
+    controller, opts, kw = _sim_args(cell, conditions, override, period)
     neural.NeuralScheme.update = update
     fast_rct.attach = lambda c: None          # the generic path, which calls update above
     try:
@@ -162,6 +174,9 @@ def main(argv=None) -> int:
     p.add_argument("--circle-start", type=float, default=None, metavar="DEG",
                    help="where the circle's cycles start, degrees in [0, 360) (default: the "
                         "condition's, thesis 270, firmware 0)")
+    p.add_argument("--period", type=float, default=TABLE_PERIOD, metavar="S",
+                   help="control and learning period in s, (0, 0.005] (default 0.005, the "
+                        "tables'); E reported as the 5 ms equivalent")
     p.add_argument("--hidden", action="store_true", help="the hidden layer after each cycle")
     p.add_argument("--trace", metavar="T0,T1[,STEP]", help="the first hidden unit sample by "
                    "sample in [T0, T1] s (every STEP s)")
@@ -169,6 +184,11 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if not 1 <= a.cycles <= 50:
         print(f"percycle: --cycles {a.cycles}: allowed 1..50", file=sys.stderr)
+        return 2
+    if not (0.0 < a.period <= TABLE_PERIOD
+            and abs(TABLE_PERIOD / a.period - round(TABLE_PERIOD / a.period)) < 1e-6):
+        print(f"percycle: --period {a.period}: allowed (0, 0.005] s, dividing 5 ms a whole "
+              "number of times (the tables' samples)", file=sys.stderr)
         return 2
     cell = _cell(a.table, a.cell)
     cond = get_conditions(a.conditions)
@@ -184,12 +204,14 @@ def main(argv=None) -> int:
         cond = cond.replace(circle_start_deg=a.circle_start)
     if a.trace:
         return _print_trace(a, cell, cond, _parse_trace(a.trace))
-    results = [run(cell, cond, a.cycles, o, a.hidden) for o in parse_set(a.set)]
+    results = [run(cell, cond, a.cycles, o, a.hidden, a.period) for o in parse_set(a.set)]
     if a.json:
         print(json.dumps(results, indent=2))
         return 0
     for r in results:
-        print(f"{a.table} {r['cell']} ({r['controller']}, {r['conditions']} condition) "
+        at = "" if a.period == TABLE_PERIOD else (f", T = {a.period * 1000:g} ms, E as 5 ms "
+                                                  "sums")
+        print(f"{a.table} {r['cell']} ({r['controller']}, {r['conditions']} condition{at}) "
               f"{r['options']}" + (f"  [{r['safe_stop']}]" if "safe_stop" in r else ""))
         for k, c in enumerate(r["cycles"], 1):
             line = f"  cycle {k}: E_p {_fmt(c['E_p'])}  E_v {_fmt(c['E_v'])}  E_c {_fmt(c['E_c'])}"
@@ -204,7 +226,7 @@ def main(argv=None) -> int:
 def _print_trace(a, cell, cond, window) -> int:
     out = []
     for o in parse_set(a.set):
-        rows = trace(cell, cond, a.cycles, o, *window)
+        rows = trace(cell, cond, a.cycles, o, *window, period=a.period)
         out.append({"cell": cell.label, "options": o, "trace": rows})
         if not a.json:
             print(f"{a.table} {cell.label} ({cond.name} condition) {o}: first hidden unit")
