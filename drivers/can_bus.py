@@ -501,7 +501,9 @@ class CanLogWriter(can.Listener):
     .csv, .trc). Nothing here ever raises into the caller once the file is open:
 
     * a writer error (disk full, ...) stops the writing, ``complete`` turns False and
-      ``error`` names the reason; frames after it are counted in ``frames_dropped``;
+      ``error`` names the reason (first, even when a per-frame reason below came before it:
+      that one follows after "; before it: "); frames after it are counted in
+      ``frames_dropped``;
     * a frame with a non-finite timestamp, or one older than frames already written (it came
       more than ``window_s`` late), is not written (the order holds) and marks the log
       incomplete;
@@ -566,6 +568,16 @@ class CanLogWriter(can.Listener):
             self.complete = False
             self.error = reason[:300]
 
+    def _writer_stopped(self, exc: Exception) -> None:
+        """The writer failed: nothing more is written, and this is the reason the log names
+        first (an earlier per-frame reason, e.g. one late frame, is kept after it)."""
+        self._writer_failed = True
+        reason = f"writer: {type(exc).__name__}: {exc}"
+        if not self.complete and self.error:          # called once: writing ends here
+            reason += f"; before it: {self.error}"
+        self.complete = False
+        self.error = reason[:300]
+
     def status(self) -> dict:
         """For the run's JSON: ``can_log_complete``, ``can_log_error``, counts."""
         return {"can_log": self.path, "can_log_complete": self.complete,
@@ -606,9 +618,8 @@ class CanLogWriter(can.Listener):
                     is_remote_frame=item[4], is_error_frame=item[5], is_rx=item[6],
                     channel=item[7], dlc=item[8], data=item[9]))
             except Exception as exc:  # noqa: BLE001 - disk full, ...
-                self._writer_failed = True
+                self._writer_stopped(exc)
                 self.frames_dropped += 1
-                self._incomplete(f"writer: {type(exc).__name__}: {exc}")
                 continue
             self.frames_written += 1
             self._last_written = ts
@@ -642,5 +653,5 @@ class CanLogWriter(can.Listener):
         try:
             self._writer.stop()
         except Exception as exc:  # noqa: BLE001 - e.g. the disk filled at the last flush
-            self._writer_failed = True
-            self._incomplete(f"writer: {type(exc).__name__}: {exc}")
+            if not self._writer_failed:
+                self._writer_stopped(exc)

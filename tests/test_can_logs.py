@@ -106,6 +106,25 @@ def test_a_full_disk_never_stops_the_loop(tmp_path):
     assert st["can_log_frames_dropped"] > 0
 
 
+def test_a_full_disk_is_named_first_after_an_earlier_late_frame(tmp_path):
+    """A late frame marks the log incomplete; when the disk then fails, the error names the
+    disk first (writing ended there) and keeps the late frame after it. The write thread is
+    held off (flush_s 60 s) and the steps run here, so the order is fixed, not raced."""
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full")
+    path = tmp_path / "full.asc"
+    path.symlink_to("/dev/full")
+    w = CanLogWriter(str(path), window_s=0.05, flush_s=60.0)
+    w.on_message_received(can.Message(timestamp=10.0, arbitration_id=0x181, data=b""))
+    w._take()
+    w._write_until(10.0)                     # buffered by the file: no error yet
+    w.on_message_received(can.Message(timestamp=9.0, arbitration_id=0x183, data=b""))
+    w.stop()                                 # 9.0 is late; closing flushes into /dev/full
+    assert not w.complete
+    assert w.error.startswith("writer: OSError") and "No space left" in w.error
+    assert "; before it: frame 0x183 at t=9.000000 came more than" in w.error
+
+
 def test_nan_timestamp_and_late_frames_are_named_not_raised(tmp_path):
     w = CanLogWriter(str(tmp_path / "x.blf"), window_s=0.05, flush_s=0.01)
     w.on_message_received(can.Message(timestamp=100.0, arbitration_id=0x181, data=b"\x01"))
